@@ -1,0 +1,35 @@
+"""Optional JIT for the numeric kernels (plant, controllers, simulator loop).
+
+Kernels are written in the subset of Python that numba compiles: scalars,
+`math`, and preallocated float64 arrays.  With numba installed they are
+compiled (and cached on disk); without it, or with ``SLUNGLOAD_JIT=0`` in the
+environment, the very same source runs as plain Python, so both paths give the
+same results (tests compare them).
+"""
+
+from __future__ import annotations
+
+import os
+
+ENABLED = False
+
+if os.environ.get("SLUNGLOAD_JIT", "1") != "0":
+    try:
+        import numba as _numba
+
+        ENABLED = True
+    except ImportError:  # numba is an optional extra: pip install .[fast]
+        _numba = None
+
+
+def njit(fn):
+    """Compile `fn` with numba when it is available and enabled, else return it."""
+    if ENABLED:
+        # fastmath stays off: IEEE semantics keep the JIT and Python paths equal.
+        return _numba.njit(cache=True, fastmath=False, error_model="numpy")(fn)
+    return fn
+
+
+def backend() -> str:
+    """Name of the kernel backend in use, for reports and benchmarks."""
+    return f"numba {_numba.__version__}" if ENABLED else "python"
