@@ -1,0 +1,158 @@
+"""Nonlinear plant of a planar quadrotor carrying a cable-suspended point mass.
+
+State ``[x, xd, z, zd, theta, thetad, alpha, alphad]`` in the paper frame: x
+forward, z up, theta positive when it tilts the thrust toward +x, alpha the
+cable angle from the downward vertical, payload at
+``(x - l sin(alpha), z - l cos(alpha))``.  Inputs: total thrust ``u1`` along
+``(sin theta, cos theta)``, pitch torque ``tau``, and external disturbances as
+physical inputs (force ``fx, fz`` on the body, pitch torque ``tq``).
+
+The equations are written with the cable tension (Newton on each body), an
+independent route from the Euler-Lagrange form in ``companion.model``; tests
+check the two, and a symbolic derivation, against each other.  Integration is
+fixed-step RK4 at the plant rate with inputs held over each step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from slungload.jit import njit
+from slungload.params import P_G, P_I, P_L, P_M, P_MC, PhysicalParams
+
+N_STATE = 8
+
+
+@njit
+def cable_tension(s, u1, fx, fz, p):
+    """Cable tension [N] for the taut-cable model; negative means the cable would go slack."""
+    M = p[P_M]
+    mc = p[P_MC]
+    th = s[4]
+    al = s[6]
+    ald = s[7]
+    f_e = fx * math.sin(al) + fz * math.cos(al)
+    return mc * (u1 * math.cos(th - al) + f_e + M * p[P_L] * ald * ald) / (M + mc)
+
+
+@njit
+def derivatives(s, u1, tau, fx, fz, tq, p, out):
+    """Write ds/dt into `out` for state `s`, inputs held constant."""
+    M = p[P_M]
+    l = p[P_L]
+    g = p[P_G]
+    th = s[4]
+    al = s[6]
+    sin_th = math.sin(th)
+    cos_th = math.cos(th)
+    sin_al = math.sin(al)
+    cos_al = math.cos(al)
+    T = cable_tension(s, u1, fx, fz, p)
+    out[0] = s[1]
+    out[1] = (u1 * sin_th - T * sin_al + fx) / M
+    out[2] = s[3]
+    out[3] = (u1 * cos_th - T * cos_al + fz) / M - g
+    out[4] = s[5]
+    out[5] = (tau + tq) / p[P_I]
+    out[6] = s[7]
+    # Transverse payload equation; the tension drops out.
+    out[7] = (u1 * (sin_th * cos_al - cos_th * sin_al) + fx * cos_al - fz * sin_al) / (M * l)
+
+
+@njit
+def rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work):
+    """Advance `s` in place by `n` RK4 steps of `dt`; `work` is a (5, 8) scratch array."""
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    tmp = work[4]
+    for _ in range(n):
+        derivatives(s, u1, tau, fx, fz, tq, p, k1)
+        for i in range(N_STATE):
+            tmp[i] = s[i] + 0.5 * dt * k1[i]
+        derivatives(tmp, u1, tau, fx, fz, tq, p, k2)
+        for i in range(N_STATE):
+            tmp[i] = s[i] + 0.5 * dt * k2[i]
+        derivatives(tmp, u1, tau, fx, fz, tq, p, k3)
+        for i in range(N_STATE):
+            tmp[i] = s[i] + dt * k3[i]
+        derivatives(tmp, u1, tau, fx, fz, tq, p, k4)
+        for i in range(N_STATE):
+            s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@njit
+def clamp_inputs(u1, tau, u1_max, tau_max):
+    """Actuator limits: 0 <= u1 <= u1_max, |tau| <= tau_max.  Non-finite inputs become 0 thrust, 0 torque."""
+    if not (math.isfinite(u1) and math.isfinite(tau)):
+        return 0.0, 0.0
+    if u1 < 0.0:
+        u1 = 0.0
+    elif u1 > u1_max:
+        u1 = u1_max
+    if tau > tau_max:
+        tau = tau_max
+    elif tau < -tau_max:
+        tau = -tau_max
+    return u1, tau
+
+
+class Plant:
+    """The world's vehicle: integrates the nonlinear model at a fixed rate.
+
+    ``step(u1, tau, fx, fz, tq, duration)`` holds the inputs for `duration`
+    (a whole number of plant steps) and returns the inputs actually applied
+    after the actuator limits.
+    """
+
+    def __init__(self, params: PhysicalParams, rate_hz: float, u1_max: float, tau_max: float, state=None):
+        if rate_hz <= 0:
+            raise ValueError("plant rate must be positive")
+        self.params = params
+        self.rate_hz = float(rate_hz)
+        self.dt = 1.0 / self.rate_hz
+        self.u1_max = float(u1_max)
+        self.tau_max = float(tau_max)
+        self._p = params.as_array()
+        self._work = np.zeros((5, N_STATE))
+        self.state = np.zeros(N_STATE) if state is None else np.array(state, dtype=np.float64)
+        self.t = 0.0
+        self._steps = 0
+
+    def steps_for(self, duration: float) -> int:
+        n = round(duration * self.rate_hz)
+        if n < 1 or abs(n - duration * self.rate_hz) > 1e-6 * max(1.0, n):
+            raise ValueError(f"duration {duration} s is not a whole number of plant steps at {self.rate_hz} Hz")
+        return n
+
+    def step(self, u1: float, tau: float, fx: float = 0.0, fz: float = 0.0, tq: float = 0.0,
+             duration: float | None = None, n: int | None = None) -> tuple[float, float]:
+        if n is None:
+            n = 1 if duration is None else self.steps_for(duration)
+        u1, tau = clamp_inputs(u1, tau, self.u1_max, self.tau_max)
+        rk4_steps(self.state, u1, tau, fx, fz, tq, self._p, self.dt, n, self._work)
+        self._steps += n
+        # Time from the step count, so long runs do not accumulate rounding.
+        self.t = self._steps * self.dt
+        return u1, tau
+
+    def tension(self, u1: float, fx: float = 0.0, fz: float = 0.0) -> float:
+        return float(cable_tension(self.state, u1, fx, fz, self._p))
+
+    def accelerations(self, u1: float, tau: float, fx: float = 0.0, fz: float = 0.0, tq: float = 0.0) -> np.ndarray:
+        out = np.zeros(N_STATE)
+        derivatives(self.state, u1, tau, fx, fz, tq, self._p, out)
+        return out
+
+
+def mechanical_energy(s, p: PhysicalParams) -> float:
+    """Kinetic plus potential energy of vehicle and payload [J] (potential zero at z = 0)."""
+    x, xd, z, zd, th, thd, al, ald = s
+    xpd = xd - p.l * math.cos(al) * ald
+    zpd = zd + p.l * math.sin(al) * ald
+    kinetic = 0.5 * p.M * (xd**2 + zd**2) + 0.5 * p.I_theta * thd**2 + 0.5 * p.m_c * (xpd**2 + zpd**2)
+    potential = (p.M + p.m_c) * p.g * z - p.m_c * p.g * p.l * math.cos(al)
+    return kinetic + potential
