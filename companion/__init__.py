@@ -1,0 +1,1 @@
+"""The vehicle's brain: model, flatness maps, controllers, MAVLink session, telemetry and CLI."""
