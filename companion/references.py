@@ -1,0 +1,119 @@
+"""Smooth references with exact derivatives for the flat output F and the altitude z.
+
+A reference sample is a float64 array of length ``REF_SIZE``::
+
+    [F_d, F_d', ..., F_d^(6),  z_d, z_d', z_d'', z_d^(3)]
+
+(the flat output needs its 6th derivative, the altitude law its 2nd).  Signals
+are evaluated exactly, vectorized over time, so the simulator can tabulate a
+whole run before its loop starts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.polynomial import Polynomial
+
+F_ORDER = 6  # highest derivative of F_d a reference carries
+Z_ORDER = 3  # highest derivative of z_d a reference carries
+REF_F = 0  # index of F_d in a sample; F_d^(k) is at REF_F + k
+REF_Z = F_ORDER + 1  # index of z_d in a sample; z_d^(k) is at REF_Z + k
+REF_SIZE = REF_Z + Z_ORDER + 1
+
+
+class Signal(Protocol):
+    def derivatives(self, t, order: int) -> np.ndarray:
+        """Array of shape (order + 1, *shape(t)): the signal and its first `order` derivatives."""
+
+
+@dataclass(frozen=True)
+class Hold:
+    """A constant value."""
+
+    value: float
+
+    def derivatives(self, t, order: int) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        out = np.zeros((order + 1,) + t.shape)
+        out[0] = self.value
+        return out
+
+
+@dataclass(frozen=True)
+class Sinusoid:
+    """offset + amplitude * sin(2 pi t / period + phase)."""
+
+    offset: float
+    amplitude: float
+    period: float
+    phase: float = 0.0
+
+    def derivatives(self, t, order: int) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        w = 2.0 * math.pi / self.period
+        arg = w * t + self.phase
+        out = np.empty((order + 1,) + t.shape)
+        for k in range(order + 1):
+            # d^k/dt^k sin(arg) = w^k sin(arg + k pi/2)
+            out[k] = self.amplitude * w**k * np.sin(arg + k * math.pi / 2.0)
+        out[0] += self.offset
+        return out
+
+
+def _smoothstep(n: int) -> Polynomial:
+    """Polynomial S on [0, 1] with S(0) = 0, S(1) = 1 and derivatives 1..n zero at both ends (degree 2n+1)."""
+    coef = np.zeros(2 * n + 2)
+    for k in range(n + 1):
+        coef[n + 1 + k] = (-1) ** k * math.comb(n + k, k) * math.comb(2 * n + 1, n - k)
+    return Polynomial(coef)
+
+
+@dataclass(frozen=True)
+class Transport:
+    """Rest-to-rest move from `start` to `end`, beginning at `t_start`, lasting `duration`.
+
+    The profile is the degree-13 smoothstep: derivatives 1 to 6 vanish at both
+    ends, so F^(6) is continuous and a 6th-order chain can follow it exactly.
+    """
+
+    start: float
+    end: float
+    t_start: float
+    duration: float
+
+    def derivatives(self, t, order: int) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        tau = np.clip((t - self.t_start) / self.duration, 0.0, 1.0)
+        inside = (t > self.t_start) & (t < self.t_start + self.duration)
+        poly = _smoothstep(F_ORDER)
+        out = np.empty((order + 1,) + t.shape)
+        span = self.end - self.start
+        out[0] = self.start + span * poly(tau)
+        for k in range(1, order + 1):
+            poly = poly.deriv()
+            out[k] = np.where(inside, span * poly(tau) / self.duration**k, 0.0)
+        return out
+
+
+@dataclass(frozen=True)
+class Reference:
+    """References for the flat output F (horizontal) and the altitude z."""
+
+    F: Signal
+    z: Signal
+
+    def table(self, t) -> np.ndarray:
+        """Samples at the times `t` (1-D), shape (len(t), REF_SIZE)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        out = np.empty((t.size, REF_SIZE))
+        out[:, REF_F:REF_F + F_ORDER + 1] = self.F.derivatives(t, F_ORDER).T
+        out[:, REF_Z:REF_Z + Z_ORDER + 1] = self.z.derivatives(t, Z_ORDER).T
+        return out
+
+    def sample(self, t: float) -> np.ndarray:
+        """One sample at time `t`, shape (REF_SIZE,)."""
+        return self.table([t])[0]
