@@ -1,0 +1,15 @@
+"""Controllers: pure objects with ``update(t, state, reference) -> Command``.
+
+* ``paper``    -- the paper's laws (47) and (56) with corrected coefficients,
+* ``improved`` -- the same structure with what the paper leaves open, each part switchable,
+* ``lqr``      -- a baseline LQR with integral action and the same flat feedforward.
+"""
+
+from companion.controllers.base import Command, Controller
+from companion.controllers.lqr import LqrController, LqrSettings
+from companion.controllers.sliding import Channel, SlidingModeController, SlidingModeSettings, paper_settings
+
+__all__ = [
+    "Channel", "Command", "Controller", "LqrController", "LqrSettings", "SlidingModeController",
+    "SlidingModeSettings", "paper_settings",
+]
