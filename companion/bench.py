@@ -1,0 +1,80 @@
+"""`companion bench`: benchmarks and target checks (timings live here, never in tests).
+
+Targets report what docs/performance.md quotes; each prints the command that
+produced it.  Other layers register more targets in `TARGETS`.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import sys
+import time
+
+CORE_TARGETS = {
+    # metric: (limit, comparison, unit scale, label)
+    "e_F_rms_before_m": (1e-3, "<=", 1e3, "e_F rms before t = 50 s [mm]"),
+    "e_F_rms_after_m": (5e-3, "<=", 1e3, "e_F rms after t = 50 s [mm]"),
+    "e_z_rms_m": (1e-3, "<=", 1e3, "e_z rms [mm]"),
+    "alpha_max_abs_rad": (0.015, "<=", 1.0, "max |alpha| [rad]"),
+    "u1_total_variation_N_per_s": (50.0, "<=", 1.0, "total variation of u1 [N/s]"),
+}
+
+
+def bench_core(args) -> int:
+    """The 100 s paper scenario offline: wall time per run and the `improved` targets."""
+    from companion.cli import load_scenario
+    from companion.paths import shipped_config
+    from companion import simulate
+    from slungload.jit import backend
+
+    print(f"# companion bench core --repeat {args.repeat}")
+    print(f"machine: {platform.machine()} {platform.processor() or ''} python {platform.python_version()}, "
+          f"kernels: {backend()}")
+    results = {}
+    for ctrl in ("paper", "improved", "lqr"):
+        scn = load_scenario(str(shipped_config("paper")), ctrl)
+        t0 = time.perf_counter()
+        simulate.run(scn, duration=0.01)  # JIT compile / cache load, not timed
+        warm = time.perf_counter() - t0
+        walls = []
+        for _ in range(args.repeat):
+            r = simulate.run(scn)
+            walls.append(r.wall_s)
+        results[ctrl] = r.summary
+        walls.sort()
+        p90 = walls[min(len(walls) - 1, int(round(0.9 * (len(walls) - 1))))]
+        print(f"{ctrl:9s} 100 s at {scn.controller.rate_hz:g}/{scn.plant_rate_hz:g} Hz: wall p50 "
+              f"{statistics.median(walls):.3f} s, p90 {p90:.3f} s, real-time factor "
+              f"{100.0 / statistics.median(walls):.0f}x (first call incl. compile/cache {warm:.2f} s)")
+    s = results["improved"]
+    hover = 0.7 * 9.8
+    print("\nimproved on the paper scenario:")
+    ok_all = True
+    for key, (limit, op, scale, label) in CORE_TARGETS.items():
+        v = s[key]
+        ok = v <= limit
+        ok_all &= ok
+        print(f"  {label:36s} {v * scale:10.4f}   target {op} {limit * scale:g}   {'ok' if ok else 'MISSED'}")
+    lo, hi = s["u1_min_N"] / hover, s["u1_max_N"] / hover
+    ok = lo >= 0.5 and hi <= 2.0
+    ok_all &= ok
+    print(f"  {'u1 range [x hover]':36s} [{lo:.3f}, {hi:.3f}]   target within [0.5, 2]   {'ok' if ok else 'MISSED'}")
+    print("\nversus lqr and paper (same run):")
+    for key in ("e_F_rms_before_m", "e_F_rms_after_m", "e_z_rms_m", "alpha_max_abs_rad", "u1_total_variation_N_per_s"):
+        scale = CORE_TARGETS[key][2]
+        print(f"  {CORE_TARGETS[key][3]:36s} improved {s[key] * scale:10.4f}  lqr {results['lqr'][key] * scale:10.4f}"
+              f"  paper {results['paper'][key] * scale:12.4f}")
+    return 0 if ok_all else 1
+
+
+TARGETS = {"core": bench_core}
+
+
+def add_parser(sub) -> None:
+    b = sub.add_parser("bench", help="benchmarks and target checks (see docs/performance.md)")
+    b.add_argument("target", nargs="?", default="core", choices=sorted(TARGETS))
+    b.add_argument("--repeat", type=int, default=5, help="timed repetitions")
+    b.set_defaults(func=lambda args: TARGETS[args.target](args))
+
+

@@ -1,0 +1,65 @@
+"""Run metrics shared by the offline simulator and flown runs (summary.json)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# Columns of log.csv, one row per controller step.  The state is the plant's at
+# t; u1, tau and dist_* act on the plant over the step that starts at t.
+LOG_COLUMNS = (
+    "t", "x", "xd", "z", "zd", "theta", "thetad", "alpha", "alphad", "u1", "tau",
+    "dist_fx", "dist_fz", "dist_tau", "F", "F_d", "z_d", "e_F", "e_z", "s", "sigma",
+)
+COL = {name: i for i, name in enumerate(LOG_COLUMNS)}
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
+
+
+def _max_abs(x: np.ndarray) -> float:
+    return float(np.max(np.abs(x))) if x.size else math.nan
+
+
+def total_variation_per_second(x: np.ndarray, t: np.ndarray) -> float:
+    """sum |x[k+1] - x[k]| divided by the time span [unit/s]."""
+    if x.size < 2 or t[-1] <= t[0]:
+        return math.nan
+    return float(np.sum(np.abs(np.diff(x))) / (t[-1] - t[0]))
+
+
+def summarize(log: np.ndarray, disturbance_start: float) -> dict:
+    """Tracking, swing, effort and smoothness metrics of a log (rows as LOG_COLUMNS)."""
+    t = log[:, COL["t"]]
+    before = t < disturbance_start
+    after = ~before
+    e_F = log[:, COL["e_F"]]
+    e_z = log[:, COL["e_z"]]
+    u1 = log[:, COL["u1"]]
+    tau = log[:, COL["tau"]]
+    out = {
+        "samples": int(t.size),
+        "duration_s": float(t[-1] - t[0]) if t.size else 0.0,
+        "disturbance_start_s": disturbance_start if math.isfinite(disturbance_start) else None,
+        "e_F_rms_before_m": _rms(e_F[before]),
+        "e_F_max_before_m": _max_abs(e_F[before]),
+        "e_F_rms_after_m": _rms(e_F[after]),
+        "e_F_max_after_m": _max_abs(e_F[after]),
+        "e_z_rms_before_m": _rms(e_z[before]),
+        "e_z_max_before_m": _max_abs(e_z[before]),
+        "e_z_rms_after_m": _rms(e_z[after]),
+        "e_z_max_after_m": _max_abs(e_z[after]),
+        "e_F_rms_m": _rms(e_F),
+        "e_z_rms_m": _rms(e_z),
+        "alpha_max_abs_rad": _max_abs(log[:, COL["alpha"]]),
+        "theta_max_abs_rad": _max_abs(log[:, COL["theta"]]),
+        "u1_min_N": float(np.min(u1)) if u1.size else math.nan,
+        "u1_max_N": float(np.max(u1)) if u1.size else math.nan,
+        "tau_max_abs_Nm": _max_abs(tau),
+        "u1_total_variation_N_per_s": total_variation_per_second(u1, t),
+        "tau_total_variation_Nm_per_s": total_variation_per_second(tau, t),
+    }
+    # JSON has no nan: report missing values as null.
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}

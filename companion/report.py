@@ -1,0 +1,191 @@
+"""Figures and animation of a run (offline or flown): the paper's Figs 2-12.
+
+``render(run_dir)`` reads ``run_dir/log.csv`` (the columns of
+`companion.metrics.LOG_COLUMNS`; flown runs add more, which are ignored) and
+``summary.json`` when present, and writes ``figures/fig02_*.png`` ...
+``fig11_*.png`` and ``animation.gif``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from companion.errors import CompanionError
+from companion.metrics import LOG_COLUMNS
+
+MAX_POINTS = 4000  # per plotted line; longer logs are shown as a min/max envelope
+GIF_FRAMES = 120
+GIF_FPS = 12
+
+
+def read_log(path: Path) -> dict[str, np.ndarray]:
+    """Columns of a log.csv by name."""
+    try:
+        with open(path) as fh:
+            header = fh.readline().strip().split(",")
+            rows = np.loadtxt(fh, delimiter=",", ndmin=2)
+    except FileNotFoundError:
+        raise CompanionError(f"no log at {path}") from None
+    except ValueError as exc:
+        raise CompanionError(f"{path} is not a controller log: {exc}") from None
+    missing = [c for c in LOG_COLUMNS if c not in header]
+    if missing:
+        raise CompanionError(f"{path} lacks the columns {', '.join(missing)}")
+    if rows.size == 0:
+        raise CompanionError(f"{path} has no rows")
+    return {name: rows[:, i] for i, name in enumerate(header)}
+
+
+def plot_series(ax, t, y, label=None, **kw):
+    """Plot y(t); a long series becomes its min/max envelope so chattering stays visible and honest."""
+    n = t.size
+    if n <= MAX_POINTS:
+        return ax.plot(t, y, label=label, lw=1.0, **kw)
+    b = int(math.ceil(n / MAX_POINTS))
+    m = (n // b) * b
+    tb = t[:m].reshape(-1, b)[:, 0]
+    yb = y[:m].reshape(-1, b)
+    lines = ax.plot(tb, yb.mean(axis=1), label=label, lw=1.0, **kw)
+    ax.fill_between(tb, yb.min(axis=1), yb.max(axis=1), color=lines[0].get_color(), alpha=0.3, lw=0)
+    return lines
+
+
+def _figure(plt, title, ylabel):
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    return fig, ax
+
+
+def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
+    """Write the figures (and the animation) of the run in `run_dir`; return the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(run_dir)
+    log = read_log(run_dir / "log.csv")
+    summary = {}
+    if (run_dir / "summary.json").exists():
+        try:
+            summary = json.loads((run_dir / "summary.json").read_text())
+        except json.JSONDecodeError:
+            summary = {}
+    fig_dir = run_dir / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    t = log["t"]
+    name = summary.get("name") or summary.get("controller") or run_dir.name
+    written = []
+
+    def save(fig, fname):
+        fig.tight_layout()
+        p = fig_dir / fname
+        fig.savefig(p)
+        plt.close(fig)
+        written.append(p)
+
+    panels = [
+        ("fig02_flat_output.png", "Fig. 2: flat output F and reference F_d", "F [m]", [("F", "F"), ("F_d", "F_d")]),
+        ("fig03_x.png", "Fig. 3: horizontal position x", "x [m]", [("x", "x")]),
+        ("fig04_e_F.png", "Fig. 4: flat-output tracking error e_F", "e_F [m]", [("e_F", "e_F")]),
+        ("fig05_z.png", "Fig. 5: altitude z and reference z_d", "z [m]", [("z", "z"), ("z_d", "z_d")]),
+        ("fig06_e_z.png", "Fig. 6: altitude tracking error e_z", "e_z [m]", [("e_z", "e_z")]),
+        ("fig07_theta.png", "Fig. 7: pitch angle theta", "theta [rad]", [("theta", "theta")]),
+        ("fig08_alpha.png", "Fig. 8: payload angle alpha", "alpha [rad]", [("alpha", "alpha")]),
+        ("fig09_tau.png", "Fig. 9: pitch torque tau", "tau [N m]", [("tau", "tau")]),
+        ("fig10_u1.png", "Fig. 10: total thrust u1", "u1 [N]", [("u1", "u1")]),
+    ]
+    for fname, title, ylabel, series in panels:
+        fig, ax = _figure(plt, f"{title} ({name})", ylabel)
+        for col, label in series:
+            plot_series(ax, t, log[col], label=label, ls="--" if col.endswith("_d") else "-")
+        if len(series) > 1:
+            ax.legend(fontsize=8)
+        save(fig, fname)
+
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), dpi=100, sharex=True)
+    plant = summary.get("plant") or {}
+    for ax, col, unit in zip(axes, ("dist_fx", "dist_fz", "dist_tau"), ("f_x [N]", "f_z [N]", "tau_d [N m]")):
+        plot_series(ax, t, log[col])
+        ax.set_ylabel(unit)
+        ax.grid(True, alpha=0.3)
+    if plant:
+        mt = plant["M"] + plant["m_c"]
+        k6 = plant["g"] ** 2 * mt / (plant["M"] * plant["l"] * plant["I_theta"])
+        axes[1].secondary_yaxis("right", functions=(lambda f: f / mt, lambda d: d * mt)).set_ylabel("d_z [m/s^2]")
+        axes[2].secondary_yaxis("right", functions=(lambda q: q * k6, lambda d: d / k6)).set_ylabel("d_x [m/s^6]")
+    axes[0].set_title(f"Fig. 11: external disturbances on the body ({name})", fontsize=10)
+    axes[-1].set_xlabel("t [s]")
+    save(fig, "fig11_disturbances.png")
+
+    if animation:
+        written.append(render_animation(log, run_dir / "animation.gif", plant.get("l"), name))
+    return written
+
+
+def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float | None, name: str) -> Path:
+    """Fig. 12: the quadrotor and its payload moving in the x-z plane, as a GIF.
+
+    Matplotlib draws the axes and the reference once; Pillow draws the moving
+    parts on copies of that background (redrawing the whole figure per frame
+    costs ~0.1 s a frame).
+    """
+    import matplotlib.pyplot as plt
+    from PIL import Image, ImageDraw
+
+    t, x, z, th, al = log["t"], log["x"], log["z"], log["theta"], log["alpha"]
+    if cable_length is None:
+        # F = x - l alpha: recover l where alpha is not ~0.
+        big = np.abs(al) > 1e-4
+        cable_length = float(np.median((x[big] - log["F"][big]) / al[big])) if big.any() else 0.3
+    l = cable_length
+    xp = x - l * np.sin(al)
+    zp = z - l * np.cos(al)
+    arm = 0.2
+    idx = np.unique(np.linspace(0, t.size - 1, min(GIF_FRAMES, t.size)).astype(int))
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=80)
+    pad = 0.5
+    ax.set_xlim(min(x.min(), xp.min()) - pad, max(x.max(), xp.max()) + pad)
+    ax.set_ylim(min(z.min(), zp.min()) - pad, max(z.max(), zp.max()) + pad)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"Fig. 12: quadrotor (blue), cable and payload (orange): {name}", fontsize=9)
+    ax.plot(log["F_d"], log["z_d"] - l, color="0.7", lw=0.8, ls="--", label="reference (F_d, z_d - l)")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.canvas.draw()
+    background = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
+    height = background.height
+    to_px = ax.transData.transform
+    text_at = (float(ax.bbox.x0) + 6, float(height - ax.bbox.y1) + 6)
+    plt.close(fig)
+
+    def px(xs, zs):
+        pts = to_px(np.column_stack([xs, zs]))
+        return [(float(u), float(height - v)) for u, v in pts]
+
+    frames = []
+    for k in idx:
+        img = background.copy()
+        d = ImageDraw.Draw(img)
+        trace = px(xp[: k + 1: max(1, k // 400 or 1)], zp[: k + 1: max(1, k // 400 or 1)])
+        if len(trace) > 1:
+            d.line(trace, fill=(255, 160, 60), width=1)
+        c, s_ = math.cos(th[k]), math.sin(th[k])
+        # Arms perpendicular to the thrust direction (sin theta, cos theta).
+        d.line(px([x[k] - arm * c, x[k] + arm * c], [z[k] + arm * s_, z[k] - arm * s_]), fill=(31, 119, 180), width=4)
+        d.line(px([x[k], xp[k]], [z[k], zp[k]]), fill=(70, 70, 70), width=1)
+        (u, v), = px([xp[k]], [zp[k]])
+        d.ellipse([u - 4, v - 4, u + 4, v + 4], fill=(255, 127, 14))
+        d.text(text_at, f"t = {t[k]:6.1f} s", fill=(0, 0, 0))
+        frames.append(img.quantize(colors=64))
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / GIF_FPS), loop=0)
+    return path

@@ -1,0 +1,170 @@
+"""Offline closed-loop simulator: the controller at its rate with zero-order hold, the plant at its rate.
+
+In-process, no MAVLink: the one place where the companion's controllers and
+the SITL's plant meet directly.  The whole loop is one kernel (compiled with
+numba when available), run in chunks so long runs can report progress.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from slungload.jit import backend, njit
+from sitl.plant import clamp_inputs, rk4_steps
+
+from companion import flatness
+from companion.config import Scenario
+from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SAT_TAU, OUT_SAT_U1, OUT_SIGMA, OUT_SIZE, WORK_SIZE
+from companion.metrics import COL, LOG_COLUMNS, summarize
+from companion.references import REF_F, REF_Z
+
+N_COLS = len(LOG_COLUMNS)
+
+
+@njit
+def closed_loop(kernel, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_end, dt_ctrl, n_sub, dt_plant,
+                u1_max, tau_max, log, sat):
+    """Run controller steps k_begin..k_end-1; return the index reached (< k_end if the state diverged)."""
+    work = np.zeros(WORK_SIZE)
+    out = np.zeros(OUT_SIZE)
+    rk = np.zeros((5, 8))
+    for k in range(k_begin, k_end):
+        for i in range(8):
+            if not math.isfinite(s[i]):
+                return k
+        t = k * dt_ctrl
+        kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
+        u1, tau = clamp_inputs(out[0], out[1], u1_max, tau_max)
+        fx = dist[k, 0]
+        fz = dist[k, 1]
+        tq = dist[k, 2]
+        row = log[k]
+        row[0] = t
+        for i in range(8):
+            row[1 + i] = s[i]
+        row[9] = u1
+        row[10] = tau
+        row[11] = fx
+        row[12] = fz
+        row[13] = tq
+        row[14] = refs[k, REF_F] + out[OUT_EF]
+        row[15] = refs[k, REF_F]
+        row[16] = refs[k, REF_Z]
+        row[17] = out[OUT_EF]
+        row[18] = out[OUT_EZ]
+        row[19] = out[OUT_S]
+        row[20] = out[OUT_SIGMA]
+        sat[k, 0] = out[OUT_SAT_U1]
+        sat[k, 1] = out[OUT_SAT_TAU]
+        rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, n_sub, rk)
+    return k_end
+
+
+def disturbance_table(scn: Scenario, t: np.ndarray) -> np.ndarray:
+    """Physical disturbance inputs [fx N, fz N, tau N m] held over each controller step starting at `t`."""
+    out = np.zeros((t.size, 3))
+    plant = scn.plant
+    for d in scn.disturbances:
+        active = (t >= d.start) & (t < d.stop)
+        if d.kind == "uniform":
+            n = int(math.ceil((min(d.stop, t[-1] + d.hold) - d.start) / d.hold)) + 1 if t.size else 0
+            values = np.random.default_rng(d.seed).uniform(d.low, d.high, max(n, 1))
+            idx = np.clip(np.floor((t - d.start) / d.hold + 1e-9).astype(int), 0, values.size - 1)
+            sig = values[idx]
+        elif d.kind == "constant":
+            sig = np.full(t.size, d.value)
+        else:  # gust: 1 - cos bump of peak `value` over `duration`
+            phase = np.clip((t - d.start) / d.duration, 0.0, 1.0)
+            sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
+        sig = np.where(active, sig, 0.0)
+        if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
+            out[:, 2] += sig / plant.K6
+        elif d.channel == "d_z":  # the paper's altitude channel, as a vertical force on the body
+            out[:, 1] += plant.total_mass * sig
+        else:
+            out[:, {"fx": 0, "fz": 1, "tau": 2}[d.channel]] += sig
+    return out
+
+
+def initial_state(scn: Scenario) -> np.ndarray:
+    """The configured initial state, or the one consistent with the flat reference at t = 0 (world's parameters)."""
+    if scn.initial_mode == "state":
+        return np.array(scn.initial_state, dtype=float)
+    r = scn.reference.sample(0.0)
+    return flatness.state(r[REF_F:REF_F + 6], r[REF_Z], r[REF_Z + 1], scn.plant)
+
+
+@dataclass
+class SimResult:
+    log: np.ndarray  # rows as LOG_COLUMNS
+    saturated: np.ndarray  # (N, 2) thrust and torque clipped by the controller
+    diverged_at: float | None  # time the state stopped being finite, if it did
+    wall_s: float
+    summary: dict
+
+
+def run(scn: Scenario, duration: float | None = None, progress=None) -> SimResult:
+    """Simulate the scenario; `progress(t, duration)` is called between chunks on long runs."""
+    duration = scn.duration if duration is None else duration
+    ctrl = scn.build_controller()
+    rate = scn.controller.rate_hz
+    n = int(round(duration * rate))
+    t = np.arange(n) / rate
+    refs = np.ascontiguousarray(scn.reference.table(t))
+    dist = disturbance_table(scn, t)
+    n_sub = int(round(scn.plant_rate_hz / rate))
+    s = initial_state(scn)
+    log = np.full((n, N_COLS), np.nan)
+    sat = np.zeros((n, 2))
+    p_plant = scn.plant.as_array()
+    chunk = max(1, n // 20)
+    args = (ctrl.kernel, ctrl.cp, ctrl.p, ctrl.mem, p_plant, s, refs, dist)
+    tail = (1.0 / rate, n_sub, 1.0 / scn.plant_rate_hz, scn.plant_limits.u1_max, scn.plant_limits.tau_max, log, sat)
+    closed_loop(*args, 0, 0, *tail)  # zero steps: JIT compile or cache load happens here, outside the timing
+    t0 = time.perf_counter()
+    k = 0
+    while k < n:
+        k_end = min(n, k + chunk)
+        reached = closed_loop(*args, k, k_end, *tail)
+        k = reached
+        if reached < k_end:
+            break
+        if progress is not None:
+            progress(k / rate, duration, time.perf_counter() - t0)
+    wall = time.perf_counter() - t0
+    diverged_at = None if k >= n else k / rate
+    log = log[:k]
+    sat = sat[:k]
+    summary = summarize(log, scn.disturbance_start) if k > 1 else {}
+    summary.update({
+        "config": scn.path,
+        "controller": scn.controller.type,
+        "controller_rate_hz": rate,
+        "plant_rate_hz": scn.plant_rate_hz,
+        "simulated_s": k / rate,
+        "diverged_at_s": diverged_at,
+        "u1_saturated_fraction": float(sat[:, 0].mean()) if k else None,
+        "tau_saturated_fraction": float(sat[:, 1].mean()) if k else None,
+        "wall_time_s": wall,
+        "real_time_factor": (k / rate) / wall if wall > 0 else None,
+        "backend": backend(),
+    })
+    return SimResult(log=log, saturated=sat, diverged_at=diverged_at, wall_s=wall, summary=summary)
+
+
+def stderr_progress(every_s: float = 1.0):
+    """A progress callback that prints to stderr, at most once per `every_s` of wall time."""
+    last = [0.0]
+
+    def report(t: float, duration: float, wall: float) -> None:
+        if wall - last[0] >= every_s:
+            last[0] = wall
+            print(f"  simulated {t:7.1f} / {duration:.1f} s ({100 * t / duration:3.0f} %), {wall:.1f} s wall",
+                  file=sys.stderr, flush=True)
+
+    return report
