@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from companion.errors import CompanionError, ConfigError
+from slungload.errors import CompanionError, ConfigError
 
 
 def _positive_float(text: str) -> float:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.errors import CompanionError
+from slungload.errors import CompanionError
 from companion.metrics import LOG_COLUMNS
 
 MAX_POINTS = 4000  # per plotted line; longer logs are shown as a min/max envelope

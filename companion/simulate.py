@@ -14,14 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slungload.jit import backend, njit
 from sitl.plant import clamp_inputs, rk4_steps
+from slungload.jit import backend, njit
+from slungload.references import REF_F, REF_Z
 
-from companion import flatness
 from companion.config import Scenario
 from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SAT_TAU, OUT_SAT_U1, OUT_SIGMA, OUT_SIZE, WORK_SIZE
 from companion.metrics import COL, LOG_COLUMNS, summarize
-from companion.references import REF_F, REF_Z
 
 N_COLS = len(LOG_COLUMNS)
 
@@ -65,40 +64,6 @@ def closed_loop(kernel, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_end,
     return k_end
 
 
-def disturbance_table(scn: Scenario, t: np.ndarray) -> np.ndarray:
-    """Physical disturbance inputs [fx N, fz N, tau N m] held over each controller step starting at `t`."""
-    out = np.zeros((t.size, 3))
-    plant = scn.plant
-    for d in scn.disturbances:
-        active = (t >= d.start) & (t < d.stop)
-        if d.kind == "uniform":
-            n = int(math.ceil((min(d.stop, t[-1] + d.hold) - d.start) / d.hold)) + 1 if t.size else 0
-            values = np.random.default_rng(d.seed).uniform(d.low, d.high, max(n, 1))
-            idx = np.clip(np.floor((t - d.start) / d.hold + 1e-9).astype(int), 0, values.size - 1)
-            sig = values[idx]
-        elif d.kind == "constant":
-            sig = np.full(t.size, d.value)
-        else:  # gust: 1 - cos bump of peak `value` over `duration`
-            phase = np.clip((t - d.start) / d.duration, 0.0, 1.0)
-            sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
-        sig = np.where(active, sig, 0.0)
-        if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
-            out[:, 2] += sig / plant.K6
-        elif d.channel == "d_z":  # the paper's altitude channel, as a vertical force on the body
-            out[:, 1] += plant.total_mass * sig
-        else:
-            out[:, {"fx": 0, "fz": 1, "tau": 2}[d.channel]] += sig
-    return out
-
-
-def initial_state(scn: Scenario) -> np.ndarray:
-    """The configured initial state, or the one consistent with the flat reference at t = 0 (world's parameters)."""
-    if scn.initial_mode == "state":
-        return np.array(scn.initial_state, dtype=float)
-    r = scn.reference.sample(0.0)
-    return flatness.state(r[REF_F:REF_F + 6], r[REF_Z], r[REF_Z + 1], scn.plant)
-
-
 @dataclass
 class SimResult:
     log: np.ndarray  # rows as LOG_COLUMNS
@@ -116,9 +81,9 @@ def run(scn: Scenario, duration: float | None = None, progress=None) -> SimResul
     n = int(round(duration * rate))
     t = np.arange(n) / rate
     refs = np.ascontiguousarray(scn.reference.table(t))
-    dist = disturbance_table(scn, t)
+    dist = scn.disturbance_table(t)
     n_sub = int(round(scn.plant_rate_hz / rate))
-    s = initial_state(scn)
+    s = scn.initial_state()
     log = np.full((n, N_COLS), np.nan)
     sat = np.zeros((n, 2))
     p_plant = scn.plant.as_array()

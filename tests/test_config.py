@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from companion import config
-from companion.errors import ConfigError
+from slungload.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 

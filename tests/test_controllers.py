@@ -7,13 +7,14 @@ import tomllib
 import numpy as np
 import pytest
 
-from companion import config, flatness, model, simulate
+from companion import config, model, simulate
+from slungload import flatness
 from companion.controllers import Channel, LqrController, LqrSettings, SlidingModeController, SlidingModeSettings
 from companion.controllers.gains import coefficients_from_poles, check_hurwitz
 from companion.controllers.lqr import augmented_linearization
-from companion.errors import ConfigError
+from slungload.errors import ConfigError
 from companion.metrics import COL
-from companion.references import REF_F, REF_SIZE, REF_Z, Reference, Sinusoid
+from slungload.references import REF_F, REF_SIZE, REF_Z, Reference, Sinusoid
 from slungload.params import TABLE_I
 from sitl.plant import Plant
 
@@ -126,7 +127,7 @@ def test_update_api_reproduces_the_simulator_log():
     res = simulate.run(scn)
     ctrl = scn.build_controller()
     plant = Plant(scn.plant, scn.plant_rate_hz, scn.plant_limits.u1_max, scn.plant_limits.tau_max,
-                  state=simulate.initial_state(scn))
+                  state=scn.initial_state())
     for k in range(200):
         t = k / 1000.0
         row = res.log[k]

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from companion import flatness, model
+from companion import model
+from slungload import flatness
 from slungload.params import TABLE_I, PhysicalParams
 from sitl.plant import Plant, derivatives, mechanical_energy
 from tests.symbolic import equations_of_motion

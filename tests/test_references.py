@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from companion.references import F_ORDER, REF_F, REF_SIZE, REF_Z, Hold, Reference, Sinusoid, Transport
+from slungload.references import F_ORDER, REF_F, REF_SIZE, REF_Z, Hold, Reference, Sinusoid, Transport
 
 
 def finite_difference_check(sig, t, order, h=1e-3, rtol=1e-5):

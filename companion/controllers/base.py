@@ -7,7 +7,7 @@ signature ``kernel(cp, p, mem, t, state, ref, work, out)``:
 * ``p``     model parameters (`slungload.params.PhysicalParams.as_array`),
 * ``mem``   the controller's internal state (integrators), updated in place,
 * ``state`` the paper-frame state, ``ref`` a reference sample
-  (`companion.references`), ``work`` scratch, ``out`` the command and
+  (`slungload.references`), ``work`` scratch, ``out`` the command and
   diagnostics (layout ``OUT_*`` below).
 
 The offline simulator calls kernels directly (compiled when numba is present);

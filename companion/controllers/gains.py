@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.errors import ConfigError
+from slungload.errors import ConfigError
 
 
 def _as_complex(value, key: str) -> complex:

@@ -24,10 +24,10 @@ from companion.controllers.base import (
     MEM_SAT, MEM_SIZE, OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, Controller,
 )
 from companion.controllers.kernels import saturate_output, step_dt
-from companion.errors import ConfigError
-from companion.flatness import state_from_flag, thrust_from_flag, torque_from_flag
+from slungload.errors import ConfigError
+from slungload.flatness import state_from_flag, thrust_from_flag, torque_from_flag
 from companion.model import linearization
-from companion.references import REF_F, REF_Z
+from slungload.references import REF_F, REF_Z
 
 N_AUG = 10
 C_U1_MAX, C_TAU_MAX, C_MAX_DT = 2 * N_AUG, 2 * N_AUG + 1, 2 * N_AUG + 2

@@ -35,9 +35,9 @@ from companion.controllers.base import (
     MEM_SAT, MEM_SIZE, OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, OUT_U1, Controller,
 )
 from companion.controllers.kernels import saturate_output, sign, step_dt
-from companion.flatness import flag_from_state
+from slungload.flatness import flag_from_state
 from companion.model import f_z, g_z
-from companion.references import REF_F, REF_Z
+from slungload.references import REF_F, REF_Z
 
 SWITCHING = {"sign": 0, "boundary": 1, "super_twisting": 2}
 
