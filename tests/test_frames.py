@@ -1,0 +1,90 @@
+"""The frame conversion, checked by hand-worked cases (a sign error here crashes real vehicles)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from slungload import frames
+from slungload.contract import Normalization
+
+
+def test_position_and_velocity_are_ned():
+    # 2 m forward, 3 m up, climbing at 0.5 m/s, moving forward at 1 m/s.
+    m = frames.mavlink_from_state([2.0, 1.0, 3.0, 0.5, 0, 0, 0, 0])
+    assert (m["x"], m["vx"], m["z"], m["vz"]) == (2.0, 1.0, -3.0, -0.5)  # NED: up is negative z
+
+
+def test_nose_down_is_positive_theta_and_negative_pitch():
+    # theta > 0 tilts the thrust toward +x: the nose goes down, MAVLink pitch is negative.
+    theta = 0.1
+    assert frames.pitch_from_theta(theta) == -0.1
+    # The thrust (body -z) of a nose-down body points forward: its north component is positive.
+    pitch = frames.pitch_from_theta(theta)
+    thrust_body_up = (0.0, -1.0)  # (forward, down) components of the thrust direction in FRD
+    # FRD -> NED for pitch p: north = c fwd + s down, down = -s fwd + c down
+    c, s = math.cos(pitch), math.sin(pitch)
+    north = c * thrust_body_up[0] + s * thrust_body_up[1]
+    assert north == pytest.approx(math.sin(theta))  # the paper's thrust direction (sin theta, cos theta)
+
+
+def test_rates_and_moment_flip_with_pitch():
+    assert frames.body_rate_from_thetad(0.3) == -0.3
+    assert frames.thetad_from_body_rate(-0.3) == 0.3
+    assert frames.body_moment_from_tau(0.02) == -0.02  # nose-down torque is a negative FRD pitch moment
+    assert frames.tau_from_body_moment(-0.02) == 0.02
+
+
+def test_payload_angle_sign():
+    # alpha > 0: the payload trails toward -x (south), so the cable turned from +Down toward -North: negative.
+    m = frames.mavlink_from_state([0, 0, 2, 0, 0, 0, 0.05, -0.2])
+    assert m["payload_angle"] == -0.05 and m["payload_rate"] == 0.2
+    # Payload position from the MAVLink angle: north offset l sin(angle) (rotation about +East).
+    l, angle = 0.3, m["payload_angle"]
+    assert l * math.sin(angle) == pytest.approx(-l * math.sin(0.05))  # = x_p - x = -l sin(alpha)
+
+
+def test_round_trip():
+    s = np.array([1.0, -0.5, 2.5, 0.1, 0.07, -0.3, -0.02, 0.4])
+    m = frames.mavlink_from_state(s)
+    back = frames.state_from_mavlink(m["x"], m["vx"], m["z"], m["vz"], m["pitch"], m["pitch_rate"],
+                                     m["payload_angle"], m["payload_rate"])
+    np.testing.assert_array_equal(back, s)
+
+
+def test_quaternion_of_a_pitch():
+    q = frames.quaternion_from_pitch(0.2)
+    assert q == pytest.approx((math.cos(0.1), 0.0, math.sin(0.1), 0.0))
+    assert frames.pitch_from_quaternion(q) == pytest.approx(0.2)
+    # Nose up 90 degrees: body x points up (NED -down): rotating (1, 0, 0) by q gives (0, 0, -1).
+    w, x, y, z = frames.quaternion_from_pitch(math.pi / 2)
+    R31 = 2 * (x * z - w * y)
+    assert R31 == pytest.approx(-1.0)  # down component of body x-axis: up
+    assert frames.pitch_from_quaternion((2 * w, 2 * x, 2 * y, 2 * z)) == pytest.approx(math.pi / 2)  # unnormalized
+    with pytest.raises(ValueError):
+        frames.pitch_from_quaternion((0, 0, 0, 0))
+
+
+def test_accelerometer_reads_minus_g_at_rest_and_tilts_with_the_body():
+    assert frames.specific_force_frd(0.0, 0.0, 0.0, 9.8) == pytest.approx((0.0, 0.0, -9.8))
+    # Hovering, tilted nose-down by theta and accelerating forward at g tan(theta): the specific force is the
+    # thrust direction only, body -z: (0, 0, -g / cos theta).
+    th = 0.2
+    f = frames.specific_force_frd(9.8 * math.tan(th), 0.0, th, 9.8)
+    assert f == pytest.approx((0.0, 0.0, -9.8 / math.cos(th)), abs=1e-12)
+    # Level, accelerating forward: the forward axis reads +a.
+    assert frames.specific_force_frd(1.5, 0.0, 0.0, 9.8)[0] == pytest.approx(1.5)
+
+
+def test_normalization():
+    n = Normalization.from_hover(hover_thrust=6.86, hover_throttle=0.343, tau_max=1.0)
+    assert n.u1_max == pytest.approx(20.0)
+    assert n.throttle(6.86) == pytest.approx(0.343)
+    assert n.throttle(-1.0) == 0.0 and n.throttle(100.0) == 1.0
+    assert n.thrust(0.5) == pytest.approx(10.0)
+    # A nose-down paper torque is a negative FRD pitch control.
+    assert n.pitch_control(0.25) == pytest.approx(-0.25)
+    assert n.torque(-0.25) == pytest.approx(0.25)
+    assert n.pitch_control(5.0) == -1.0
+    with pytest.raises(ValueError):
+        Normalization.from_hover(6.86, 1.2, 1.0)
