@@ -36,7 +36,8 @@ class Scenario(World):
     """The world plus the controller that flies it."""
 
     controller: ControllerSpec = None
-    raw: dict = field(repr=False, default_factory=dict)  # the document, for sections other modules validate
+    raw: dict = field(repr=False, default_factory=dict)  # the document as read
+    settings: dict = field(repr=False, default_factory=dict)  # validated companion sections: mavlink, mission, ...
 
     def build_controller(self) -> Controller:
         c = self.controller
@@ -100,7 +101,13 @@ def parse_controller(sec: Section, plant_rate: float) -> ControllerSpec:
     return ControllerSpec(type=ctype, rate_hz=rate, **spec)
 
 
-# Sections the companion owns besides [controller]; their validators register here (mission, mavlink, telemetry).
+def _mavlink_sections() -> dict:
+    from companion.mavlink.settings import parse_mavlink, parse_mission
+
+    return {"mavlink": parse_mavlink, "mission": parse_mission}
+
+
+# Sections the companion owns besides [controller]: name -> validator(Section) returning its settings.
 OTHER_SECTIONS: dict[str, object] = {}
 
 
@@ -109,10 +116,10 @@ def parse(data: dict, path: str = "<config>") -> Scenario:
     world = parse_world(data, path)
     top = Section(data, "")
     controller = parse_controller(top.table("controller"), world.plant_rate_hz)
-    for sect, validate in OTHER_SECTIONS.items():
-        if sect in data:
-            validate(Section(data[sect], sect))
-    return Scenario(**world.__dict__, controller=controller, raw=data)
+    settings = {}
+    for sect, validate in {**_mavlink_sections(), **OTHER_SECTIONS}.items():
+        settings[sect] = validate(Section(data.get(sect, {}), sect))
+    return Scenario(**world.__dict__, controller=controller, raw=data, settings=settings)
 
 
 def load(path: str | Path) -> Scenario:

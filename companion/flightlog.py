@@ -1,0 +1,39 @@
+"""The flight log of a companion run: rows appended in the control loop, written after it.
+
+The loop only appends floats into preallocated chunks (no file I/O, no
+logging calls, no allocation but one chunk every `CHUNK` rows); everything is
+written to disk when the run ends, on every exit path.  Columns are the
+offline simulator's (companion.metrics.LOG_COLUMNS) plus the receive-to-send
+latency and the loop period.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.metrics import LOG_COLUMNS
+
+FLIGHT_COLUMNS = LOG_COLUMNS + ("latency_s", "loop_period_s")
+CHUNK = 8192
+
+
+class FlightLog:
+    def __init__(self, columns=FLIGHT_COLUMNS):
+        self.columns = tuple(columns)
+        self._chunks = [np.full((CHUNK, len(self.columns)), np.nan)]
+        self._row = 0
+
+    def append(self, values) -> None:
+        """One row, in column order (a tuple of floats)."""
+        if self._row == CHUNK:
+            self._chunks.append(np.full((CHUNK, len(self.columns)), np.nan))
+            self._row = 0
+        self._chunks[-1][self._row] = values
+        self._row += 1
+
+    def __len__(self) -> int:
+        return (len(self._chunks) - 1) * CHUNK + self._row
+
+    def array(self) -> np.ndarray:
+        full = self._chunks[:-1] + [self._chunks[-1][: self._row]]
+        return np.concatenate(full, axis=0) if full else np.zeros((0, len(self.columns)))

@@ -1,0 +1,1 @@
+"""The companion's MAVLink layer: state assembly, setpoint adapters, link budget, session and mission."""

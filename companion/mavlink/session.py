@@ -1,0 +1,256 @@
+"""A MAVLink session with one autopilot, in small verbs: connect, request streams, read params, set mode, arm.
+
+One reader dispatches every message (``recv_match(type=...)`` would throw the
+others away): `pump()` reads what has arrived and hands each message to the
+state assembler, the ACK and parameter tables, the STATUSTEXT log, the
+TIMESYNC estimator.  Every wait has a deadline that raises a `SessionError`
+saying what did not happen, and the link-lost check runs inside every pump.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from slungload.errors import CompanionError  # noqa: E402
+
+from companion.mavlink.settings import MavlinkSettings  # noqa: E402
+from companion.mavlink.state import StateAssembler  # noqa: E402
+from companion.mavlink.timesync import TimeSync  # noqa: E402
+
+# Exit codes of `companion run` (docs/mavlink.md).
+EXIT_LINK_LOST = 3
+EXIT_REFUSED = 4
+EXIT_TIMEOUT = 5
+
+AUTOPILOTS = {mavlink.MAV_AUTOPILOT_PX4: "px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}
+# The modes a mission uses, by autopilot: (hold, offboard, land).
+MODES = {"px4": {"hold": "LOITER", "offboard": "OFFBOARD", "land": "LAND"},
+         "ardupilot": {"hold": "LOITER", "offboard": "GUIDED", "land": "LAND"}}
+ACK_NAMES = {v: k.replace("MAV_RESULT_", "") for k, v in vars(mavlink).items()
+             if k.startswith("MAV_RESULT_") and isinstance(v, int) and k != "MAV_RESULT_ENUM_END"}
+
+
+class SessionError(CompanionError):
+    exit_code = 1
+
+
+class LinkLost(SessionError):
+    exit_code = EXIT_LINK_LOST
+
+
+class Refused(SessionError):
+    exit_code = EXIT_REFUSED
+
+
+class Timeout(SessionError):
+    exit_code = EXIT_TIMEOUT
+
+
+@dataclass
+class Ack:
+    result: int
+    t: float
+
+
+class Session:
+    def __init__(self, link, settings: MavlinkSettings, clock=time.monotonic, on_event=None):
+        self.link = link
+        self.settings = settings
+        self.clock = clock
+        self.on_event = on_event or (lambda text, severity: None)
+        self.assembler = StateAssembler(max_age_s=settings.stale_after_s)
+        self.target_system = settings.target_system
+        self.target_component = settings.target_component
+        self.heartbeat = None
+        self.autopilot: str | None = None
+        self.last_rx = None
+        self.acks: dict[int, Ack] = {}
+        self.params: dict[str, float] = {}
+        self.statustext: deque = deque(maxlen=64)
+        self.timesync = TimeSync()
+        self.counts: Counter = Counter()
+        self._next_heartbeat = -math.inf
+        self._next_timesync = -math.inf
+        # Called with (t_autopilot, t_received, state) for each new complete state set: the mission swaps it
+        # (idle keep-alive in lockstep, pre-roll stream, the control loop).
+        self.on_state = None
+
+    # --- the reader -------------------------------------------------------------------------------------------
+    @property
+    def mav(self):
+        return self.link.mav
+
+    def send(self, msg) -> None:
+        self.link.send(msg)
+        self.counts["sent"] += 1
+
+    def pump(self, timeout: float = 0.0) -> int:
+        """Read and dispatch what has arrived (waiting at most `timeout` s for the first); return the count."""
+        msgs = self.link.recv(timeout)
+        now = self.clock()
+        for m in msgs:
+            self._dispatch(m, now)
+        if self.on_state is not None and self.assembler.has_new_set():
+            t_ap, t_rx, state = self.assembler.take()
+            self.on_state(t_ap, t_rx, state)
+        self._housekeeping(now)
+        return len(msgs)
+
+    def _dispatch(self, m, now: float) -> None:
+        mtype = m.get_type()
+        if mtype == "BAD_DATA":
+            self.counts["bad_data"] += 1
+            return
+        if self.target_system and m.get_srcSystem() != self.target_system:
+            self.counts["other_system"] += 1
+            return
+        self.last_rx = now
+        self.counts[mtype] += 1
+        if mtype == "HEARTBEAT":
+            if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return  # a ground station or another companion, not the autopilot
+            if not self.target_system:
+                self.target_system = m.get_srcSystem()
+                self.target_component = m.get_srcComponent()
+            if m.get_srcComponent() == self.target_component:
+                self.heartbeat = m
+                self.autopilot = AUTOPILOTS.get(m.autopilot, "generic")
+        elif mtype == "COMMAND_ACK":
+            self.acks[m.command] = Ack(m.result, now)
+        elif mtype == "STATUSTEXT":
+            text = m.text.rstrip("\x00") if isinstance(m.text, str) else m.text.decode("ascii", "replace")
+            self.statustext.append((now, m.severity, text))
+            self.on_event(text, m.severity)
+        elif mtype == "PARAM_VALUE":
+            pid = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id.decode().rstrip("\x00")
+            self.params[pid] = float(m.param_value)
+        elif mtype == "TIMESYNC":
+            if not self.timesync.on_reply(m, time.monotonic_ns()) and m.tc1 == 0:
+                self.send(self.mav.timesync_encode(time.monotonic_ns(), m.ts1))
+        else:
+            self.assembler.on_message(m, now)
+
+    def _housekeeping(self, now: float) -> None:
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + 1.0
+            self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                                0, 0, mavlink.MAV_STATE_ACTIVE))
+        if self.heartbeat is not None and now >= self._next_timesync:
+            self._next_timesync = now + 1.0
+            self.send(self.timesync.request(self.mav, time.monotonic_ns()))
+        if self.last_rx is not None and now - self.last_rx > self.settings.link_lost_s:
+            raise LinkLost(f"autopilot link lost: nothing received for {now - self.last_rx:.1f} s "
+                           f"(link_lost_s = {self.settings.link_lost_s:g})")
+
+    def wait(self, predicate, timeout: float, what: str, error=Timeout):
+        """Pump until `predicate()` is true; raise `error` naming `what` after `timeout` s."""
+        deadline = self.clock() + timeout
+        while True:
+            value = predicate()
+            if value:
+                return value
+            if self.clock() >= deadline:
+                raise error(f"timed out after {timeout:g} s waiting for {what}")
+            self.pump(0.005)
+
+    # --- verbs ----------------------------------------------------------------------------------------------
+    def connect(self) -> str:
+        """Wait for the autopilot's heartbeat; return its kind (px4, ardupilot, generic)."""
+        self.wait(lambda: self.heartbeat is not None, self.settings.heartbeat_timeout_s, "the autopilot's heartbeat")
+        return self.autopilot
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.heartbeat and self.heartbeat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode(self) -> str:
+        return mavutil.mode_string_v10(self.heartbeat) if self.heartbeat is not None else "?"
+
+    def latest_reason(self, since: float) -> str:
+        texts = [t for (when, sev, t) in self.statustext if when >= since]
+        return "; ".join(texts[-3:]) if texts else "no reason given"
+
+    def command(self, command: int, *params: float, timeout: float | None = None, retries: int = 3) -> int:
+        """COMMAND_LONG with retries (confirmation counts up); return the ACK result."""
+        timeout = self.settings.command_timeout_s if timeout is None else timeout
+        p = list(params) + [0.0] * (7 - len(params))
+        for confirmation in range(retries):
+            self.acks.pop(command, None)
+            self.send(self.mav.command_long_encode(self.target_system, self.target_component, command, confirmation,
+                                                   *p))
+            try:
+                return self.wait(lambda: self.acks.get(command), timeout, "ACK").result
+            except Timeout:
+                continue
+        raise Timeout(f"no COMMAND_ACK for command {command} after {retries} tries of {timeout:g} s")
+
+    def request_message_interval(self, msg_id: int, rate_hz: float) -> bool:
+        """Ask for a stream; True if the autopilot accepted it."""
+        result = self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz)
+        return result == mavlink.MAV_RESULT_ACCEPTED
+
+    def request_data_stream(self, stream_id: int, rate_hz: float) -> None:
+        """Legacy stream request (ArduPilot still takes it; no ACK)."""
+        self.send(self.mav.request_data_stream_encode(self.target_system, self.target_component, stream_id,
+                                                      int(round(rate_hz)), 1))
+
+    def read_param(self, name: str, timeout: float = 2.0) -> float | None:
+        self.params.pop(name, None)
+        for _ in range(3):
+            self.send(self.mav.param_request_read_encode(self.target_system, self.target_component,
+                                                         name.encode(), -1))
+            try:
+                return self.wait(lambda: name in self.params, timeout / 3, f"parameter {name}") and self.params[name]
+            except Timeout:
+                continue
+        return None
+
+    def mode_command(self, name: str) -> tuple[int, int, int]:
+        """(base_mode, custom_mode main, sub) for DO_SET_MODE on this autopilot."""
+        if self.autopilot == "px4":
+            base, main, sub = mavutil.px4_map[name]
+            return mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub
+        numbers = {v: k for k, v in mavutil.mode_mapping_acm.items()}
+        return mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, numbers[name], 0
+
+    def set_mode(self, name: str, timeout: float = 3.0) -> None:
+        """Switch mode and wait for the heartbeat to show it; raise Refused with the autopilot's reason."""
+        t0 = self.clock()
+        base, main, sub = self.mode_command(name)
+        result = self.command(mavlink.MAV_CMD_DO_SET_MODE, base, main, sub)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise Refused(f"mode {name} refused ({ACK_NAMES.get(result, result)}): {self.latest_reason(t0)}")
+        self.wait(lambda: self.mode == name, timeout, f"mode {name} in the heartbeat")
+
+    def arm(self, timeout: float | None = None, force: bool = False) -> None:
+        """Arm, retrying while the autopilot refuses (estimator warm-up); raise Refused with its reasons."""
+        timeout = self.settings.arm_timeout_s if timeout is None else timeout
+        t0 = self.clock()
+        deadline = t0 + timeout
+        while True:
+            result = self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0)
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                self.wait(lambda: self.armed, 3.0, "the armed flag in the heartbeat")
+                return
+            if self.clock() >= deadline:
+                raise Refused(f"arming refused for {timeout:g} s ({ACK_NAMES.get(result, result)}): "
+                              f"{self.latest_reason(t0)}")
+            self._sleep(1.0)
+
+    def disarm(self) -> int:
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0)
+
+    def _sleep(self, seconds: float) -> None:
+        """Keep pumping (heartbeats, link check) while waiting."""
+        end = self.clock() + seconds
+        while self.clock() < end:
+            self.pump(0.01)

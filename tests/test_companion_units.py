@@ -1,0 +1,146 @@
+"""Companion MAVLink pieces without a link: state assembly, setpoint adapters, link budget, flight log."""
+
+import math
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.flightlog import CHUNK, FLIGHT_COLUMNS, FlightLog
+from companion.mavlink import budget
+from companion.mavlink.adapters import (
+    IGNORE_ATTITUDE, ActuatorAdapter, AttitudeAdapter, InnerLoopModel, RatesAdapter, SetpointError,
+)
+from companion.mavlink.state import StateAssembler
+from slungload import frames
+from slungload.contract import CH_PITCH, CH_THROTTLE, Normalization
+
+MAV = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+NORM = Normalization(u1_max=20.0, tau_max=1.0)
+INNER = InnerLoopModel(I_theta=0.1, rate_bandwidth=20.0, attitude_bandwidth=5.0)
+STATE = np.array([1.0, 0.2, 2.0, -0.1, 0.05, 0.3, -0.02, 0.1])
+
+
+def roundtrip(msg):
+    """Pack and parse, as the autopilot would see it."""
+    rx = mavlink.MAVLink(None)
+    return rx.parse_buffer(msg.pack(MAV))[0]
+
+
+def state_messages(state, t_ms):
+    m = frames.mavlink_from_state(state)
+    return [
+        MAV.local_position_ned_encode(t_ms, m["x"], 0.0, m["z"], m["vx"], 0.0, m["vz"]),
+        MAV.attitude_encode(t_ms, 0.0, m["pitch"], 0.0, 0.0, m["pitch_rate"], 0.0),
+        MAV.debug_vect_encode(b"PAYLOAD", t_ms * 1000, m["payload_angle"], m["payload_rate"], math.nan),
+    ]
+
+
+def test_assembler_builds_the_paper_state_from_a_set():
+    a = StateAssembler(max_age_s=0.05)
+    for i, msg in enumerate(state_messages(STATE, 1234)):
+        assert not a.has_new_set()
+        a.on_message(roundtrip(msg), t_rx=10.0 + i * 1e-4)
+    assert a.has_new_set()
+    t_ap, t_rx, s = a.take()
+    assert t_ap == pytest.approx(1.234) and t_rx == pytest.approx(10.0002)
+    np.testing.assert_allclose(s, STATE, rtol=1e-6)  # float32 on the wire
+    assert not a.has_new_set()  # used once
+    # A set whose sources disagree in time is not a set.
+    msgs = state_messages(STATE, 1236)
+    for msg in msgs[:2]:
+        a.on_message(roundtrip(msg), 11.0)
+    assert not a.has_new_set()
+    a.on_message(roundtrip(msgs[2]), 11.0)
+    assert a.has_new_set()
+
+
+def test_assembler_tracks_staleness_and_refuses_nonfinite():
+    a = StateAssembler(max_age_s=0.05)
+    assert a.stale_sources(0.0) == ["position", "attitude", "payload"]
+    for msg in state_messages(STATE, 1000):
+        a.on_message(roundtrip(msg), t_rx=1.0)
+    assert a.stale_sources(1.04) == []
+    assert a.stale_sources(1.06) == ["position", "attitude", "payload"]
+    a.on_message(roundtrip(MAV.local_position_ned_encode(1002, math.nan, 0, 0, 0, 0, 0)), 1.07)
+    assert a.rejected["nonfinite"] == 1
+    assert a.samples["position"].t_ap == pytest.approx(1.0)  # the bad sample did not replace the good one
+    a.on_message(roundtrip(MAV.attitude_quaternion_encode(1002, 0, 0, 0, 0, 0, 0, 0, [0, 0, 0, 0])), 1.07)
+    assert a.rejected["quaternion"] == 1
+
+
+def test_assembler_takes_the_attitude_quaternion():
+    a = StateAssembler()
+    q = frames.quaternion_from_pitch(-0.05)  # theta = +0.05
+    a.on_message(roundtrip(MAV.attitude_quaternion_encode(1000, *q, 0.0, -0.3, 0.0, [0, 0, 0, 0])), 1.0)
+    assert a.samples["attitude"].values == pytest.approx((-0.05, -0.3), rel=1e-6)
+
+
+def test_actuator_adapter_normalizes_with_the_frd_sign():
+    msg = roundtrip(ActuatorAdapter(MAV, 1, 1, NORM).build(1500, 6.86, 0.25, STATE))
+    assert msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and msg.group_mlx == 0
+    assert msg.controls[CH_THROTTLE] == pytest.approx(0.343)
+    assert msg.controls[CH_PITCH] == pytest.approx(-0.25)  # nose-down paper torque: negative FRD pitch moment
+    assert msg.time_usec == 1_500_000
+
+
+def test_rates_adapter_inverts_the_rate_loop():
+    ad = RatesAdapter(MAV, 1, 1, NORM, INNER)
+    tau = 0.04
+    msg = roundtrip(ad.build(1500, 7.0, tau, STATE))
+    assert msg.type_mask == IGNORE_ATTITUDE
+    thd_cmd = frames.thetad_from_body_rate(msg.body_pitch_rate)
+    # The modelled autopilot produces tau = I w_r (q_cmd - q): exactly the controller's torque.
+    q_cmd, q = msg.body_pitch_rate, frames.body_rate_from_thetad(STATE[5])
+    assert frames.tau_from_body_moment(INNER.I_theta * INNER.rate_bandwidth * (q_cmd - q)) == pytest.approx(tau, rel=1e-5)
+    assert thd_cmd == pytest.approx(STATE[5] + tau / (0.1 * 20.0), rel=1e-6)
+    assert msg.thrust == pytest.approx(0.35)
+
+
+def test_attitude_adapter_inverts_the_cascade():
+    ad = AttitudeAdapter(MAV, 1, 1, NORM, INNER)
+    tau, ff = 0.02, 0.1
+    msg = roundtrip(ad.build(1500, 7.0, tau, STATE, thetad_ff=ff))
+    theta_cmd = frames.theta_from_pitch(frames.pitch_from_quaternion(msg.q))
+    # cascade: q_cmd = w_a (theta_cmd - theta) + q_ff ; tau = I w_r (q_cmd - q)   (paper frame)
+    qcmd = INNER.attitude_bandwidth * (theta_cmd - STATE[4]) + ff
+    assert INNER.I_theta * INNER.rate_bandwidth * (qcmd - STATE[5]) == pytest.approx(tau, rel=1e-4)
+    assert frames.thetad_from_body_rate(msg.body_pitch_rate) == pytest.approx(ff)
+
+
+@pytest.mark.parametrize("u1,tau", [(math.nan, 0.0), (7.0, math.inf), (-1.0, 0.0), (25.0, 0.0)])
+def test_adapters_refuse_bad_setpoints(u1, tau):
+    for ad in (ActuatorAdapter(MAV, 1, 1, NORM), RatesAdapter(MAV, 1, 1, NORM, INNER),
+               AttitudeAdapter(MAV, 1, 1, NORM, INNER)):
+        with pytest.raises(SetpointError):
+            ad.build(0, u1, tau, STATE)
+
+
+def test_link_budget():
+    plan = budget.Plan(250, ("LOCAL_POSITION_NED", "ATTITUDE", "DEBUG_VECT"), ("SET_ATTITUDE_TARGET",),
+                       {"HEARTBEAT": 1}, {"HEARTBEAT": 1})
+    # Sizes from packing: 12 bytes of MAVLink 2 framing plus the payload.
+    assert budget.frame_bytes("LOCAL_POSITION_NED") == 12 + 28
+    report = budget.check(plan, 921600)
+    assert report["downlink_Bps"] == pytest.approx(250 * (40 + 40 + 42) + 21)
+    assert report["use"] < 0.8
+    with pytest.raises(budget.LinkBudgetError) as exc:
+        budget.check(plan, 57600)
+    text = str(exc.value)
+    assert "57600 baud" in text and "at most 37 Hz" in text
+    # The suggested rate really fits.
+    fit = budget.Plan(37, plan.per_step_down, plan.per_step_up, plan.fixed_down, plan.fixed_up)
+    assert budget.check(fit, 57600)["use"] <= 0.8
+
+
+def test_flight_log_keeps_every_row_across_chunks():
+    log = FlightLog()
+    n = CHUNK + 10
+    for i in range(n):
+        log.append(tuple(float(i) for _ in FLIGHT_COLUMNS))
+    arr = log.array()
+    assert arr.shape == (n, len(FLIGHT_COLUMNS)) and len(log) == n
+    np.testing.assert_array_equal(arr[:, 0], np.arange(n))
