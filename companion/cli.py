@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("report", help="render the figures and animation of a run directory")
-    r.add_argument("dir", help="run directory holding log.csv")
+    r.add_argument("dir", help="run directory holding log.csv, or a telemetry recording (companion monitor --record)")
     r.add_argument("--no-animation", action="store_true")
     r.set_defaults(func=cmd_report)
 
@@ -106,6 +106,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench.add_parser(sub)
     results.add_parser(sub)
+
+    from companion import monitor, router
+
+    monitor.add_parser(sub)
+    router.add_parser(sub)
     return p
 
 

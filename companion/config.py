@@ -13,6 +13,7 @@ from pathlib import Path
 from slungload.config import MISSING, Section, read_document
 from slungload.errors import ConfigError
 from slungload.scenario import World, parse_world
+from slungload.telemetry import parse_section as parse_telemetry
 
 from companion.controllers import (
     Channel, Controller, LqrController, LqrSettings, SlidingModeController, SlidingModeSettings, paper_settings,
@@ -108,7 +109,7 @@ def _mavlink_sections() -> dict:
 
 
 # Sections the companion owns besides [controller]: name -> validator(Section) returning its settings.
-OTHER_SECTIONS: dict[str, object] = {}
+OTHER_SECTIONS: dict[str, object] = {"telemetry": parse_telemetry}
 
 
 def parse(data: dict, path: str = "<config>") -> Scenario:

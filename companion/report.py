@@ -3,7 +3,8 @@
 ``render(run_dir)`` reads ``run_dir/log.csv`` (the columns of
 `companion.metrics.LOG_COLUMNS`; flown runs add more, which are ignored) and
 ``summary.json`` when present, and writes ``figures/fig02_*.png`` ...
-``fig11_*.png`` and ``animation.gif``.
+``fig11_*.png`` and ``animation.gif``.  Given a telemetry recording instead
+of a directory, it renders the run directories converted from it.
 """
 
 from __future__ import annotations
@@ -63,8 +64,18 @@ def _figure(plt, title, ylabel):
     return fig, ax
 
 
+def render_recording(path: str | Path, animation: bool = True) -> list[Path]:
+    """A telemetry recording (`companion monitor --record FILE`): convert it to run directories beside it
+    (`companion.recording`) and render each."""
+    from companion.recording import convert
+
+    return [p for run_dir in convert(path) for p in render(run_dir, animation)]
+
+
 def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
     """Write the figures (and the animation) of the run in `run_dir`; return the paths written."""
+    if Path(run_dir).is_file():
+        return render_recording(run_dir, animation)
     import matplotlib
 
     matplotlib.use("Agg")

@@ -1,0 +1,143 @@
+"""Telemetry recordings (`companion monitor --record FILE`) turned into run directories for `companion report`.
+
+A recording is JSON lines: a header line (``{"recording": "slungload.telemetry", ...}``)
+then one received sample per line (the payload of docs/telemetry.md plus
+``rx``, the receive time).  `convert` writes, for each vehicle and companion
+run in it, a run directory with ``log.csv`` in the columns of
+`companion.metrics.LOG_COLUMNS` (the state's times; control and reference
+interpolated onto them, exact where the times coincide, as they do at the
+default rates), ``summary.json``, and ``truth.csv`` when the SITL published
+its true state.  Disturbances are unknown to the companion: those columns
+are nan.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from slungload.errors import CompanionError
+from slungload.telemetry import DIST_FIELDS, KEY_PREFIX, STATE_FIELDS, PayloadError, decode
+from companion.metrics import LOG_COLUMNS, summarize
+from companion.runlog import write_log, write_summary
+
+EXTRA_COLUMNS = ("sat_u1", "sat_tau")
+TRUTH_COLUMNS = ("t",) + STATE_FIELDS + DIST_FIELDS
+
+
+def read(path: str | Path) -> tuple[dict, int]:
+    """Samples of a recording grouped as {vehicle: {(source, run): {topic: [sample, ...]}}}, and the count of bad lines."""
+    path = Path(path)
+    groups: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    bad = 0
+    try:
+        fh = open(path, "rb")
+    except OSError as exc:
+        raise CompanionError(f"cannot read {path}: {exc.strerror}") from None
+    with fh:
+        first = fh.readline()
+        try:
+            header = json.loads(first)
+        except ValueError:
+            header = None
+        if not isinstance(header, dict) or header.get("recording") != "slungload.telemetry":
+            raise CompanionError(f"{path} is neither a run directory nor a telemetry recording "
+                                 f"(companion monitor --record)")
+        for line in fh:
+            try:
+                d = json.loads(line)
+                d = decode(f"{KEY_PREFIX}/{d['vehicle']}/{d['topic']}", line) if isinstance(d, dict) else None
+            except (ValueError, KeyError, TypeError, PayloadError):
+                d = None
+            if d is None:
+                bad += 1  # e.g. the last line of a recording cut short
+                continue
+            groups[d["vehicle"]][(d["source"], d["run"])][d["topic"]].append(d)
+    return groups, bad
+
+
+def _series(samples: list[dict], name: str, index: int | None = None) -> np.ndarray:
+    out = np.empty(len(samples))
+    for i, d in enumerate(samples):
+        v = d[name] if index is None else d[name][index]
+        out[i] = math.nan if v is None else float(v)
+    return out
+
+
+def _interp(t: np.ndarray, samples: list[dict], name: str, index: int | None = None) -> np.ndarray:
+    if not samples:
+        return np.full(t.size, math.nan)
+    ts = _series(samples, "t")
+    return np.interp(t, ts, _series(samples, name, index))
+
+
+def log_rows(topics: dict) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The log.csv rows of one companion run: LOG_COLUMNS + EXTRA_COLUMNS, one row per state sample."""
+    by_t = lambda key: sorted((d for d in topics.get(key, ()) if d["t"] is not None), key=lambda d: d["t"])  # noqa: E731
+    state, control, ref = by_t("state"), by_t("control"), by_t("reference")
+    if not state or not control:
+        return np.empty((0, len(LOG_COLUMNS) + len(EXTRA_COLUMNS))), LOG_COLUMNS + EXTRA_COLUMNS
+    t = _series(state, "t")
+    # Only where control is known (no extrapolation past its first and last sample).
+    keep = (t >= control[0]["t"]) & (t <= control[-1]["t"])
+    state = [d for d, k in zip(state, keep) if k]
+    t = t[keep]
+    cols = {"t": t}
+    for f in STATE_FIELDS:
+        cols[f] = _series(state, f)
+    for f in ("u1", "tau", "e_F", "e_z", "s", "sigma", "sat_u1", "sat_tau"):
+        cols[f] = _interp(t, control, f)
+    for f in ("dist_fx", "dist_fz", "dist_tau"):
+        cols[f] = np.full(t.size, math.nan)
+    cols["F_d"] = _interp(t, ref, "F_d", 0)
+    cols["z_d"] = _interp(t, ref, "z_d", 0)
+    cols["F"] = cols["F_d"] + cols["e_F"]  # e_F = F - F_d
+    names = LOG_COLUMNS + EXTRA_COLUMNS
+    return np.column_stack([cols[c] for c in names]), names
+
+
+def _lost(samples: list[dict]) -> int:
+    seqs = sorted({d["seq"] for d in samples})
+    return (seqs[-1] - seqs[0] + 1 - len(seqs)) if seqs else 0
+
+
+def output_dir(path: Path) -> Path:
+    """Where the run directories of a recording go: beside it, named after it."""
+    return path.with_suffix("") if path.suffix else path.with_name(path.name + ".d")
+
+
+def convert(path: str | Path, out: str | Path | None = None) -> list[Path]:
+    """Write one run directory per vehicle and companion run of the recording; return their paths."""
+    path = Path(path)
+    groups, bad = read(path)
+    out = Path(out) if out is not None else output_dir(path)
+    written = []
+    for vehicle in sorted(groups):
+        runs = groups[vehicle]
+        companion_runs = [k for k in runs if k[0] == "companion"]
+        truth = [d for k in runs if k[0] == "sitl" for d in runs[k].get("truth", ())]
+        for source, run in companion_runs:
+            topics = runs[(source, run)]
+            rows, names = log_rows(topics)
+            if rows.shape[0] < 2:
+                continue
+            run_dir = out / (vehicle if len(companion_runs) == 1 else f"{vehicle}-{run}")
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_log(run_dir / "log.csv", rows, names)
+            summary = summarize(rows[:, :len(LOG_COLUMNS)], math.inf)
+            summary.update(name=f"{vehicle} (telemetry {run})", vehicle=vehicle, run=run, recording=str(path),
+                           received={k: len(v) for k, v in topics.items()},
+                           lost={k: _lost(v) for k, v in topics.items()}, unreadable_lines=bad)
+            write_summary(run_dir / "summary.json", summary)
+            if truth:
+                truth.sort(key=lambda d: (d["wall"], d["seq"]))
+                trows = np.column_stack([_series(truth, c) for c in TRUTH_COLUMNS])
+                write_log(run_dir / "truth.csv", trows, TRUTH_COLUMNS)
+            written.append(run_dir)
+    if not written:
+        raise CompanionError(f"{path} holds no companion run with at least two state and control samples")
+    return written

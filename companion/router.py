@@ -1,0 +1,61 @@
+"""`companion router`: a zenoh router in this process, for machines without zenohd.
+
+The companion, the SITL and `companion monitor` connect to it (default
+``tcp/127.0.0.1:7447``).  It listens only where told (loopback unless
+``--allow-non-loopback``), with multicast scouting and gossip off, and runs
+until Ctrl-C, SIGTERM or ``--duration``.  In production a zenohd per machine
+does this job (docs/telemetry.md).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+
+from slungload.errors import CompanionError
+from slungload.telemetry import DEFAULT_ENDPOINT, check_endpoint, zenoh_config
+
+
+def add_parser(sub) -> None:
+    r = sub.add_parser("router", help=f"host a zenoh router for the telemetry (default {DEFAULT_ENDPOINT})")
+    r.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help=f"endpoint to listen on, repeatable (default {DEFAULT_ENDPOINT})")
+    r.add_argument("--allow-non-loopback", action="store_true",
+                   help="accept endpoints that are not on this machine (off by default)")
+    r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)")
+    r.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import zenoh
+
+    listen = tuple(check_endpoint(ep, "--listen", args.allow_non_loopback) for ep in (args.listen or [DEFAULT_ENDPOINT]))
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise CompanionError(f"--duration must be a positive number of seconds, got {args.duration}")
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        try:
+            session = zenoh.open(zenoh_config("router", listen=listen, allow_non_loopback=args.allow_non_loopback))
+        except zenoh.ZError as exc:
+            raise CompanionError(f"cannot start a zenoh router on {', '.join(listen)}: "
+                                 f"{str(exc).split(' at /')[0].strip()}") from None
+        try:
+            print(f"companion router: listening on {', '.join(listen)} (zid {session.zid()}); Ctrl-C to stop",
+                  file=sys.stderr, flush=True)
+            deadline = time.monotonic() + args.duration if args.duration else math.inf
+            while not stop.is_set() and time.monotonic() < deadline:
+                stop.wait(min(1.0, max(0.0, deadline - time.monotonic())))
+        finally:
+            session.close()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print("companion router: stopped", file=sys.stderr, flush=True)
+    return 0
