@@ -274,7 +274,7 @@ def bar(value, lo: float, hi: float, width: int = 20, unicode: bool = True) -> s
     return "[" + "".join(cells) + "]"
 
 
-def _fmt(v, spec: str, scale: float = 1.0, none: str = "—") -> str:
+def _fmt(v, spec: str, scale: float = 1.0, none: str = "-") -> str:
     if v is None or not isinstance(v, (int, float)) or not math.isfinite(v):
         return none
     return format(v * scale, spec)
@@ -312,10 +312,10 @@ def render_vehicle(v: VehicleView, now: float, stale_after: float, style: Style)
     lines.append("  ".join(head))
     status = v.latest("status")
     if status is not None:
-        armed = {True: "yes", False: "no"}.get(status.get("armed"), "—")
+        armed = {True: "yes", False: "no"}.get(status.get("armed"), "-")
         extra = [f"{k} {status[k]}" for k in status if k not in _STATUS_KNOWN]
-        lines.append(f"  link {status.get('link') or '—'}   session {status.get('session') or '—'}   "
-                     f"mode {status.get('mode') or '—'}   armed {armed}" + ("   " + "   ".join(extra) if extra else ""))
+        lines.append(f"  link {status.get('link') or '-'}   session {status.get('session') or '-'}   "
+                     f"mode {status.get('mode') or '-'}   armed {armed}" + ("   " + "   ".join(extra) if extra else ""))
     lines.append(style.paint("  topic        rate/s     age s      recv    lost", "2"))
     for name in TOPIC_ORDER:
         tv = v.topics.get(name)
@@ -330,7 +330,7 @@ def render_vehicle(v: VehicleView, now: float, stale_after: float, style: Style)
     if tm is not None:
         lines.append(f"  loop  period {_fmt(tm['period'], '.2f', 1e3)} ms (max {_fmt(tm['period_max'], '.2f', 1e3)})"
                      f"   latency {_fmt(tm['latency'], '.3f', 1e3)} ms (max {_fmt(tm['latency_max'], '.3f', 1e3)})"
-                     f"   overruns {tm['overruns'] if tm['overruns'] is not None else '—'}"
+                     f"   overruns {tm['overruns'] if tm['overruns'] is not None else '-'}"
                      f"   telemetry dropped {tm['dropped']}")
     ctl = v.latest("control") or {}
     tr = v.latest("truth") or {}
@@ -362,7 +362,7 @@ def render_vehicle(v: VehicleView, now: float, stale_after: float, style: Style)
         lines.append(row("u1", ctl.get("u1"), "N", ".3f",
                          extra=" " + bar(ctl.get("u1"), 0.0, u1_hi, 16, u) + f" 0..{u1_hi:.3g}" + sat_u1))
         lines.append(row("tau", ctl.get("tau"), "N m", "+.4f",
-                         extra=" " + bar(ctl.get("tau"), -tau_hi, tau_hi, 16, u) + f" ±{tau_hi:.3g}" + sat_tau))
+                         extra=" " + bar(ctl.get("tau"), -tau_hi, tau_hi, 16, u) + f" {'±' if u else '+/-'}{tau_hi:.3g}" + sat_tau))
     if st and tr:
         dx = None if st.get("x") is None or tr.get("x") is None else st["x"] - tr["x"]
         dz = None if st.get("z") is None or tr.get("z") is None else st["z"] - tr["z"]

@@ -412,8 +412,10 @@ def decode(key: str, payload: bytes) -> dict:
 class Decimator:
     """Let samples through at about `rate_hz`, judged on the sample time (a rate at or above the step rate passes every step).
 
-    A step is due when it falls within a quarter period before its slot, so a
-    loop with jitter at exactly the topic's rate still publishes every step.
+    Slots are a fixed schedule (the average rate is exact); a step is due when
+    it falls within half a step (or half a period, if shorter) before its
+    slot, so a loop at the topic's rate with jitter up to a sixth of its
+    period publishes every step, and a faster loop is cut to the rate.
     """
 
     __slots__ = ("period", "next_due", "last_t")
@@ -428,8 +430,9 @@ class Decimator:
             return False
         if t < self.last_t:  # the clock went back (a new run): start over
             self.next_due = -math.inf
+        step = t - self.last_t
         self.last_t = t
-        if t < self.next_due - 0.25 * self.period:
+        if t < self.next_due - 0.5 * min(self.period, step):
             return False
         # Keep the schedule (average rate exact) unless we fell a whole period behind it.
         self.next_due = self.next_due + self.period if t - self.next_due < self.period else t + self.period

@@ -1,0 +1,347 @@
+"""Telemetry without a network: configuration, the payload schema, rate limiting, the monitor's model and
+rendering, and recordings rendered by `companion report` (zenoh sessions are in test_telemetry_live.py)."""
+
+import argparse
+import ast
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion import config as companion_config
+from companion.controllers.base import Command
+from companion.monitor import Board, Style, bar, render, sparkline
+from companion.recording import convert
+from companion.telemetry import LoopTiming, TelemetryPublisher
+from slungload.config import Section
+from slungload.errors import ConfigError
+from slungload.references import REF_SIZE
+from slungload.telemetry import (
+    DEFAULT_ENDPOINT, SCHEMA, SCHEMA_VERSION, Decimator, PayloadError, TelemetryConfig, add_arguments,
+    apply_arguments, check_endpoint, control_body, decode, encode, parse_section, reference_body, state_body,
+    truth_body, zenoh_config,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def parse(table: dict) -> TelemetryConfig:
+    return parse_section(Section(table, "telemetry"))
+
+
+def error_key(table: dict) -> str:
+    with pytest.raises(ConfigError) as exc:
+        parse(table)
+    return exc.value.key, str(exc.value)
+
+
+# ------------------------------------------------------------------------------------------------------ config
+
+def test_defaults_stay_on_this_machine():
+    cfg = parse({})
+    assert cfg == TelemetryConfig()
+    assert cfg.enabled and cfg.mode == "client" and cfg.connect == (DEFAULT_ENDPOINT,) and cfg.listen == ()
+    assert DEFAULT_ENDPOINT == "tcp/127.0.0.1:7447"
+    assert cfg.rates["state"] == 250 and cfg.rates["control"] == 250 and not cfg.allow_non_loopback
+
+
+def test_a_full_section_parses():
+    cfg = parse({"enabled": False, "vehicle_id": "uav-2", "mode": "peer", "connect": ["tcp/127.0.0.1:7000"],
+                 "listen": ["tcp/127.0.0.1:0", "tcp/[::1]:7001"], "queue": 64,
+                 "rates": {"state": 100, "timing": 0}})
+    assert (cfg.enabled, cfg.vehicle_id, cfg.mode, cfg.queue) == (False, "uav-2", "peer", 64)
+    assert cfg.listen == ("tcp/127.0.0.1:0", "tcp/[::1]:7001")
+    assert cfg.rates["state"] == 100 and cfg.rates["timing"] == 0 and cfg.rates["control"] == 250
+
+
+@pytest.mark.parametrize("table, key, words", [
+    ({"mode": "router"}, "telemetry.mode", "client, peer"),
+    ({"connect": ["tcp/192.168.1.20:7447"]}, "telemetry.connect[0]", "not a loopback address"),
+    ({"connect": ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7447"]}, "telemetry.connect[1]", "--allow-non-loopback"),
+    ({"connect": ["tcp/example.com:7447"]}, "telemetry.connect[0]", "not a loopback address"),
+    ({"mode": "peer", "listen": ["tcp/10.0.0.1:7447"]}, "telemetry.listen[0]", "not a loopback address"),
+    ({"connect": ["udp/127.0.0.1:7447"]}, "telemetry.connect[0]", "tcp/HOST:PORT"),
+    ({"connect": ["tcp/127.0.0.1:70000"]}, "telemetry.connect[0]", "port"),
+    ({"connect": "tcp/127.0.0.1"}, "telemetry.connect[0]", "tcp/HOST:PORT"),
+    ({"connect": [7447]}, "telemetry.connect", "list of endpoint strings"),
+    ({"bogus": 1}, "telemetry.bogus", "unknown key"),
+    ({"rates": {"state": 250, "speed": 3}}, "telemetry.rates.speed", "unknown key"),
+    ({"rates": {"state": -1}}, "telemetry.rates.state", ">= 0"),
+    ({"rates": {"control": "fast"}}, "telemetry.rates.control", "expected a number"),
+    ({"vehicle_id": "uav/1"}, "telemetry.vehicle_id", "vehicle id"),
+    ({"vehicle_id": "*"}, "telemetry.vehicle_id", "vehicle id"),
+    ({"listen": ["tcp/127.0.0.1:7448"]}, "telemetry.listen", "client does not listen"),
+    ({"enabled": "yes"}, "telemetry.enabled", "true or false"),
+    ({"queue": 0}, "telemetry.queue", ">= 1"),
+])
+def test_config_errors_name_the_key(table, key, words):
+    k, msg = error_key(table)
+    assert k == key and words in msg
+
+
+def test_non_loopback_endpoints_need_the_explicit_switch():
+    cfg = parse({"allow_non_loopback": True, "connect": ["tcp/192.168.1.20:7447"]})
+    assert cfg.connect == ("tcp/192.168.1.20:7447",)
+    for ep in ("tcp/127.0.0.1:7447", "tcp/127.3.4.5:1", "tcp/localhost:7447", "tcp/[::1]:7447"):
+        assert check_endpoint(ep, "k") == ep
+
+
+def test_the_companion_config_validates_the_telemetry_section():
+    data = tomllib.loads((ROOT / "configs" / "improved.toml").read_text())
+    assert companion_config.parse(dict(data)).settings["telemetry"] == TelemetryConfig()
+    data["telemetry"] = {"mode": "multicast"}
+    with pytest.raises(ConfigError) as exc:
+        companion_config.parse(data)
+    assert exc.value.key == "telemetry.mode"
+    data["telemetry"] = {"vehicle_id": "uav7", "rates": {"state": 50}}
+    assert companion_config.parse(data).settings["telemetry"].vehicle_id == "uav7"
+
+
+def test_cli_flags_override_the_section_and_name_the_flag():
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    cfg = apply_arguments(TelemetryConfig(), p.parse_args(["--vehicle-id", "b2", "--zenoh-mode", "peer",
+                                                           "--zenoh-listen", "tcp/127.0.0.1:7450"]))
+    assert (cfg.vehicle_id, cfg.mode, cfg.listen) == ("b2", "peer", ("tcp/127.0.0.1:7450",))
+    assert not apply_arguments(TelemetryConfig(), p.parse_args(["--no-telemetry"])).enabled
+    with pytest.raises(ConfigError) as exc:
+        apply_arguments(TelemetryConfig(), p.parse_args(["--zenoh-connect", "tcp/8.8.8.8:7447"]))
+    assert exc.value.key == "--zenoh-connect" and "loopback" in str(exc.value)
+    ok = apply_arguments(TelemetryConfig(), p.parse_args(["--zenoh-connect", "tcp/8.8.8.8:7447",
+                                                          "--allow-non-loopback"]))
+    assert ok.connect == ("tcp/8.8.8.8:7447",)
+    with pytest.raises(ConfigError) as exc:
+        apply_arguments(TelemetryConfig(), p.parse_args(["--vehicle-id", "a b"]))
+    assert exc.value.key == "--vehicle-id"
+
+
+def test_every_zenoh_config_has_scouting_and_gossip_off_and_explicit_endpoints():
+    for mode, listen, connect in (("client", (), ("tcp/127.0.0.1:7447",)), ("peer", ("tcp/127.0.0.1:0",), ()),
+                                  ("router", ("tcp/127.0.0.1:7447",), ())):
+        c = zenoh_config(mode, listen, connect)
+        assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(c.get_json("scouting/gossip/enabled")) is False
+        assert json.loads(c.get_json("mode")) == mode
+        assert json.loads(c.get_json("listen/endpoints")) == list(listen)
+        assert json.loads(c.get_json("connect/endpoints")) == list(connect)
+    with pytest.raises(ConfigError):
+        zenoh_config("router", listen=("tcp/0.0.0.0:7447",))
+    assert json.loads(zenoh_config("router", listen=("tcp/0.0.0.0:7447",),  # loopback-ok: testing the switch
+                                   allow_non_loopback=True).get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+
+
+def test_zenoh_configs_are_made_only_by_the_factory():
+    # Every zenoh configuration must go through slungload.telemetry.zenoh_config (scouting off, loopback).
+    offenders = []
+    for top in ("companion", "sitl", "slungload"):
+        for path in (ROOT / top).rglob("*.py"):
+            if path == ROOT / "slungload" / "telemetry.py":
+                continue
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Attribute) and node.attr in ("Config", "insert_json5", "from_json5",
+                                                                     "from_file", "from_env"):
+                    if isinstance(node.value, ast.Name) and node.value.id in ("zenoh", "Config") \
+                            or node.attr == "insert_json5":
+                        offenders.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert not offenders, offenders
+
+
+# ------------------------------------------------------------------------------------------------------ schema
+
+CMD = Command(u1=6.86, tau=-0.01, s=math.nan, sigma=0.5, e_F=1e-3, e_z=-2e-3, sat_u1=False, sat_tau=True)
+STATE = np.array([0.1, 0.2, 2.0, -0.1, 0.01, 0.02, -0.005, math.nan])
+
+
+def roundtrip(topic, body, t=1.5):
+    raw = encode("uav1", topic, "companion", "abcd1234", 7, t, 1.7e9, body)
+    return decode(f"slungload/uav1/{topic}", raw)
+
+
+def test_every_topic_round_trips_through_the_schema():
+    d = roundtrip("state", state_body(STATE.tolist()))
+    assert (d["v"], d["vehicle"], d["topic"], d["source"], d["run"], d["seq"], d["t"], d["wall"]) == \
+           (SCHEMA_VERSION, "uav1", "state", "companion", "abcd1234", 7, 1.5, 1.7e9)
+    assert d["x"] == 0.1 and d["alpha"] == -0.005 and d["alphad"] is None  # nan is not JSON: null
+    ref = np.arange(REF_SIZE, dtype=float)
+    d = roundtrip("reference", reference_body(ref))
+    assert d["F_d"] == [0, 1, 2, 3, 4, 5, 6] and d["z_d"] == [7, 8, 9, 10]
+    d = roundtrip("control", control_body(CMD))
+    assert d["u1"] == 6.86 and d["s"] is None and d["sigma"] == 0.5 and d["sat_tau"] is True
+    d = roundtrip("truth", truth_body((STATE.tolist(), [0.5, -1.0, 0.0])))
+    assert d["z"] == 2.0 and d["dist_fz"] == -1.0
+    assert roundtrip("truth", truth_body((STATE.tolist(), None)))["dist_fx"] is None
+    d = roundtrip("status", {"link": "up", "session": None, "mode": "offboard", "armed": True, "battery": 0.8},
+                  t=None)
+    assert d["t"] is None and d["armed"] is True and d["battery"] == 0.8
+    assert roundtrip("events", {"text": "takeoff", "severity": "notice"})["text"] == "takeoff"
+    # Every documented field of every topic is checked by decode.
+    assert set(SCHEMA) == {"state", "reference", "control", "timing", "status", "events", "truth"}
+
+
+def good(topic="state", **over):
+    d = json.loads(encode("uav1", topic, "companion", "r", 0, 0.0, 1.0, state_body(STATE.tolist())))
+    d.update(over)
+    return d
+
+
+@pytest.mark.parametrize("key, payload, words", [
+    ("slungload/uav1/state", b"\x00\xffnot json", "not JSON"),
+    ("slungload/uav1/state", b"[1, 2]", "JSON object"),
+    ("slungload/uav1/state", json.dumps(good(v=2)).encode(), "schema version 2"),
+    ("slungload/uav1/state", json.dumps(good(v=True)).encode(), "schema version"),
+    ("slungload/uav1/state", json.dumps({k: v for k, v in good().items() if k != "seq"}).encode(), "seq"),
+    ("slungload/uav1/state", json.dumps(good(x="1.0")).encode(), "state.x"),
+    ("slungload/uav2/state", json.dumps(good()).encode(), "header says uav1/state"),
+    ("slungload/uav1/state/extra", json.dumps(good()).encode(), "not slungload/<vehicle>/<topic>"),
+    ("slungload/uav1/weather", json.dumps(good(topic="weather")).encode(), "unknown topic"),
+    ("slungload/uav1/reference", json.dumps({**good(topic="reference"), "F_d": [0.0] * 6,
+                                             "z_d": [0.0] * 4}).encode(), "reference.F_d"),
+    ("slungload/uav1/events", json.dumps({**good(topic="events"), "text": "x", "severity": "loud"}).encode(),
+     "severity"),
+])
+def test_malformed_payloads_are_refused_with_a_reason(key, payload, words):
+    with pytest.raises(PayloadError) as exc:
+        decode(key, payload)
+    assert words in str(exc.value)
+
+
+def test_the_decimator_keeps_the_average_rate_and_passes_every_step_at_the_loop_rate():
+    d = Decimator(250.0)
+    assert sum(d.due(k * 1e-3) for k in range(1000)) == 250  # 1 kHz loop, 250 Hz topic
+    rng = np.random.default_rng(0)
+    d = Decimator(250.0)
+    ts = np.arange(1000) * 0.004 + rng.uniform(-0.00066, 0.00066, 1000)  # up to a sixth of a period
+    assert all(d.due(t) for t in ts)  # a jittery 250 Hz loop loses nothing at 250 Hz
+    d = Decimator(10.0)
+    assert sum(d.due(k * 0.004) for k in range(250)) == 10
+    assert d.due(0.0)  # the clock went back (a new run): publish again at once
+    assert not any(Decimator(0.0).due(k * 0.004) for k in range(10))
+
+
+def test_a_disabled_publisher_does_nothing():
+    pub = TelemetryPublisher(TelemetryConfig(enabled=False))
+    pub.publish_step(0.0, STATE, np.zeros(REF_SIZE), CMD, LoopTiming(0.004, 1e-4, 0))
+    pub.status(link="up")
+    pub.event("x")
+    pub.close()
+    assert pub.stats() == {"enabled": False}
+
+
+# ------------------------------------------------------------------------------------------------------ the monitor
+
+def payload(topic, seq, t, run="run1", vehicle="uav1", source="companion", **fields):
+    body = {"state": lambda: state_body(STATE.tolist()), "control": lambda: control_body(CMD),
+            "truth": lambda: truth_body((STATE.tolist(), None)),
+            "status": lambda: {"link": "up", "session": "active", "mode": "offboard", "armed": True},
+            "events": lambda: {"text": "hello", "severity": "warning"}}[topic]()
+    body.update(fields)
+    return f"slungload/{vehicle}/{topic}", encode(vehicle, topic, source, run, seq, t, 1.7e9, body)
+
+
+def test_the_board_counts_losses_restarts_staleness_and_malformed_payloads():
+    b = Board(stale_after=1.0)
+    for seq in (0, 1, 2, 5, 6):  # 3 and 4 lost
+        assert b.ingest(*payload("state", seq, seq * 0.004), now=10.0 + seq * 0.004) is not None
+    v = b.vehicles["uav1"]
+    assert v.topics["state"].count == 5 and v.topics["state"].lost == 2
+    assert v.source_state("companion", 10.5, 1.0) == "live"
+    assert v.source_state("companion", 11.5, 1.0) == "stale"
+    assert v.source_state("sitl", 11.5, 1.0) == "absent"
+    # A restart: a new run id, its sequence numbers start again without counting as lost.
+    b.ingest(*payload("state", 0, 0.0, run="run2"), now=20.0)
+    b.ingest(*payload("state", 1, 0.004, run="run2"), now=20.004)
+    assert v.restarts["companion"] == 1 and v.runs["companion"] == "run2" and v.topics["state"].lost == 2
+    assert v.source_state("companion", 20.1, 1.0) == "live"
+    # Malformed payloads are skipped and counted; the good ones keep flowing.
+    assert b.ingest("slungload/uav1/state", b"{broken", now=20.01) is None
+    assert b.ingest("slungload/uav1/state", json.dumps(good(v=99)).encode(), now=20.01) is None
+    assert b.malformed == 2 and "schema version 99" in b.last_malformed
+    assert b.ingest(*payload("state", 2, 0.008, run="run2"), now=20.008) is not None
+    assert b.samples == 8 and v.topics["state"].count == 8
+    # Several vehicles at once.
+    b.ingest(*payload("truth", 0, 0.0, vehicle="uav2", source="sitl"), now=20.0)
+    assert sorted(b.vehicles) == ["uav1", "uav2"]
+
+
+def test_render_shows_values_rates_staleness_and_works_without_a_terminal():
+    b = Board(stale_after=1.0)
+    for k in range(100):
+        now = 5.0 + k * 0.004
+        b.ingest(*payload("state", k, k * 0.004), now=now)
+        b.ingest(*payload("control", k, k * 0.004), now=now)
+        b.ingest(*payload("truth", k, k * 0.004, source="sitl", run="s1"), now=now)
+        if k % 10 == 0:
+            b.sample_history()
+    b.ingest(*payload("status", 0, 0.396), now=5.4)
+    b.ingest(*payload("events", 0, 0.396), now=5.4)
+    b.ingest("slungload/uav1/state", b"garbage", now=5.4)
+    plain = render(b, 5.41, "tcp/127.0.0.1:7447 (client)", True, Style(color=False, unicode=False), 200)
+    assert "\x1b[" not in plain and all(ord(c) < 128 for c in plain)
+    assert "uav1" in plain and "companion LIVE" in plain and "sitl LIVE" in plain and "malformed 1" in plain
+    assert "mode offboard" in plain and "armed yes" in plain and "[warning] companion: hello" in plain
+    assert "+1.000 mm" in plain  # e_F = 1e-3 m
+    assert "6.860" in plain and "SAT" in plain  # u1, and the torque's saturation flag
+    assert "truth -0.0050" in plain  # alpha from the SITL next to the estimate
+    rows = {line.split()[0]: line.split() for line in plain.splitlines() if line.startswith("  state ")}
+    assert float(rows["state"][1]) > 100  # about 250 samples/s
+    stale = render(b, 9.0, "x", False, Style(color=False, unicode=True), 200)
+    assert "companion STALE (silent" in stale and "not connected" in stale
+    ansi = render(b, 5.41, "x", True, Style(color=True, unicode=True), 200)
+    assert "\x1b[32;1mLIVE" in ansi
+    assert "waiting for telemetry" in render(Board(), 0.0, "x", False, Style(False, False))
+
+
+def test_sparklines_and_bars():
+    assert sparkline([0, 1, 2, 3, 4, 5, 6, 7]) == "▁▂▃▄▅▆▇█"
+    assert sparkline([1.0, None, 1.0], unicode=False) == "= ="
+    assert sparkline([]) == ""
+    assert bar(5.0, 0.0, 10.0, 10, unicode=False) == "[#####-----]"
+    assert bar(-1.0, -2.0, 2.0, 8, unicode=False) == "[--##|---]"  # from the centre mark to the left
+    assert bar(2.0, -2.0, 2.0, 8, unicode=False) == "[----####]"
+    assert bar(None, 0, 1, 4, unicode=False) == "[    ]"
+
+
+# ------------------------------------------------------------------------------------------------------ recordings
+
+def test_a_recording_converts_to_a_run_directory_that_companion_report_renders(tmp_path):
+    from companion import report
+
+    rec = tmp_path / "flight.jsonl"
+    lines = [json.dumps({"recording": "slungload.telemetry", "v": 1, "started": 0.0})]
+    dt = 0.004
+    for k in range(300):
+        t = k * dt
+        st = np.array([0.5 * t, 0.5, 2.0 + 0.1 * t, 0.1, 0.01, 0.0, 0.02 * math.sin(t), 0.0])
+        ref = np.zeros(REF_SIZE)
+        ref[0], ref[7] = 0.5 * t - 0.001, 2.0 + 0.1 * t
+        cmd = Command(u1=6.86 + 0.01 * k, tau=0.001 * k, s=0.1, sigma=math.nan, e_F=1e-3, e_z=0.0,
+                      sat_u1=False, sat_tau=k % 2 == 0)
+        for topic, body in (("state", state_body(st)), ("reference", reference_body(ref)),
+                            ("control", control_body(cmd))):
+            lines.append(encode("uav1", topic, "companion", "r1", k, t, 1.7e9 + t, body).decode())
+    lines.append('{"v": 1, "vehicle": "uav1", "topic": "state", "cut sh')  # the monitor was killed mid-line
+    rec.write_text("\n".join(lines) + "\n")
+    (run_dir,) = convert(rec)
+    assert run_dir == tmp_path / "flight" / "uav1"
+    log = report.read_log(run_dir / "log.csv")
+    assert log["t"].size == 300
+    np.testing.assert_allclose(log["u1"], 6.86 + 0.01 * np.arange(300))
+    np.testing.assert_allclose(log["F"], log["F_d"] + log["e_F"])
+    np.testing.assert_allclose(log["z_d"], 2.0 + 0.1 * log["t"])
+    assert np.isnan(log["sigma"]).all() and np.isnan(log["dist_fx"]).all()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["unreadable_lines"] == 1 and summary["received"]["state"] == 300 and summary["lost"]["state"] == 0
+    written = report.render(rec, animation=False)  # companion report FILE
+    assert (run_dir / "figures" / "fig08_alpha.png") in written and all(p.exists() for p in written)
+
+
+def test_a_file_that_is_not_a_recording_is_refused(tmp_path):
+    from slungload.errors import CompanionError
+
+    bad = tmp_path / "notes.txt"
+    bad.write_text("hello\n")
+    with pytest.raises(CompanionError, match="neither a run directory nor a telemetry recording"):
+        convert(bad)

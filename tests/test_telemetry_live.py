@@ -1,0 +1,428 @@
+"""Telemetry through real zenoh sessions on loopback: fan-out, late joiners, restarts, no router, malformed
+payloads, and `companion router` / `companion monitor` as subprocesses.
+
+Every test uses its own free TCP port (never 7447), every wait has a deadline
+that raises, and every subprocess is stopped by its pid on every exit path.
+Nothing here asserts a timing: timings are in `companion bench telemetry`.
+"""
+
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from companion.controllers.base import Command
+from companion.monitor import Board, Listener, Style, render
+from companion.telemetry import LoopTiming, TelemetryPublisher
+from slungload.references import REF_SIZE
+from slungload.telemetry import TelemetryConfig, TruthPublisher, encode, state_body, zenoh_config
+
+ROOT = Path(__file__).resolve().parent.parent
+DT = 0.004  # 250 Hz
+CMD = Command(u1=6.86, tau=0.001, s=0.01, sigma=math.nan, e_F=1e-3, e_z=-1e-3, sat_u1=False, sat_tau=False)
+REF = np.zeros(REF_SIZE)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(pred, timeout: float, what: str, step: float = 0.02):
+    deadline = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(step)
+
+
+@contextmanager
+def router(endpoint: str):
+    session = zenoh.open(zenoh_config("router", listen=(endpoint,)))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+@contextmanager
+def listeners(endpoint: str, n: int = 1, stale_after: float = 1.0, mode: str = "client"):
+    """`n` monitors' receiving code (Board + Listener), each with the list of samples it accepted."""
+    boards = [Board(stale_after=stale_after) for _ in range(n)]
+    received = [[] for _ in range(n)]
+    ls = [Listener(b, (endpoint,), mode, on_sample=got.append) for b, got in zip(boards, received)]
+    try:
+        for li in ls:
+            wait_until(lambda: li.wait_subscribed(0) and li.connected, 15, "the monitor to connect")
+        yield boards, received
+    finally:
+        for li in ls:
+            li.close()
+
+
+class Loop:
+    """A fake 250 Hz control loop that publishes every step (paced on the monotonic clock)."""
+
+    def __init__(self, pub: TelemetryPublisher):
+        self.pub, self.k, self.next = pub, 0, time.monotonic()
+
+    def step(self, n: int = 1):
+        for _ in range(n):
+            t = self.k * DT
+            state = np.array([t, 0.1, 2.0, 0.0, 0.01, 0.0, 0.02, 0.0])
+            self.pub.publish_step(t, state, REF, CMD, LoopTiming(DT, 1e-4, 0))
+            self.k += 1
+            self.next += DT
+            delay = self.next - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def step_until(self, pred, timeout: float, what: str):
+        deadline = time.monotonic() + timeout
+        while not pred():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+            self.step(5)
+
+
+def cfg(endpoint: str, **kw) -> TelemetryConfig:
+    return TelemetryConfig(connect=(endpoint,), **kw)
+
+
+# ------------------------------------------------------------------------------------------------------ in-process
+
+def test_one_publisher_three_monitors_each_get_99_percent_at_250_hz():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+
+    def seqs(got, topic):
+        return {d["seq"] for d in list(got) if d["topic"] == topic}
+
+    with router(ep), listeners(ep, 3) as (boards, received):
+        pub = TelemetryPublisher(cfg(ep), "fan")
+        try:
+            loop = Loop(pub)
+            # Warm-up: until every monitor hears the publisher (routes are set up once its session joins).
+            loop.step_until(lambda: all(seqs(got, "state") and seqs(got, "control") for got in received), 15,
+                            "all monitors to hear the publisher")
+            first = loop.k  # on a 250 Hz loop at 250 Hz, step k is sample number k on state and control
+            loop.step(750)  # 3 s
+            last = loop.k - 1
+        finally:
+            pub.close()
+        wait_until(lambda: all(max(seqs(got, t)) >= last for got in received for t in ("state", "control")), 15,
+                   "the last samples to arrive")
+    expected = last - first + 1
+    for i, got in enumerate(received):
+        for topic in ("state", "control"):
+            n = len({q for q in seqs(got, topic) if first <= q <= last})
+            assert n >= 0.99 * expected, f"monitor {i} got {n}/{expected} {topic} samples"
+        assert boards[i].malformed == 0
+    assert pub.stats()["dropped"] == 0
+
+
+def test_a_monitor_that_joins_late_sees_the_data_and_the_repeated_status():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with router(ep):
+        pub = TelemetryPublisher(cfg(ep, rates={"status": 5.0, "timing": 10.0}), "late")
+        try:
+            pub.status(link="up", session="active", mode="offboard", armed=True)
+            loop = Loop(pub)
+            loop.step(250)  # 1 s before anyone listens
+            with listeners(ep) as ((board,), _):
+                loop.step_until(lambda: "late" in board.vehicles and board.vehicles["late"].latest("status")
+                                and board.vehicles["late"].latest("timing"), 15, "state, status and timing")
+                v = board.vehicles["late"]
+                status = v.latest("status")
+                assert (status["link"], status["session"], status["mode"], status["armed"]) == \
+                       ("up", "active", "offboard", True)
+                assert v.latest("state")["t"] > 1.0 - 1e-9 and v.topics["state"].lost == 0
+                text = render(board, time.monotonic(), ep, True, Style(False, False))
+                assert "companion LIVE" in text and "mode offboard" in text
+        finally:
+            pub.close()
+
+
+def test_a_restarted_publisher_is_shown_stale_then_live_again():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with router(ep), listeners(ep, stale_after=0.5) as ((board,), _):
+        first = TelemetryPublisher(cfg(ep), "phoenix")
+        try:
+            Loop(first).step_until(lambda: "phoenix" in board.vehicles, 15, "the first run")
+        finally:
+            first.close()  # the companion dies
+        v = board.vehicles["phoenix"]
+        run1 = v.runs["companion"]
+        wait_until(lambda: v.source_state("companion", time.monotonic(), 0.5) == "stale", 10, "stale")
+        assert "companion STALE" in render(board, time.monotonic(), ep, True, Style(False, False))
+        second = TelemetryPublisher(cfg(ep), "phoenix")  # ... and comes back with a new run
+        try:
+            Loop(second).step_until(lambda: v.runs["companion"] != run1 and
+                                    v.source_state("companion", time.monotonic(), 0.5) == "live", 15, "recovery")
+        finally:
+            second.close()
+        assert v.restarts["companion"] == 1 and v.runs["companion"] == second.stats()["run"]
+        assert "companion LIVE" in render(board, v.last_rx["companion"], ep, True, Style(False, False))
+
+
+def test_without_a_router_publishing_neither_hangs_nor_crashes_and_connects_when_one_appears(caplog):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    caplog.set_level(logging.WARNING, logger="slungload.telemetry")
+    pub = TelemetryPublisher(cfg(ep), "lonely")
+    truth = TruthPublisher(cfg(ep), "lonely")
+    try:
+        loop = Loop(pub)
+        loop.step(400)  # 1.6 s, over a retry or two
+        pub.status(link="down")
+        pub.event("no router yet", "warning")
+        truth.publish(0.0, np.zeros(8))
+        s = pub.stats()
+        assert not s["connected"] and s["published"] == 0 and s["dropped"] > 0 and s["error"]
+        unreachable = [r for r in caplog.records if "cannot reach zenoh" in r.getMessage()
+                       and "companion lonely" in r.getMessage()]
+        assert len(unreachable) == 1  # reported once, not once per retry
+        with router(ep), listeners(ep) as ((board,), _):
+            loop.step_until(lambda: "lonely" in board.vehicles and board.vehicles["lonely"].latest("state"), 20,
+                            "the publisher to connect to the new router")
+            assert pub.stats()["connected"]
+            assert any("connected to zenoh" in r.getMessage() for r in caplog.records)
+    finally:
+        pub.close()
+        truth.close()
+    assert not pub._sender._thread.is_alive() and not truth._sender._thread.is_alive()
+
+
+def test_a_peer_without_anyone_to_talk_to_reports_once_and_closes(caplog):
+    caplog.set_level(logging.WARNING, logger="slungload.telemetry")
+    pub = TelemetryPublisher(TelemetryConfig(mode="peer", connect=(f"tcp/127.0.0.1:{free_port()}",)), "alone")
+    try:
+        Loop(pub).step(100)
+        wait_until(lambda: pub.stats()["connected"], 15, "the peer session to open")
+    finally:
+        pub.close()
+    assert sum("no zenoh router or peer" in r.getMessage() for r in caplog.records) == 1
+    assert not pub._sender._thread.is_alive()
+
+
+def test_sitl_truth_events_and_a_peer_to_peer_link_without_router():
+    # The SITL's truth reaches a monitor that connects directly to a listening peer (no router at all).
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    truth = TruthPublisher(TelemetryConfig(mode="peer", connect=(), listen=(ep,)), "sim")
+    try:
+        wait_until(lambda: truth.stats()["connected"], 15, "the SITL's session")
+        with listeners(ep, mode="peer") as ((board,), (got,)):
+            k = 0
+
+            def physics():
+                nonlocal k
+                for _ in range(8):  # 2 kHz physics, 250 Hz truth (the default rate): one in 8 is published
+                    truth.publish(k * 0.0005, np.full(8, 0.5), [0.1, 0.2, 0.3])
+                    k += 1
+                time.sleep(0.004)
+                return sum(d["topic"] == "truth" for d in list(got)) >= 50
+
+            wait_until(physics, 30, "50 truth samples", step=0)
+            wait_until(lambda: truth.event("gust", "notice") or board.vehicles["sim"].latest("events"), 15,
+                       "an event")
+        v = board.vehicles["sim"]
+        d = v.latest("truth")
+        assert d["source"] == "sitl" and d["x"] == 0.5 and d["dist_tau"] == 0.3
+        assert v.latest("events")["text"] == "gust" and v.latest("events")["severity"] == "notice"
+        ts = np.array([d["t"] for d in got if d["topic"] == "truth"])
+        assert np.allclose(np.round(ts / 0.004) * 0.004, ts)  # only every 8th physics step
+    finally:
+        truth.close()
+
+
+def test_malformed_payloads_are_skipped_and_counted_live():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with router(ep), listeners(ep) as ((board,), (got,)):
+        raw = zenoh.open(zenoh_config("client", connect=(ep,)))
+        try:
+            def good(seq):
+                return encode("rogue", "state", "companion", "r", seq, 0.0, 1.0, state_body([0.0] * 8))
+
+            def warm():
+                raw.put("slungload/rogue/state", good(0))
+                time.sleep(0.05)
+                return "rogue" in board.vehicles
+
+            wait_until(warm, 15, "the monitor to hear the rogue session", step=0)
+            bad = [b"not json", b"[]", good(1).replace(b'"v":1', b'"v":2'), good(1).replace(b'"seq":1,', b""),
+                   good(1).replace(b'"x":0.0', b'"x":"zero"')]
+            for p in bad:
+                raw.put("slungload/rogue/state", p)
+            raw.put("slungload/rogue/state", good(1000))  # in order after the bad ones: when it is in, so are they
+            wait_until(lambda: any(d["seq"] == 1000 for d in list(got)), 15, "the sample after the bad ones")
+        finally:
+            raw.close()
+        assert board.malformed == len(bad)
+        assert board.vehicles["rogue"].latest("state")["seq"] == 1000
+
+
+# ------------------------------------------------------------------------------------------------------ subprocesses
+
+def companion(*args) -> list[str]:
+    return [sys.executable, "-m", "companion.cli", *args]
+
+
+def env():
+    return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+
+
+class Proc:
+    """A subprocess whose stderr is read by a thread (so lines can be awaited), stopped by its pid on exit."""
+
+    def __init__(self, args):
+        self.p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                                  text=True, env=env(), cwd=ROOT)
+        self.err: list[str] = []
+        self.out: list[str] = []  # read as it comes, so a chatty child never blocks on a full pipe
+        self._ts = [threading.Thread(target=lambda: self.err.extend(self.p.stderr), daemon=True),
+                    threading.Thread(target=lambda: self.out.extend(self.p.stdout), daemon=True)]
+        for t in self._ts:
+            t.start()
+
+    def wait_line(self, text: str, timeout: float):
+        wait_until(lambda: any(text in line for line in self.err) or self.p.poll() is not None, timeout,
+                   f"{text!r} from {self.p.args[3:]}")
+        assert any(text in line for line in self.err), f"exited {self.p.returncode}: {''.join(self.err)}"
+
+    def stop(self, sig=signal.SIGTERM, timeout: float = 15) -> int:
+        if self.p.poll() is None:
+            os.kill(self.p.pid, sig)
+        try:
+            return self.p.wait(timeout)
+        finally:
+            for t in self._ts:
+                t.join(5)
+
+    def kill(self):
+        if self.p.poll() is None:
+            os.kill(self.p.pid, signal.SIGKILL)
+            self.p.wait(10)
+
+    @property
+    def stdout(self) -> str:
+        return "".join(self.out)
+
+    @property
+    def stderr(self) -> str:
+        return "".join(self.err)
+
+
+def test_router_monitor_jsonl_and_record_as_subprocesses_then_report(tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    rec = tmp_path / "flight.jsonl"
+    procs = []
+    try:
+        r = Proc(companion("router", "--listen", ep))
+        procs.append(r)
+        r.wait_line("listening on", 30)
+        m = Proc(companion("monitor", "--connect", ep, "--jsonl", "--record", str(rec), "--duration", "60"))
+        procs.append(m)
+        m.wait_line("listening on", 30)
+        pub = TelemetryPublisher(cfg(ep), "sub1")
+        try:
+            pub.status(link="up", mode="offboard", armed=True)
+            loop = Loop(pub)
+            # Until the monitor has recorded a good stretch (the file is written as samples arrive).
+            loop.step_until(lambda: rec.exists() and rec.read_text().count('"topic":"control"') >= 300, 60,
+                            "the monitor to record 300 control samples")
+            pub.event("landing", "info")
+            loop.step(25)
+        finally:
+            pub.close()
+        assert m.stop(signal.SIGINT) == 0, m.stderr  # Ctrl-C: a clean exit
+        assert "Traceback" not in m.stderr and "malformed" in m.stderr
+        out = m.stdout.splitlines()
+        samples = [json.loads(line) for line in out]
+        topics = {s["topic"] for s in samples}
+        assert {"state", "control", "reference", "status", "events"} <= topics
+        assert all(s["vehicle"] == "sub1" and s["v"] == 1 and "rx" in s for s in samples)
+        lines = rec.read_text().splitlines()
+        assert json.loads(lines[0])["recording"] == "slungload.telemetry" and len(lines) == len(samples) + 1
+        # companion report renders the recording.
+        rep = subprocess.run(companion("report", str(rec), "--no-animation"), capture_output=True, text=True,
+                             env=env(), cwd=ROOT, timeout=120)
+        assert rep.returncode == 0, rep.stderr
+        assert (tmp_path / "flight" / "sub1" / "figures" / "fig04_e_F.png").exists()
+        # The router stops on SIGTERM, cleanly.
+        assert r.stop(signal.SIGTERM) == 0 and "stopped" in r.stderr and "Traceback" not in r.stderr
+    finally:
+        for p in procs:
+            p.kill()
+
+
+def test_monitor_without_router_draws_on_a_pipe_and_exits_cleanly_on_ctrl_c():
+    m = Proc(companion("monitor", "--connect", f"tcp/127.0.0.1:{free_port()}"))
+    try:
+        m.wait_line("listening on", 30)
+        wait_until(lambda: "still trying" in m.stderr, 30, "the monitor to report the missing router")
+        assert m.stop(signal.SIGINT) == 0, m.stderr
+        out = m.stdout
+        assert "waiting for telemetry" in out and "not connected" in out and "\x1b[" not in out
+        assert "Traceback" not in m.stderr and "never connected" in m.stderr
+    finally:
+        m.kill()
+
+
+def test_monitor_shows_only_the_vehicle_asked_for_and_stops_after_its_duration():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    with router(ep):
+        pub = TelemetryPublisher(cfg(ep), "multi1")
+        other = TelemetryPublisher(cfg(ep), "multi2")
+        try:
+            m = Proc(companion("monitor", "--connect", ep, "--duration", "4", "--vehicle", "multi2"))
+            try:
+                loops = [Loop(pub), Loop(other)]
+                deadline = time.monotonic() + 60
+                while m.p.poll() is None:
+                    assert time.monotonic() < deadline, "the monitor did not stop after --duration"
+                    for lp in loops:
+                        lp.step(2)
+                assert m.stop() == 0, m.stderr  # it exited by itself; stop() only collects its output
+                out = m.stdout
+                assert "multi2" in out and "multi1" not in out and "companion LIVE" in out
+            finally:
+                m.kill()
+        finally:
+            pub.close()
+            other.close()
+
+
+@pytest.mark.parametrize("args, key", [
+    (("monitor", "--connect", "tcp/10.1.2.3:7447"), "--connect"),
+    (("monitor", "--vehicle", "a/b"), "--vehicle"),
+    (("router", "--listen", "tcp/0.0.0.0:7447"), "--listen"),
+    (("router", "--listen", "tcp/127.0.0.1"), "--listen"),
+])
+def test_bad_endpoints_and_ids_fail_before_any_network_with_the_flag_named(args, key):
+    r = subprocess.run(companion(*args), capture_output=True, text=True, env=env(), cwd=ROOT, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith(f"companion: error: {key}:") and "Traceback" not in r.stderr
+
+
+def test_a_router_on_a_port_in_use_fails_cleanly():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with router(ep):
+        r = subprocess.run(companion("router", "--listen", ep), capture_output=True, text=True, env=env(), cwd=ROOT,
+                           timeout=60)
+    assert r.returncode == 1 and "cannot start a zenoh router" in r.stderr and "Address already in use" in r.stderr
