@@ -1,0 +1,216 @@
+"""Run a SITL child process and talk to it: the support code of the SITL tests and benchmark.
+
+`SitlProcess` starts ``python -m sitl.cli`` and stops it by its own pid on
+every exit path (a context manager).  `Client` is a small pymavlink client
+on `slungload.link` that keeps every message it receives and whose every
+wait has a deadline that raises with what it did see.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from slungload.link import mavlink, open_link
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port(kind: str = "udp") -> int:
+    """A port on 127.0.0.1 that was free a moment ago (bind port 0 and read it back)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM)
+    try:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+    finally:
+        s.close()
+
+
+class SitlProcess:
+    """``sitl`` as a child process; `stop()` (or leaving the `with`) ends it by pid."""
+
+    def __init__(self, args: list[str], env: dict | None = None):
+        self._err = tempfile.TemporaryFile(mode="w+")
+        full_env = dict(os.environ)
+        full_env.setdefault("MAVLINK20", "1")
+        full_env["PYTHONPATH"] = str(ROOT) + os.pathsep + full_env.get("PYTHONPATH", "")
+        if env:
+            full_env.update(env)
+        self.proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", *args], cwd=ROOT, env=full_env,
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._err)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def stderr(self) -> str:
+        self._err.seek(0)
+        return self._err.read()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGTERM, wait; SIGKILL if it does not go.  Returns the exit code."""
+        if self.proc.poll() is None:
+            try:
+                os.kill(self.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.kill(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout)
+        return self.proc.returncode
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+        self._err.close()
+
+
+class Client:
+    """A MAVLink peer (ground station or companion) that keeps what it receives."""
+
+    def __init__(self, endpoint: str, source_system: int = 255, source_component: int = 190, tlog=None,
+                 baud: int = 115200):
+        self.link = open_link(endpoint, source_system=source_system, source_component=source_component, tlog=tlog,
+                              baud=baud)
+        self.mav = self.link.mav
+        self.inbox: list = []
+        self.target = (1, 1)
+
+    @property
+    def port(self) -> int:
+        return self.link.local_address()[1]
+
+    def close(self) -> None:
+        self.link.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def send(self, msg) -> None:
+        self.link.send(msg)
+
+    def pump(self, timeout: float = 0.0) -> int:
+        """Receive what has arrived (waiting up to `timeout` for the first bytes)."""
+        fd = self.link.fileno()
+        if timeout > 0 and fd is not None:
+            import select
+
+            select.select([fd], [], [], timeout)
+        got = self.link.poll()
+        self.inbox.extend(got)
+        return len(got)
+
+    def clear(self) -> None:
+        """Forget what was received (later waits see only newer messages)."""
+        self.pump()
+        self.inbox.clear()
+
+    def wait(self, mtype: str | tuple, cond=None, timeout: float = 10.0, consume: bool = True):
+        """First received message of `mtype` (and `cond(msg)`), within `timeout` s, else TimeoutError."""
+        types = (mtype,) if isinstance(mtype, str) else tuple(mtype)
+        deadline = time.monotonic() + timeout
+        i = 0
+        while True:
+            while i < len(self.inbox):
+                m = self.inbox[i]
+                if m.get_type() in types and (cond is None or cond(m)):
+                    if consume:
+                        del self.inbox[:i + 1]
+                    return m
+                i += 1
+            left = deadline - time.monotonic()
+            if left <= 0:
+                seen = sorted({m.get_type() for m in self.inbox})
+                raise TimeoutError(f"no {'/'.join(types)} within {timeout} s; received {len(self.inbox)}: {seen}")
+            self.pump(min(left, 0.05))
+
+    def all(self, mtype: str) -> list:
+        return [m for m in self.inbox if m.get_type() == mtype]
+
+    def wait_heartbeat(self, timeout: float = 20.0, cond=None):
+        hb = self.wait("HEARTBEAT", cond, timeout)
+        self.target = (hb.get_srcSystem(), hb.get_srcComponent())
+        return hb
+
+    def command(self, command: int, *params: float, timeout: float = 10.0, target=None, use_int: bool = False):
+        """COMMAND_LONG (or COMMAND_INT) and its COMMAND_ACK."""
+        p = list(params) + [0.0] * (7 - len(params))
+        ts, tc = target or self.target
+        if use_int:
+            msg = mavlink.MAVLink_command_int_message(ts, tc, 0, command, 0, 0, p[0], p[1], p[2], p[3], int(p[4]),
+                                                      int(p[5]), p[6])
+        else:
+            msg = mavlink.MAVLink_command_long_message(ts, tc, command, 0, *p)
+        self.send(msg)
+        return self.wait("COMMAND_ACK", lambda m: m.command == command, timeout)
+
+    def set_mode_px4(self, main: int, sub: int = 0, timeout: float = 10.0):
+        return self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub,
+                            timeout=timeout)
+
+    def set_mode_ardupilot(self, number: int, timeout: float = 10.0):
+        return self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, number,
+                            timeout=timeout)
+
+    def param(self, name: str, timeout: float = 10.0):
+        ts, tc = self.target
+        self.send(mavlink.MAVLink_param_request_read_message(ts, tc, name.encode(), -1))
+        return self.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout)
+
+    def set_param(self, name: str, value: float, ptype: int = mavlink.MAV_PARAM_TYPE_REAL32, timeout: float = 10.0):
+        ts, tc = self.target
+        self.send(mavlink.MAVLink_param_set_message(ts, tc, name.encode(), value, ptype))
+        return self.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout)
+
+    def set_interval(self, msg_id: int, interval_us: float, timeout: float = 10.0):
+        return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us, timeout=timeout)
+
+    def actuator(self, pitch: float, throttle: float, target=None) -> None:
+        ts, tc = target or self.target
+        self.send(mavlink.MAVLink_set_actuator_control_target_message(0, 0, ts, tc,
+                                                                      [0.0, pitch, 0.0, throttle, 0, 0, 0, 0]))
+
+    def attitude(self, q, thrust: float, type_mask: int = 0b00000111, pitch_rate: float = 0.0, target=None) -> None:
+        ts, tc = target or self.target
+        self.send(mavlink.MAVLink_set_attitude_target_message(0, ts, tc, type_mask, list(q), 0.0, pitch_rate, 0.0,
+                                                              thrust))
+
+    def wait_state_set(self, timeout: float = 10.0) -> dict:
+        """The messages of one complete state set (up to and including its PAYLOAD DEBUG_VECT), by type."""
+        deadline = time.monotonic() + timeout
+        out = {}
+        while True:
+            while self.inbox:
+                m = self.inbox.pop(0)
+                out[m.get_type()] = m
+                if m.get_type() == "DEBUG_VECT":
+                    return out
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"no complete state set within {timeout} s; partial: {sorted(out)}")
+            self.pump(min(left, 0.05))
+
+    def lockstep(self, n: int, controls=None, timeout: float = 10.0) -> dict:
+        """`n` lockstep steps: a setpoint per state set, `controls(state_set) -> (pitch, throttle)`."""
+        last = {}
+        for _ in range(n):
+            pitch, throttle = controls(last) if controls else (0.0, 0.0)
+            self.actuator(pitch, throttle)
+            last = self.wait_state_set(timeout)
+        return last

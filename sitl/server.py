@@ -1,0 +1,169 @@
+"""The SITL's main loop: links, clocks (lockstep or real time), logs, clean shutdown.
+
+Lockstep: the world advances exactly one period per setpoint received
+(SET_ACTUATOR_CONTROL_TARGET or SET_ATTITUDE_TARGET addressed to us, in any
+mode, valid or not), and the streams due at the new sim time go out at once,
+ending with PAYLOAD.  While no setpoint comes, the current state set is sent
+again once per wall-clock second, so a client that missed it (or has not
+started) can answer; heartbeats are sent once per wall-clock second.
+
+Real time: one period per ``period / speed`` of wall clock; setpoints
+replace the active one; heartbeats at 1 Hz of the autopilot's clock.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import time
+from pathlib import Path
+
+from sitl.autopilot import Autopilot
+from sitl.log import TruthLog
+from slungload.link import Link, open_link, parse_endpoint
+
+KEEPALIVE_S = 1.0
+MAX_IDLE_WAIT_S = 0.1
+
+
+class Server:
+    """Open everything, run until SIGTERM/SIGINT (or `stop()`), close everything."""
+
+    def __init__(self, cfg, endpoints: list[str], *, baud: int = 115200, clock: str = "lockstep", speed: float = 1.0,
+                 rate_hz: float, log_dir: str | None = None, allow_remote: bool = False):
+        self.cfg = cfg
+        self.clock = clock
+        self.speed = speed
+        self.stopping = False
+        self.log_dir = Path(log_dir) if log_dir else None
+        parsed = [parse_endpoint(e, allow_remote) for e in endpoints]  # all validated before any is opened
+        self.links: list[Link] = []
+        self.truth = None
+        self.events = None
+        try:
+            if self.log_dir is not None:
+                self.log_dir.mkdir(parents=True, exist_ok=True)
+                self.truth = TruthLog(self.log_dir / "truth.csv")
+                self.events = open(self.log_dir / "events.txt", "w")
+            s = cfg.settings
+            for i, ep in enumerate(parsed):
+                tlog = None if self.log_dir is None else self.log_dir / f"link{i}.tlog"
+                if tlog is not None and tlog.exists():
+                    tlog.unlink()
+                self.links.append(open_link(ep, source_system=s.sysid, source_component=s.compid, baud=baud,
+                                            allow_remote=allow_remote, tlog=tlog))
+            self.ap = Autopilot(cfg, rate_hz, self.links, lockstep=(clock == "lockstep"), truth_log=self.truth,
+                                event_log=self.events)
+        except BaseException:
+            self.close()
+            raise
+
+    def stop(self, *_args) -> None:
+        self.stopping = True
+
+    def _fds(self) -> list[int]:
+        return [fd for fd in (lk.fileno() for lk in self.links) if fd is not None]
+
+    def _wait(self, timeout: float) -> None:
+        fds = self._fds()
+        if not fds:
+            time.sleep(min(timeout, MAX_IDLE_WAIT_S))
+            return
+        try:
+            select.select(fds, [], [], max(0.0, timeout))
+        except (InterruptedError, ValueError, OSError):
+            pass
+
+    def run(self) -> None:
+        signal.signal(signal.SIGTERM, self.stop)
+        signal.signal(signal.SIGINT, self.stop)
+        try:
+            self.ap.say(6, f"SITL {self.ap.pers.name} {self.clock} {self.ap.vehicle.rate_hz:g} Hz ready")
+            self.ap.send_heartbeat()
+            if self.clock == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            self.close()
+
+    def _run_lockstep(self) -> None:
+        ap = self.ap
+        sessions = ap.sessions
+        now = time.monotonic()
+        last_hb = now
+        last_step = now
+        last_resend = now
+        while not self.stopping:
+            got = False
+            for sess in sessions:
+                for m in sess.link.poll():
+                    got = True
+                    if ap.handle(sess, m):
+                        ap.step()
+                        last_step = 0.0  # refreshed below, once per batch
+            now = time.monotonic()
+            if last_step == 0.0:
+                last_step = now
+            if now - last_hb >= KEEPALIVE_S:
+                ap.send_heartbeat()
+                ap.flush_events()
+                last_hb = now
+            if got:
+                continue
+            if now - last_step >= KEEPALIVE_S and now - last_resend >= KEEPALIVE_S:
+                ap.send_state_set()
+                last_resend = now
+            self._wait(min(MAX_IDLE_WAIT_S, last_hb + KEEPALIVE_S - now))
+
+    def _run_realtime(self) -> None:
+        ap = self.ap
+        v = ap.vehicle
+        period = v.dt / self.speed
+        next_t = time.monotonic()
+        next_hb_us = 1_000_000
+        while not self.stopping:
+            for sess in ap.sessions:
+                for m in sess.link.poll():
+                    ap.handle(sess, m)
+            now = time.monotonic()
+            n = 0
+            while now >= next_t and n < 100:
+                ap.step()
+                next_t += period
+                n += 1
+                if ap.t_us >= next_hb_us:
+                    ap.send_heartbeat()
+                    next_hb_us += 1_000_000
+            if now - next_t > 0.5:
+                next_t = now  # fell far behind (a stall): drop the backlog rather than sprint
+            ap.flush_events()
+            self._wait(min(MAX_IDLE_WAIT_S, next_t - time.monotonic()))
+
+    def status(self) -> dict:
+        ap = self.ap
+        v = ap.vehicle
+        return {"personality": ap.pers.name, "clock": self.clock, "rate_hz": v.rate_hz, "steps": ap.steps,
+                "t_boot": v.t_boot, "t_world": v.t_world, "mode": v.mode.name, "armed": v.armed,
+                "landed": v.landed, "crashed": v.crashed, "crash_reason": v.crash_reason,
+                "state": [float(x) for x in v.state], "vehicle": dict(v.counters), "autopilot": dict(ap.counters),
+                "links": [{"endpoint": lk.endpoint.text, **lk.stats.as_dict(), "peer_left": lk.peer_left}
+                          for lk in self.links]}
+
+    def close(self) -> None:
+        if getattr(self, "ap", None) is not None and self.log_dir is not None:
+            try:
+                (self.log_dir / "status.json").write_text(json.dumps(self.status(), indent=1) + "\n")
+            except OSError:
+                pass
+        for lk in self.links:
+            lk.close()
+        self.links = []
+        if self.truth is not None:
+            self.truth.close()
+            self.truth = None
+        if self.events is not None:
+            self.events.close()
+            self.events = None

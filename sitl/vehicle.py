@@ -1,0 +1,503 @@
+"""The simulated vehicle: plant, ground contact, flight modes, arming, failsafes, setpoints.  No I/O.
+
+Time advances in ticks of one lockstep period (the companion's controller
+period), each of a whole number of plant steps.  Two clocks: the autopilot's
+boot clock (``t_boot``: every message's time fields), which always runs, and
+the world's clock (``t_world``: the time base of the scenario's
+disturbances), which runs only while the world runs.  With ``start =
+"airborne"`` the world is held still on `World.initial_state()` until the
+companion engages (PX4 OFFBOARD, or the first setpoint accepted in ArduPilot
+GUIDED), and world time 0 is that moment; with ``start = "landed"`` it runs
+from boot.
+
+Ground: the payload rests on the ground (z = 0) and the vehicle sits at
+z = l above it, level.  Lift-off happens when the thrust exceeds the weight
+of vehicle plus payload; contact happens when the payload (or the vehicle)
+reaches z = 0: a landing below ``limits.touchdown_speed_max``, else a crash.
+A crash (also: tilt beyond ``limits.tilt_max``, a state that stopped being
+finite) disarms the vehicle and freezes the world.  A cable tension below
+``limits.tension_min`` (slack: the taut-cable model no longer holds) is
+reported, not stopped.
+
+Events (STATUSTEXT severity and text) are queued in `events` for the MAVLink
+side to send.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sitl.config import SitlSettings, check_rate
+from sitl.control import ATTITUDE, DIRECT, RATE, PositionController, advance
+from sitl.personality import PERSONALITIES, Mode
+from sitl.plant import Plant, cable_tension, derivatives
+from slungload import frames
+from slungload.contract import Normalization
+from slungload.scenario import World
+
+SEV_EMERGENCY, SEV_ALERT, SEV_CRITICAL, SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 0, 1, 2, 3, 4, 5, 6
+
+STREAM_GAP_S = 0.5  # a setpoint stream is "present" while setpoints come faster than 2 Hz ...
+STREAM_MIN_S = 1.0  # ... and has been for more than 1 s (PX4's rule for entering OFFBOARD)
+DIST_CHUNK = 16384  # world ticks of disturbance table computed at a time
+
+# SET_ATTITUDE_TARGET type_mask bits
+TM_PITCH_RATE_IGNORE = 2
+TM_THROTTLE_IGNORE = 64
+TM_ATTITUDE_IGNORE = 128
+GUID_OPTION_THRUST = 8  # ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate
+
+
+class Vehicle:
+    """Everything that happens to the vehicle, one tick at a time."""
+
+    def __init__(self, world: World, settings: SitlSettings, rate_hz: float):
+        self.world = world
+        self.settings = settings
+        self.pers = PERSONALITIES[settings.personality]
+        self.rate_hz = float(rate_hz)
+        self.dt = 1.0 / self.rate_hz
+        self.n_sub = check_rate(rate_hz, world.plant_rate_hz, "--rate")
+        self.params = world.plant
+        lim = world.plant_limits
+        self.plant = Plant(world.plant, world.plant_rate_hz, lim.u1_max, lim.tau_max)
+        self.norm = Normalization(u1_max=lim.u1_max, tau_max=lim.tau_max)
+        self.hover_thrust = self.params.hover_thrust
+        self.hover_throttle = self.hover_thrust / lim.u1_max
+        self.pos = PositionController(self.hover_thrust, self.params.g, settings.hold, settings.inner)
+        self._p = self.params.as_array()
+        self._work = np.zeros((5, 8))
+        self._out = np.zeros(2)
+        self._acc = np.zeros(8)
+
+        self.boot_ticks = 0
+        self.world_ticks = 0
+        self.events: list[tuple[int, str]] = []
+        self.counters = {"setpoints_accepted": 0, "setpoints_ignored_mode": 0, "setpoints_rejected": 0,
+                         "slack_cable": 0}
+        self.applied = (0.0, 0.0)  # u1 [N], mean tau [N m] over the last tick
+        self.dist = (0.0, 0.0, 0.0)  # fx, fz [N], tq [N m] over the last tick
+        self._dist_table = None
+        self._dist_k0 = 0
+
+        self.crashed = False
+        self.crash_reason = ""
+        self.armed = False
+        self.took_off = False  # since arming
+        self.landed_at: float | None = None  # boot time of the last touchdown (None: never, or flying)
+        self.armed_at = 0.0
+        self.failsafe = ""  # "" | "offboard_hold" | "offboard_land"
+        self.failsafe_land_at = math.inf
+        self.guided_sub = "position"  # ArduPilot GUIDED: position | takeoff | attitude | level
+        self.target_x = 0.0
+        self.target_z = 0.0
+        self.takeoff_z = settings.hold.takeoff_altitude
+        self.home_x = 0.0
+        self.rtl_phase = "return"
+        self.slack = False
+
+        # Setpoints: the last valid one (whatever the mode), and when valid ones came.
+        self.cmd_kind = None  # None | DIRECT | RATE | ATTITUDE
+        self.cmd = (0.0, 0.0, 0.0)  # (a, b, u1) as `control.advance` takes them
+        self.cmd_climb: float | None = None  # ArduPilot thrust-as-climb-rate [m/s], else None
+        self.sp_last = -math.inf
+        self.sp_stream_start = -math.inf
+        self.sp_last_accepted = -math.inf
+
+        if settings.start == "airborne":
+            self.plant.state[:] = world.initial_state()
+            self.landed = False
+            self.armed = True
+            self.took_off = True
+            self.world_running = False
+            self.mode = self.pers.by_name(self.pers.hold_mode)
+        else:
+            self.plant.state[:] = self._ground_state(0.0)
+            self.landed = True
+            self.landed_at = None
+            self.world_running = True
+            self.mode = self.pers.by_name(self.pers.boot_mode)
+        self.home_x = float(self.plant.state[0])
+        self._capture_hold()
+
+    # --- clocks and state ----------------------------------------------------------------------------------------
+
+    @property
+    def t_boot(self) -> float:
+        return self.boot_ticks * self.dt
+
+    @property
+    def t_world(self) -> float:
+        return self.world_ticks * self.dt
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.plant.state
+
+    @property
+    def warmed_up(self) -> bool:
+        return self.t_boot >= self.settings.estimator_warmup_s - 1e-9
+
+    def _ground_state(self, x: float) -> np.ndarray:
+        return np.array([x, 0.0, self.params.l, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+    def tension(self) -> float:
+        """Cable tension [N] under the inputs of the last tick; NaN on the ground (the cable carries nothing known)."""
+        if self.landed:
+            return math.nan
+        return float(cable_tension(self.plant.state, self.applied[0], self.dist[0], self.dist[1], self._p))
+
+    def accelerations(self) -> tuple[float, float]:
+        """Paper-frame (xdd, zdd) now, under the last inputs; zero on the ground."""
+        if self.landed or self.crashed:
+            return 0.0, 0.0
+        derivatives(self.plant.state, self.applied[0], self.applied[1], self.dist[0], self.dist[1], self.dist[2],
+                    self._p, self._acc)
+        return float(self._acc[1]), float(self._acc[3])
+
+    def event(self, severity: int, text: str) -> None:
+        self.events.append((severity, text))
+
+    # --- modes ---------------------------------------------------------------------------------------------------
+
+    def stream_present(self) -> bool:
+        t = self.t_boot
+        return t - self.sp_last <= STREAM_GAP_S + 1e-9 and self.sp_last - self.sp_stream_start >= STREAM_MIN_S - 1e-9
+
+    def _capture_hold(self) -> None:
+        s = self.plant.state
+        self.target_x = float(s[0])
+        self.target_z = float(s[2])
+
+    def set_mode(self, mode: Mode, internal: bool = False) -> tuple[bool, str]:
+        """Change mode; (False, reason) if refused."""
+        if self.crashed:
+            return False, "mode change refused: vehicle crashed"
+        if mode.kind == "offboard" and not self.stream_present():
+            return False, "Offboard refused: no setpoint stream (>2 Hz for 1 s)"
+        if mode.kind == "manual" and not self.landed:
+            return False, f"{mode.name} refused in flight: no RC input"
+        if mode is self.mode and not internal:
+            return True, ""
+        old = self.mode
+        self.mode = mode
+        if not internal:
+            self.failsafe = ""
+            self.failsafe_land_at = math.inf
+        if mode.kind in ("hold", "guided", "land"):
+            self._capture_hold()
+        if mode.kind == "guided":
+            self.guided_sub = "position"
+        if mode.kind == "rtl":
+            self._capture_hold()
+            self.rtl_phase = "return"
+        if mode.kind == "takeoff":
+            self.takeoff_z = max(self.takeoff_z, self.params.l + 0.5)
+        if not self.world_running and not self.crashed and mode.kind not in ("guided", "hold"):
+            self._start_world()
+        if old is not mode:
+            self.event(SEV_INFO, f"Mode {mode.name}")
+        return True, ""
+
+    def _start_world(self) -> None:
+        self.world_running = True
+        self.world_ticks = 0
+        self.event(SEV_INFO, "World started")
+
+    def arm(self, force: bool) -> tuple[bool, str]:
+        if self.armed:
+            return True, ""
+        if self.crashed:
+            return False, "Arming denied: vehicle crashed"
+        if not force:
+            if not self.warmed_up:
+                return False, "Arming denied: estimator not ready"
+            if not self.mode.armable:
+                return False, f"Arming denied: {self.mode.name} is not armable"
+            if self.mode.kind == "offboard" and not self.stream_present():
+                return False, "Arming denied: no offboard setpoints"
+        self.armed = True
+        self.took_off = not self.landed
+        self.armed_at = self.t_boot
+        self.landed_at = None
+        if self.landed:
+            self.home_x = float(self.plant.state[0])
+        self.pos.reset()
+        self.event(SEV_INFO, "Armed" + (" (forced)" if force else ""))
+        return True, ""
+
+    def disarm(self, force: bool, reason: str = "") -> tuple[bool, str]:
+        if not self.armed:
+            return True, ""
+        if not self.landed and not force:
+            return False, "Disarming denied: not landed"
+        self.armed = False
+        self.event(SEV_INFO, "Disarmed" + (f": {reason}" if reason else (" (forced)" if force else "")))
+        return True, ""
+
+    def takeoff(self, altitude: float | None) -> tuple[bool, str]:
+        """MAV_CMD_NAV_TAKEOFF: `altitude` is the target z [m] (paper frame, = -z_D), None for the default."""
+        if self.crashed:
+            return False, "Takeoff refused: vehicle crashed"
+        z = self.settings.hold.takeoff_altitude if altitude is None else altitude
+        if not (math.isfinite(z) and z > self.params.l + 0.2):
+            return False, f"Takeoff refused: altitude {z:g} m too low"
+        if self.pers.name == "px4":
+            self.takeoff_z = z
+            return self.set_mode(self.pers.by_name("AUTO.TAKEOFF"))
+        if self.mode.kind != "guided":
+            return False, "Takeoff refused: not in GUIDED"
+        if not self.armed:
+            return False, "Takeoff refused: not armed"
+        if not self.landed:
+            return False, "Takeoff refused: already flying"
+        self.takeoff_z = z
+        self.guided_sub = "takeoff"
+        self.event(SEV_INFO, f"Takeoff to {z:g} m")
+        return True, ""
+
+    # --- setpoints -----------------------------------------------------------------------------------------------
+
+    def _note_valid_setpoint(self) -> None:
+        t = self.t_boot
+        if t - self.sp_last > STREAM_GAP_S + 1e-9:
+            self.sp_stream_start = t
+        self.sp_last = t
+
+    def _accepts_setpoints(self) -> bool:
+        return self.mode.kind in ("offboard", "guided") and not self.crashed
+
+    def offer_actuator(self, controls) -> tuple[str, str]:
+        """SET_ACTUATOR_CONTROL_TARGET group 0; returns (status, reason): applied | ignored | rejected."""
+        if self.pers.name != "px4":
+            self.counters["setpoints_ignored_mode"] += 1
+            return "ignored", "SET_ACTUATOR_CONTROL_TARGET is not supported by ArduPilot"
+        pitch, throttle = float(controls[1]), float(controls[3])
+        if not (math.isfinite(pitch) and math.isfinite(throttle)):
+            return self._reject("actuator setpoint not finite")
+        if not (-1.0 <= pitch <= 1.0 and 0.0 <= throttle <= 1.0):
+            return self._reject(f"actuator setpoint out of range (pitch {pitch:g}, throttle {throttle:g})")
+        self._note_valid_setpoint()
+        self.cmd_kind = DIRECT
+        self.cmd = (self.norm.torque(pitch), 0.0, self.norm.thrust(throttle))
+        self.cmd_climb = None
+        return self._take()
+
+    def offer_attitude(self, type_mask: int, q, pitch_rate: float, thrust: float) -> tuple[str, str]:
+        """SET_ATTITUDE_TARGET: attitude (+ rate feedforward) + thrust, or body rate + thrust."""
+        use_att = not (type_mask & TM_ATTITUDE_IGNORE)
+        use_rate = not (type_mask & TM_PITCH_RATE_IGNORE)
+        use_thrust = not (type_mask & TM_THROTTLE_IGNORE)
+        if not (use_att or use_rate):
+            return self._reject("attitude setpoint ignores both attitude and rate")
+        theta = 0.0
+        if use_att:
+            try:
+                qv = [float(v) for v in q]
+                norm = math.sqrt(sum(v * v for v in qv))
+                if not all(math.isfinite(v) for v in qv) or abs(norm - 1.0) > 0.1:
+                    return self._reject("attitude setpoint: quaternion not finite or not unit")
+                theta = frames.theta_from_pitch(frames.pitch_from_quaternion(qv))
+            except ValueError:
+                return self._reject("attitude setpoint: quaternion has no direction")
+        rate = 0.0
+        if use_rate:
+            if not math.isfinite(pitch_rate) or abs(pitch_rate) > self.settings.inner.max_rate:
+                return self._reject(f"attitude setpoint: pitch rate {pitch_rate:g} rad/s out of range")
+            rate = frames.thetad_from_body_rate(pitch_rate)
+        if use_thrust:
+            if not math.isfinite(thrust) or not (0.0 <= thrust <= 1.0):
+                return self._reject(f"attitude setpoint: thrust {thrust:g} out of [0, 1]")
+        self._note_valid_setpoint()
+        last_u1 = self.cmd[2] if self.cmd_kind is not None else self.hover_thrust
+        climb = None
+        if self.pers.name == "ardupilot" and not (self.settings.hold.guid_options & GUID_OPTION_THRUST):
+            # ArduPilot's default: thrust 0.5 holds the climb rate at 0, 1 climbs at WPNAV_SPEED_UP, 0 sinks.
+            h = self.settings.hold
+            tn = thrust if use_thrust else 0.5
+            climb = (tn - 0.5) * 2.0 * (h.climb_speed_up if tn >= 0.5 else h.climb_speed_down)
+            u1 = last_u1
+        else:
+            u1 = self.norm.thrust(thrust) if use_thrust else last_u1
+        self.cmd_kind = ATTITUDE if use_att else RATE
+        self.cmd = (theta if use_att else rate, rate if use_att else 0.0, u1)
+        self.cmd_climb = climb
+        return self._take()
+
+    def _reject(self, reason: str) -> tuple[str, str]:
+        self.counters["setpoints_rejected"] += 1
+        return "rejected", reason
+
+    def _take(self) -> tuple[str, str]:
+        if not self._accepts_setpoints():
+            self.counters["setpoints_ignored_mode"] += 1
+            return "ignored", f"setpoint ignored in {self.mode.name}"
+        self.counters["setpoints_accepted"] += 1
+        self.sp_last_accepted = self.t_boot
+        if self.mode.kind == "guided":
+            if self.guided_sub != "attitude" and self.guided_sub == "level":
+                self.event(SEV_INFO, "Guided: attitude setpoints resumed")
+            self.guided_sub = "attitude"
+            if not self.world_running and not self.crashed:
+                self._start_world()
+        return "applied", ""
+
+    # --- one tick ------------------------------------------------------------------------------------------------
+
+    def _supervise(self) -> None:
+        """Failsafes, takeoff completion, auto-disarm: what the autopilot decides between control steps."""
+        t = self.t_boot
+        f = self.settings.failsafe
+        kind = self.mode.kind
+        if kind == "offboard" and self.armed and t - self.sp_last_accepted > f.offboard_loss_s + 1e-9:
+            self.set_mode(self.pers.by_name(self.pers.hold_mode), internal=True)
+            self.failsafe = "offboard_hold"
+            self.failsafe_land_at = t + f.hold_before_land_s
+            self.event(SEV_CRITICAL, f"Failsafe: offboard lost for {f.offboard_loss_s:g} s, hold")
+        elif self.failsafe == "offboard_hold" and t >= self.failsafe_land_at - 1e-9:
+            self.set_mode(self.pers.by_name("AUTO.LAND"), internal=True)
+            self.failsafe = "offboard_land"
+            self.event(SEV_CRITICAL, "Failsafe: landing")
+        if kind == "guided" and self.guided_sub == "attitude" and \
+                t - self.sp_last_accepted > f.guided_timeout_s + 1e-9:
+            self.guided_sub = "level"
+            self.event(SEV_WARNING, f"Guided: no attitude target for {f.guided_timeout_s:g} s, level, climb rate 0")
+        s = self.plant.state
+        if kind == "takeoff" and not self.landed and s[2] >= self.takeoff_z - 0.05:
+            self.set_mode(self.pers.by_name("AUTO.LOITER"), internal=True)
+            self.target_z = self.takeoff_z
+            self.event(SEV_INFO, "Takeoff complete")
+        if kind == "guided" and self.guided_sub == "takeoff" and not self.landed and s[2] >= self.takeoff_z - 0.05:
+            self.guided_sub = "position"
+            self.target_x, self.target_z = float(s[0]), self.takeoff_z
+            self.event(SEV_INFO, "Takeoff complete")
+        if kind == "rtl" and self.rtl_phase == "return" and abs(s[0] - self.home_x) < 0.1 and abs(s[1]) < 0.2:
+            self.rtl_phase = "land"
+        if self.armed and self.landed:
+            if self.landed_at is not None:
+                delay = 0.0 if (self.pers.name == "ardupilot" and kind == "land") else f.disarm_after_land_s
+                if t - self.landed_at >= delay - 1e-9:
+                    self.disarm(True, "landed")
+            elif not self.took_off and kind not in ("takeoff", "offboard", "guided") and \
+                    t - self.armed_at >= f.disarm_preflight_s - 1e-9:
+                self.disarm(True, "no takeoff")
+
+    def _request(self) -> tuple[int, float, float, float]:
+        """What the autopilot asks of the inner loop this tick: (mode, a, b, u1)."""
+        if not self.armed or self.crashed:
+            return DIRECT, 0.0, 0.0, 0.0
+        kind = self.mode.kind
+        s = self.plant.state
+        dt = self.dt
+        integrate = not self.landed
+        if kind == "offboard" or (kind == "guided" and self.guided_sub == "attitude"):
+            if self.cmd_kind is None:
+                return DIRECT, 0.0, 0.0, 0.0
+            a, b, u1 = self.cmd
+            if self.cmd_climb is not None:
+                _, u1 = self.pos.command(s, dt, None, None, self.cmd_climb, integrate)
+                theta = a if self.cmd_kind == ATTITUDE else s[4]
+                u1 /= max(0.3, math.cos(theta))
+            return self.cmd_kind, a, b, u1
+        if self.landed and kind not in ("takeoff",) and not (kind == "guided" and self.guided_sub == "takeoff"):
+            return DIRECT, 0.0, 0.0, 0.0  # idle on the ground
+        if kind == "guided" and self.guided_sub == "level":
+            theta, u1 = self.pos.command(s, dt, None, None, 0.0, integrate)
+            return ATTITUDE, 0.0, 0.0, u1
+        if kind == "takeoff" or (kind == "guided" and self.guided_sub == "takeoff"):
+            if s[2] < self.takeoff_z - 0.3:
+                theta, u1 = self.pos.command(s, dt, self.target_x, None, self.settings.hold.takeoff_speed, integrate)
+            else:
+                theta, u1 = self.pos.command(s, dt, self.target_x, self.takeoff_z, 0.0, integrate)
+            return ATTITUDE, theta, 0.0, u1
+        if kind == "land" or (kind == "rtl" and self.rtl_phase == "land"):
+            x = self.home_x if kind == "rtl" else self.target_x
+            theta, u1 = self.pos.command(s, dt, x, None, -self.settings.hold.land_speed, integrate)
+            return ATTITUDE, theta, 0.0, u1
+        if kind == "rtl":
+            theta, u1 = self.pos.command(s, dt, self.home_x, self.target_z, 0.0, integrate)
+            return ATTITUDE, theta, 0.0, u1
+        if kind == "manual":
+            return DIRECT, 0.0, 0.0, 0.0  # no RC: throttle at its minimum
+        theta, u1 = self.pos.command(s, dt, self.target_x, self.target_z, 0.0, integrate)
+        return ATTITUDE, theta, 0.0, u1
+
+    def _disturbance(self) -> tuple[float, float, float]:
+        if not self.world.disturbances:
+            return 0.0, 0.0, 0.0
+        k = self.world_ticks
+        tab = self._dist_table
+        if tab is None or not (self._dist_k0 <= k < self._dist_k0 + tab.shape[0]):
+            self._dist_k0 = k
+            t = (k + np.arange(DIST_CHUNK)) * self.dt
+            self._dist_table = tab = self.world.disturbance_table(t)
+        row = tab[k - self._dist_k0]
+        return float(row[0]), float(row[1]), float(row[2])
+
+    def tick(self) -> bool:
+        """Advance one lockstep period; True if the world (physics) moved."""
+        self._supervise()
+        if not self.world_running or self.crashed:
+            self.boot_ticks += 1
+            return False
+        mode, a, b, u1 = self._request()
+        fx, fz, tq = self.dist = self._disturbance()
+        s = self.plant.state
+        if self.landed:
+            if self.armed and u1 + fz > self.params.total_mass * self.params.g:
+                self.landed = False
+                self.landed_at = None
+                self.took_off = True
+                self.event(SEV_INFO, "Lift-off")
+            else:
+                self.applied = (max(0.0, min(u1, self.norm.u1_max)) if mode != RATE and mode != ATTITUDE
+                                else max(0.0, min(u1, self.norm.u1_max)), 0.0)
+        if not self.landed:
+            inner = self.settings.inner
+            advance(s, mode, a, b, u1, fx, fz, tq, self._p, self.plant.dt, self.n_sub, self.norm.u1_max,
+                    self.norm.tau_max, self.params.I_theta, inner.attitude_bandwidth, inner.rate_bandwidth,
+                    inner.max_rate, self._work, self._out)
+            self.plant._steps += self.n_sub
+            self.applied = (float(self._out[0]), float(self._out[1]))
+            self._check_flight()
+        self.world_ticks += 1
+        self.boot_ticks += 1
+        return True
+
+    def _check_flight(self) -> None:
+        s = self.plant.state
+        if not all(math.isfinite(v) for v in s):
+            self._crash("state diverged")
+            return
+        p = self.params
+        zp = s[2] - p.l * math.cos(s[6])
+        if zp <= 0.0 or s[2] <= 0.0:
+            sink = -s[3] if s[2] <= 0.0 else -(s[3] + p.l * math.sin(s[6]) * s[7])
+            if sink > self.settings.limits.touchdown_speed_max:
+                self._crash(f"hard touchdown at {sink:.2f} m/s")
+                return
+            self.plant.state[:] = self._ground_state(float(s[0]))
+            self.landed = True
+            self.landed_at = self.t_boot + self.dt
+            self.slack = False
+            self.event(SEV_INFO, f"Landed (touchdown at {max(sink, 0.0):.2f} m/s)")
+            return
+        if abs(s[4]) > self.settings.limits.tilt_max:
+            self._crash(f"tilt {abs(s[4]):.2f} rad beyond limit {self.settings.limits.tilt_max:g}")
+            return
+        tension = float(cable_tension(s, self.applied[0], self.dist[0], self.dist[1], self._p))
+        if tension < self.settings.limits.tension_min:
+            if not self.slack:
+                self.slack = True
+                self.counters["slack_cable"] += 1
+                self.event(SEV_CRITICAL, f"Limit: cable slack, tension {tension:.2f} N")
+        else:
+            self.slack = False
+
+    def _crash(self, reason: str) -> None:
+        self.crashed = True
+        self.crash_reason = reason
+        self.armed = False
+        self.event(SEV_EMERGENCY, f"Crash: {reason}")
