@@ -102,8 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-animation", action="store_true")
     r.set_defaults(func=cmd_report)
 
-    from companion import bench, results
+    from companion import bench, results, runner
 
+    runner.add_parser(sub)
     bench.add_parser(sub)
     results.add_parser(sub)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
@@ -94,7 +95,14 @@ class Session:
 
     def pump(self, timeout: float = 0.0) -> int:
         """Read and dispatch what has arrived (waiting at most `timeout` s for the first); return the count."""
-        msgs = self.link.recv(timeout)
+        msgs = self.link.poll()
+        if not msgs and timeout > 0:
+            fd = self.link.fileno()
+            if fd is None:
+                time.sleep(min(timeout, 0.001))
+            else:
+                select.select([fd], [], [], timeout)
+            msgs = self.link.poll()
         now = self.clock()
         for m in msgs:
             self._dispatch(m, now)
