@@ -82,6 +82,8 @@ class Autopilot:
         self.truth_log = truth_log
         self.event_log = event_log
         self.sessions = [Session(link) for link in links]
+        r = self.vehicle.rate_hz
+        self._rate_int = int(r) if float(r).is_integer() and 1_000_000 % int(r) == 0 else 0
         for sess in self.sessions:
             for k in STREAM_ORDER:
                 rate = s.streams[k] if s.streams_at_boot else 0.0
@@ -206,8 +208,9 @@ class Autopilot:
 
     @property
     def t_us(self) -> int:
-        return self.vehicle.boot_ticks * 1_000_000 // int(round(self.vehicle.rate_hz)) \
-            if float(self.vehicle.rate_hz).is_integer() else int(round(self.vehicle.t_boot * 1e6))
+        """The autopilot clock [us], exact for any rate (no accumulated rounding)."""
+        return self.vehicle.boot_ticks * 1_000_000 // self._rate_int if self._rate_int else \
+            int(round(self.vehicle.t_boot * 1e6))
 
     # --- messages out --------------------------------------------------------------------------------------------
 
@@ -228,10 +231,10 @@ class Autopilot:
         v = self.vehicle
         s = v.state
         n = self.settings.noise
-        xdd, zdd = v.accelerations()
+        xdd, zdd, tension = v.sensed()
         t_us = self.t_us
-        rec = [t_us, s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], xdd, zdd, v.tension()]
-        if n.any:
+        rec = [t_us, *s.tolist(), xdd, zdd, tension]
+        if n.position or n.velocity or n.attitude or n.rate or n.accel or n.payload_angle or n.payload_rate:
             e = self._rng.standard_normal(10)
             rec[1] += n.position * e[0]
             rec[3] += n.position * e[1]

@@ -156,3 +156,12 @@ def mechanical_energy(s, p: PhysicalParams) -> float:
     kinetic = 0.5 * p.M * (xd**2 + zd**2) + 0.5 * p.I_theta * thd**2 + 0.5 * p.m_c * (xpd**2 + zpd**2)
     potential = (p.M + p.m_c) * p.g * z - p.m_c * p.g * p.l * math.cos(al)
     return kinetic + potential
+
+
+@njit
+def accel_and_tension(s, u1, tau, fx, fz, tq, p, work, out):
+    """out = (xdd, zdd, tension) at state `s` under the inputs: what the IMU and a cable sensor see.  `work`: (8,)."""
+    derivatives(s, u1, tau, fx, fz, tq, p, work)
+    out[0] = work[1]
+    out[1] = work[3]
+    out[2] = cable_tension(s, u1, fx, fz, p)

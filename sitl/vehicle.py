@@ -32,7 +32,7 @@ import numpy as np
 from sitl.config import SitlSettings, check_rate
 from sitl.control import ATTITUDE, DIRECT, RATE, PositionController, advance
 from sitl.personality import PERSONALITIES, Mode
-from sitl.plant import Plant, cable_tension, derivatives
+from sitl.plant import Plant, accel_and_tension, cable_tension
 from slungload import frames
 from slungload.contract import Normalization
 from slungload.scenario import World
@@ -71,6 +71,7 @@ class Vehicle:
         self._work = np.zeros((5, 8))
         self._out = np.zeros(2)
         self._acc = np.zeros(8)
+        self._sense = np.zeros(3)
 
         self.boot_ticks = 0
         self.world_ticks = 0
@@ -149,13 +150,14 @@ class Vehicle:
             return math.nan
         return float(cable_tension(self.plant.state, self.applied[0], self.dist[0], self.dist[1], self._p))
 
-    def accelerations(self) -> tuple[float, float]:
-        """Paper-frame (xdd, zdd) now, under the last inputs; zero on the ground."""
+    def sensed(self) -> tuple[float, float, float]:
+        """Paper-frame (xdd, zdd) and cable tension now, under the last inputs; (0, 0, NaN) on the ground."""
         if self.landed or self.crashed:
-            return 0.0, 0.0
-        derivatives(self.plant.state, self.applied[0], self.applied[1], self.dist[0], self.dist[1], self.dist[2],
-                    self._p, self._acc)
-        return float(self._acc[1]), float(self._acc[3])
+            return 0.0, 0.0, math.nan
+        o = self._sense
+        accel_and_tension(self.plant.state, self.applied[0], self.applied[1], self.dist[0], self.dist[1],
+                          self.dist[2], self._p, self._acc, o)
+        return o[0], o[1], o[2]
 
     def event(self, severity: int, text: str) -> None:
         self.events.append((severity, text))
