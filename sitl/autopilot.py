@@ -125,7 +125,7 @@ class Autopilot:
         def ro(name, ptype, getter, why="read-only"):
             return Param(name, ptype, getter, None, why_readonly=why)
 
-        hover = ("the plant's hover thrust / u1_max; read-only in the SITL")
+        hover = "read-only (hover thrust/u1_max)"
         deg = 180.0 / math.pi
         out = [
             p("SIM_RATE_BW", REAL32, inner, "rate_bandwidth", 1.0, 1000.0),

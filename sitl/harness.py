@@ -88,6 +88,7 @@ class Client:
         self.mav = self.link.mav
         self.inbox: list = []
         self.target = (1, 1)
+        self.proc: SitlProcess | None = None  # if set, waits fail at once when it has died
 
     @property
     def port(self) -> int:
@@ -122,7 +123,10 @@ class Client:
         self.inbox.clear()
 
     def wait(self, mtype: str | tuple, cond=None, timeout: float = 10.0, consume: bool = True):
-        """First received message of `mtype` (and `cond(msg)`), within `timeout` s, else TimeoutError."""
+        """First received message of `mtype` (and `cond(msg)`), within `timeout` s, else TimeoutError.
+
+        The match is taken out of the inbox (with `consume`); the messages around it stay.
+        """
         types = (mtype,) if isinstance(mtype, str) else tuple(mtype)
         deadline = time.monotonic() + timeout
         i = 0
@@ -131,14 +135,19 @@ class Client:
                 m = self.inbox[i]
                 if m.get_type() in types and (cond is None or cond(m)):
                     if consume:
-                        del self.inbox[:i + 1]
+                        del self.inbox[i]
                     return m
                 i += 1
             left = deadline - time.monotonic()
+            self._check_alive()
             if left <= 0:
                 seen = sorted({m.get_type() for m in self.inbox})
                 raise TimeoutError(f"no {'/'.join(types)} within {timeout} s; received {len(self.inbox)}: {seen}")
             self.pump(min(left, 0.05))
+
+    def _check_alive(self) -> None:
+        if self.proc is not None and not self.proc.alive():
+            raise RuntimeError(f"the SITL exited ({self.proc.proc.returncode}): {self.proc.stderr()[-2000:]}")
 
     def all(self, mtype: str) -> list:
         return [m for m in self.inbox if m.get_type() == mtype]
@@ -202,6 +211,7 @@ class Client:
                 if m.get_type() == "DEBUG_VECT":
                     return out
             left = deadline - time.monotonic()
+            self._check_alive()
             if left <= 0:
                 raise TimeoutError(f"no complete state set within {timeout} s; partial: {sorted(out)}")
             self.pump(min(left, 0.05))
@@ -214,3 +224,35 @@ class Client:
             self.actuator(pitch, throttle)
             last = self.wait_state_set(timeout)
         return last
+
+
+def write_config(path, base: str = "paper", sitl: str = "", plant_rate_hz: float | None = None) -> str:
+    """A shipped scenario with its [sitl] section replaced by `sitl` (TOML text of [sitl] and its subtables)."""
+    text = (ROOT / "configs" / f"{base}.toml").read_text()
+    cut = text.find("\n[sitl]")
+    if cut >= 0:
+        text = text[:cut + 1]
+    if plant_rate_hz is not None:
+        text = text.replace("rate_hz = 2000.0            # RK4", f"rate_hz = {plant_rate_hz!r}            # RK4", 1)
+    path = Path(path)
+    path.write_text(text + "\n" + sitl.strip() + "\n")
+    return str(path)
+
+
+def start(tmp_path, sitl: str = "", base: str = "paper", extra: tuple = (), client_endpoint: str = "udpin:127.0.0.1:0",
+          log: bool = False):
+    """A Client on a free port and a SitlProcess sending to it: (client, process, log dir or None)."""
+    cfg = write_config(Path(tmp_path) / "scenario.toml", base, sitl)
+    client = Client(client_endpoint)
+    args = ["--config", cfg, "--mavlink", f"udpout:127.0.0.1:{client.port}", *extra]
+    log_dir = None
+    if log:
+        log_dir = Path(tmp_path) / "log"
+        args += ["--log", str(log_dir)]
+    try:
+        proc = SitlProcess(args)
+    except BaseException:
+        client.close()
+        raise
+    client.proc = proc
+    return client, proc, log_dir

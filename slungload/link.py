@@ -44,7 +44,10 @@ from dataclasses import dataclass, field
 os.environ["MAVLINK20"] = "1"
 
 from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+# The dialect module the connections parse with (pymavlink's default, a superset of common): build messages
+# and read constants from it.
+mavlink = mavutil.mavlink
 
 from slungload.errors import CompanionError  # noqa: E402
 
@@ -302,7 +305,7 @@ class Link:
                 continue
             if tlog is not None:
                 tlog.write(bytes(m.get_msgbuf()), usec)
-            if mid < 0 or isinstance(m, mavlink.MAVLink_unknown):
+            if mid < 0 or m.get_type().startswith("UNKNOWN_"):
                 st.unknown_messages += 1
                 continue
             src = (m._header.srcSystem, m._header.srcComponent)

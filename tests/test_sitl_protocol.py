@@ -1,0 +1,247 @@
+"""Protocol conformance of the SITL with a pymavlink client: heartbeat, parameters, commands, modes, streams."""
+
+import math
+import struct
+
+import pytest
+from pymavlink import mavutil
+
+from sitl.harness import start
+from slungload.link import mavlink as m
+
+PX4_LANDED = '[sitl]\npersonality = "px4"\nstart = "landed"\nlockstep_rate_hz = 500.0\nestimator_warmup_s = 0.5\n'
+AP_LANDED = '[sitl]\npersonality = "ardupilot"\nstart = "landed"\nlockstep_rate_hz = 500.0\n'
+STATE_IDS = (32, 30, 31, 105, 250)
+
+
+@pytest.fixture
+def px4(tmp_path):
+    c, p, _ = start(tmp_path, PX4_LANDED)
+    try:
+        c.wait_heartbeat()
+        yield c
+    finally:
+        p.stop()
+        c.close()
+
+
+@pytest.fixture
+def ap(tmp_path):
+    c, p, _ = start(tmp_path, AP_LANDED)
+    try:
+        c.wait_heartbeat()
+        yield c
+    finally:
+        p.stop()
+        c.close()
+
+
+def every_step(c):
+    for mid in STATE_IDS:
+        assert c.set_interval(mid, 1000).result == m.MAV_RESULT_ACCEPTED
+    c.clear()
+
+
+def advance(c, n, pitch=0.0, throttle=0.0):
+    """n lockstep steps (setpoints are the clock, whatever the mode); returns the last state set."""
+    return c.lockstep(n, lambda _: (pitch, throttle))
+
+
+def param_value(c, name):
+    return c.param(name).param_value
+
+
+def test_px4_heartbeat_and_version(px4):
+    hb = px4.wait_heartbeat()
+    assert hb.type == m.MAV_TYPE_QUADROTOR and hb.autopilot == m.MAV_AUTOPILOT_PX4
+    assert hb.base_mode & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and not hb.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.custom_mode == (4 << 16) | (3 << 24)  # AUTO.LOITER: main 4, sub 3
+    assert mavutil.mode_string_v10(hb) == "LOITER"
+    ack = px4.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert ack.result == m.MAV_RESULT_ACCEPTED
+    av = px4.wait("AUTOPILOT_VERSION")
+    for cap in (m.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET, m.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+                m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT, m.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE):
+        assert av.capabilities & cap
+    assert ack.target_system == 255 and ack.target_component == 190
+
+
+def test_ardupilot_heartbeat_no_streams_until_asked_and_request_data_stream(ap):
+    hb = ap.wait_heartbeat()
+    assert hb.autopilot == m.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == 0  # STABILIZE
+    assert mavutil.mode_string_v10(hb) == "STABILIZE"
+    ap.pump(0.5)
+    assert not ap.all("ATTITUDE") and not ap.all("LOCAL_POSITION_NED")
+    ap.send(m.MAVLink_request_data_stream_message(1, 1, m.MAV_DATA_STREAM_EXTRA1, 10, 1))
+    att = ap.wait("ATTITUDE", timeout=10)  # sent at once, without waiting for the clock
+    assert att.time_boot_ms == 0
+    ap.wait("DEBUG_VECT", lambda d: d.name == "PAYLOAD")
+    ap.pump(0.3)
+    assert not ap.all("COMMAND_ACK")  # REQUEST_DATA_STREAM is not acknowledged
+    av = ap.command(m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+    assert av.result == m.MAV_RESULT_ACCEPTED
+    assert ap.wait("AUTOPILOT_VERSION").capabilities & m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+
+
+def test_parameters_list_read_set(px4):
+    px4.send(m.MAVLink_param_request_list_message(1, 1))
+    first = px4.wait("PARAM_VALUE")
+    n = first.param_count
+    got = {first.param_index: first}
+    while len(got) < n:
+        v = px4.wait("PARAM_VALUE")
+        got[v.param_index] = v
+    assert sorted(got) == list(range(n))
+    names = {v.param_id for v in got.values()}
+    assert {"COM_OF_LOSS_T", "MPC_THR_HOVER", "MC_PITCH_P", "SIM_RATE_BW", "SIM_CNT_CRC"} <= names
+    # Hover throttle = plant hover thrust / u1_max (Table I: 0.7 * 9.8 / 20).
+    assert param_value(px4, "MPC_THR_HOVER") == pytest.approx(0.343, rel=1e-6)
+    # By index.
+    idx = next(i for i, v in got.items() if v.param_id == "COM_OF_LOSS_T")
+    px4.send(m.MAVLink_param_request_read_message(1, 1, b"", idx))
+    assert px4.wait("PARAM_VALUE").param_id == "COM_OF_LOSS_T"
+    # Set and read back; PX4 echoes the real index.
+    echo = px4.set_param("COM_OF_LOSS_T", 2.5)
+    assert echo.param_value == pytest.approx(2.5) and echo.param_index == idx
+    assert param_value(px4, "COM_OF_LOSS_T") == pytest.approx(2.5)
+    # Integers are bytewise on PX4.
+    sysid = px4.param("MAV_SYS_ID")
+    assert sysid.param_type == m.MAV_PARAM_TYPE_INT32
+    assert struct.unpack("<i", struct.pack("<f", sysid.param_value))[0] == 1
+    # Read-only, out of range and unknown: refused with the value in force, and a STATUSTEXT.
+    px4.clear()
+    assert px4.set_param("MPC_THR_HOVER", 0.5).param_value == pytest.approx(0.343, rel=1e-6)
+    assert "read-only" in px4.wait("STATUSTEXT").text
+    assert px4.set_param("COM_OF_LOSS_T", -3.0).param_value == pytest.approx(2.5)
+    px4.send(m.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, m.MAV_PARAM_TYPE_REAL32))
+    assert "NO_SUCH_PARAM" in px4.wait("STATUSTEXT", lambda s: "NO_SUCH" in s.text).text
+    cnt = px4.param("SIM_CNT_PARAM").param_value
+    assert struct.unpack("<i", struct.pack("<f", cnt))[0] == 3
+
+
+def test_ardupilot_params_float_integers_and_65535_echo(ap):
+    assert ap.param("MOT_THST_HOVER").param_value == pytest.approx(0.343, rel=1e-6)
+    assert ap.param("GUID_TIMEOUT").param_value == pytest.approx(3.0)
+    opt = ap.param("GUID_OPTIONS")
+    assert opt.param_type == m.MAV_PARAM_TYPE_INT32 and opt.param_value == 0.0
+    echo = ap.set_param("GUID_OPTIONS", 8.0, m.MAV_PARAM_TYPE_INT32)
+    assert echo.param_value == 8.0 and echo.param_index == 65535
+    assert ap.param("GUID_OPTIONS").param_value == 8.0  # integer sent as a float value
+    assert ap.set_param("GUID_OPTIONS", 8.5, m.MAV_PARAM_TYPE_INT32).param_value == 8.0  # not an integer: refused
+
+
+def test_message_interval_and_unknown_id(px4):
+    ack = px4.set_interval(m.MAVLINK_MSG_ID_ATTITUDE, 20000)
+    assert ack.result == m.MAV_RESULT_ACCEPTED
+    px4.wait("ATTITUDE")
+    assert px4.set_interval(9999, 20000).result == m.MAV_RESULT_DENIED
+    px4.clear()
+    ack = px4.command(m.MAV_CMD_GET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_ATTITUDE)
+    assert ack.result == m.MAV_RESULT_ACCEPTED
+    assert px4.wait("MESSAGE_INTERVAL").interval_us == 20000
+    # Disable: no more ATTITUDE although the clock runs.
+    assert px4.set_interval(m.MAVLINK_MSG_ID_ATTITUDE, -1).result == m.MAV_RESULT_ACCEPTED
+    px4.set_interval(m.MAVLINK_MSG_ID_DEBUG_VECT, 2000)
+    px4.clear()
+    advance(px4, 30)
+    assert not px4.all("ATTITUDE")
+
+
+def test_streams_follow_sim_time_and_the_state_set_shares_one_timestamp(px4):
+    every_step(px4)
+    times = []
+    for _ in range(5):
+        px4.actuator(0.0, 0.0)
+        st = px4.wait_state_set()
+        t = {st["LOCAL_POSITION_NED"].time_boot_ms * 1000, st["ATTITUDE"].time_boot_ms * 1000,
+             st["ATTITUDE_QUATERNION"].time_boot_ms * 1000, st["HIGHRES_IMU"].time_usec, st["DEBUG_VECT"].time_usec}
+        assert len(t) == 1
+        times.append(t.pop())
+    assert [b - a for a, b in zip(times, times[1:])] == [2000] * 4  # one 500 Hz period per setpoint
+    # On the ground: the payload angle is 0 and the tension unknown (NaN), the accelerometer reads -g.
+    assert math.isnan(st["DEBUG_VECT"].z) and st["DEBUG_VECT"].x == 0.0
+    assert st["HIGHRES_IMU"].zacc == pytest.approx(-9.8, rel=1e-6)
+    assert st["LOCAL_POSITION_NED"].z == pytest.approx(-0.3)  # vehicle l above the payload on the ground
+
+
+def test_timesync_and_system_time(px4):
+    px4.send(m.MAVLink_timesync_message(0, 123456789))
+    ts = px4.wait("TIMESYNC")
+    assert ts.ts1 == 123456789 and ts.tc1 == 0  # tc1 is our clock: 0 ns at boot, nothing stepped yet
+    px4.set_interval(m.MAVLINK_MSG_ID_DEBUG_VECT, 2000)
+    advance(px4, 10)
+    px4.send(m.MAVLink_timesync_message(0, 42))
+    ts = px4.wait("TIMESYNC", lambda t: t.ts1 == 42)
+    assert ts.tc1 == 10 * 2_000_000  # 10 periods of 2 ms, in ns
+    assert px4.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_SYSTEM_TIME).result == m.MAV_RESULT_ACCEPTED
+    assert px4.wait("SYSTEM_TIME").time_boot_ms == 20
+
+
+def test_targets_broadcast_and_unknown_command(px4):
+    px4.clear()
+    px4.send(m.MAVLink_command_long_message(7, 1, m.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+    px4.send(m.MAVLink_command_long_message(1, 9, m.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0))
+    ack = px4.command(m.MAV_CMD_REQUEST_MESSAGE, 148, target=(0, 0))  # broadcast is processed
+    assert ack.result == m.MAV_RESULT_ACCEPTED
+    px4.pump(0.3)
+    assert not px4.all("COMMAND_ACK")  # the two mis-addressed ones got no ACK
+    assert px4.command(31999, 1).result == m.MAV_RESULT_UNSUPPORTED
+    assert px4.command(m.MAV_CMD_REQUEST_MESSAGE, 148, use_int=True).result == m.MAV_RESULT_ACCEPTED
+    cnt = px4.param("SIM_CNT_TARGET").param_value
+    assert struct.unpack("<i", struct.pack("<f", cnt))[0] == 2
+
+
+def test_arming_prearm_warmup_force_and_disarm(px4):
+    px4.clear()
+    ack = px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack.result == m.MAV_RESULT_TEMPORARILY_REJECTED  # PX4's answer to a denied arm
+    assert "estimator" in px4.wait("STATUSTEXT", lambda s: "Arming" in s.text).text
+    # Force-arm (21196) skips the pre-arm checks.
+    assert px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196).result == m.MAV_RESULT_ACCEPTED
+    assert px4.wait_heartbeat(cond=lambda h: h.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+    assert px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == m.MAV_RESULT_ACCEPTED
+    # After the warm-up (0.5 s of sim time = 250 periods), arming is allowed.
+    px4.set_interval(m.MAVLINK_MSG_ID_DEBUG_VECT, 2000)
+    advance(px4, 260)
+    assert px4.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_ACCEPTED
+    assert px4.wait_heartbeat(cond=lambda h: h.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def test_ardupilot_arming_refused_failed_until_ready(ap):
+    ap.clear()
+    assert ap.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_FAILED
+    assert "not ready" in ap.wait("STATUSTEXT", lambda s: "Arming" in s.text).text
+
+
+def test_offboard_refused_without_a_stream_then_accepted(px4):
+    px4.clear()
+    assert px4.set_mode_px4(6).result == m.MAV_RESULT_TEMPORARILY_REJECTED
+    assert "Offboard" in px4.wait("STATUSTEXT", lambda s: "Offboard" in s.text).text
+    px4.set_interval(m.MAVLINK_MSG_ID_DEBUG_VECT, 2000)
+    advance(px4, 400)  # 0.8 s of setpoints: not yet "more than 1 s"
+    assert px4.set_mode_px4(6).result == m.MAV_RESULT_TEMPORARILY_REJECTED
+    advance(px4, 150)
+    assert px4.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED
+    hb = px4.wait_heartbeat(cond=lambda h: h.custom_mode == 6 << 16)
+    assert mavutil.mode_string_v10(hb) == "OFFBOARD"
+    # Other modes by number; unsupported ones are denied.
+    assert px4.set_mode_px4(4, 6).result == m.MAV_RESULT_ACCEPTED  # AUTO.LAND
+    assert px4.set_mode_px4(1).result == m.MAV_RESULT_DENIED  # MANUAL: not in this SITL (no RC)
+
+
+def test_ardupilot_modes_set_mode_message_and_legacy_ack(ap):
+    assert ap.set_mode_ardupilot(4).result == m.MAV_RESULT_ACCEPTED  # GUIDED
+    assert ap.wait_heartbeat(cond=lambda h: h.custom_mode == 4)
+    ap.clear()
+    ap.send(m.MAVLink_set_mode_message(1, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5))  # LOITER, as MAVProxy does
+    ack = ap.wait("COMMAND_ACK")
+    assert ack.command == m.MAVLINK_MSG_ID_SET_MODE and ack.result == m.MAV_RESULT_ACCEPTED
+    hb = ap.wait_heartbeat(cond=lambda h: h.custom_mode == 5)
+    assert mavutil.mode_string_v10(hb) == "LOITER"
+    assert ap.set_mode_ardupilot(16).result == m.MAV_RESULT_FAILED  # POSHOLD: not in this SITL
+    assert ap.set_mode_ardupilot(17).result == m.MAV_RESULT_ACCEPTED  # BRAKE
+
+
+def test_mission_list_is_empty_for_ground_stations(px4):
+    px4.send(m.MAVLink_mission_request_list_message(1, 1, 0))
+    assert px4.wait("MISSION_COUNT").count == 0
