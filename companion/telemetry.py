@@ -3,9 +3,11 @@
 The loop calls `TelemetryPublisher.publish_step` once per control step (after
 the setpoint is sent).  The call decides which topics are due (per-topic
 rates on the sample time), copies the few numbers it needs, and appends them
-to a bounded queue: about a microsecond, and it never waits on the network.
-A background thread (`slungload.telemetry.Sender`) encodes and publishes
-under ``slungload/<vehicle>/<topic>``; docs/telemetry.md has the schema.
+to a bounded queue: a few microseconds hot, about 15 us p50 in a sleeping
+250 Hz loop on the 2-core test machine (docs/performance.md), no system call,
+and it never waits on the network.  A background thread
+(`slungload.telemetry.Sender`) encodes and publishes under
+``slungload/<vehicle>/<topic>``; docs/telemetry.md has the schema.
 """
 
 from __future__ import annotations
@@ -79,15 +81,18 @@ class TelemetryPublisher:
                 self._period_max = timing[0]
             if timing[1] > self._latency_max:
                 self._latency_max = timing[1]
+        due = []
         if self._state.due(t):
-            s.submit("state", t, wall, state.tolist() if hasattr(state, "tolist") else list(state))
+            due.append(("state", state.tolist() if hasattr(state, "tolist") else list(state)))
         if reference is not None and self._reference.due(t):
-            s.submit("reference", t, wall, reference.tolist() if hasattr(reference, "tolist") else list(reference))
+            due.append(("reference", reference.tolist() if hasattr(reference, "tolist") else list(reference)))
         if command is not None and self._control.due(t):
-            s.submit("control", t, wall, command)  # a Command is immutable: no copy needed
+            due.append(("control", command))  # a Command is immutable: no copy needed
         if self._timing.due(t):
-            s.submit("timing", t, wall, (timing, self._period_max, self._latency_max, self._steps))
+            due.append(("timing", (timing, self._period_max, self._latency_max, self._steps)))
             self._period_max = self._latency_max = 0.0
+        if due:
+            s.submit_step(t, wall, due)
 
     def _timing_body(self, raw) -> dict:
         timing, period_max, latency_max, steps = raw

@@ -12,8 +12,9 @@ Everything a program needs to publish or read telemetry, without importing
 * the payload schema, version `SCHEMA_VERSION` (`SCHEMA`, `encode`, `decode`),
   documented in docs/telemetry.md;
 * `Sender`: a zenoh session owned by a background thread and fed through a
-  bounded queue, so that the caller's hand-off costs about a microsecond and
-  never waits on the network, a missing router or a slow subscriber;
+  bounded queue, so that the caller's hand-off is a few list operations and a
+  deque append, and never waits on the network, a missing router or a slow
+  subscriber;
 * `TruthPublisher`, which the SITL calls with its true state
   (``slungload/<vehicle>/truth``).
 
@@ -56,7 +57,10 @@ RATED_TOPICS = ("state", "reference", "control", "timing", "status", "truth")
 DEFAULT_RATES = {"state": 250.0, "reference": 250.0, "control": 250.0, "timing": 10.0, "status": 1.0,
                  "truth": 250.0}
 MAX_RATE_HZ = 10000.0
-DEFAULT_QUEUE = 1024  # samples held while the sender thread is busy or connecting (4 s of steps at 250 Hz)
+DEFAULT_QUEUE = 1024  # steps held while the sender thread is busy or connecting (4 s at 250 Hz)
+# The sender thread looks at its queue every FLUSH_INTERVAL s instead of being woken by every step: the
+# loop's hand-off is then a deque append with no system call (docs/performance.md, "Telemetry", has the numbers).
+DEFAULT_FLUSH_INTERVAL = 0.01
 RETRY_S = 1.0  # between attempts to open a client session when no router answers
 
 STATE_FIELDS = ("x", "xd", "z", "zd", "theta", "thetad", "alpha", "alphad")
@@ -138,6 +142,7 @@ class TelemetryConfig:
     listen: tuple[str, ...] = ()  # peer only
     allow_non_loopback: bool = False
     queue: int = DEFAULT_QUEUE
+    flush_interval: float = DEFAULT_FLUSH_INTERVAL  # [s]; 0: the caller wakes the sender at every step
     rates: dict = field(default_factory=lambda: dict(DEFAULT_RATES))  # topic -> Hz
 
 
@@ -222,6 +227,7 @@ def parse_section(sec: Section) -> TelemetryConfig:
         listen=_strings(sec, "listen", base.listen),
         allow_non_loopback=allow,
         queue=sec.integer("queue", base.queue, lo=1, hi=1_000_000),
+        flush_interval=sec.number("flush_interval", base.flush_interval, nonneg=True, hi=1.0),
         rates=rates,
     )
     sec.done()
@@ -442,13 +448,15 @@ class Decimator:
 class Sender:
     """A zenoh session for one publishing program, owned by a background thread and fed by a bounded queue.
 
-    `submit` appends ``(topic, t, wall, raw)`` to the queue (about a
-    microsecond; when the queue is full the sample is dropped and counted);
-    the thread turns `raw` into the topic's fields with ``bodies[topic]``,
-    encodes and ``put()``s.  Opening the session, a missing router (reported
-    once, retried every `RETRY_S`) and slow subscribers (zenoh's congestion
-    control drops) are all the thread's business.  The latest status is
-    repeated at the status rate so that a monitor that joins late sees it.
+    `submit_step` appends ``(t, wall, ((topic, raw), ...))`` to the queue (when
+    the queue is full the step is dropped and counted); it makes no system
+    call unless ``flush_interval`` is 0, when it also wakes the thread.  The
+    thread looks at the queue every ``flush_interval`` s, turns each `raw`
+    into the topic's fields with ``bodies[topic]``, encodes and ``put()``s.
+    Opening the session, a missing router (reported once, retried every
+    `RETRY_S`) and slow subscribers (zenoh's congestion control drops) are all
+    the thread's business.  The latest status is repeated at the status rate
+    so that a monitor that joins late sees it.
     """
 
     def __init__(self, config: TelemetryConfig, vehicle_id: str | None, source: str, bodies: dict):
@@ -469,6 +477,8 @@ class Sender:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._closed = False
+        # None: the caller wakes the thread at every step; else the thread looks every `_poll` s by itself.
+        self._poll = config.flush_interval or None
         self._status: dict | None = None
         self._status_t = None
         rate = config.rates.get("status", DEFAULT_RATES["status"])
@@ -478,13 +488,21 @@ class Sender:
 
     # --- the caller's side (any thread): cheap, never blocks
     def submit(self, topic: str, t, wall: float, raw) -> None:
+        self.submit_step(t, wall, ((topic, raw),))
+
+    def submit_step(self, t, wall: float, samples) -> None:
+        """Hand over the samples of one step, ``((topic, raw), ...)`` all at time `t`: one queue entry."""
         if self._closed:
             return
-        if len(self._queue) >= self._cap:
-            self.dropped += 1
+        q = self._queue
+        if len(q) >= self._cap:
+            self.dropped += len(samples)
             return
-        self._queue.append((topic, t, wall, raw))
-        self._wake.set()
+        q.append((t, wall, samples))
+        # The thread drains until the queue is empty before it waits again, so only the entry that finds the
+        # queue empty needs to wake it (a wake-up costs the caller a futex call, the rest is a deque append).
+        if len(q) == 1 and (self._poll is None or samples[0][0] in ("status", "events")):
+            self._wake.set()
 
     def stats(self) -> dict:
         return {"vehicle": self.vehicle_id, "source": self.source, "run": self.run, "connected": self.connected,
@@ -515,10 +533,9 @@ class Sender:
         return f"{', '.join(eps)} ({self.config.mode})"
 
     def _discard_queue(self) -> None:
-        n = len(self._queue)
-        for _ in range(n):
-            self._queue.popleft()
-        self.dropped += n
+        q = self._queue
+        while q:
+            self.dropped += len(q.popleft()[2])
 
     def _connect(self):
         import zenoh
@@ -571,7 +588,7 @@ class Sender:
     def _serve(self, pubs) -> None:
         next_beat = time.monotonic() + (self._status_period or math.inf)
         while True:
-            self._wake.wait(min(1.0, max(0.0, next_beat - time.monotonic())))
+            self._wake.wait(min(self._poll or 1.0, max(0.0, next_beat - time.monotonic())))
             self._wake.clear()
             stopping = self._stop.is_set()
             self._drain(pubs)
@@ -585,16 +602,17 @@ class Sender:
 
     def _drain(self, pubs) -> None:
         q = self._queue
-        for _ in range(len(q)):
-            topic, t, wall, raw = q.popleft()
-            if topic == "status":
-                self._status = {**(self._status or {f: None for f, *_ in SCHEMA["status"]}), **raw}
-                self._status_t = t
-                raw = self._status
-            self._publish(pubs, topic, t, wall, self._bodies[topic](raw))
-            # Give the GIL back between samples so a caller waiting for it (the control loop) waits at most one
-            # sample's encoding, not a whole backlog's.
-            time.sleep(0)
+        while q:
+            t, wall, samples = q.popleft()
+            for topic, raw in samples:
+                if topic == "status":
+                    self._status = {**(self._status or {f: None for f, *_ in SCHEMA["status"]}), **raw}
+                    self._status_t = t
+                    raw = self._status
+                self._publish(pubs, topic, t, wall, self._bodies[topic](raw))
+                # Give the GIL back between samples so a caller waiting for it (the control loop) waits at most
+                # one sample's encoding, not a whole backlog's.
+                time.sleep(0)
 
     def _publish(self, pubs, topic: str, t, wall: float, body: dict) -> None:
         seq = self._seq[topic]

@@ -50,9 +50,9 @@ def test_defaults_stay_on_this_machine():
 
 def test_a_full_section_parses():
     cfg = parse({"enabled": False, "vehicle_id": "uav-2", "mode": "peer", "connect": ["tcp/127.0.0.1:7000"],
-                 "listen": ["tcp/127.0.0.1:0", "tcp/[::1]:7001"], "queue": 64,
+                 "listen": ["tcp/127.0.0.1:0", "tcp/[::1]:7001"], "queue": 64, "flush_interval": 0,
                  "rates": {"state": 100, "timing": 0}})
-    assert (cfg.enabled, cfg.vehicle_id, cfg.mode, cfg.queue) == (False, "uav-2", "peer", 64)
+    assert (cfg.enabled, cfg.vehicle_id, cfg.mode, cfg.queue, cfg.flush_interval) == (False, "uav-2", "peer", 64, 0)
     assert cfg.listen == ("tcp/127.0.0.1:0", "tcp/[::1]:7001")
     assert cfg.rates["state"] == 100 and cfg.rates["timing"] == 0 and cfg.rates["control"] == 250
 
@@ -76,6 +76,8 @@ def test_a_full_section_parses():
     ({"listen": ["tcp/127.0.0.1:7448"]}, "telemetry.listen", "client does not listen"),
     ({"enabled": "yes"}, "telemetry.enabled", "true or false"),
     ({"queue": 0}, "telemetry.queue", ">= 1"),
+    ({"flush_interval": -0.01}, "telemetry.flush_interval", ">= 0"),
+    ({"flush_interval": 5}, "telemetry.flush_interval", "<= 1"),
 ])
 def test_config_errors_name_the_key(table, key, words):
     k, msg = error_key(table)

@@ -139,7 +139,8 @@ def test_one_publisher_three_monitors_each_get_99_percent_at_250_hz():
 def test_a_monitor_that_joins_late_sees_the_data_and_the_repeated_status():
     ep = f"tcp/127.0.0.1:{free_port()}"
     with router(ep):
-        pub = TelemetryPublisher(cfg(ep, rates={"status": 5.0, "timing": 10.0}), "late")
+        # flush_interval = 0: the loop wakes the sender at every step (the other hand-off; the default polls).
+        pub = TelemetryPublisher(cfg(ep, rates={"status": 5.0, "timing": 10.0}, flush_interval=0.0), "late")
         try:
             pub.status(link="up", session="active", mode="offboard", armed=True)
             loop = Loop(pub)
