@@ -71,6 +71,16 @@ def bench_core(args) -> int:
 TARGETS = {"core": bench_core}
 
 
+def bench_telemetry(args) -> int:
+    """Telemetry publishing inside a 250 Hz control loop (companion/telemetry_bench.py)."""
+    from companion.telemetry_bench import run
+
+    return run(args)
+
+
+TARGETS["telemetry"] = bench_telemetry
+
+
 def add_parser(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks and target checks (see docs/performance.md)")
     b.add_argument("target", nargs="?", default="core", choices=sorted(TARGETS))
