@@ -20,6 +20,7 @@ from pathlib import Path
 from slungload.link import mavlink, open_link
 
 ROOT = Path(__file__).resolve().parent.parent
+STATE_TYPES = frozenset(("LOCAL_POSITION_NED", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "DEBUG_VECT"))
 
 
 def free_port(kind: str = "udp") -> int:
@@ -201,15 +202,25 @@ class Client:
                                                               thrust))
 
     def wait_state_set(self, timeout: float = 10.0) -> dict:
-        """The messages of one complete state set (up to and including its PAYLOAD DEBUG_VECT), by type."""
+        """The messages of one complete state set (up to and including its PAYLOAD DEBUG_VECT), by type.
+
+        They are taken out of the inbox; other messages (STATUSTEXT, COMMAND_ACK...) stay for `wait`.
+        """
         deadline = time.monotonic() + timeout
         out = {}
         while True:
-            while self.inbox:
-                m = self.inbox.pop(0)
-                out[m.get_type()] = m
-                if m.get_type() == "DEBUG_VECT":
-                    return out
+            keep = []
+            inbox = self.inbox
+            for i, m in enumerate(inbox):
+                t = m.get_type()
+                if t in STATE_TYPES:
+                    out[t] = m
+                    if t == "DEBUG_VECT":
+                        self.inbox = keep + inbox[i + 1:]
+                        return out
+                else:
+                    keep.append(m)
+            self.inbox = keep
             left = deadline - time.monotonic()
             self._check_alive()
             if left <= 0:

@@ -39,6 +39,7 @@ def ap(tmp_path):
 def every_step(c):
     for mid in STATE_IDS:
         assert c.set_interval(mid, 1000).result == m.MAV_RESULT_ACCEPTED
+    c.wait("DEBUG_VECT")  # each stream is sent once at once when requested; PAYLOAD is the last of them
     c.clear()
 
 
