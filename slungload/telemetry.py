@@ -65,6 +65,8 @@ RETRY_S = 1.0  # between attempts to open a client session when no router answer
 
 STATE_FIELDS = ("x", "xd", "z", "zd", "theta", "thetad", "alpha", "alphad")
 STATE_UNITS = ("m", "m/s", "m", "m/s", "rad", "rad/s", "rad", "rad/s")
+STATE_MEANINGS = ("position, forward", "velocity, forward", "altitude, up", "climb rate", "pitch angle",
+                  "pitch rate", "cable (payload) angle", "cable angle rate")
 CONTROL_FIELDS = ("u1", "tau", "s", "sigma", "e_F", "e_z", "sat_u1", "sat_tau")
 DIST_FIELDS = ("dist_fx", "dist_fz", "dist_tau")
 
@@ -82,8 +84,7 @@ HEADER = (
     ("wall", "number", "s", "Unix time when the publisher handed the sample over"),
 )
 SCHEMA = {
-    "state": tuple((f, "number", u, "estimated state the controller acted on (paper frame: x forward, z up)")
-                   for f, u in zip(STATE_FIELDS, STATE_UNITS)),
+    "state": tuple((f, "number", u, m) for f, u, m in zip(STATE_FIELDS, STATE_UNITS, STATE_MEANINGS)),
     "reference": (
         ("F_d", f"number[{F_ORDER + 1}]", "m, m/s, ..., m/s^6", "flat-output reference F_d and its derivatives 1..6"),
         ("z_d", f"number[{Z_ORDER + 1}]", "m, m/s, m/s^2, m/s^3", "altitude reference z_d and its derivatives 1..3"),
@@ -117,8 +118,7 @@ SCHEMA = {
         ("text", "string", "", "what happened"),
         ("severity", "string", "", "one of " + ", ".join(SEVERITIES)),
     ),
-    "truth": tuple((f, "number", u, "true state of the simulated vehicle (paper frame)")
-                   for f, u in zip(STATE_FIELDS, STATE_UNITS)) + (
+    "truth": tuple((f, "number", u, f"true {m}") for f, u, m in zip(STATE_FIELDS, STATE_UNITS, STATE_MEANINGS)) + (
         ("dist_fx", "number", "N", "disturbance force along x on the body (null if not given)"),
         ("dist_fz", "number", "N", "disturbance force along z on the body (null if not given)"),
         ("dist_tau", "number", "N m", "disturbance pitch torque (null if not given)"),

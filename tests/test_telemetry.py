@@ -5,7 +5,9 @@ import argparse
 import ast
 import json
 import math
+import re
 import tomllib
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +22,7 @@ from slungload.config import Section
 from slungload.errors import ConfigError
 from slungload.references import REF_SIZE
 from slungload.telemetry import (
-    DEFAULT_ENDPOINT, SCHEMA, SCHEMA_VERSION, Decimator, PayloadError, TelemetryConfig, add_arguments,
+    DEFAULT_ENDPOINT, HEADER, SCHEMA, SCHEMA_VERSION, Decimator, PayloadError, TelemetryConfig, add_arguments,
     apply_arguments, check_endpoint, control_body, decode, encode, parse_section, reference_body, state_body,
     truth_body, zenoh_config,
 )
@@ -347,3 +349,20 @@ def test_a_file_that_is_not_a_recording_is_refused(tmp_path):
     bad.write_text("hello\n")
     with pytest.raises(CompanionError, match="neither a run directory nor a telemetry recording"):
         convert(bad)
+
+
+def test_docs_list_every_schema_field_and_config_key():
+    text = (ROOT / "docs" / "telemetry.md").read_text()
+    sections = re.split(r"^### ", text, flags=re.M)
+
+    def rows(section):
+        return set(re.findall(r"^\| `([A-Za-z_0-9.]+)` \|", section, flags=re.M))
+
+    by_topic = {s.split()[0].strip("`:"): rows(s.split("\n## ")[0]) for s in sections[1:]}
+    assert {f for f, *_ in HEADER} <= by_topic["Every"]
+    for topic, spec in SCHEMA.items():
+        assert {f for f, *_ in spec} == by_topic[topic], topic
+    keys = rows(text.split("## Configuration")[1].split("\n## ")[0])
+    expected = {f.name for f in fields(TelemetryConfig) if f.name != "rates"} | \
+        {f"rates.{t}" for t in TelemetryConfig().rates}
+    assert keys == expected
