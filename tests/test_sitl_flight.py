@@ -301,3 +301,19 @@ def test_malformed_crc_unknown_and_wrong_target_input_is_counted(run):
     assert int_param(c, "SIM_CNT_TARGET") == 1
     st = c.lockstep(1, hover_law())
     assert st["DEBUG_VECT"].time_usec == 4000  # only our own setpoint advanced the clock
+
+
+def test_ardupilot_default_guid_options_take_thrust_as_climb_rate(run):
+    c, p, _ = run(airborne("ardupilot"))
+    every_step(c)
+    assert c.param("GUID_OPTIONS").param_value == 0.0  # ArduPilot's default: bit 3 clear
+    assert c.set_mode_ardupilot(4).result == m.MAV_RESULT_ACCEPTED
+    level = (1.0, 0.0, 0.0, 0.0)
+    for _ in range(500):  # 2 s at thrust 0.75: half of WPNAV_SPEED_UP (2.5 m/s) up
+        c.attitude(level, 0.75)
+        st = c.wait_state_set()
+    assert st["LOCAL_POSITION_NED"].vz == pytest.approx(-1.25, abs=0.05)
+    for _ in range(500):
+        c.attitude(level, 0.5)  # 0.5: hold the climb rate at zero
+        st = c.wait_state_set()
+    assert st["LOCAL_POSITION_NED"].vz == pytest.approx(0.0, abs=0.05)

@@ -2,6 +2,7 @@
 
 import math
 import struct
+import time
 
 import pytest
 from pymavlink import mavutil
@@ -174,6 +175,7 @@ def test_timesync_and_system_time(px4):
     px4.send(m.MAVLink_timesync_message(0, 42))
     ts = px4.wait("TIMESYNC", lambda t: t.ts1 == 42)
     assert ts.tc1 == 10 * 2_000_000  # 10 periods of 2 ms, in ns
+    px4.clear()
     assert px4.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_SYSTEM_TIME).result == m.MAV_RESULT_ACCEPTED
     assert px4.wait("SYSTEM_TIME").time_boot_ms == 20
 
@@ -246,3 +248,47 @@ def test_ardupilot_modes_set_mode_message_and_legacy_ack(ap):
 def test_mission_list_is_empty_for_ground_stations(px4):
     px4.send(m.MAVLink_mission_request_list_message(1, 1, 0))
     assert px4.wait("MISSION_COUNT").count == 0
+
+
+@pytest.mark.parametrize("personality,mode", [("px4", "POSCTL"), ("ardupilot", "LOITER")])
+def test_a_pymavlink_ground_station_connects_downloads_sets_changes_mode_and_arms(tmp_path, personality, mode):
+    from sitl.harness import SitlProcess, write_config
+
+    gcs = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190)
+    port = gcs.port.getsockname()[1]
+    cfg = write_config(tmp_path / "s.toml", sitl=f'[sitl]\npersonality = "{personality}"\nestimator_warmup_s = 0\n')
+    with SitlProcess(["--config", cfg, "--mavlink", f"udpout:127.0.0.1:{port}"]):
+        try:
+            hb = gcs.wait_heartbeat(timeout=20)
+            assert hb is not None and gcs.target_system == 1
+            gcs.param_fetch_all()
+            deadline = time.monotonic() + 20
+            while len(downloaded(gcs)) < announced(gcs):
+                assert time.monotonic() < deadline, "parameter download incomplete"
+                gcs.recv_match(blocking=True, timeout=0.5)
+            name = "COM_OF_LOSS_T" if personality == "px4" else "GUID_TIMEOUT"
+            gcs.param_set_send(name, 2.0)
+            v = gcs.recv_match(type="PARAM_VALUE", condition=f"PARAM_VALUE.param_id=='{name}'", blocking=True,
+                               timeout=10)
+            assert v is not None and v.param_value == pytest.approx(2.0)
+            gcs.set_mode(mode)  # by name, as MAVProxy does
+            deadline = time.monotonic() + 20
+            while gcs.flightmode != mode:
+                assert time.monotonic() < deadline, f"still in {gcs.flightmode}"
+                gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+            gcs.arducopter_arm()
+            gcs.motors_armed_wait()  # returns once a heartbeat says armed
+            assert gcs.motors_armed()
+        finally:
+            gcs.close()
+
+
+def downloaded(gcs):
+    state = gcs.param_state.get((1, 1))
+    return state.params if state is not None else {}
+
+
+def announced(gcs):
+    """param_count as the vehicle announced it (every PARAM_VALUE carries it); large until one came."""
+    pv = gcs.messages.get("PARAM_VALUE")
+    return pv.param_count if pv is not None else 10**6

@@ -1,0 +1,83 @@
+"""Test helpers: start the SITL and the companion as real processes on loopback, and always stop them."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+ENV = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
+
+
+@contextmanager
+def sitl(config, *endpoints: str, clock: str = "lockstep", extra=(), log_dir=None):
+    """A SITL child process; yields the Popen; stopped by its pid on every exit path."""
+    cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--clock", clock, *extra]
+    for ep in endpoints:
+        cmd += ["--mavlink", ep]
+    if log_dir is not None:
+        cmd += ["--log", str(log_dir)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(0.3)
+        if proc.poll() is not None:
+            raise RuntimeError(f"the SITL exited at start: {proc.stderr.read()}")
+        yield proc
+    finally:
+        stop(proc)
+
+
+def companion(*args: str, timeout: float = 300.0, background: bool = False):
+    """Run `companion ARGS`; return the CompletedProcess (or the Popen with background=True)."""
+    cmd = [sys.executable, "-m", "companion.cli", *args]
+    if background:
+        return subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+@contextmanager
+def pty_pair():
+    """Two linked ptys from socat: yields (path_a, path_b); socat is killed on every exit path."""
+    proc = subprocess.Popen(["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"], stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        paths = []
+        deadline = time.monotonic() + 10
+        while len(paths) < 2:
+            if time.monotonic() > deadline:
+                raise RuntimeError("socat did not report its ptys")
+            line = proc.stderr.readline()
+            m = re.search(r"PTY is (\S+)", line)
+            if m:
+                paths.append(m.group(1))
+        yield paths[0], paths[1]
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()

@@ -1,0 +1,290 @@
+"""Companion and SITL as real processes on loopback: lockstep flights against the offline simulator,
+each setpoint adapter, the serial path over a pty pair, a SITL that dies, a companion that is killed,
+stale state, bad arguments.
+
+Tolerances (docs/mavlink.md): in lockstep the flight is the offline simulation with the state quantized to
+float32 on the wire, so the improved controller's metrics agree with the offline ones to 1 % and its state
+to 1e-5 (the thrust's total variation, a sum of step-to-step jitter, to 30 %); the paper's sign law amplifies those differences into a different chattering sequence, so its
+metrics agree to 10 % before the disturbances (after them it loses sliding in both, as docs/results.md shows).
+"""
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from companion import simulate
+from companion.cli import load_scenario
+from companion.mavlink.session import EXIT_LINK_LOST
+from tests.procs import ROOT, companion, free_udp_port, pty_pair, sitl, stop
+
+CONFIGS = ROOT / "configs"
+
+
+def summary(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def flight_log(run_dir: Path) -> np.ndarray:
+    return np.loadtxt(run_dir / "log.csv", delimiter=",", skiprows=1, ndmin=2)
+
+
+def config_with(tmp_path: Path, base: str, extra: str = "", replace: dict | None = None) -> Path:
+    text = (CONFIGS / f"{base}.toml").read_text()
+    for old, new in (replace or {}).items():
+        assert old in text, old
+        text = text.replace(old, new)
+    p = tmp_path / f"{base}-test.toml"
+    p.write_text(text + "\n" + extra)
+    return p
+
+
+def fly(config: Path, run_dir: Path, *args: str, clock="lockstep", sitl_extra=(), timeout=300.0):
+    port = free_udp_port()
+    with sitl(config, f"udpin:127.0.0.1:{port}", clock=clock, extra=sitl_extra):
+        flags = ["--lockstep"] if clock == "lockstep" else []
+        return companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(config), "--log",
+                         str(run_dir), *flags, *args, timeout=timeout)
+
+
+@pytest.mark.parametrize("name", ["improved", "paper"])
+def test_lockstep_flight_matches_the_offline_simulator(tmp_path, name):
+    duration = 60.0  # through the disturbances that start at 50 s
+    r = fly(CONFIGS / f"{name}.toml", tmp_path, "--duration", str(duration))
+    assert r.returncode == 0, r.stderr
+    flown = summary(tmp_path)
+    assert flown["outcome"] == {"result": "ok"}
+    offline = simulate.run(load_scenario(str(CONFIGS / f"{name}.toml")), duration=duration).summary
+    if name == "improved":
+        for key in ("e_F_rms_before_m", "e_F_rms_after_m", "e_z_rms_m", "alpha_max_abs_rad", "u1_min_N", "u1_max_N"):
+            assert flown[key] == pytest.approx(offline[key], rel=0.01), key
+        # Total variation sums step-to-step jitter: float32 altitude (0.24 um at 2 m) through the altitude
+        # loop's gain adds about 1e-4 N a step.
+        assert flown["u1_total_variation_N_per_s"] == pytest.approx(offline["u1_total_variation_N_per_s"], rel=0.3)
+        log = flight_log(tmp_path)
+        ref = simulate.run(load_scenario(str(CONFIGS / f"{name}.toml")), duration=duration).log
+        n = int(duration * 1000)
+        np.testing.assert_allclose(log[:n, 1:9], ref[:n, 1:9], atol=1e-5)
+        np.testing.assert_allclose(log[:n, 0], ref[:n, 0], atol=1e-9)  # same control steps, same times
+    else:
+        for key in ("e_F_rms_before_m", "e_z_rms_before_m", "alpha_max_abs_rad"):
+            assert flown[key] == pytest.approx(offline[key], rel=0.1), key
+        assert flown["u1_total_variation_N_per_s"] > 1e3  # the sign law chatters through MAVLink too
+    assert flown["loop"]["refused_setpoints"] == 0 and flown["loop"]["skipped_stale"] == 0
+    assert (tmp_path / "session.tlog").stat().st_size > 1000
+
+
+ARDUPILOT = '\n[sitl.hold]\nguid_options = 8\n'
+
+
+@pytest.mark.parametrize("setpoint,personality", [("actuator", "px4"), ("rates", "px4"), ("attitude", "px4"),
+                                                  ("rates", "ardupilot"), ("attitude", "ardupilot")])
+def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp_path, setpoint, personality):
+    cfg = config_with(tmp_path, "demo", ARDUPILOT if personality == "ardupilot" else "",
+                      {'personality = "px4"': f'personality = "{personality}"'})
+    r = fly(cfg, tmp_path / "run", "--setpoint", setpoint, "--duration", "12")
+    assert r.returncode == 0, r.stderr
+    s = summary(tmp_path / "run")
+    assert s["setpoint"] == setpoint and s["autopilot"] == personality
+    # Through the autopilot's inner loops the flat output still tracks to the millimetre.
+    assert s["e_F_rms_before_m"] < 5e-3, s["e_F_rms_before_m"]
+    assert s["e_z_rms_before_m"] < 5e-3
+    assert s["outcome"] == {"result": "ok"} and "LAND" in s["left_vehicle"]
+
+
+def test_ardupilot_without_thrust_option_is_refused(tmp_path):
+    cfg = config_with(tmp_path, "demo", "", {'personality = "px4"': 'personality = "ardupilot"'})
+    r = fly(cfg, tmp_path / "run", "--setpoint", "rates", "--duration", "2")
+    assert r.returncode == 1
+    assert "GUID_OPTIONS" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_serial_link_over_a_pty_pair(tmp_path):
+    cfg = CONFIGS / "demo.toml"
+    with pty_pair() as (a, b), sitl(cfg, a, extra=["--baud", "921600"]):
+        r = companion("run", "--connect", b, "--baud", "921600", "--config", str(cfg), "--log", str(tmp_path),
+                      "--lockstep", "--duration", "4", timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "link budget" in r.stderr
+    s = summary(tmp_path)
+    assert s["e_F_rms_before_m"] < 1e-3 and s["loop"]["steps"] >= 2000
+
+
+def test_link_budget_refuses_a_slow_serial_link(tmp_path):
+    with pty_pair() as (a, b):
+        r = companion("run", "--connect", b, "--baud", "57600", "--config", str(CONFIGS / "demo.toml"),
+                      "--log", str(tmp_path), "--lockstep", timeout=60)
+    assert r.returncode == 2
+    assert "link budget" in r.stderr and "at most" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_sitl_that_dies_mid_flight_is_reported(tmp_path):
+    cfg = CONFIGS / "demo.toml"
+    port = free_udp_port()
+    with sitl(cfg, f"udpin:127.0.0.1:{port}", clock="realtime") as proc:
+        comp = companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(cfg), "--log",
+                         str(tmp_path), "--duration", "30", background=True)
+        try:
+            wait_line(comp, "OFFBOARD: flying", 60)
+            time.sleep(1.0)
+            proc.kill()  # the SITL dies
+            _, err = comp.communicate(timeout=60)
+        finally:
+            stop(comp)
+    assert comp.returncode == EXIT_LINK_LOST, err
+    assert "link lost" in err and "Traceback" not in err
+    assert summary(tmp_path)["outcome"]["result"] == "error"
+
+
+def wait_line(proc, words: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if words in line:
+            return
+        if not line and proc.poll() is not None:
+            raise AssertionError(f"the companion exited ({proc.returncode}) before {words!r}")
+    raise AssertionError(f"{words!r} not seen within {timeout} s")
+
+
+def gcs(port: int):
+    """A ground station on the SITL's second port: says hello so the SITL learns where to send."""
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+    conn.port.bind(("127.0.0.1", 0))
+    conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    return conn
+
+
+def wait_mode(conn, wanted: str, timeout: float) -> float:
+    """Read every message (no recv_match) until the heartbeat shows `wanted`; return the wall time."""
+    deadline = time.monotonic() + timeout
+    last = conn.mav.heartbeat_encode(0, 0, 0, 0, 0)
+    while time.monotonic() < deadline:
+        m = conn.recv_msg()
+        if m is None:
+            time.sleep(0.002)
+            if time.monotonic() > getattr(wait_mode, "_hb", 0):
+                conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                wait_mode._hb = time.monotonic() + 1
+            continue
+        if m.get_type() == "HEARTBEAT" and m.autopilot != mavutil.mavlink.MAV_AUTOPILOT_INVALID:
+            last = m
+            if mavutil.mode_string_v10(m) == wanted:
+                return time.monotonic()
+    raise AssertionError(f"mode {wanted} not seen within {timeout} s (last {mavutil.mode_string_v10(last)})")
+
+
+def test_a_companion_killed_mid_flight_leaves_the_sitl_in_its_failsafe(tmp_path):
+    cfg = CONFIGS / "demo.toml"
+    p1, p2 = free_udp_port(), free_udp_port()
+    with sitl(cfg, f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}", clock="realtime"):
+        station = gcs(p2)
+        comp = companion("run", "--connect", f"udpout:127.0.0.1:{p1}", "--config", str(cfg), "--log",
+                         str(tmp_path), "--duration", "60", background=True)
+        try:
+            wait_mode(station, "OFFBOARD", 60)
+            time.sleep(1.0)
+            comp.send_signal(signal.SIGKILL)  # no goodbye: the setpoints just stop
+            killed = time.monotonic()
+            held = wait_mode(station, "LOITER", 10)
+            assert held - killed >= 0.8  # COM_OF_LOSS_T = 1 s of silence first
+            wait_mode(station, "LAND", 20)  # then PX4 lands
+        finally:
+            stop(comp)
+            station.close()
+
+
+def test_sigterm_leaves_the_vehicle_safe(tmp_path):
+    cfg = CONFIGS / "demo.toml"
+    p1, p2 = free_udp_port(), free_udp_port()
+    with sitl(cfg, f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}", clock="realtime"):
+        station = gcs(p2)
+        comp = companion("run", "--connect", f"udpout:127.0.0.1:{p1}", "--config", str(cfg), "--log",
+                         str(tmp_path), "--duration", "60", background=True)
+        try:
+            wait_mode(station, "OFFBOARD", 60)
+            time.sleep(0.5)
+            comp.send_signal(signal.SIGTERM)
+            _, err = comp.communicate(timeout=30)
+            assert comp.returncode == 130, err
+            assert "Traceback" not in err
+            wait_mode(station, "LOITER", 5)  # mission.on_error = hold, asked for before it exited
+        finally:
+            stop(comp)
+            station.close()
+    s = summary(tmp_path)
+    assert s["outcome"]["result"] == "interrupted" and "LOITER" in s["left_vehicle"]
+    assert s["loop"]["steps"] > 100
+
+
+def test_stale_state_means_no_commands(tmp_path):
+    cfg = CONFIGS / "demo.toml"
+    p1, p2 = free_udp_port(), free_udp_port()
+    with sitl(cfg, f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}", clock="realtime"):
+        station = gcs(p2)
+        comp = companion("run", "--connect", f"udpout:127.0.0.1:{p1}", "--config", str(cfg), "--log",
+                         str(tmp_path), "--duration", "60", background=True)
+        try:
+            wait_mode(station, "OFFBOARD", 60)
+            time.sleep(1.0)
+            # Stop the payload-angle stream on every link (the SITL's default stream rate parameter).
+            station.mav.param_set_send(1, 1, b"SIM_SR_PAYLOAD", 0.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+            _, err = comp.communicate(timeout=60)
+        finally:
+            stop(comp)
+            station.close()
+    assert comp.returncode == 1 and "stale state" in err and "Traceback" not in err
+    # No setpoint left the companion more than a period after the last payload sample arrived.
+    tlog = mavutil.mavlink_connection(str(tmp_path / "session.tlog"))
+    last_payload = last_setpoint_after_engage = None
+    while True:
+        m = tlog.recv_msg()
+        if m is None:
+            break
+        t = getattr(m, "_timestamp", 0.0)
+        if m.get_type() == "DEBUG_VECT":
+            last_payload = t
+        elif m.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
+            last_setpoint_after_engage = t
+    assert last_payload is not None and last_setpoint_after_engage is not None
+    assert last_setpoint_after_engage <= last_payload + 0.06  # stale_after_s = 0.05
+
+
+@pytest.mark.parametrize("args,code,words", [
+    (["--connect", "udpbcast:127.0.0.1:14550"], 2, "not supported"),
+    (["--connect", "udpout:10.0.0.1:14550"], 2, "not a loopback address"),
+    (["--connect", "udpout:127.0.0.1:notaport"], 2, "port"),
+    (["--duration", "-1"], 2, "--duration"),
+    (["--setpoint", "torque"], 2, "--setpoint"),
+])
+def test_bad_arguments_get_clear_errors(tmp_path, args, code, words):
+    base = {"--connect": "udpout:127.0.0.1:9", "--config": str(CONFIGS / "demo.toml"), "--log": str(tmp_path)}
+    argv = []
+    for k, v in base.items():
+        if k not in args:
+            argv += [k, v]
+    r = companion("run", *argv, *args, timeout=60)
+    assert r.returncode == code, r.stderr
+    assert words in r.stderr and "Traceback" not in r.stderr
+
+
+def test_no_autopilot_is_a_timeout_not_a_hang(tmp_path):
+    cfg = config_with(tmp_path, "demo", "\n[mavlink]\nheartbeat_timeout_s = 1.0\n")
+    r = companion("run", "--connect", f"udpout:127.0.0.1:{free_udp_port()}", "--config", str(cfg), "--log",
+                  str(tmp_path / "run"), timeout=60)
+    assert r.returncode == 5 and "heartbeat" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_bad_config_fails_before_connecting(tmp_path):
+    cfg = config_with(tmp_path, "demo", "\n[mavlink]\nsetpoint = \"torque\"\n")
+    r = companion("run", "--connect", "udpout:127.0.0.1:9", "--config", str(cfg), "--log", str(tmp_path / "r"),
+                  timeout=60)
+    assert r.returncode == 2 and "mavlink.setpoint" in r.stderr and "Traceback" not in r.stderr
