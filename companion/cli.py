@@ -74,7 +74,8 @@ def print_key_metrics(s: dict) -> None:
         print(f"  u1 in [{s['u1_min_N']:.2f}, {s['u1_max_N']:.2f}] N, total variation "
               f"{s['u1_total_variation_N_per_s']:.1f} N/s;  max |tau| {s['tau_max_abs_Nm']:.4f} N m")
     if s.get("real_time_factor"):
-        print(f"  wall {s['wall_time_s']:.3f} s, {s['real_time_factor']:.0f}x real time ({s.get('backend', '')})")
+        backend = f" ({s['backend']})" if s.get("backend") else ""
+        print(f"  wall {s['wall_time_s']:.3f} s, {s['real_time_factor']:.0f}x real time{backend}")
 
 
 def cmd_report(args) -> int:
@@ -102,9 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-animation", action="store_true")
     r.set_defaults(func=cmd_report)
 
-    from companion import bench, results, runner
+    from companion import bench, demo, results, runner
 
     runner.add_parser(sub)
+    demo.add_parser(sub)
     bench.add_parser(sub)
     results.add_parser(sub)
 

@@ -19,6 +19,7 @@ import numpy as np
 from slungload.contract import PAYLOAD_NAME  # noqa: F401  (the contract the state comes from)
 from slungload.errors import CompanionError
 from slungload.link import mavlink, open_link, parse_endpoint
+from slungload.references import GridReference
 
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
@@ -29,6 +30,8 @@ from companion.memtlog import MemoryTlog
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
 
+# Streams a companion does not need at the control rate; turned off so neither side spends time on them.
+UNUSED_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU)
 STATE_STREAMS = (("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAV_DATA_STREAM_POSITION),
                  ("ATTITUDE", mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAV_DATA_STREAM_EXTRA1),
                  ("DEBUG_VECT", mavlink.MAVLINK_MSG_ID_DEBUG_VECT, None))
@@ -62,6 +65,8 @@ def inner_loop_model(session: Session, scn, ms) -> InnerLoopModel:
 
 
 def request_streams(session: Session, rate_hz: float) -> None:
+    for msg_id in UNUSED_STREAMS:
+        session.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)  # a refusal changes nothing
     for name, msg_id, legacy in STATE_STREAMS:
         if session.request_message_interval(msg_id, rate_hz):
             continue
@@ -114,8 +119,8 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     tlog = MemoryTlog()
-    link = open_link(endpoint, source_system=ms.system_id, source_component=ms.component_id, baud=args.baud,
-                     tlog=tlog)
+    link = open_link(endpoint, source_system=ms.system_id, source_component=ms.component_id, baud=args.baud)
+    link.tlog = tlog  # in memory during the flight, written at the end
     session = Session(link, ms, on_event=lambda text, sev: say(f"autopilot: {text}"))
     log = FlightLog(FLIGHT_COLUMNS)
     loop = None
@@ -162,7 +167,9 @@ def run(args) -> int:
             raise SessionError("mission.start = airborne but the vehicle is not armed")
         say(f"streaming setpoints for {mission.preroll_s:g} s before {MODES[kind]['offboard']}")
         stream_for(session, neutral, mission.preroll_s, args.lockstep)
-        loop = FlightLoop(session, controller, scn.reference, adapter, scn.model.as_array(), args.lockstep, log)
+        reference = GridReference(scn.reference, rate, duration + 5.0)
+        loop = FlightLoop(session, controller, reference, adapter, scn.model.as_array(), args.lockstep, log)
+        loop.duration = duration
         session.on_state = loop  # from the mode request on, every state set is the controller's
         try:
             session.set_mode(MODES[kind]["offboard"])
@@ -204,16 +211,20 @@ def run(args) -> int:
                 left = f"could not leave offboard: {exc}"
             say(left)
         link.close()
-        write_flight(out, scn, log, loop, session, tlog, outcome, setpoint, left)
+        wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
+        write_flight(out, scn, log, loop, session, tlog, outcome, setpoint, left, duration, wall)
         say(f"wrote {out}")
+
     return code
 
 
 def write_flight(out: Path, scn, log: FlightLog, loop, session: Session, tlog: MemoryTlog, outcome: dict,
-                 setpoint: str, left) -> None:
+                 setpoint: str, left, duration: float, wall_s: float | None) -> None:
     arr = log.array()
     write_log(out / "log.csv", arr, FLIGHT_COLUMNS)
-    summary = summarize(arr[:, : len(FLIGHT_COLUMNS) - 2], scn.disturbance_start) if len(arr) > 1 else {}
+    # Metrics over the mission (the log goes on while the mode change after it is pending).
+    mission = arr[arr[:, 0] <= duration + 1e-9] if len(arr) else arr
+    summary = summarize(mission[:, : len(FLIGHT_COLUMNS) - 2], scn.disturbance_start) if len(mission) > 1 else {}
     summary.update({
         "name": scn.name, "config": scn.path, "controller": scn.controller.type,
         "controller_rate_hz": scn.controller.rate_hz, "setpoint": setpoint, "autopilot": session.autopilot,
@@ -221,6 +232,9 @@ def write_flight(out: Path, scn, log: FlightLog, loop, session: Session, tlog: M
         "loop": loop.stats.as_dict() if loop is not None else None,
         "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
         "timesync_offset_ns": session.timesync.offset_ns,
+        "flight_s": float(mission[-1, 0]) if len(mission) else 0.0,
+        "wall_time_s": wall_s,
+        "real_time_factor": (float(mission[-1, 0]) / wall_s) if wall_s and len(mission) else None,
     })
     write_summary(out / "summary.json", summary)
     tlog.save(out / "session.tlog")

@@ -117,3 +117,24 @@ class Reference:
     def sample(self, t: float) -> np.ndarray:
         """One sample at time `t`, shape (REF_SIZE,)."""
         return self.table([t])[0]
+
+
+class GridReference:
+    """A reference tabulated on the control grid t = k / rate: a control loop samples it by lookup.
+
+    Times off the grid (or past its end) are computed exactly, so lookups are
+    an optimisation, never an approximation.
+    """
+
+    def __init__(self, reference: Reference, rate_hz: float, duration: float):
+        self.reference = reference
+        self.rate_hz = float(rate_hz)
+        n = int(math.ceil(duration * rate_hz)) + 2
+        self._table = reference.table(np.arange(n) / self.rate_hz)
+
+    def sample(self, t: float) -> np.ndarray:
+        x = t * self.rate_hz
+        k = int(round(x))
+        if 0 <= k < self._table.shape[0] and abs(x - k) < 1e-6:
+            return self._table[k]
+        return self.reference.sample(t)

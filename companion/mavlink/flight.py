@@ -76,11 +76,15 @@ class FlightLoop:
         self.stats = LoopStats()
         self.last_rx: float | None = None
         self.stop_reason: str | None = None
+        self.duration = math.inf  # the mission length: wall_end marks when the loop got there
+        self.wall_start: float | None = None
+        self.wall_end: float | None = None
         self._xref = np.zeros(8)
 
     def __call__(self, t_ap: float, t_rx: float, state: np.ndarray) -> None:
         if self.t0 is None:
             self.t0 = t_ap
+            self.wall_start = self.clock()
         t = t_ap - self.t0
         if not self.lockstep and self.session.assembler.stale_sources(self.clock()):
             self.stats.skipped_stale += 1
@@ -112,6 +116,8 @@ class FlightLoop:
         if not self.lockstep and period > 1.5 * self.period:
             st.missed += 1
         self.t = t
+        if self.wall_end is None and t >= self.duration - 0.5 * self.period:
+            self.wall_end = t_sent
         self.log.append((t, *state, cmd.u1, cmd.tau, NAN, NAN, NAN, ref[REF_F] + cmd.e_F, ref[REF_F], ref[REF_Z],
                          cmd.e_F, cmd.e_z, cmd.s, cmd.sigma, latency, period))
         if self.telemetry is not None:

@@ -83,6 +83,8 @@ class Session:
         # Called with (t_autopilot, t_received, state) for each new complete state set: the mission swaps it
         # (idle keep-alive in lockstep, pre-roll stream, the control loop).
         self.on_state = None
+        # Busy-poll instead of sleeping in select(): in lockstep each wake-up costs more than the step.
+        self.spin = False
 
     # --- the reader -------------------------------------------------------------------------------------------
     @property
@@ -96,7 +98,11 @@ class Session:
     def pump(self, timeout: float = 0.0) -> int:
         """Read and dispatch what has arrived (waiting at most `timeout` s for the first); return the count."""
         msgs = self.link.poll()
-        if not msgs and timeout > 0:
+        if not msgs and timeout > 0 and self.spin:
+            end = time.perf_counter() + timeout
+            while not msgs and time.perf_counter() < end:
+                msgs = self.link.poll()
+        elif not msgs and timeout > 0:
             fd = self.link.fileno()
             if fd is None:
                 time.sleep(min(timeout, 0.001))

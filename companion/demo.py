@@ -1,0 +1,100 @@
+"""`companion demo`: the whole product on one machine, in one command.
+
+Starts the SITL as a child process on loopback, flies the paper's scenario
+(configs/demo.toml: the improved controller at 500 Hz, the vehicle starting
+on the reference) through the whole MAVLink path, in lockstep by default (fast
+and deterministic) or in real time, writes the flight directory and its
+report (figures and animation), and prints the key metrics next to the
+offline simulator's.  Its children are stopped on every exit path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from slungload.errors import CompanionError
+
+from companion.paths import shipped_config
+
+SITL_START_TIMEOUT_S = 20.0
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:
+    """Terminate a child by its pid, then kill it if it does not go."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
+
+
+def start_sitl(config: Path, port: int, realtime: bool, log_dir: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
+           "--clock", "realtime" if realtime else "lockstep", "--log", str(log_dir)]
+    err = open(log_dir.parent / "sitl.stderr.txt", "w")
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+
+
+def run(args) -> int:
+    from companion import report, runner, simulate
+    from companion.cli import load_scenario, print_key_metrics
+
+    config = Path(args.config) if args.config else shipped_config("demo")
+    scn = load_scenario(str(config))  # fail on a bad config before starting anything
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sitl").mkdir(exist_ok=True)
+    port = free_udp_port()
+    t0 = time.perf_counter()
+    sitl = start_sitl(config, port, args.realtime, out / "sitl")
+    try:
+        flight = argparse.Namespace(connect=f"udpout:127.0.0.1:{port}", baud=115200, config=str(config), setpoint=None,
+                                    autopilot="auto", arm=False, duration=args.duration, log=str(out),
+                                    lockstep=not args.realtime)
+        code = runner.run(flight)
+    finally:
+        stop(sitl)
+    if code != 0:
+        print(f"companion demo: the flight failed (exit {code}); see {out}/summary.json and "
+              f"{out}/sitl.stderr.txt", file=sys.stderr)
+        return code
+    t_flight = time.perf_counter() - t0
+    report.render(out)
+    import json
+
+    flown = json.loads((out / "summary.json").read_text())
+    offline = simulate.run(scn, duration=args.duration or scn.duration).summary
+    print(f"\nflown through MAVLink ({'real time' if args.realtime else 'lockstep'}, {scn.controller.rate_hz:g} Hz, "
+          f"{flown['setpoint']} setpoints, {flown['autopilot']} SITL):")
+    print_key_metrics(flown)
+    print("offline simulator, same scenario:")
+    print_key_metrics({k: v for k, v in offline.items() if k not in ("wall_time_s", "real_time_factor")})
+    loop = flown["loop"] or {}
+    if loop.get("latency_p50_s") is not None:
+        print(f"loop: {loop['steps']} steps, receive-to-send latency p50 {1e3 * loop['latency_p50_s']:.3f} ms, "
+              f"p90 {1e3 * loop['latency_p90_s']:.3f} ms, overruns {loop['overruns']}")
+    print(f"\ndemo took {time.perf_counter() - t0:.1f} s (flight {t_flight:.1f} s); figures in {out}/figures/, "
+          f"animation {out}/animation.gif, log {out}/log.csv, MAVLink session {out}/session.tlog")
+    return 0
+
+
+def add_parser(sub) -> None:
+    d = sub.add_parser("demo", help="start the SITL, fly the paper scenario over MAVLink, write the report")
+    d.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    d.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
+    d.add_argument("--duration", type=float, help="flight length [s] (default: the scenario's, 100 s)")
+    d.add_argument("--config", help=argparse.SUPPRESS)  # another scenario, for development
+    d.set_defaults(func=run)
