@@ -1,18 +1,21 @@
 """Lockstep throughput of the SITL: steps/s with the full state set streamed every step.
 
     .venv/bin/python benchmarks/sitl_lockstep.py [--steps 20000] [--repeat 5] [--rate 500] [--personality px4]
+                                                 [--cpu 0 | --cpu -1]
 
 Starts `sitl` as a child process (lockstep, udpout to this process), then
 plays a minimal pymavlink responder: it asks for LOCAL_POSITION_NED,
 ATTITUDE, ATTITUDE_QUATERNION, HIGHRES_IMU and DEBUG_VECT every step, and
 answers each complete state set (PAYLOAD last) with one
-SET_ACTUATOR_CONTROL_TARGET (a hover).  Reports steps/s p50/p90 over the
-repeats.  Timings are for docs/performance.md, never for tests.
+SET_ACTUATOR_CONTROL_TARGET (a hover).  Both processes are pinned to one
+core by default (`--cpu -1`: let the scheduler spread them over the cores).
+Reports steps/s at the p50 and p90 of the time per step over the repeats.  Timings are for docs/performance.md, never for tests.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import select
@@ -54,18 +57,14 @@ def run(args) -> list[float]:
         hover = 0.343
         sp = mavlink.MAVLink_set_actuator_control_target_message(0, 0, 1, 1, [0.0, 0.0, 0.0, hover, 0, 0, 0, 0])
         sock = link.conn.port
-        fd = sock.fileno()
+        sock.settimeout(5.0)  # blocking receive: one system call per reply
         parse = mav.parse_buffer
         for r in range(args.repeat + 1):  # the first run warms up (JIT cache, caches) and is not counted
             n = 0
             t0 = time.perf_counter()
             link.send(sp)
             while n < args.steps:
-                select.select([fd], [], [], 5.0)
-                try:
-                    data, addr = sock.recvfrom(65535)
-                except BlockingIOError:
-                    continue
+                data, addr = sock.recvfrom(65535)
                 link.conn.clients.add(addr)
                 msgs = parse(data) or ()
                 if any(m._header.msgId == 250 for m in msgs):
@@ -76,8 +75,10 @@ def run(args) -> list[float]:
             if r:
                 results.append(args.steps / dt)
             time.sleep(0.05)
+            sock.setblocking(False)
             while link.poll():
                 pass
+            sock.settimeout(5.0)
     link.close()
     return results
 
@@ -91,15 +92,18 @@ def main() -> None:
     ap.add_argument("--personality", default="px4", choices=("px4", "ardupilot"))
     ap.add_argument("--cpu", type=int, default=0, help="pin SITL and responder to this core (-1: no pinning)")
     args = ap.parse_args()
-    res = sorted(run(args))
-    p50 = statistics.median(res)
-    p90 = res[min(len(res) - 1, int(round(0.9 * (len(res) - 1))))]
-    low = res[0]
-    print(f"machine: {platform.machine()}  python {platform.python_version()}, kernels: {backend()}")
-    print(f"sitl lockstep {args.rate:g} Hz, full state set every step, {args.steps} steps x {args.repeat}: "
-          f"steps/s p50 {p50:.0f}, p90 {p90:.0f} (worst {low:.0f}); real-time factor at p50 "
-          f"{p50 / args.rate:.1f}x")
-
+    rates = run(args)
+    # Percentiles of the time per step over the repeats: p90 is the slow side.
+    per_step = sorted(1.0 / r for r in rates)
+    p50 = statistics.median(per_step)
+    p90 = per_step[min(len(per_step) - 1, int(math.ceil(0.9 * len(per_step))) - 1)]
+    pin = f"pinned to cpu {args.cpu}" if args.cpu >= 0 else "not pinned"
+    print(f"machine: {platform.machine()}  python {platform.python_version()}, kernels: {backend()}, "
+          f"{os.cpu_count()} cores, both processes {pin}")
+    print(f"sitl lockstep {args.rate:g} Hz ({args.personality}), full state set every step, "
+          f"{args.steps} steps x {args.repeat}: steps/s p50 {1 / p50:.0f}, p90 {1 / p90:.0f} "
+          f"(step p50 {p50 * 1e6:.0f} us, p90 {p90 * 1e6:.0f} us); real-time factor at p50 "
+          f"{1 / p50 / args.rate:.1f}x")
 
 if __name__ == "__main__":
     main()

@@ -37,6 +37,8 @@ class Server:
         self.clock = clock
         self.speed = speed
         self.stopping = False
+        self._poller = None
+        self._poll_fds = ()
         self.log_dir = Path(log_dir) if log_dir else None
         parsed = [parse_endpoint(e, allow_remote) for e in endpoints]  # all validated before any is opened
         self.links: list[Link] = []
@@ -67,12 +69,18 @@ class Server:
         return [fd for fd in (lk.fileno() for lk in self.links) if fd is not None]
 
     def _wait(self, timeout: float) -> None:
-        fds = self._fds()
+        """Block until a link has input or `timeout` s pass (a poll object, rebuilt when the descriptors change)."""
+        fds = tuple(self._fds())
         if not fds:
             time.sleep(min(timeout, MAX_IDLE_WAIT_S))
             return
+        if fds != self._poll_fds:
+            self._poller = select.poll()
+            for fd in fds:
+                self._poller.register(fd, select.POLLIN)
+            self._poll_fds = fds
         try:
-            select.select(fds, [], [], max(0.0, timeout))
+            self._poller.poll(max(0.0, timeout) * 1000.0)
         except (InterruptedError, ValueError, OSError):
             pass
 
