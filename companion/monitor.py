@@ -398,6 +398,19 @@ def render(board: Board, now: float, where: str, connected: bool, style: Style, 
 
 # ------------------------------------------------------------------------------------------------------- the command
 
+def seconds(text: str) -> float:
+    """An argparse type: a positive, finite number of seconds."""
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return v
+
+
 def add_parser(sub) -> None:
     m = sub.add_parser("monitor", help="live view of the zenoh telemetry of one or many vehicles (docs/telemetry.md)")
     m.add_argument("--vehicle", default="*", help="vehicle id to show, or * for all (default)")
@@ -407,8 +420,8 @@ def add_parser(sub) -> None:
     m.add_argument("--config", help="take the endpoints and mode from this scenario's [telemetry]")
     m.add_argument("--jsonl", action="store_true", help="stream the samples as JSON lines to stdout (no dashboard)")
     m.add_argument("--record", metavar="FILE", help="record every sample to FILE (JSON lines; companion report FILE)")
-    m.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
-    m.add_argument("--stale", type=float, default=STALE_AFTER, metavar="S",
+    m.add_argument("--duration", type=seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    m.add_argument("--stale", type=seconds, default=STALE_AFTER, metavar="S",
                    help=f"show a source as stale after S silent seconds (default {STALE_AFTER:g})")
     m.add_argument("--allow-non-loopback", action="store_true",
                    help="accept endpoints that are not on this machine (off by default)")
@@ -428,10 +441,6 @@ def _settings(args):
     mode = args.mode or mode or "client"
     if args.vehicle != "*":
         check_vehicle_id(args.vehicle, "--vehicle")
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise CompanionError(f"--duration must be a positive number of seconds, got {args.duration}")
-    if not (math.isfinite(args.stale) and args.stale > 0):
-        raise CompanionError(f"--stale must be a positive number of seconds, got {args.stale}")
     return connect, mode, allow
 
 

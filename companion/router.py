@@ -17,6 +17,7 @@ import time
 
 from slungload.errors import CompanionError
 from slungload.telemetry import DEFAULT_ENDPOINT, check_endpoint, zenoh_config
+from companion.monitor import seconds
 
 
 def add_parser(sub) -> None:
@@ -25,7 +26,7 @@ def add_parser(sub) -> None:
                    help=f"endpoint to listen on, repeatable (default {DEFAULT_ENDPOINT})")
     r.add_argument("--allow-non-loopback", action="store_true",
                    help="accept endpoints that are not on this machine (off by default)")
-    r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)")
+    r.add_argument("--duration", type=seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)")
     r.set_defaults(func=run)
 
 
@@ -33,8 +34,6 @@ def run(args) -> int:
     import zenoh
 
     listen = tuple(check_endpoint(ep, "--listen", args.allow_non_loopback) for ep in (args.listen or [DEFAULT_ENDPOINT]))
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise CompanionError(f"--duration must be a positive number of seconds, got {args.duration}")
     stop = threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():

@@ -23,6 +23,7 @@ The companion's control-loop publisher is `companion.telemetry.TelemetryPublishe
 
 from __future__ import annotations
 
+import atexit
 import ipaddress
 import json
 import logging
@@ -485,6 +486,7 @@ class Sender:
         self._status_period = 1.0 / rate if rate > 0 else None
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{source}-{self.vehicle_id}", daemon=True)
         self._thread.start()
+        atexit.register(self.close, 1.0)  # a program that forgets close() still sends its last samples
 
     # --- the caller's side (any thread): cheap, never blocks
     def submit(self, topic: str, t, wall: float, raw) -> None:
@@ -514,6 +516,7 @@ class Sender:
         if self._closed:
             return
         self._closed = True
+        atexit.unregister(self.close)
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout)
