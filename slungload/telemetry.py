@@ -535,10 +535,20 @@ class Sender:
         eps = list(self.config.connect) + [f"listen {e}" for e in self.config.listen]
         return f"{', '.join(eps)} ({self.config.mode})"
 
+    def _merge_status(self, t, raw) -> dict:
+        self._status = {**(self._status or {f: None for f, *_ in SCHEMA["status"]}), **raw}
+        self._status_t = t
+        return self._status
+
     def _discard_queue(self) -> None:
         q = self._queue
         while q:
-            self.dropped += len(q.popleft()[2])
+            t, _, samples = q.popleft()
+            for topic, raw in samples:
+                if topic == "status":
+                    self._merge_status(t, raw)  # kept: the heartbeat publishes it once connected
+                else:
+                    self.dropped += 1
 
     def _connect(self):
         import zenoh
@@ -609,9 +619,7 @@ class Sender:
             t, wall, samples = q.popleft()
             for topic, raw in samples:
                 if topic == "status":
-                    self._status = {**(self._status or {f: None for f, *_ in SCHEMA["status"]}), **raw}
-                    self._status_t = t
-                    raw = self._status
+                    raw = self._merge_status(t, raw)
                 self._publish(pubs, topic, t, wall, self._bodies[topic](raw))
                 # Give the GIL back between samples so a caller waiting for it (the control loop) waits at most
                 # one sample's encoding, not a whole backlog's.

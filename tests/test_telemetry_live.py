@@ -198,9 +198,11 @@ def test_without_a_router_publishing_neither_hangs_nor_crashes_and_connects_when
                        and "companion lonely" in r.getMessage()]
         assert len(unreachable) == 1  # reported once, not once per retry
         with router(ep), listeners(ep) as ((board,), _):
-            loop.step_until(lambda: "lonely" in board.vehicles and board.vehicles["lonely"].latest("state"), 20,
-                            "the publisher to connect to the new router")
+            loop.step_until(lambda: "lonely" in board.vehicles and board.vehicles["lonely"].latest("state")
+                            and board.vehicles["lonely"].latest("status"), 20,
+                            "the publisher to connect to the new router, and its status")
             assert pub.stats()["connected"]
+            assert board.vehicles["lonely"].latest("status")["link"] == "down"  # set while no router: kept
             assert any("connected to zenoh" in r.getMessage() for r in caplog.records)
     finally:
         pub.close()
