@@ -317,10 +317,14 @@ def _num(v):
 
 
 def state_body(values) -> dict:
+    if len(values) != len(STATE_FIELDS):
+        raise ValueError(f"a state has {len(STATE_FIELDS)} values, got {len(values)}")
     return dict(zip(STATE_FIELDS, map(_num, values)))
 
 
 def reference_body(ref) -> dict:
+    if len(ref) < REF_Z + Z_ORDER + 1:
+        raise ValueError(f"a reference sample has {REF_Z + Z_ORDER + 1} values, got {len(ref)}")
     return {"F_d": [_num(v) for v in ref[REF_F:REF_F + F_ORDER + 1]],
             "z_d": [_num(v) for v in ref[REF_Z:REF_Z + Z_ORDER + 1]]}
 
@@ -333,6 +337,8 @@ def control_body(cmd) -> dict:
 def truth_body(raw) -> dict:
     values, dist = raw
     body = state_body(values)
+    if dist is not None and len(dist) != len(DIST_FIELDS):
+        raise ValueError(f"a disturbance has {len(DIST_FIELDS)} values [fx, fz, tau], got {len(dist)}")
     body.update(zip(DIST_FIELDS, map(_num, dist) if dist is not None else (None, None, None)))
     return body
 
@@ -478,6 +484,7 @@ class Sender:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._closed = False
+        self._bad_sample_reported = False
         # None: the caller wakes the thread at every step; else the thread looks every `_poll` s by itself.
         self._poll = config.flush_interval or None
         self._status: dict | None = None
@@ -620,7 +627,17 @@ class Sender:
             for topic, raw in samples:
                 if topic == "status":
                     raw = self._merge_status(t, raw)
-                self._publish(pubs, topic, t, wall, self._bodies[topic](raw))
+                try:
+                    body = self._bodies[topic](raw)
+                except (TypeError, ValueError, AttributeError, IndexError) as exc:
+                    # A sample the caller got wrong (e.g. a state of the wrong length) is skipped, not fatal.
+                    self.dropped += 1
+                    if not self._bad_sample_reported:
+                        self._bad_sample_reported = True
+                        log.error("telemetry (%s %s): skipped a %s sample that cannot be encoded: %s (reported once)",
+                                  self.source, self.vehicle_id, topic, exc)
+                    continue
+                self._publish(pubs, topic, t, wall, body)
                 # Give the GIL back between samples so a caller waiting for it (the control loop) waits at most
                 # one sample's encoding, not a whole backlog's.
                 time.sleep(0)

@@ -177,6 +177,10 @@ def test_every_topic_round_trips_through_the_schema():
     d = roundtrip("truth", truth_body((STATE.tolist(), [0.5, -1.0, 0.0])))
     assert d["z"] == 2.0 and d["dist_fz"] == -1.0
     assert roundtrip("truth", truth_body((STATE.tolist(), None)))["dist_fx"] is None
+    for bad in (lambda: state_body([0.0] * 7), lambda: reference_body([0.0] * 5),
+                lambda: truth_body((STATE.tolist(), [1.0]))):
+        with pytest.raises(ValueError):
+            bad()
     d = roundtrip("status", {"link": "up", "session": None, "mode": "offboard", "armed": True, "battery": 0.8},
                   t=None)
     assert d["t"] is None and d["armed"] is True and d["battery"] == 0.8

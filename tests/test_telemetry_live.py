@@ -155,6 +155,12 @@ def test_a_monitor_that_joins_late_sees_the_data_and_the_repeated_status():
                 assert v.latest("state")["t"] > 1.0 - 1e-9 and v.topics["state"].lost == 0
                 text = render(board, time.monotonic(), ep, True, Style(False, False))
                 assert "companion LIVE" in text and "mode offboard" in text
+                # A step the caller got wrong (a 3-value state) is skipped and counted; publishing goes on.
+                pub.publish_step(loop.k * DT, np.zeros(3), REF, CMD)
+                loop.k += 1
+                seq = v.latest("state")["seq"]
+                loop.step_until(lambda: v.latest("state")["seq"] > seq + 10, 15, "publishing to go on")
+                assert pub.stats()["dropped"] == 1 and board.malformed == 0
         finally:
             pub.close()
 
