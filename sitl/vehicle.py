@@ -192,6 +192,10 @@ class Vehicle:
             self._capture_hold()
         if mode.kind == "guided":
             self.guided_sub = "position"
+        if mode.kind == "offboard":
+            # The stream that allowed the switch is the one now flown: its last setpoint is in force from now,
+            # and the loss timeout counts from it (not from whenever a setpoint was last accepted).
+            self.sp_last_accepted = self.sp_last
         if mode.kind == "rtl":
             self._capture_hold()
             self.rtl_phase = "return"

@@ -202,3 +202,28 @@ def test_sigterm_exits_zero_and_sigint_too(tmp_path):
         finally:
             p.stop()
             c.close()
+
+
+def test_realtime_offboard_entry_flies_the_stream_without_a_false_failsafe(tmp_path):
+    sitl = '[sitl]\npersonality = "px4"\nstart = "airborne"\nlockstep_rate_hz = 500.0\n'
+    c, p, _ = start(tmp_path, sitl, extra=("--clock", "realtime"))
+    try:
+        c.wait_heartbeat()
+
+        def stream(seconds):
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                c.actuator(0.0, 0.343)  # hover
+                c.pump(0.01)
+
+        stream(1.5)  # > 2 Hz for > 1 s of autopilot time (real time: about the same in wall time)
+        assert c.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED
+        stream(1.5)
+        texts = [s.text for s in c.all("STATUSTEXT")]
+        assert not any("Failsafe" in t for t in texts), texts
+        c.clear()
+        hb = c.wait_heartbeat()
+        assert hb.custom_mode == 6 << 16  # still OFFBOARD: the stream that allowed the switch keeps it
+    finally:
+        p.stop()
+        c.close()
