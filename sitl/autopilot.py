@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+import traceback
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -18,8 +19,7 @@ import numpy as np
 
 from sitl.config import STATE_STREAMS
 from sitl.params import INT8, INT16, INT32, REAL32, Param, ParamTable
-from sitl.personality import Mode
-from sitl.vehicle import SEV_CRITICAL, SEV_INFO, SEV_NOTICE, SEV_WARNING, Vehicle
+from sitl.vehicle import SEV_CRITICAL, SEV_ERROR, SEV_NOTICE, SEV_WARNING, Vehicle
 from slungload import frames
 from slungload.contract import ACTUATOR_GROUP, PAYLOAD_NAME
 from slungload.link import Link, mavlink
@@ -90,7 +90,7 @@ class Autopilot:
                 sess.interval_us[k] = _interval_us(rate)
                 sess.next_due_us[k] = 0
         self.counters = {"wrong_target": 0, "unsupported_commands": 0, "ignored_messages": 0, "bad_params": 0,
-                         "bad_commands": 0}
+                         "bad_commands": 0, "internal_errors": 0}
         self.params = self._build_params()
         self._said: dict[str, float] = {}
         self._statustext_id = 0
@@ -154,6 +154,7 @@ class Autopilot:
             ro("SIM_CNT_BAD_CMD", INT32, lambda: float(self.counters["bad_commands"])),
             ro("SIM_CNT_PARAM", INT32, lambda: float(self.counters["bad_params"])),
             ro("SIM_CNT_SLACK", INT32, lambda: float(v.counters["slack_cable"])),
+            ro("SIM_CNT_INTERNAL", INT32, lambda: float(self.counters["internal_errors"])),
         ]
         for key, name in (("local_position_ned", "SIM_SR_LPOS"), ("attitude", "SIM_SR_ATT"),
                           ("attitude_quaternion", "SIM_SR_ATTQ"), ("highres_imu", "SIM_SR_IMU"),
@@ -401,12 +402,23 @@ class Autopilot:
     # --- messages in ---------------------------------------------------------------------------------------------
 
     def handle(self, sess: Session, msg) -> bool:
-        """Process one message; True if it was a setpoint (in lockstep, the caller then steps)."""
+        """Process one message; True if it was a setpoint (in lockstep, the caller then steps).
+
+        A message this code mishandles is reported and counted, never allowed to stop the vehicle.
+        """
         h = self._handlers.get(msg.get_type())
         if h is None:
             self.counters["ignored_messages"] += 1
             return False
-        return bool(h(sess, msg))
+        try:
+            return bool(h(sess, msg))
+        except Exception as exc:  # noqa: BLE001 - the SITL must outlive any one bad message
+            self.counters["internal_errors"] += 1
+            if self.event_log is not None:
+                self.event_log.write(f"{self.vehicle.t_boot:.6f} internal error on {msg.get_type()}: "
+                                     f"{traceback.format_exc()}")
+            self.say(SEV_ERROR, f"internal error on {msg.get_type()}: {type(exc).__name__}", key="internal")
+            return False
 
     def _targeted(self, msg, system_only: bool = False) -> bool:
         ts = msg.target_system

@@ -14,7 +14,6 @@ replace the active one; heartbeats at 1 Hz of the autopilot's clock.
 from __future__ import annotations
 
 import json
-import os
 import select
 import signal
 import time

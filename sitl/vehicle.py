@@ -144,12 +144,6 @@ class Vehicle:
     def _ground_state(self, x: float) -> np.ndarray:
         return np.array([x, 0.0, self.params.l, 0.0, 0.0, 0.0, 0.0, 0.0])
 
-    def tension(self) -> float:
-        """Cable tension [N] under the inputs of the last tick; NaN on the ground (the cable carries nothing known)."""
-        if self.landed:
-            return math.nan
-        return float(cable_tension(self.plant.state, self.applied[0], self.dist[0], self.dist[1], self._p))
-
     def sensed(self) -> tuple[float, float, float]:
         """Paper-frame (xdd, zdd) and cable tension now, under the last inputs; (0, 0, NaN) on the ground."""
         if self.landed or self.crashed:
@@ -458,14 +452,12 @@ class Vehicle:
                 self.took_off = True
                 self.event(SEV_INFO, "Lift-off")
             else:
-                self.applied = (max(0.0, min(u1, self.norm.u1_max)) if mode != RATE and mode != ATTITUDE
-                                else max(0.0, min(u1, self.norm.u1_max)), 0.0)
+                self.applied = (max(0.0, min(u1, self.norm.u1_max)) if self.armed else 0.0, 0.0)
         if not self.landed:
             inner = self.settings.inner
             advance(s, mode, a, b, u1, fx, fz, tq, self._p, self.plant.dt, self.n_sub, self.norm.u1_max,
                     self.norm.tau_max, self.params.I_theta, inner.attitude_bandwidth, inner.rate_bandwidth,
                     inner.max_rate, self._work, self._out)
-            self.plant._steps += self.n_sub
             self.applied = (float(self._out[0]), float(self._out[1]))
             self._check_flight()
         self.world_ticks += 1
