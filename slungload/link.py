@@ -97,30 +97,30 @@ def _is_loopback(host: str) -> bool:
 def parse_endpoint(text: str, allow_remote: bool = False) -> Endpoint:
     """Validate an endpoint string; raise EndpointError naming what is wrong."""
     if not isinstance(text, str) or not text:
-        raise EndpointError("", "empty MAVLink endpoint")
+        raise EndpointError("empty MAVLink endpoint")
     kind, sep, rest = text.partition(":")
     if kind in ("udpbcast", "mcast", "udp", "tcp+", "ws", "wss", "wsserver", "uds", "unix"):
-        raise EndpointError("", f"endpoint {text!r}: {kind}: is not supported "
+        raise EndpointError(f"endpoint {text!r}: {kind}: is not supported "
                             "(use udpout:, udpin:, tcpin:, tcp: or a serial device path)")
     if kind in ("udpout", "udpin", "tcpin", "tcp") and sep:
         host, sep2, port_s = rest.rpartition(":")
         if not sep2 or not host:
-            raise EndpointError("", f"endpoint {text!r}: expected {kind}:HOST:PORT")
+            raise EndpointError(f"endpoint {text!r}: expected {kind}:HOST:PORT")
         try:
             port = int(port_s)
         except ValueError:
-            raise EndpointError("", f"endpoint {text!r}: port {port_s!r} is not a number") from None
+            raise EndpointError(f"endpoint {text!r}: port {port_s!r} is not a number") from None
         if not 0 <= port <= 65535 or (port == 0 and kind in ("udpout", "tcp")):
-            raise EndpointError("", f"endpoint {text!r}: port {port} out of range")
+            raise EndpointError(f"endpoint {text!r}: port {port} out of range")
         if host not in ("localhost", "0.0.0.0") and not _looks_like_ip(host):
-            raise EndpointError("", f"endpoint {text!r}: host {host!r} must be an IPv4 address or localhost")
+            raise EndpointError(f"endpoint {text!r}: host {host!r} must be an IPv4 address or localhost")
         if not allow_remote and not _is_loopback(host):
-            raise EndpointError("", f"endpoint {text!r}: {host} is not a loopback address; "
+            raise EndpointError(f"endpoint {text!r}: {host} is not a loopback address; "
                                 "only loopback is allowed unless remote endpoints are explicitly enabled")
         return Endpoint(kind=kind, host=host, port=port, text=text)
     if text.startswith("/") or text.startswith("."):
         return Endpoint(kind="serial", device=text, text=text)
-    raise EndpointError("", f"endpoint {text!r}: expected udpout:HOST:PORT, udpin:HOST:PORT, tcpin:HOST:PORT, "
+    raise EndpointError(f"endpoint {text!r}: expected udpout:HOST:PORT, udpin:HOST:PORT, tcpin:HOST:PORT, "
                         "tcp:HOST:PORT or a serial device path")
 
 
@@ -362,9 +362,9 @@ def open_link(endpoint: str | Endpoint, *, source_system: int, source_component:
     """
     ep = endpoint if isinstance(endpoint, Endpoint) else parse_endpoint(endpoint, allow_remote)
     if not (1 <= source_system <= 255 and 0 <= source_component <= 255):
-        raise EndpointError("", f"source ids out of range: system {source_system}, component {source_component}")
+        raise EndpointError(f"source ids out of range: system {source_system}, component {source_component}")
     if ep.kind == "serial" and not (isinstance(baud, int) and baud > 0):
-        raise EndpointError("", f"baud must be a positive integer, got {baud!r}")
+        raise EndpointError(f"baud must be a positive integer, got {baud!r}")
     try:
         if ep.kind == "udpout":
             conn = mavutil.mavlink_connection(f"udpout:{ep.host}:{ep.port}", source_system=source_system,
@@ -383,16 +383,16 @@ def open_link(endpoint: str | Endpoint, *, source_system: int, source_component:
             conn.port.setblocking(False)
         else:
             if not os.path.exists(ep.device):
-                raise LinkError("", f"cannot open {ep.device}: no such device")
+                raise LinkError(f"cannot open {ep.device}: no such device")
             if os.path.isfile(ep.device):
-                raise EndpointError("", f"endpoint {ep.device!r} is a regular file, not a serial device")
+                raise EndpointError(f"endpoint {ep.device!r} is a regular file, not a serial device")
             conn = mavutil.mavlink_connection(ep.device, baud=baud, source_system=source_system,
                                               source_component=source_component)
     except CompanionError:
         raise
     except (OSError, socket.error) as exc:
-        raise LinkError("", f"cannot open {ep.text}: {exc.strerror or exc}") from None
+        raise LinkError(f"cannot open {ep.text}: {exc.strerror or exc}") from None
     except Exception as exc:  # pyserial's SerialException and the like
-        raise LinkError("", f"cannot open {ep.text}: {exc}") from None
+        raise LinkError(f"cannot open {ep.text}: {exc}") from None
     writer = tlog if isinstance(tlog, TlogWriter) or tlog is None else TlogWriter(tlog)
     return Link(ep, conn, writer)

@@ -30,6 +30,7 @@ def sitl_cmd(*args, timeout=60):
 def clean_error(r, code, *needles):
     assert r.returncode == code, (r.returncode, r.stderr)
     assert "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith("sitl: error: ") and r.stderr.count("\n") == 1, r.stderr  # one clean line
     for n in needles:
         assert n in r.stderr, r.stderr
 
