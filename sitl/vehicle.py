@@ -33,8 +33,9 @@ from sitl.config import SitlSettings, check_rate
 from sitl.control import ATTITUDE, DIRECT, RATE, PositionController, advance
 from sitl.personality import PERSONALITIES, Mode
 from sitl.plant import Plant, accel_and_tension, cable_tension
-from slungload import frames
+from slungload import flatness, frames
 from slungload.contract import Normalization
+from slungload.references import REF_F, REF_Z
 from slungload.scenario import World
 
 SEV_EMERGENCY, SEV_ALERT, SEV_CRITICAL, SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 0, 1, 2, 3, 4, 5, 6
@@ -109,6 +110,7 @@ class Vehicle:
 
         if settings.start == "airborne":
             self.plant.state[:] = world.initial_state()
+            self.applied = self._held_inputs()
             self.landed = False
             self.armed = True
             self.took_off = True
@@ -140,6 +142,19 @@ class Vehicle:
     @property
     def warmed_up(self) -> bool:
         return self.t_boot >= self.settings.estimator_warmup_s - 1e-9
+
+    def _held_inputs(self) -> tuple[float, float]:
+        """What the sensors of a held airborne start see applied: the reference's inputs at t = 0 (flatness),
+        or for a given initial state the thrust that holds its altitude."""
+        w = self.world
+        if w.initial_mode == "on_reference":
+            r = w.reference.sample(0.0)
+            u1 = flatness.thrust_from_flag(r[REF_Z + 2], self._p)
+            tau = flatness.torque_from_flag(r[REF_F + 4], r[REF_F + 6], self._p)
+        else:
+            u1 = self.hover_thrust / max(0.3, math.cos(self.plant.state[4]))
+            tau = 0.0
+        return (max(0.0, min(u1, self.norm.u1_max)), max(-self.norm.tau_max, min(tau, self.norm.tau_max)))
 
     def _ground_state(self, x: float) -> np.ndarray:
         return np.array([x, 0.0, self.params.l, 0.0, 0.0, 0.0, 0.0, 0.0])

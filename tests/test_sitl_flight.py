@@ -317,3 +317,34 @@ def test_ardupilot_default_guid_options_take_thrust_as_climb_rate(run):
         c.attitude(level, 0.5)  # 0.5: hold the climb rate at zero
         st = c.wait_state_set()
     assert st["LOCAL_POSITION_NED"].vz == pytest.approx(0.0, abs=0.05)
+
+
+def test_held_state_set_maps_every_state_through_the_frames(tmp_path):
+    from sitl.harness import Client, SitlProcess, write_config
+
+    s = [0.5, 0.2, 2.0, -0.1, 0.05, 0.3, 0.1, -0.2]  # paper frame: nose down, payload trailing toward -x
+    cfg = tmp_path / "s.toml"
+    write_config(cfg, sitl=airborne())
+    text = cfg.read_text().replace('mode = "on_reference"', f'mode = "state"\nstate = {s}', 1)
+    cfg.write_text(text)
+    c = Client("udpin:127.0.0.1:0")
+    with SitlProcess(["--config", str(cfg), "--mavlink", f"udpout:127.0.0.1:{c.port}"]) as p:
+        c.proc = p
+        try:
+            c.wait_heartbeat()
+            every_step(c)
+            st = c.lockstep(3, lambda _: (0.0, 0.3))  # held: the world does not move
+        finally:
+            c.close()
+    lp, att, attq, imu, pv = (st[k] for k in ("LOCAL_POSITION_NED", "ATTITUDE", "ATTITUDE_QUATERNION",
+                                               "HIGHRES_IMU", "DEBUG_VECT"))
+    f32 = lambda v: pytest.approx(v, abs=1e-6)  # noqa: E731
+    assert (lp.x, lp.vx, lp.z, lp.vz, lp.y, lp.vy) == (f32(0.5), f32(0.2), f32(-2.0), f32(0.1), 0.0, 0.0)
+    assert (att.pitch, att.pitchspeed, att.roll, att.yaw) == (f32(-0.05), f32(-0.3), 0.0, 0.0)
+    assert (attq.q1, attq.q3) == (f32(math.cos(-0.025)), f32(math.sin(-0.025)))
+    assert imu.ygyro == f32(-0.3)
+    assert (pv.name, pv.x, pv.y) == ("PAYLOAD", f32(-0.1), f32(0.2))  # the contract: NED angle = -alpha
+    # Held in the air under the thrust that holds altitude: the cable carries about the payload's weight and the
+    # accelerometer reads upward specific force (negative z in FRD), not free fall.
+    assert 0.5 * 0.2 * 9.8 < pv.z < 2.0 * 0.2 * 9.8
+    assert imu.zacc < -5.0
