@@ -48,6 +48,22 @@ def start_sitl(config: Path, port: int, realtime: bool, log_dir: Path) -> subpro
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
 
 
+def host_router():
+    """A zenoh router on the default telemetry endpoint, in this process; None if one already listens there."""
+    import zenoh
+
+    from slungload.telemetry import DEFAULT_ENDPOINT, zenoh_config
+
+    try:
+        session = zenoh.open(zenoh_config("router", listen=(DEFAULT_ENDPOINT,)))
+    except zenoh.ZError:
+        print(f"companion demo: {DEFAULT_ENDPOINT} is taken (a router already runs?): publishing to it",
+              file=sys.stderr)
+        return None
+    print(f"companion demo: zenoh router on {DEFAULT_ENDPOINT}; watch with `companion monitor`", file=sys.stderr)
+    return session
+
+
 def run(args) -> int:
     from companion import report, runner, simulate
     from companion.cli import load_scenario, print_key_metrics
@@ -59,14 +75,22 @@ def run(args) -> int:
     (out / "sitl").mkdir(exist_ok=True)
     port = free_udp_port()
     t0 = time.perf_counter()
-    sitl = start_sitl(config, port, args.realtime, out / "sitl")
+    # Compile (or load) the shared numeric kernels here first: two processes writing numba's cache for the
+    # same functions at once can corrupt it.
+    simulate.run(scn, duration=0.01)
+    router = host_router()
+    sitl = None
     try:
+        sitl = start_sitl(config, port, args.realtime, out / "sitl")
         flight = argparse.Namespace(connect=f"udpout:127.0.0.1:{port}", baud=115200, config=str(config), setpoint=None,
                                     autopilot="auto", arm=False, duration=args.duration, log=str(out),
                                     lockstep=not args.realtime)
         code = runner.run(flight)
     finally:
-        stop(sitl)
+        if sitl is not None:
+            stop(sitl)
+        if router is not None:
+            router.close()
     if code != 0:
         print(f"companion demo: the flight failed (exit {code}); see {out}/summary.json and "
               f"{out}/sitl.stderr.txt", file=sys.stderr)

@@ -7,7 +7,6 @@ out; 130 interrupted (Ctrl-C or SIGTERM; the vehicle is left safe first).
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import sys
@@ -29,6 +28,8 @@ from companion.mavlink.session import MODES, Refused, Session, SessionError
 from companion.memtlog import MemoryTlog
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
+from companion.telemetry import TelemetryPublisher
+from slungload import telemetry as telemetry_config
 
 # Streams a companion does not need at the control rate; turned off so neither side spends time on them.
 UNUSED_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU)
@@ -41,6 +42,11 @@ SETPOINT_MESSAGE = {"actuator": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATT
 ATTITUDE_GAIN_PARAM = {"px4": "MC_PITCH_P", "ardupilot": "ATC_ANG_PIT_P"}
 RATE_BANDWIDTH_PARAM = "SIM_RATE_BW"  # the SITL's rate-loop bandwidth (real autopilots: set mavlink.rate_loop_bandwidth)
 GUID_OPTIONS_THRUST = 8  # ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate
+LOCKSTEP_SPIN_S = 0.002  # lockstep: poll this long before sleeping (docs/performance.md)
+
+
+# MAV_SEVERITY -> telemetry event severity.
+SEVERITY = {0: "critical", 1: "critical", 2: "critical", 3: "error", 4: "warning", 5: "notice", 6: "info", 7: "debug"}
 
 
 class Interrupted(BaseException):
@@ -118,10 +124,23 @@ def run(args) -> int:
     out = Path(args.log) if args.log else Path("runs") / f"{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
 
+    tele_cfg = telemetry_config.apply_arguments(scn.settings["telemetry"], args)
     tlog = MemoryTlog()
     link = open_link(endpoint, source_system=ms.system_id, source_component=ms.component_id, baud=args.baud)
     link.tlog = tlog  # in memory during the flight, written at the end
-    session = Session(link, ms, on_event=lambda text, sev: say(f"autopilot: {text}"))
+    tele = TelemetryPublisher(tele_cfg)
+
+    def on_event(text: str, severity: int) -> None:
+        say(f"autopilot: {text}")
+        tele.event(f"autopilot: {text}", SEVERITY.get(severity, "info"))
+
+    def phase(name: str) -> None:
+        tele.status(link="up", session=name, mode=session.mode, armed=session.armed)
+        tele.event(f"companion: {name}", "info")
+
+    session = Session(link, ms, on_event=on_event)
+    if args.lockstep:
+        session.spin_s = LOCKSTEP_SPIN_S
     log = FlightLog(FLIGHT_COLUMNS)
     loop = None
     engaged = False
@@ -132,6 +151,7 @@ def run(args) -> int:
     code = 1
     try:
         kind = session.connect()
+        phase("connected")
         say(f"connected to {kind} system {session.target_system} component {session.target_component}, "
             f"mode {session.mode}, {'armed' if session.armed else 'disarmed'}")
         if args.autopilot != "auto" and kind != args.autopilot:
@@ -162,13 +182,16 @@ def run(args) -> int:
         if start == "ground":
             if not args.arm:
                 raise SessionError("the vehicle is on the ground: pass --arm to arm and take off")
+            phase("takeoff")
             take_off(session, float(scn.reference.sample(0.0)[7]), mission, neutral)
         elif not session.armed:
             raise SessionError("mission.start = airborne but the vehicle is not armed")
         say(f"streaming setpoints for {mission.preroll_s:g} s before {MODES[kind]['offboard']}")
+        phase("preroll")
         stream_for(session, neutral, mission.preroll_s, args.lockstep)
         reference = GridReference(scn.reference, rate, duration + 5.0)
-        loop = FlightLoop(session, controller, reference, adapter, scn.model.as_array(), args.lockstep, log)
+        loop = FlightLoop(session, controller, reference, adapter, scn.model.as_array(), args.lockstep, log,
+                          telemetry=tele)
         loop.duration = duration
         session.on_state = loop  # from the mode request on, every state set is the controller's
         try:
@@ -177,16 +200,18 @@ def run(args) -> int:
             session.on_state = neutral
             raise
         engaged = True
+        phase("flying")
         say(f"{MODES[kind]['offboard']}: flying {scn.name} with {controller.name} at {rate:g} Hz "
             f"({setpoint} setpoints) for {duration:g} s")
         # Wall-clock deadline: real time takes the flight's length; lockstep as long as the link allows.
         budget_s = 30.0 + (duration * rate * 0.02 if args.lockstep else 1.5 * duration)
-        session.wait(lambda: loop.t >= duration - 0.5 / rate or loop.stop_reason, budget_s, "the flight to end")
+        session.wait(lambda: loop.finished(session.clock()), budget_s, "the flight to end")
         if loop.stop_reason:
             raise SessionError(f"flight stopped: {loop.stop_reason}")
         left = leave_safe(session, mission.on_complete, MODES[kind], loop)
         engaged = False
         session.on_state = neutral if args.lockstep else None
+        phase(left)
         say(left)
         if mission.on_complete == "land":
             session.wait(lambda: not session.armed, mission.land_timeout_s, "landing and disarm")
@@ -214,6 +239,7 @@ def run(args) -> int:
         wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
         write_flight(out, scn, log, loop, session, tlog, outcome, setpoint, left, duration, wall)
         say(f"wrote {out}")
+
 
     return code
 
@@ -259,4 +285,5 @@ def add_parser(sub) -> None:
     r.add_argument("--log", help="run directory (default runs/NAME-TIMESTAMP)")
     r.add_argument("--lockstep", action="store_true",
                    help="the autopilot is the SITL in lockstep: keep its clock running during every wait")
+    telemetry_config.add_arguments(r)
     r.set_defaults(func=run)

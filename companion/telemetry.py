@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 from slungload.telemetry import (
     DEFAULT_RATES, SEVERITIES, Decimator, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
-    reference_body, state_body,
+    json_number, reference_body, state_body,
 )
 
 __all__ = ["LoopTiming", "TelemetryPublisher", "TelemetryConfig", "config_from_document"]
@@ -97,8 +97,8 @@ class TelemetryPublisher:
     def _timing_body(self, raw) -> dict:
         timing, period_max, latency_max, steps = raw
         period, latency, overruns = timing if timing is not None else (None, None, None)
-        return {"period": period, "period_max": period_max if timing is not None else None,
-                "latency": latency, "latency_max": latency_max if timing is not None else None,
+        return {"period": json_number(period), "period_max": json_number(period_max) if timing is not None else None,
+                "latency": json_number(latency), "latency_max": json_number(latency_max) if timing is not None else None,
                 "overruns": None if overruns is None else int(overruns), "steps": steps,
                 "dropped": self._sender.dropped}
 

@@ -308,7 +308,7 @@ def key_expr(vehicle: str, topic: str) -> str:
 
 # ------------------------------------------------------------------------------------------------------ the schema
 
-def _num(v):
+def json_number(v):
     """A float for JSON: non-finite values (and None) become null."""
     if v is None:
         return None
@@ -319,19 +319,20 @@ def _num(v):
 def state_body(values) -> dict:
     if len(values) != len(STATE_FIELDS):
         raise ValueError(f"a state has {len(STATE_FIELDS)} values, got {len(values)}")
-    return dict(zip(STATE_FIELDS, map(_num, values)))
+    return dict(zip(STATE_FIELDS, map(json_number, values)))
 
 
 def reference_body(ref) -> dict:
     if len(ref) < REF_Z + Z_ORDER + 1:
         raise ValueError(f"a reference sample has {REF_Z + Z_ORDER + 1} values, got {len(ref)}")
-    return {"F_d": [_num(v) for v in ref[REF_F:REF_F + F_ORDER + 1]],
-            "z_d": [_num(v) for v in ref[REF_Z:REF_Z + Z_ORDER + 1]]}
+    return {"F_d": [json_number(v) for v in ref[REF_F:REF_F + F_ORDER + 1]],
+            "z_d": [json_number(v) for v in ref[REF_Z:REF_Z + Z_ORDER + 1]]}
 
 
 def control_body(cmd) -> dict:
-    return {"u1": _num(cmd.u1), "tau": _num(cmd.tau), "s": _num(cmd.s), "sigma": _num(cmd.sigma),
-            "e_F": _num(cmd.e_F), "e_z": _num(cmd.e_z), "sat_u1": bool(cmd.sat_u1), "sat_tau": bool(cmd.sat_tau)}
+    return {"u1": json_number(cmd.u1), "tau": json_number(cmd.tau), "s": json_number(cmd.s),
+            "sigma": json_number(cmd.sigma), "e_F": json_number(cmd.e_F), "e_z": json_number(cmd.e_z),
+            "sat_u1": bool(cmd.sat_u1), "sat_tau": bool(cmd.sat_tau)}
 
 
 def truth_body(raw) -> dict:
@@ -339,7 +340,7 @@ def truth_body(raw) -> dict:
     body = state_body(values)
     if dist is not None and len(dist) != len(DIST_FIELDS):
         raise ValueError(f"a disturbance has {len(DIST_FIELDS)} values [fx, fz, tau], got {len(dist)}")
-    body.update(zip(DIST_FIELDS, map(_num, dist) if dist is not None else (None, None, None)))
+    body.update(zip(DIST_FIELDS, map(json_number, dist) if dist is not None else (None, None, None)))
     return body
 
 
@@ -356,7 +357,7 @@ def check_extra(fields: dict) -> dict:
 def encode(vehicle: str, topic: str, source: str, run: str, seq: int, t, wall: float, body: dict) -> bytes:
     """One payload: the header fields, then the topic's fields, as compact UTF-8 JSON."""
     payload = {"v": SCHEMA_VERSION, "vehicle": vehicle, "topic": topic, "source": source, "run": run, "seq": seq,
-               "t": _num(t), "wall": wall}
+               "t": json_number(t), "wall": wall}
     payload.update(body)
     return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
 
@@ -629,6 +630,7 @@ class Sender:
                     raw = self._merge_status(t, raw)
                 try:
                     body = self._bodies[topic](raw)
+                    payload = encode(self.vehicle_id, topic, self.source, self.run, self._seq[topic], t, wall, body)
                 except (TypeError, ValueError, AttributeError, IndexError) as exc:
                     # A sample the caller got wrong (e.g. a state of the wrong length) is skipped, not fatal.
                     self.dropped += 1
@@ -637,15 +639,17 @@ class Sender:
                         log.error("telemetry (%s %s): skipped a %s sample that cannot be encoded: %s (reported once)",
                                   self.source, self.vehicle_id, topic, exc)
                     continue
-                self._publish(pubs, topic, t, wall, body)
+                self._put(pubs, topic, payload)
                 # Give the GIL back between samples so a caller waiting for it (the control loop) waits at most
                 # one sample's encoding, not a whole backlog's.
                 time.sleep(0)
 
     def _publish(self, pubs, topic: str, t, wall: float, body: dict) -> None:
-        seq = self._seq[topic]
-        self._seq[topic] = seq + 1
-        pubs[topic].put(encode(self.vehicle_id, topic, self.source, self.run, seq, t, wall, body))
+        self._put(pubs, topic, encode(self.vehicle_id, topic, self.source, self.run, self._seq[topic], t, wall, body))
+
+    def _put(self, pubs, topic: str, payload: bytes) -> None:
+        self._seq[topic] += 1
+        pubs[topic].put(payload)
         self.published += 1
 
 

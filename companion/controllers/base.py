@@ -66,13 +66,21 @@ class Controller:
     def reset(self) -> None:
         self.mem[:] = 0.0
 
+    def compute(self, t: float, state: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """The hot-path form of `update`: float64 arrays in, the kernel's output array out (reused; OUT_* layout)."""
+        self.kernel(self.cp, self.p, self.mem, t, state, reference, self._work, self._out)
+        return self._out
+
     def update(self, t: float, state, reference) -> Command:
         s = np.asarray(state, dtype=np.float64)
         ref = np.asarray(reference, dtype=np.float64)
         self.kernel(self.cp, self.p, self.mem, float(t), s, ref, self._work, self._out)
-        o = self._out
-        return Command(
-            u1=float(o[OUT_U1]), tau=float(o[OUT_TAU]), s=float(o[OUT_S]), sigma=float(o[OUT_SIGMA]),
-            e_F=float(o[OUT_EF]), e_z=float(o[OUT_EZ]),
-            sat_u1=bool(o[OUT_SAT_U1]), sat_tau=bool(o[OUT_SAT_TAU]),
-        )
+        return command_from(self._out)
+
+
+def command_from(o: np.ndarray) -> Command:
+    """The `Command` of a kernel output array."""
+    return Command(
+        u1=float(o[OUT_U1]), tau=float(o[OUT_TAU]), s=float(o[OUT_S]), sigma=float(o[OUT_SIGMA]),
+        e_F=float(o[OUT_EF]), e_z=float(o[OUT_EZ]), sat_u1=bool(o[OUT_SAT_U1]), sat_tau=bool(o[OUT_SAT_TAU]),
+    )

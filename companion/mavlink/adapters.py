@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass
 
 from slungload import frames
+from slungload.link import mavlink
 from slungload.contract import ACTUATOR_GROUP, CH_PITCH, CH_THROTTLE, Normalization
 
 # SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK).
@@ -83,8 +84,9 @@ class ActuatorAdapter(SetpointAdapter):
         controls = [0.0] * 8
         controls[CH_PITCH] = _check("pitch control", self.norm.pitch_control(tau), -1.0, 1.0)
         controls[CH_THROTTLE] = self._throttle(u1)
-        return self.mav.set_actuator_control_target_encode(int(t_boot_ms) * 1000, ACTUATOR_GROUP, self.target_system,
-                                                           self.target_component, controls)
+        return mavlink.MAVLink_set_actuator_control_target_message(int(t_boot_ms) * 1000, ACTUATOR_GROUP,
+                                                                   self.target_system, self.target_component,
+                                                                   controls)
 
 
 class RatesAdapter(SetpointAdapter):

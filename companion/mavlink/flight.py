@@ -28,10 +28,11 @@ from slungload import flatness
 from slungload.contract import Normalization
 from slungload.references import REF_F, REF_Z
 
-from companion.controllers.base import Controller
+from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, OUT_TAU, OUT_U1, Controller, command_from
 from companion.flightlog import FlightLog
 from companion.mavlink.adapters import SetpointAdapter, SetpointError
 from companion.mavlink.session import Refused, Session, SessionError, Timeout
+from companion.telemetry import LoopTiming
 
 NAN = math.nan
 
@@ -81,24 +82,44 @@ class FlightLoop:
         self.wall_end: float | None = None
         self._xref = np.zeros(8)
 
+    def finished(self, now: float) -> bool:
+        """The mission is over (its duration flown) or must stop; checked between state sets too.
+
+        In real time a source that stops sending leaves no new complete set to run the step on, so
+        staleness is also checked here, on the wall clock.
+        """
+        if self.stop_reason is not None:
+            return True
+        if not self.lockstep and self.t0 is not None:
+            stale = self.session.assembler.stale_sources(now)
+            if stale:
+                self.stats.skipped_stale += 1
+                self.stop_reason = f"stale state ({', '.join(stale)} older than " \
+                                   f"{self.session.assembler.max_age_s:g} s)"
+                return True
+        return self.t >= self.duration - 0.5 * self.period
+
     def __call__(self, t_ap: float, t_rx: float, state: np.ndarray) -> None:
         if self.t0 is None:
             self.t0 = t_ap
             self.wall_start = self.clock()
         t = t_ap - self.t0
+        if self.stop_reason is not None:
+            return  # stopped: no more commands from this loop
         if not self.lockstep and self.session.assembler.stale_sources(self.clock()):
             self.stats.skipped_stale += 1
             self.stop_reason = "stale state"
             return
-        if not np.all(np.isfinite(state)):
+        if not math.isfinite(float(state.sum())):  # a nan or inf anywhere makes the sum non-finite
             self.stats.skipped_nonfinite += 1
             self.stop_reason = "non-finite state"
             return
         ref = self.reference.sample(t)
-        cmd = self.controller.update(t, state, ref)
+        out = self.controller.compute(t, state, ref)
+        u1, tau = float(out[OUT_U1]), float(out[OUT_TAU])
         flatness.state_from_flag(ref[REF_F:REF_F + 6], ref[REF_Z], ref[REF_Z + 1], self.p, self._xref)
         try:
-            msg = self.adapter.build(int(round(t_ap * 1000)), cmd.u1, cmd.tau, state, thetad_ff=self._xref[5])
+            msg = self.adapter.build(int(round(t_ap * 1000)), u1, tau, state, thetad_ff=float(self._xref[5]))
         except SetpointError as exc:
             self.stats.refused_setpoints += 1
             self.stop_reason = f"setpoint refused: {exc}"
@@ -118,10 +139,11 @@ class FlightLoop:
         self.t = t
         if self.wall_end is None and t >= self.duration - 0.5 * self.period:
             self.wall_end = t_sent
-        self.log.append((t, *state, cmd.u1, cmd.tau, NAN, NAN, NAN, ref[REF_F] + cmd.e_F, ref[REF_F], ref[REF_Z],
-                         cmd.e_F, cmd.e_z, cmd.s, cmd.sigma, latency, period))
+        e_F = float(out[OUT_EF])
+        self.log.append((t, *state.tolist(), u1, tau, NAN, NAN, NAN, ref[REF_F] + e_F, ref[REF_F], ref[REF_Z],
+                         e_F, float(out[OUT_EZ]), float(out[OUT_S]), float(out[OUT_SIGMA]), latency, period))
         if self.telemetry is not None:
-            self.telemetry.publish_step(t, state, ref, cmd, latency, period)
+            self.telemetry.publish_step(t, state, ref, command_from(out), LoopTiming(period, latency, st.overruns))
 
 
 class Neutral:
@@ -136,7 +158,7 @@ class Neutral:
         self.last_t: float | None = None
 
     def __call__(self, t_ap, t_rx, state):
-        if not np.all(np.isfinite(state)):
+        if not math.isfinite(float(state.sum())):
             return
         try:
             msg = self.adapter.build(int(round(t_ap * 1000)), self.hover_thrust, 0.0, state)

@@ -83,8 +83,7 @@ class Session:
         # Called with (t_autopilot, t_received, state) for each new complete state set: the mission swaps it
         # (idle keep-alive in lockstep, pre-roll stream, the control loop).
         self.on_state = None
-        # Busy-poll instead of sleeping in select(): in lockstep each wake-up costs more than the step.
-        self.spin = False
+        self.spin_s = 0.0  # lockstep: poll this long before blocking in select()
 
     # --- the reader -------------------------------------------------------------------------------------------
     @property
@@ -98,11 +97,14 @@ class Session:
     def pump(self, timeout: float = 0.0) -> int:
         """Read and dispatch what has arrived (waiting at most `timeout` s for the first); return the count."""
         msgs = self.link.poll()
-        if not msgs and timeout > 0 and self.spin:
-            end = time.perf_counter() + timeout
+        if not msgs and timeout > 0 and self.spin_s > 0:
+            # Spin briefly before sleeping: in lockstep the answer comes within ~0.1 ms, and a sleeping
+            # reader costs the sender a wake-up that is dearer than the step on a virtual machine.
+            end = time.perf_counter() + min(timeout, self.spin_s)
             while not msgs and time.perf_counter() < end:
+                time.sleep(0)  # lets the telemetry thread have the GIL between polls
                 msgs = self.link.poll()
-        elif not msgs and timeout > 0:
+        if not msgs and timeout > 0:
             fd = self.link.fileno()
             if fd is None:
                 time.sleep(min(timeout, 0.001))
