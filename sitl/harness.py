@@ -114,9 +114,13 @@ class Client:
             import select
 
             select.select([fd], [], [], timeout)
-        got = self.link.poll()
-        self.inbox.extend(got)
-        return len(got)
+        n = 0
+        while True:  # drain: poll() reads at most 64 datagrams a call
+            got = self.link.poll()
+            if not got:
+                return n
+            self.inbox.extend(got)
+            n += len(got)
 
     def clear(self) -> None:
         """Forget what was received (later waits see only newer messages)."""

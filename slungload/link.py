@@ -144,6 +144,7 @@ class LinkStats:
     bad_frames: int = 0  # malformed frames: bad length, bad flags, garbage between frames
     unknown_messages: int = 0  # well-formed frames of a message id the dialect lacks
     seq_lost: int = 0  # gaps in the peers' sequence numbers
+    tx_dropped: int = 0  # writes the transport could not take at once (a serial port that is not drained)
     _last_seq: dict = field(default_factory=dict, repr=False)
 
     def as_dict(self) -> dict:
@@ -187,6 +188,9 @@ class Link:
         self.closed = False
         self.peer_left = 0  # TCP clients that disconnected
         self._datagrams = endpoint.kind in ("udpin", "udpout")
+        self._serial = endpoint.kind == "serial"
+        if self._serial:
+            os.set_blocking(conn.port.fd, False)
         self._read = self._read_datagram if self._datagrams else self._read_stream
 
     # --- sending -------------------------------------------------------------------------------------------------
@@ -223,9 +227,16 @@ class Link:
         self.stats.tx_messages += count
         self.stats.tx_bytes += len(data)
         try:
-            self.conn.write(data)
-        except OSError:
-            pass  # a vanished peer is not our failure; the datagram is lost as on a real link
+            if self._serial:
+                # pyserial's write retries EAGAIN forever (even with write_timeout 0): write to its non-blocking
+                # descriptor directly, so a port nobody drains drops data instead of stalling the caller.
+                n = os.write(self.conn.port.fd, data)
+                if n < len(data):
+                    self.stats.tx_dropped += 1
+            else:
+                self.conn.write(data)
+        except Exception:  # noqa: BLE001 - OSError, pyserial's SerialTimeoutException: the write is lost
+            self.stats.tx_dropped += 1
 
     # --- receiving -----------------------------------------------------------------------------------------------
 

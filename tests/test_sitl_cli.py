@@ -228,3 +228,30 @@ def test_realtime_offboard_entry_flies_the_stream_without_a_false_failsafe(tmp_p
     finally:
         p.stop()
         c.close()
+
+
+def test_an_undrained_serial_port_does_not_block_the_other_links(tmp_path):
+    proc, (a, _b) = socat_pair(tmp_path)  # nobody reads the other end
+    try:
+        gcs = Client("udpin:127.0.0.1:0")
+        cfg = write_config(tmp_path / "s.toml", sitl=LANDED + "[sitl.streams]\nhighres_imu = 500.0\n"
+                           "attitude = 500.0\nlocal_position_ned = 500.0\n")
+        with SitlProcess(["--config", cfg, "--mavlink", a, "--baud", "9600", "--mavlink",
+                          f"udpout:127.0.0.1:{gcs.port}", "--clock", "realtime"]) as p:
+            gcs.proc = p
+            try:
+                gcs.wait_heartbeat()
+                gcs.clear()
+                time.sleep(3.0)  # far more than a pty buffer holds at these rates
+                gcs.clear()
+                assert gcs.param("MPC_THR_HOVER", timeout=10).param_value == pytest.approx(0.343, rel=1e-6)
+                gcs.wait("LOCAL_POSITION_NED", timeout=10)
+            finally:
+                gcs.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
