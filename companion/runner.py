@@ -24,7 +24,7 @@ from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
 from companion.mavlink.adapters import ADAPTERS, InnerLoopModel
 from companion.mavlink.flight import FlightLoop, Neutral, leave_safe, normalization, stream_for, wait_state
-from companion.mavlink.session import MODES, Refused, Session, SessionError
+from companion.mavlink.session import MODES, LinkLost, Refused, Session, SessionError
 from companion.memtlog import MemoryTlog
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
@@ -232,6 +232,12 @@ def run(args) -> int:
         if engaged:
             try:
                 left = leave_safe(session, mission.on_error, MODES[session.autopilot], loop)
+            except LinkLost as exc:
+                # The state went stale because the autopilot went silent: that is the failure to report.
+                left = f"could not leave offboard: {exc}"
+                if code != 130:
+                    code = exc.exit_code
+                    outcome = {"result": "error", "reason": str(exc)}
             except CompanionError as exc:
                 left = f"could not leave offboard: {exc}"
             say(left)

@@ -20,15 +20,22 @@ from slungload.references import REF_F, REF_Z
 
 from companion.config import Scenario
 from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SAT_TAU, OUT_SAT_U1, OUT_SIGMA, OUT_SIZE, WORK_SIZE
+from companion.controllers.lqr import lqr_kernel
+from companion.controllers.sliding import sliding_mode_kernel
 from companion.metrics import COL, LOG_COLUMNS, summarize
 
 N_COLS = len(LOG_COLUMNS)
+KERNEL_SLIDING, KERNEL_LQR = 0, 1
 
 
 @njit
-def closed_loop(kernel, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_end, dt_ctrl, n_sub, dt_plant,
+def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_end, dt_ctrl, n_sub, dt_plant,
                 u1_max, tau_max, log, sat):
-    """Run controller steps k_begin..k_end-1; return the index reached (< k_end if the state diverged)."""
+    """Run controller steps k_begin..k_end-1; return the index reached (< k_end if the state diverged).
+
+    The kernel is chosen by id rather than passed as a function: numba's disk cache does not keep
+    functions that take other compiled functions as arguments reliably.
+    """
     work = np.zeros(WORK_SIZE)
     out = np.zeros(OUT_SIZE)
     rk = np.zeros((5, 8))
@@ -37,7 +44,10 @@ def closed_loop(kernel, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_end,
             if not math.isfinite(s[i]):
                 return k
         t = k * dt_ctrl
-        kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
+        if kernel_id == KERNEL_LQR:
+            lqr_kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
+        else:
+            sliding_mode_kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
         u1, tau = clamp_inputs(out[0], out[1], u1_max, tau_max)
         fx = dist[k, 0]
         fz = dist[k, 1]
@@ -88,7 +98,8 @@ def run(scn: Scenario, duration: float | None = None, progress=None) -> SimResul
     sat = np.zeros((n, 2))
     p_plant = scn.plant.as_array()
     chunk = max(1, n // 20)
-    args = (ctrl.kernel, ctrl.cp, ctrl.p, ctrl.mem, p_plant, s, refs, dist)
+    kernel_id = KERNEL_LQR if ctrl.kernel is lqr_kernel else KERNEL_SLIDING
+    args = (kernel_id, ctrl.cp, ctrl.p, ctrl.mem, p_plant, s, refs, dist)
     tail = (1.0 / rate, n_sub, 1.0 / scn.plant_rate_hz, scn.plant_limits.u1_max, scn.plant_limits.tau_max, log, sat)
     closed_loop(*args, 0, 0, *tail)  # zero steps: JIT compile or cache load happens here, outside the timing
     t0 = time.perf_counter()
