@@ -8,8 +8,10 @@ out; 130 interrupted (Ctrl-C or SIGTERM; the vehicle is left safe first).
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -42,7 +44,6 @@ SETPOINT_MESSAGE = {"actuator": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATT
 ATTITUDE_GAIN_PARAM = {"px4": "MC_PITCH_P", "ardupilot": "ATC_ANG_PIT_P"}
 RATE_BANDWIDTH_PARAM = "SIM_RATE_BW"  # the SITL's rate-loop bandwidth (real autopilots: set mavlink.rate_loop_bandwidth)
 GUID_OPTIONS_THRUST = 8  # ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate
-LOCKSTEP_SPIN_S = 0.002  # lockstep: poll this long before sleeping (docs/performance.md)
 
 
 # MAV_SEVERITY -> telemetry event severity.
@@ -139,8 +140,9 @@ def run(args) -> int:
         tele.event(f"companion: {name}", "info")
 
     session = Session(link, ms, on_event=on_event)
-    if args.lockstep:
-        session.spin_s = LOCKSTEP_SPIN_S
+    if getattr(args, "pin_cpu", None) is not None:
+        # This (the control) thread only: the telemetry sender thread, started above, keeps the other CPUs.
+        os.sched_setaffinity(threading.get_native_id(), {args.pin_cpu})
     log = FlightLog(FLIGHT_COLUMNS)
     loop = None
     engaged = False
@@ -242,6 +244,8 @@ def run(args) -> int:
                 left = f"could not leave offboard: {exc}"
             say(left)
         link.close()
+        tele.status(link="closed", session=outcome["result"])
+        tele.close()
         wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
         write_flight(out, scn, log, loop, session, tlog, outcome, setpoint, left, duration, wall)
         say(f"wrote {out}")
@@ -291,5 +295,7 @@ def add_parser(sub) -> None:
     r.add_argument("--log", help="run directory (default runs/NAME-TIMESTAMP)")
     r.add_argument("--lockstep", action="store_true",
                    help="the autopilot is the SITL in lockstep: keep its clock running during every wait")
+    r.add_argument("--pin-cpu", type=int, metavar="N",
+                   help="run the control thread on CPU N; in lockstep put the SITL on the same CPU (docs/performance.md)")
     telemetry_config.add_arguments(r)
     r.set_defaults(func=run)

@@ -68,10 +68,16 @@ class Session:
     next_due_us: dict = field(default_factory=dict)
 
 
+# MAV_SEVERITY -> telemetry event severity.
+TELEMETRY_SEVERITY = {0: "critical", 1: "critical", 2: "critical", 3: "error", 4: "warning", 5: "notice", 6: "info",
+                      7: "debug"}
+
+
 class Autopilot:
     """The protocol state machine; `vehicle` is the flight logic and physics underneath."""
 
-    def __init__(self, cfg, rate_hz: float, links: list[Link], lockstep: bool, truth_log=None, event_log=None):
+    def __init__(self, cfg, rate_hz: float, links: list[Link], lockstep: bool, truth_log=None, event_log=None,
+                 truth_pub=None):
         self.cfg = cfg
         self.settings = s = cfg.settings
         self.vehicle = Vehicle(cfg.world, s, rate_hz)
@@ -81,6 +87,7 @@ class Autopilot:
         self.lockstep = lockstep
         self.truth_log = truth_log
         self.event_log = event_log
+        self.truth_pub = truth_pub  # slungload.telemetry.TruthPublisher: the true state for monitors
         self.sessions = [Session(link) for link in links]
         r = self.vehicle.rate_hz
         self._rate_int = int(r) if float(r).is_integer() and 1_000_000 % int(r) == 0 else 0
@@ -365,6 +372,8 @@ class Autopilot:
             self._said[key] = now
         if self.event_log is not None:
             self.event_log.write(f"{self.vehicle.t_boot:.6f} {severity} {text}\n")
+        if self.truth_pub is not None:
+            self.truth_pub.event(f"sitl: {text}", TELEMETRY_SEVERITY.get(severity, "info"), t=self.vehicle.t_boot)
         data = text.encode("utf-8", "replace")
         chunks = [data[i:i + 50] for i in range(0, len(data), 50)] or [b""]
         if len(chunks) > 1:
@@ -387,12 +396,17 @@ class Autopilot:
         """One lockstep period: physics (if the world runs), truth log, sensors, due streams."""
         v = self.vehicle
         log = self.truth_log
-        if log is not None and v.world_running and not v.crashed:
+        pub = self.truth_pub
+        if (log is not None or pub is not None) and v.world_running and not v.crashed:
+            # The state at the start of the step, with the inputs and disturbance applied over it.
             t0 = v.t_world
             s0 = v.state.copy()
             moved = v.tick()
             if moved:
-                log.add(t0, s0, v.applied, v.dist, v.t_boot - v.dt)
+                if log is not None:
+                    log.add(t0, s0, v.applied, v.dist, v.t_boot - v.dt)
+                if pub is not None:
+                    pub.publish(t0, s0, v.dist)
         else:
             v.tick()
         self.steps += 1

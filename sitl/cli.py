@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from slungload import telemetry
 from slungload.errors import CompanionError, ConfigError
 
 
@@ -34,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--log", metavar="DIR", help="write truth.csv, link<i>.tlog, events.txt, status.json")
     ap.add_argument("--allow-remote", action="store_true",
                     help="allow endpoints beyond loopback (off: only 127.0.0.0/8 and localhost)")
+    telemetry.add_arguments(ap)
     return ap
 
 
@@ -75,8 +77,9 @@ def _run(args) -> int:
             raise ConfigError("--speed", f"must be in (0, 1000], got {args.speed}")
     if args.baud <= 0:
         raise ConfigError("--baud", f"must be positive, got {args.baud}")
+    tele = telemetry.apply_arguments(cfg.telemetry, args)
     server = Server(cfg, args.mavlink, baud=args.baud, clock=args.clock, speed=args.speed or 1.0, rate_hz=rate,
-                    log_dir=args.log, allow_remote=args.allow_remote)
+                    log_dir=args.log, allow_remote=args.allow_remote, telemetry=tele)
     print(f"sitl: {s.personality} {args.clock} {rate:g} Hz on {', '.join(args.mavlink)}", file=sys.stderr,
           flush=True)
     server.run()

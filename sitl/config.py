@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from slungload.config import Section, read_document
 from slungload.errors import ConfigError
 from slungload.scenario import World, parse_world
+from slungload.telemetry import TelemetryConfig, config_from_document
 
 PERSONALITIES = ("px4", "ardupilot")
 STARTS = ("landed", "airborne")
@@ -101,6 +102,7 @@ class SitlConfig:
     world: World
     settings: SitlSettings
     controller_rate_hz: float | None  # [controller].rate_hz of the file, if any
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)  # [telemetry]: where the truth goes
 
 
 def _sub(sec: Section, name: str) -> Section:
@@ -191,4 +193,5 @@ def load(path) -> SitlConfig:
     data = read_document(path)
     world = parse_world(data, str(path))
     settings, ctrl_rate = parse_settings(data, world)
-    return SitlConfig(world=world, settings=settings, controller_rate_hz=ctrl_rate)
+    telemetry = config_from_document(data)
+    return SitlConfig(world=world, settings=settings, controller_rate_hz=ctrl_rate, telemetry=telemetry)

@@ -22,6 +22,7 @@ from pathlib import Path
 from sitl.autopilot import Autopilot
 from sitl.log import TruthLog
 from slungload.link import Link, open_link, parse_endpoint
+from slungload.telemetry import TruthPublisher
 
 KEEPALIVE_S = 1.0
 MAX_IDLE_WAIT_S = 0.1
@@ -31,7 +32,7 @@ class Server:
     """Open everything, run until SIGTERM/SIGINT (or `stop()`), close everything."""
 
     def __init__(self, cfg, endpoints: list[str], *, baud: int = 115200, clock: str = "lockstep", speed: float = 1.0,
-                 rate_hz: float, log_dir: str | None = None, allow_remote: bool = False):
+                 rate_hz: float, log_dir: str | None = None, allow_remote: bool = False, telemetry=None):
         self.cfg = cfg
         self.clock = clock
         self.speed = speed
@@ -43,7 +44,10 @@ class Server:
         self.links: list[Link] = []
         self.truth = None
         self.events = None
+        self.truth_pub = None
         try:
+            if telemetry is not None and telemetry.enabled:
+                self.truth_pub = TruthPublisher(telemetry)
             if self.log_dir is not None:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
                 self.truth = TruthLog(self.log_dir / "truth.csv")
@@ -56,7 +60,7 @@ class Server:
                 self.links.append(open_link(ep, source_system=s.sysid, source_component=s.compid, baud=baud,
                                             allow_remote=allow_remote, tlog=tlog))
             self.ap = Autopilot(cfg, rate_hz, self.links, lockstep=(clock == "lockstep"), truth_log=self.truth,
-                                event_log=self.events)
+                                event_log=self.events, truth_pub=self.truth_pub)
         except BaseException:
             self.close()
             raise
@@ -171,6 +175,9 @@ class Server:
         if self.truth is not None:
             self.truth.close()
             self.truth = None
+        if self.truth_pub is not None:
+            self.truth_pub.close()
+            self.truth_pub = None
         if self.events is not None:
             self.events.close()
             self.events = None

@@ -453,6 +453,10 @@ class Decimator:
         return True
 
 
+RELIABLE_TOPICS = ("status", "events")
+CLOSE_LINGER_S = 0.1
+
+
 class Sender:
     """A zenoh session for one publishing program, owned by a background thread and fed by a bounded queue.
 
@@ -498,6 +502,11 @@ class Sender:
 
     # --- the caller's side (any thread): cheap, never blocks
     def submit(self, topic: str, t, wall: float, raw) -> None:
+        if topic in RELIABLE_TOPICS and not self._closed:
+            # Rare and wanted: never dropped for a full queue (the cap bounds the streams, not these).
+            self._queue.append((t, wall, ((topic, raw),)))
+            self._wake.set()
+            return
         self.submit_step(t, wall, ((topic, raw),))
 
     def submit_step(self, t, wall: float, samples) -> None:
@@ -594,10 +603,16 @@ class Sender:
             try:
                 self.connected = True
                 encoding = zenoh.Encoding(ENCODING).with_schema(ENCODING_SCHEMA)
-                pubs = {topic: session.declare_publisher(key_expr(self.vehicle_id, topic), encoding=encoding,
-                                                         congestion_control=zenoh.CongestionControl.DROP)
-                        for topic in self._bodies}
+                # Streams may drop under congestion; the rare status and events must arrive.
+                pubs = {topic: session.declare_publisher(
+                    key_expr(self.vehicle_id, topic), encoding=encoding,
+                    congestion_control=zenoh.CongestionControl.BLOCK if topic in RELIABLE_TOPICS
+                    else zenoh.CongestionControl.DROP)
+                    for topic in self._bodies}
                 self._serve(pubs)
+                for pub in pubs.values():
+                    pub.undeclare()
+                time.sleep(CLOSE_LINGER_S)  # the last samples are still in zenoh's queue: let them out
             finally:
                 self.connected = False
                 session.close()

@@ -83,7 +83,6 @@ class Session:
         # Called with (t_autopilot, t_received, state) for each new complete state set: the mission swaps it
         # (idle keep-alive in lockstep, pre-roll stream, the control loop).
         self.on_state = None
-        self.spin_s = 0.0  # lockstep: poll this long before blocking in select()
 
     # --- the reader -------------------------------------------------------------------------------------------
     @property
@@ -97,13 +96,6 @@ class Session:
     def pump(self, timeout: float = 0.0) -> int:
         """Read and dispatch what has arrived (waiting at most `timeout` s for the first); return the count."""
         msgs = self.link.poll()
-        if not msgs and timeout > 0 and self.spin_s > 0:
-            # Spin briefly before sleeping: in lockstep the answer comes within ~0.1 ms, and a sleeping
-            # reader costs the sender a wake-up that is dearer than the step on a virtual machine.
-            end = time.perf_counter() + min(timeout, self.spin_s)
-            while not msgs and time.perf_counter() < end:
-                time.sleep(0)  # lets the telemetry thread have the GIL between polls
-                msgs = self.link.poll()
         if not msgs and timeout > 0:
             fd = self.link.fileno()
             if fd is None:
@@ -238,14 +230,19 @@ class Session:
         numbers = {v: k for k, v in mavutil.mode_mapping_acm.items()}
         return mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, numbers[name], 0
 
-    def set_mode(self, name: str, timeout: float = 3.0) -> None:
-        """Switch mode and wait for the heartbeat to show it; raise Refused with the autopilot's reason."""
+    def set_mode(self, name: str, timeout: float = 3.0, confirm: bool = False) -> None:
+        """Switch mode; raise Refused with the autopilot's reason.
+
+        PX4 and ArduPilot answer ACCEPTED once the mode has changed; with `confirm` the heartbeat (1 Hz)
+        must also show it.
+        """
         t0 = self.clock()
         base, main, sub = self.mode_command(name)
         result = self.command(mavlink.MAV_CMD_DO_SET_MODE, base, main, sub)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             raise Refused(f"mode {name} refused ({ACK_NAMES.get(result, result)}): {self.latest_reason(t0)}")
-        self.wait(lambda: self.mode == name, timeout, f"mode {name} in the heartbeat")
+        if confirm:
+            self.wait(lambda: self.mode == name, timeout, f"mode {name} in the heartbeat")
 
     def arm(self, timeout: float | None = None, force: bool = False) -> None:
         """Arm, retrying while the autopilot refuses (estimator warm-up); raise Refused with its reasons."""
