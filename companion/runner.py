@@ -129,7 +129,10 @@ def run(args) -> int:
     tlog = MemoryTlog()
     link = open_link(endpoint, source_system=ms.system_id, source_component=ms.component_id, baud=args.baud)
     link.tlog = tlog  # in memory during the flight, written at the end
-    tele = TelemetryPublisher(tele_cfg)
+    # In lockstep the loop runs several times faster than real time: rates on the wall clock keep live
+    # consumers at the configured rate without the publishing thread taking the loop's time (every step is
+    # in the flight log anyway).
+    tele = TelemetryPublisher(tele_cfg, pace=tele_cfg.resolved_pace(args.lockstep))
 
     def on_event(text: str, severity: int) -> None:
         say(f"autopilot: {text}")
@@ -175,6 +178,10 @@ def run(args) -> int:
         adapter = ADAPTERS[setpoint](session.mav, session.target_system, session.target_component, norm, inner)
         request_streams(session, state_rate)
         wait_state(session, 5.0)
+        # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
+        # leave the state stale in real time.
+        controller.compute(0.0, scn.initial_state(), scn.reference.sample(0.0))
+        controller.reset()
         neutral = Neutral(session, adapter, scn.model.hover_thrust)
         if args.lockstep:
             session.on_state = neutral  # keep the SITL's clock running while we wait for anything

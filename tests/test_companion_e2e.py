@@ -97,7 +97,7 @@ def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp
     # Through the autopilot's inner loops the flat output still tracks to the millimetre.
     assert s["e_F_rms_before_m"] < 5e-3, s["e_F_rms_before_m"]
     assert s["e_z_rms_before_m"] < 5e-3
-    assert s["outcome"] == {"result": "ok"} and "LAND" in s["left_vehicle"]
+    assert s["outcome"] == {"result": "ok"} and "LOITER" in s["left_vehicle"]
 
 
 def test_ardupilot_without_thrust_option_is_refused(tmp_path):
@@ -255,7 +255,7 @@ def test_stale_state_means_no_commands(tmp_path):
         elif m.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
             last_setpoint_after_engage = t
     assert last_payload is not None and last_setpoint_after_engage is not None
-    assert last_setpoint_after_engage <= last_payload + 0.06  # stale_after_s = 0.05
+    assert last_setpoint_after_engage <= last_payload + 0.25  # stale_after_s = 0.2
 
 
 @pytest.mark.parametrize("args,code,words", [

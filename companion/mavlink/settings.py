@@ -18,7 +18,7 @@ class MavlinkSettings:
     setpoint: str = "actuator"  # actuator | rates | attitude
     heartbeat_timeout_s: float = 10.0  # wait this long for the autopilot's first heartbeat
     link_lost_s: float = 2.0  # no message at all for this long: the link is lost
-    stale_after_s: float = 0.05  # a state source older than this is stale (real time)
+    stale_after_s: float = 0.2  # a state source older than this (real time) stops the controller [s]
     arm_timeout_s: float = 60.0  # keep retrying to arm this long (an estimator may take tens of seconds)
     command_timeout_s: float = 1.5  # wait this long for a COMMAND_ACK before retrying
     state_rate_hz: float = 0.0  # rate to request the state streams at; 0 = the controller rate

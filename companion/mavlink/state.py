@@ -39,7 +39,7 @@ class Sample:
 class StateAssembler:
     """Feed it every message (`on_message`); ask it for the state (`latest`)."""
 
-    max_age_s: float = 0.05  # a source older than this (receive time) is stale in real time
+    max_age_s: float = 0.2  # a source older than this (receive time) is stale in real time
     samples: dict = field(default_factory=dict)
     rejected: dict = field(default_factory=lambda: {"nonfinite": 0, "quaternion": 0})
     _used_t: float = -math.inf
