@@ -16,7 +16,7 @@ import time
 from typing import NamedTuple
 
 from slungload.telemetry import (
-    DEFAULT_RATES, SEVERITIES, Decimator, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
+    DEFAULT_RATES, PACES, SEVERITIES, Decimator, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
     json_number, reference_body, state_body,
 )
 
@@ -41,7 +41,13 @@ class TelemetryPublisher:
     method is a no-op.
     """
 
-    def __init__(self, config: TelemetryConfig | None = None, vehicle_id: str | None = None):
+    def __init__(self, config: TelemetryConfig | None = None, vehicle_id: str | None = None, *,
+                 pace: str = "sample"):
+        """`pace` = "wall" judges the topic rates on the wall clock instead of the sample time: for a loop that
+        runs faster than real time (lockstep), so live consumers get the configured rate of their own time."""
+        if pace not in PACES:
+            raise ValueError(f"pace must be one of {PACES}, got {pace!r}")
+        self._wall_paced = pace == "wall"
         self.config = config or TelemetryConfig()
         rates = {**DEFAULT_RATES, **self.config.rates}
         self._sender = None
@@ -82,13 +88,14 @@ class TelemetryPublisher:
             if timing[1] > self._latency_max:
                 self._latency_max = timing[1]
         due = []
-        if self._state.due(t):
+        tp = time.monotonic() if self._wall_paced else t  # the clock the rates are judged on
+        if self._state.due(tp):
             due.append(("state", state.tolist() if hasattr(state, "tolist") else list(state)))
-        if reference is not None and self._reference.due(t):
+        if reference is not None and self._reference.due(tp):
             due.append(("reference", reference.tolist() if hasattr(reference, "tolist") else list(reference)))
-        if command is not None and self._control.due(t):
+        if command is not None and self._control.due(tp):
             due.append(("control", command))  # a Command is immutable: no copy needed
-        if self._timing.due(t):
+        if self._timing.due(tp):
             due.append(("timing", (timing, self._period_max, self._latency_max, self._steps)))
             self._period_max = self._latency_max = 0.0
         if due:

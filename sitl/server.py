@@ -47,7 +47,8 @@ class Server:
         self.truth_pub = None
         try:
             if telemetry is not None and telemetry.enabled:
-                self.truth_pub = TruthPublisher(telemetry)
+                # Lockstep runs faster than real time: the truth rate then applies to the wall clock.
+                self.truth_pub = TruthPublisher(telemetry, pace=telemetry.resolved_pace(clock == "lockstep"))
             if self.log_dir is not None:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
                 self.truth = TruthLog(self.log_dir / "truth.csv")

@@ -145,6 +145,10 @@ class TelemetryConfig:
     queue: int = DEFAULT_QUEUE
     flush_interval: float = DEFAULT_FLUSH_INTERVAL  # [s]; 0: the caller wakes the sender at every step
     rates: dict = field(default_factory=lambda: dict(DEFAULT_RATES))  # topic -> Hz
+    pace: str = "auto"  # what the rates are judged on: sample | wall | auto (wall in lockstep, else sample)
+
+    def resolved_pace(self, lockstep: bool) -> str:
+        return ("wall" if lockstep else "sample") if self.pace == "auto" else self.pace
 
 
 def check_vehicle_id(vehicle: str, key: str) -> str:
@@ -230,6 +234,7 @@ def parse_section(sec: Section) -> TelemetryConfig:
         queue=sec.integer("queue", base.queue, lo=1, hi=1_000_000),
         flush_interval=sec.number("flush_interval", base.flush_interval, nonneg=True, hi=1.0),
         rates=rates,
+        pace=sec.string("pace", base.pace, choices=("auto",) + PACES),
     )
     sec.done()
     return validate(cfg)
@@ -454,6 +459,8 @@ class Decimator:
 
 
 RELIABLE_TOPICS = ("status", "events")
+# What the topic rates are judged on: the samples' own time, or the wall clock (a loop faster than real time).
+PACES = ("sample", "wall")
 CLOSE_LINGER_S = 0.1
 
 
@@ -676,7 +683,12 @@ class TruthPublisher:
     safe without a router (reported once); `close` when done.
     """
 
-    def __init__(self, config: TelemetryConfig | None = None, vehicle_id: str | None = None):
+    def __init__(self, config: TelemetryConfig | None = None, vehicle_id: str | None = None, *,
+                 pace: str = "sample"):
+        """`pace` = "wall": the truth rate is judged on the wall clock (lockstep runs faster than real time)."""
+        if pace not in PACES:
+            raise ValueError(f"pace must be one of {PACES}, got {pace!r}")
+        self._wall_paced = pace == "wall"
         self.config = config or TelemetryConfig()
         self._sender = None
         if self.config.enabled:
@@ -687,7 +699,7 @@ class TruthPublisher:
 
     def publish(self, t: float, state, disturbance=None) -> None:
         """`state` = [x, xd, z, zd, theta, thetad, alpha, alphad] (paper frame, SI); `disturbance` = [fx N, fz N, tau N m] or None."""
-        if self._sender is None or not self._truth.due(t):
+        if self._sender is None or not self._truth.due(time.monotonic() if self._wall_paced else t):
             return
         self._last_t = t
         values = state.tolist() if hasattr(state, "tolist") else list(state)

@@ -25,7 +25,9 @@ def free_tcp_port() -> int:
 
 def test_truth_and_estimate_are_published_during_a_flight(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    cfg = ROOT / "configs" / "demo.toml"
+    # Rates on the sample clock in lockstep too, so both sides keep the same steps and their samples line up.
+    cfg = tmp_path / "demo.toml"
+    cfg.write_text((ROOT / "configs" / "demo.toml").read_text() + '\n[telemetry]\npace = "sample"\n')
     got = []
     with router(endpoint):
         board = Board(stale_after=5.0)
@@ -50,7 +52,7 @@ def test_truth_and_estimate_are_published_during_a_flight(tmp_path):
     truth = {round(s["t"], 6): s for s in topics["truth"]}
     state = {round(s["t"], 6): s for s in topics["state"]}
     common = sorted(set(truth) & set(state))
-    assert len(common) > 300, len(common)  # 3 s, both at 250 Hz of the same clock
+    assert len(common) > 600, len(common)  # 3 s, both at 250 Hz of the same clock
     fields = ("x", "xd", "z", "zd", "theta", "thetad", "alpha", "alphad")
     err = max(abs(truth[t][f] - state[t][f]) for t in common for f in fields)
     assert err < 1e-5  # the estimate is the truth through float32 MAVLink fields
