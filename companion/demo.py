@@ -11,6 +11,7 @@ offline simulator's.  Its children are stopped on every exit path.
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import subprocess
 import sys
@@ -41,9 +42,24 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:
             proc.wait(timeout)
 
 
-def start_sitl(config: Path, port: int, realtime: bool, log_dir: Path) -> subprocess.Popen:
+def lockstep_cpu() -> int | None:
+    """The CPU for the SITL's and the companion's main threads in lockstep, or None without affinity support.
+
+    The two hand every step to each other: on one CPU a hand-over is a context switch, across CPUs a
+    wake-up of the other one, which on this project's virtual machines costs more than the step itself
+    (docs/performance.md).  Their telemetry threads stay free to use the other CPUs.
+    """
+    try:
+        return max(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+
+
+def start_sitl(config: Path, port: int, realtime: bool, log_dir: Path, cpu: int | None) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
            "--clock", "realtime" if realtime else "lockstep", "--log", str(log_dir)]
+    if cpu is not None:
+        cmd += ["--pin-cpu", str(cpu)]
     err = open(log_dir.parent / "sitl.stderr.txt", "w")
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
 
@@ -81,10 +97,11 @@ def run(args) -> int:
     router = host_router()
     sitl = None
     try:
-        sitl = start_sitl(config, port, args.realtime, out / "sitl")
+        cpu = None if args.realtime else lockstep_cpu()
+        sitl = start_sitl(config, port, args.realtime, out / "sitl", cpu)
         flight = argparse.Namespace(connect=f"udpout:127.0.0.1:{port}", baud=115200, config=str(config), setpoint=None,
                                     autopilot="auto", arm=False, duration=args.duration, log=str(out),
-                                    lockstep=not args.realtime)
+                                    lockstep=not args.realtime, pin_cpu=cpu)
         code = runner.run(flight)
     finally:
         if sitl is not None:

@@ -11,7 +11,9 @@ exit non-zero (2 for bad input, 1 for the rest); never a traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import threading
 
 from slungload import telemetry
 from slungload.errors import CompanionError, ConfigError
@@ -35,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--log", metavar="DIR", help="write truth.csv, link<i>.tlog, events.txt, status.json")
     ap.add_argument("--allow-remote", action="store_true",
                     help="allow endpoints beyond loopback (off: only 127.0.0.0/8 and localhost)")
+    ap.add_argument("--pin-cpu", type=int, metavar="N",
+                    help="run the simulation thread on CPU N (lockstep: the companion's control thread on the same "
+                         "one; docs/performance.md)")
     telemetry.add_arguments(ap)
     return ap
 
@@ -80,6 +85,13 @@ def _run(args) -> int:
     tele = telemetry.apply_arguments(cfg.telemetry, args)
     server = Server(cfg, args.mavlink, baud=args.baud, clock=args.clock, speed=args.speed or 1.0, rate_hz=rate,
                     log_dir=args.log, allow_remote=args.allow_remote, telemetry=tele)
+    if args.pin_cpu is not None:
+        try:
+            # This thread only: the telemetry sender, started by the Server, keeps the other CPUs.
+            os.sched_setaffinity(threading.get_native_id(), {args.pin_cpu})
+        except (OSError, ValueError) as exc:
+            server.close()
+            raise ConfigError("--pin-cpu", f"cannot run on CPU {args.pin_cpu}: {exc}") from None
     print(f"sitl: {s.personality} {args.clock} {rate:g} Hz on {', '.join(args.mavlink)}", file=sys.stderr,
           flush=True)
     server.run()
