@@ -81,6 +81,20 @@ def bench_telemetry(args) -> int:
 TARGETS["telemetry"] = bench_telemetry
 
 
+def _flight(name):
+    def target(args) -> int:
+        from companion import bench_flight
+
+        return getattr(bench_flight, f"bench_{name}")(args)
+
+    target.__doc__ = f"The MAVLink path: {name} (companion/bench_flight.py)."
+    return target
+
+
+for _name in ("lockstep", "realtime", "demo"):
+    TARGETS[_name] = _flight(_name)
+
+
 def add_parser(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks and target checks (see docs/performance.md)")
     b.add_argument("target", nargs="?", default="core", choices=sorted(TARGETS))

@@ -1,0 +1,118 @@
+"""`companion bench lockstep|realtime|demo`: the MAVLink path, measured with real processes on loopback.
+
+* ``lockstep``: the 100 s paper scenario at 500 Hz (configs/demo.toml) flown by `companion run --lockstep`
+  against `sitl --clock lockstep`: wall time of the flight, steps per second, real-time factor.
+* ``realtime``: 60 s at 250 Hz in real time: receive-to-send latency p50/p90/p99/max and overruns.
+* ``demo``: `companion demo` end to end (SITL start, the 100 s flight, report with figures and animation).
+
+Each repeat is one run; the table gives p50 and p90 over the repeats.  This machine stalls at random for
+tens of milliseconds and shares its 2 cores: the spread is part of the result.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.demo import free_udp_port, lockstep_cpu, stop
+from companion.paths import ROOT, shipped_config
+
+
+def _pct(values, q) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q))
+
+
+def _config_at(rate_hz: float, tmp: Path) -> Path:
+    """configs/demo.toml with the controller and lockstep rates changed."""
+    text = shipped_config("demo").read_text()
+    text = text.replace("rate_hz = 500.0             # control rate", f"rate_hz = {rate_hz:.1f}             # control rate")
+    text = text.replace("lockstep_rate_hz = 500.0", f"lockstep_rate_hz = {rate_hz:.1f}")
+    path = tmp / f"demo-{rate_hz:g}.toml"
+    path.write_text(text)
+    return path
+
+
+def _fly(config: Path, out: Path, clock: str, duration: float, pin: bool) -> dict:
+    port = free_udp_port()
+    cpu = lockstep_cpu() if (pin and clock == "lockstep") else None
+    cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
+           "--clock", clock, "--no-telemetry"] + (["--pin-cpu", str(cpu)] if cpu is not None else [])
+    sitl = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        run = [sys.executable, "-m", "companion.cli", "run", "--connect", f"udpout:127.0.0.1:{port}", "--config",
+               str(config), "--log", str(out), "--duration", str(duration), "--no-telemetry"]
+        run += (["--lockstep"] if clock == "lockstep" else []) + (["--pin-cpu", str(cpu)] if cpu is not None else [])
+        r = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=30 + 20 * duration)
+        if r.returncode != 0:
+            raise RuntimeError(f"companion run failed ({r.returncode}): {r.stderr[-2000:]}")
+    finally:
+        stop(sitl)
+    return json.loads((out / "summary.json").read_text())
+
+
+def _header(name: str, args) -> None:
+    print(f"# companion bench {name} --repeat {args.repeat}")
+    print(f"machine: {platform.machine()} python {platform.python_version()}, {len(_cpus())} cores")
+
+
+def _cpus():
+    import os
+
+    try:
+        return os.sched_getaffinity(0)
+    except AttributeError:
+        return {0}
+
+
+def bench_lockstep(args) -> int:
+    _header("lockstep", args)
+    with tempfile.TemporaryDirectory() as tmp:
+        for pin in (True, False):
+            walls, rates = [], []
+            for i in range(args.repeat):
+                s = _fly(shipped_config("demo"), Path(tmp) / f"run{i}{pin}", "lockstep", 100.0, pin)
+                walls.append(s["wall_time_s"])
+                rates.append(s["loop"]["steps"] / s["wall_time_s"])
+            print(f"lockstep 100 s at 500 Hz ({'both main threads on one CPU' if pin else 'not pinned'}), "
+                  f"telemetry off: wall p50 {_pct(walls, 50):.1f} s, p90 {_pct(walls, 90):.1f} s; "
+                  f"real-time factor p50 {100 / _pct(walls, 50):.1f}x; steps/s p50 {_pct(rates, 50):.0f}")
+    return 0
+
+
+def bench_realtime(args) -> int:
+    _header("realtime", args)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = _config_at(250.0, Path(tmp))
+        for i in range(args.repeat):
+            s = _fly(cfg, Path(tmp) / f"run{i}", "realtime", 60.0, pin=False)
+            lp = s["loop"]
+            print(f"real time 60 s at 250 Hz, run {i + 1}: {lp['steps']} steps, receive-to-send latency "
+                  f"p50 {1e3 * lp['latency_p50_s']:.3f} ms, p90 {1e3 * lp['latency_p90_s']:.3f} ms, "
+                  f"p99 {1e3 * lp['latency_p99_s']:.3f} ms, max {1e3 * lp['latency_max_s']:.1f} ms; overruns "
+                  f"{lp['overruns']} ({100 * lp['overrun_fraction']:.3f} %), missed periods {lp['missed_periods']}")
+    return 0
+
+
+def bench_demo(args) -> int:
+    _header("demo", args)
+    totals, flights = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.repeat):
+            out = Path(tmp) / f"demo{i}"
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "companion.cli", "demo", "--out", str(out)], cwd=ROOT,
+                               capture_output=True, text=True, timeout=600)
+            totals.append(time.perf_counter() - t0)
+            if r.returncode != 0:
+                raise RuntimeError(f"companion demo failed ({r.returncode}): {r.stderr[-2000:]}")
+            flights.append(json.loads((out / "summary.json").read_text())["wall_time_s"])
+    print(f"companion demo (SITL start, 100 s flight at 500 Hz in lockstep with telemetry, report): total p50 "
+          f"{_pct(totals, 50):.1f} s, p90 {_pct(totals, 90):.1f} s; of which the flight p50 {_pct(flights, 50):.1f} s")
+    return 0
