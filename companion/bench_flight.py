@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.demo import free_udp_port, lockstep_cpu, stop
+from companion.demo import free_udp_port, lockstep_cpus, stop
 from companion.paths import ROOT, shipped_config
 
 
@@ -41,7 +41,7 @@ def _config_at(rate_hz: float, tmp: Path) -> Path:
 
 def _fly(config: Path, out: Path, clock: str, duration: float, pin: bool) -> dict:
     port = free_udp_port()
-    cpu = lockstep_cpu() if (pin and clock == "lockstep") else None
+    cpu = lockstep_cpus()[0] if (pin and clock == "lockstep") else None
     cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
            "--clock", clock, "--no-telemetry"] + (["--pin-cpu", str(cpu)] if cpu is not None else [])
     sitl = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -42,22 +42,30 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:
             proc.wait(timeout)
 
 
-def lockstep_cpu() -> int | None:
-    """The CPU for the SITL's and the companion's main threads in lockstep, or None without affinity support.
+def lockstep_cpus() -> tuple[int | None, set]:
+    """(the CPU for the SITL's and the companion's main threads in lockstep, the CPUs for everything else).
 
-    The two hand every step to each other: on one CPU a hand-over is a context switch, across CPUs a
-    wake-up of the other one, which on this project's virtual machines costs more than the step itself
-    (docs/performance.md).  Their telemetry threads stay free to use the other CPUs.
+    The two main threads hand every step to each other: on one CPU a hand-over is a context switch, across
+    CPUs a wake-up of the other one, which on this project's virtual machines costs more than the step
+    itself (docs/performance.md).  Everything else (the zenoh router, the telemetry threads) goes to the other
+    CPUs so it does not preempt them.  (None, all) where affinity is not available or there is one CPU.
     """
     try:
-        return max(os.sched_getaffinity(0))
+        cpus = os.sched_getaffinity(0)
     except (AttributeError, OSError):
-        return None
+        return None, set()
+    if len(cpus) < 2:
+        return None, cpus
+    main = max(cpus)
+    return main, cpus - {main}
 
 
-def start_sitl(config: Path, port: int, realtime: bool, log_dir: Path, cpu: int | None) -> subprocess.Popen:
+def start_sitl(config: Path, port: int, realtime: bool, log_dir: Path, cpu: int | None,
+               telemetry: bool = True, others: set | None = None) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
            "--clock", "realtime" if realtime else "lockstep", "--log", str(log_dir)]
+    if not telemetry:
+        cmd.append("--no-telemetry")
     if cpu is not None:
         cmd += ["--pin-cpu", str(cpu)]
     err = open(log_dir.parent / "sitl.stderr.txt", "w")
@@ -94,14 +102,17 @@ def run(args) -> int:
     # Compile (or load) the shared numeric kernels here first: two processes writing numba's cache for the
     # same functions at once can corrupt it.
     simulate.run(scn, duration=0.01)
-    router = host_router()
+    cpu, others = (None, set()) if args.realtime else lockstep_cpus()
+    if cpu is not None:
+        os.sched_setaffinity(0, others)  # this process and the threads it starts: the control thread moves to `cpu`
+    router = None if args.no_telemetry else host_router()
     sitl = None
     try:
-        cpu = None if args.realtime else lockstep_cpu()
-        sitl = start_sitl(config, port, args.realtime, out / "sitl", cpu)
+        sitl = start_sitl(config, port, args.realtime, out / "sitl", cpu, telemetry=not args.no_telemetry,
+                          others=others)
         flight = argparse.Namespace(connect=f"udpout:127.0.0.1:{port}", baud=115200, config=str(config), setpoint=None,
                                     autopilot="auto", arm=False, duration=args.duration, log=str(out),
-                                    lockstep=not args.realtime, pin_cpu=cpu)
+                                    lockstep=not args.realtime, pin_cpu=cpu, no_telemetry=args.no_telemetry)
         code = runner.run(flight)
     finally:
         if sitl is not None:
@@ -137,5 +148,6 @@ def add_parser(sub) -> None:
     d.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
     d.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
     d.add_argument("--duration", type=float, help="flight length [s] (default: the scenario's, 100 s)")
+    d.add_argument("--no-telemetry", action="store_true", help="no zenoh router, no telemetry")
     d.add_argument("--config", help=argparse.SUPPRESS)  # another scenario, for development
     d.set_defaults(func=run)

@@ -138,8 +138,9 @@ def run(args) -> int:
         say(f"autopilot: {text}")
         tele.event(f"autopilot: {text}", SEVERITY.get(severity, "info"))
 
-    def phase(name: str) -> None:
-        tele.status(link="up", session=name, mode=session.mode, armed=session.armed)
+    def phase(name: str, mode: str | None = None) -> None:
+        # The heartbeat (1 Hz) may not show a mode change yet: a phase that made one names it.
+        tele.status(link="up", session=name, mode=mode or session.mode, armed=session.armed)
         tele.event(f"companion: {name}", "info")
 
     session = Session(link, ms, on_event=on_event)
@@ -209,7 +210,7 @@ def run(args) -> int:
             session.on_state = neutral
             raise
         engaged = True
-        phase("flying")
+        phase("flying", MODES[kind]["offboard"])
         say(f"{MODES[kind]['offboard']}: flying {scn.name} with {controller.name} at {rate:g} Hz "
             f"({setpoint} setpoints) for {duration:g} s")
         # Wall-clock deadline: real time takes the flight's length; lockstep as long as the link allows.
