@@ -39,15 +39,17 @@ def _config_at(rate_hz: float, tmp: Path) -> Path:
     return path
 
 
-def _fly(config: Path, out: Path, clock: str, duration: float, pin: bool) -> dict:
+def _fly(config: Path, out: Path, clock: str, duration: float, pin: bool, zenoh: str | None = None) -> dict:
+    """One flight; telemetry to the router at `zenoh` (both sides), or none."""
     port = free_udp_port()
     cpu = lockstep_cpus()[0] if (pin and clock == "lockstep") else None
+    tele = ["--zenoh-connect", zenoh] if zenoh else ["--no-telemetry"]
     cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
-           "--clock", clock, "--no-telemetry"] + (["--pin-cpu", str(cpu)] if cpu is not None else [])
+           "--clock", clock, *tele] + (["--pin-cpu", str(cpu)] if cpu is not None else [])
     sitl = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         run = [sys.executable, "-m", "companion.cli", "run", "--connect", f"udpout:127.0.0.1:{port}", "--config",
-               str(config), "--log", str(out), "--duration", str(duration), "--no-telemetry"]
+               str(config), "--log", str(out), "--duration", str(duration), *tele]
         run += (["--lockstep"] if clock == "lockstep" else []) + (["--pin-cpu", str(cpu)] if cpu is not None else [])
         r = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=30 + 20 * duration)
         if r.returncode != 0:
@@ -86,17 +88,35 @@ def bench_lockstep(args) -> int:
     return 0
 
 
+def _router():
+    import socket
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{sk.getsockname()[1]}"
+    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "router", "--listen", endpoint], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(1.5)
+    return proc, endpoint
+
+
 def bench_realtime(args) -> int:
     _header("realtime", args)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = _config_at(250.0, Path(tmp))
-        for i in range(args.repeat):
-            s = _fly(cfg, Path(tmp) / f"run{i}", "realtime", 60.0, pin=False)
-            lp = s["loop"]
-            print(f"real time 60 s at 250 Hz, run {i + 1}: {lp['steps']} steps, receive-to-send latency "
-                  f"p50 {1e3 * lp['latency_p50_s']:.3f} ms, p90 {1e3 * lp['latency_p90_s']:.3f} ms, "
-                  f"p99 {1e3 * lp['latency_p99_s']:.3f} ms, max {1e3 * lp['latency_max_s']:.1f} ms; overruns "
-                  f"{lp['overruns']} ({100 * lp['overrun_fraction']:.3f} %), missed periods {lp['missed_periods']}")
+        router, endpoint = _router()
+        try:
+            for i in range(2 * args.repeat):
+                tele = endpoint if i % 2 else None
+                s = _fly(cfg, Path(tmp) / f"run{i}", "realtime", 60.0, pin=False, zenoh=tele)
+                lp = s["loop"]
+                print(f"real time 60 s at 250 Hz, telemetry {'on (router, both sides)' if tele else 'off'}: "
+                      f"{lp['steps']} steps, receive-to-send latency "
+                      f"p50 {1e3 * lp['latency_p50_s']:.3f} ms, p90 {1e3 * lp['latency_p90_s']:.3f} ms, "
+                      f"p99 {1e3 * lp['latency_p99_s']:.3f} ms, max {1e3 * lp['latency_max_s']:.1f} ms; overruns "
+                      f"{lp['overruns']} ({100 * lp['overrun_fraction']:.3f} %), missed periods {lp['missed_periods']}")
+        finally:
+            stop(router)
     return 0
 
 
