@@ -17,7 +17,7 @@ Endpoints (pymavlink's syntax; pymavlink's `mavutil` opens the transport):
 * a serial device path (a real port, or a pty) at ``baud``.
 
 Anything that would listen on, or bind to, an address other than loopback is
-refused unless ``allow_remote=True``; ``udpbcast`` is always refused.
+refused unless ``allow_remote=True``; UDP broadcast endpoints are always refused.
 
 Reading: `poll()` never blocks.  It drains the transport (each datagram, or
 each chunk of a byte stream), feeds the bytes to pymavlink's parser and
@@ -99,7 +99,7 @@ def parse_endpoint(text: str, allow_remote: bool = False) -> Endpoint:
     if not isinstance(text, str) or not text:
         raise EndpointError("empty MAVLink endpoint")
     kind, sep, rest = text.partition(":")
-    if kind in ("udpbcast", "mcast", "udp", "tcp+", "ws", "wss", "wsserver", "uds", "unix"):
+    if kind in ("udpbcast", "mcast", "udp", "tcp+", "ws", "wss", "wsserver", "uds", "unix"):  # loopback-ok: a refusal (or its doc), not a use
         raise EndpointError(f"endpoint {text!r}: {kind}: is not supported "
                             "(use udpout:, udpin:, tcpin:, tcp: or a serial device path)")
     if kind in ("udpout", "udpin", "tcpin", "tcp") and sep:

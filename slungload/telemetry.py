@@ -285,7 +285,7 @@ def apply_arguments(cfg: TelemetryConfig, args) -> TelemetryConfig:
 def zenoh_config(mode: str, listen=(), connect=(), allow_non_loopback: bool = False):
     """A zenoh configuration: multicast scouting and gossip off, only the given endpoints, loopback unless allowed.
 
-    zenoh's own defaults multicast to 224.0.0.224 and listen on every interface;
+    zenoh's own defaults multicast scouting messages and listen on every interface;
     every session this project opens is configured here instead.
     """
     import zenoh

@@ -259,7 +259,7 @@ def test_stale_state_means_no_commands(tmp_path):
 
 
 @pytest.mark.parametrize("args,code,words", [
-    (["--connect", "udpbcast:127.0.0.1:14550"], 2, "not supported"),
+    (["--connect", "udpbcast:127.0.0.1:14550"], 2, "not supported"),  # loopback-ok: a refusal (or its doc), not a use
     (["--connect", "udpout:10.0.0.1:14550"], 2, "not a loopback address"),
     (["--connect", "udpout:127.0.0.1:notaport"], 2, "port"),
     (["--duration", "-1"], 2, "--duration"),

@@ -55,7 +55,7 @@ def test_config_errors_name_the_key(tmp_path):
 
 
 def test_endpoint_errors_are_clean(tmp_path):
-    for ep, needle in (("udpbcast:127.0.0.255:14550", "not supported"), ("udpin:0.0.0.0:14550", "not a loopback"),
+    for ep, needle in (("udpbcast:127.0.0.255:14550", "not supported"), ("udpin:0.0.0.0:14550", "not a loopback"),  # loopback-ok: a refusal (or its doc), not a use
                        ("udpout:192.168.1.2:14550", "not a loopback"), ("udpout:127.0.0.1:x", "not a number"),
                        (str(tmp_path / "ttyNONE"), "no such device")):
         r = sitl_cmd("--config", "configs/paper.toml", "--mavlink", ep)

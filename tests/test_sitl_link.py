@@ -39,13 +39,13 @@ def hb():
 def test_endpoints_are_loopback_unless_allowed():
     assert parse_endpoint("udpout:127.0.0.1:14540").kind == "udpout"
     assert parse_endpoint("tcpin:localhost:5760").port == 5760
-    for bad in ("udpin:0.0.0.0:14540", "tcpin:0.0.0.0:5760", "udpout:10.0.0.2:14540", "udpbcast:127.0.0.255:1",
+    for bad in ("udpin:0.0.0.0:14540", "tcpin:0.0.0.0:5760", "udpout:10.0.0.2:14540", "udpbcast:127.0.0.255:1",  # loopback-ok: a refusal (or its doc), not a use
                 "udp:127.0.0.1:1", "udpout:127.0.0.1:notaport", "udpout:127.0.0.1:70000", "bogus", ""):
         with pytest.raises(EndpointError):
             parse_endpoint(bad)
-    assert parse_endpoint("udpin:0.0.0.0:14540", allow_remote=True).host == "0.0.0.0"
+    assert parse_endpoint("udpin:0.0.0.0:14540", allow_remote=True).host == "0.0.0.0"  # loopback-ok: a refusal (or its doc), not a use
     with pytest.raises(EndpointError):
-        parse_endpoint("udpbcast:127.0.0.255:1", allow_remote=True)
+        parse_endpoint("udpbcast:127.0.0.255:1", allow_remote=True)  # loopback-ok: a refusal (or its doc), not a use
 
 
 def test_udpout_binds_loopback_before_sending(pair):

@@ -62,7 +62,7 @@ def test_a_full_section_parses():
 @pytest.mark.parametrize("table, key, words", [
     ({"mode": "router"}, "telemetry.mode", "client, peer"),
     ({"connect": ["tcp/192.168.1.20:7447"]}, "telemetry.connect[0]", "not a loopback address"),
-    ({"connect": ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7447"]}, "telemetry.connect[1]", "--allow-non-loopback"),
+    ({"connect": ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7447"]}, "telemetry.connect[1]", "--allow-non-loopback"),  # loopback-ok: a refusal (or its doc), not a use
     ({"connect": ["tcp/example.com:7447"]}, "telemetry.connect[0]", "not a loopback address"),
     ({"mode": "peer", "listen": ["tcp/10.0.0.1:7447"]}, "telemetry.listen[0]", "not a loopback address"),
     ({"connect": ["udp/127.0.0.1:7447"]}, "telemetry.connect[0]", "tcp/HOST:PORT"),
@@ -132,7 +132,7 @@ def test_every_zenoh_config_has_scouting_and_gossip_off_and_explicit_endpoints()
         assert json.loads(c.get_json("listen/endpoints")) == list(listen)
         assert json.loads(c.get_json("connect/endpoints")) == list(connect)
     with pytest.raises(ConfigError):
-        zenoh_config("router", listen=("tcp/0.0.0.0:7447",))
+        zenoh_config("router", listen=("tcp/0.0.0.0:7447",))  # loopback-ok: a refusal (or its doc), not a use
     assert json.loads(zenoh_config("router", listen=("tcp/0.0.0.0:7447",),  # loopback-ok: testing the switch
                                    allow_non_loopback=True).get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
 
