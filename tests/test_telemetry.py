@@ -134,7 +134,7 @@ def test_every_zenoh_config_has_scouting_and_gossip_off_and_explicit_endpoints()
     with pytest.raises(ConfigError):
         zenoh_config("router", listen=("tcp/0.0.0.0:7447",))  # loopback-ok: a refusal (or its doc), not a use
     assert json.loads(zenoh_config("router", listen=("tcp/0.0.0.0:7447",),  # loopback-ok: testing the switch
-                                   allow_non_loopback=True).get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]
+                                   allow_non_loopback=True).get_json("listen/endpoints")) == ["tcp/0.0.0.0:7447"]  # loopback-ok: the explicit opt-in, not a default
 
 
 def test_zenoh_configs_are_made_only_by_the_factory():

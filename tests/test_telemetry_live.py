@@ -420,7 +420,7 @@ def test_monitor_shows_only_the_vehicle_asked_for_and_stops_after_its_duration()
 @pytest.mark.parametrize("args, key", [
     (("monitor", "--connect", "tcp/10.1.2.3:7447"), "--connect"),
     (("monitor", "--vehicle", "a/b"), "--vehicle"),
-    (("router", "--listen", "tcp/0.0.0.0:7447"), "--listen"),
+    (("router", "--listen", "tcp/0.0.0.0:7447"), "--listen"),  # loopback-ok: a refusal
     (("router", "--listen", "tcp/127.0.0.1"), "--listen"),
 ])
 def test_bad_endpoints_and_ids_fail_before_any_network_with_the_flag_named(args, key):
