@@ -16,7 +16,7 @@ import time
 from typing import NamedTuple
 
 from slungload.telemetry import (
-    DEFAULT_RATES, PACES, SEVERITIES, Decimator, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
+    DEFAULT_RATES, PACES, SEVERITIES, Decimator, PublisherBase, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
     json_number, reference_body, state_body,
 )
 
@@ -31,7 +31,7 @@ class LoopTiming(NamedTuple):
     overruns: int  # steps so far that overran their period
 
 
-class TelemetryPublisher:
+class TelemetryPublisher(PublisherBase):
     """The companion's telemetry: call from the control loop; never blocks; safe without a router; closeable.
 
     ``TelemetryPublisher(config, vehicle_id)``: `config` is a
@@ -127,25 +127,3 @@ class TelemetryPublisher:
         fields.update(check_extra(extra))
         self._sender.submit("status", self._last_t if t is None else t, time.time(), fields)
 
-    def event(self, text: str, severity: str = "info", *, t: float | None = None) -> None:
-        """Publish an event now (severity: debug, info, notice, warning, error, critical)."""
-        if severity not in SEVERITIES:
-            raise ValueError(f"severity must be one of {', '.join(SEVERITIES)}, got {severity!r}")
-        if self._sender is not None:
-            self._sender.submit("events", self._last_t if t is None else t, time.time(),
-                                {"text": str(text), "severity": severity})
-
-    def stats(self) -> dict:
-        """Counters: published, dropped (queue full or unreachable), queued, connected, run id, last error."""
-        return self._sender.stats() if self._sender else {"enabled": False}
-
-    def close(self, timeout: float = 2.0) -> None:
-        """Publish what is queued (within `timeout`) and close the session; idempotent."""
-        if self._sender is not None:
-            self._sender.close(timeout)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

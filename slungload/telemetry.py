@@ -675,7 +675,40 @@ class Sender:
         self.published += 1
 
 
-class TruthPublisher:
+class PublisherBase:
+    """What every publishing program shares: events, counters, close (a context manager).
+
+    Subclasses set ``_sender`` (a `Sender`, or None when telemetry is off) and ``_last_t``.
+    """
+
+    _sender: "Sender | None" = None
+    _last_t = None
+
+    def event(self, text: str, severity: str = "info", *, t: float | None = None) -> None:
+        """Publish an event now (severity: debug, info, notice, warning, error, critical)."""
+        if severity not in SEVERITIES:
+            raise ValueError(f"severity must be one of {', '.join(SEVERITIES)}, got {severity!r}")
+        if self._sender is not None:
+            self._sender.submit("events", self._last_t if t is None else t, time.time(),
+                                {"text": str(text), "severity": severity})
+
+    def stats(self) -> dict:
+        """Counters: published, dropped (queue full or unreachable), queued, connected, run id, last error."""
+        return self._sender.stats() if self._sender else {"enabled": False}
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Publish what is queued (within `timeout`) and close the session; idempotent."""
+        if self._sender is not None:
+            self._sender.close(timeout)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class TruthPublisher(PublisherBase):
     """The SITL's true state on ``slungload/<vehicle>/truth`` (and its events), rate-limited on the sample time.
 
     Call `publish` every physics or controller step; steps beyond
@@ -707,22 +740,3 @@ class TruthPublisher:
             disturbance.tolist() if hasattr(disturbance, "tolist") else list(disturbance))
         self._sender.submit("truth", t, time.time(), (values, dist))
 
-    def event(self, text: str, severity: str = "info", t: float | None = None) -> None:
-        if severity not in SEVERITIES:
-            raise ValueError(f"severity must be one of {', '.join(SEVERITIES)}, got {severity!r}")
-        if self._sender is not None:
-            self._sender.submit("events", self._last_t if t is None else t, time.time(),
-                                {"text": str(text), "severity": severity})
-
-    def stats(self) -> dict:
-        return self._sender.stats() if self._sender else {"enabled": False}
-
-    def close(self, timeout: float = 2.0) -> None:
-        if self._sender is not None:
-            self._sender.close(timeout)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -182,65 +183,52 @@ def wait_mode(conn, wanted: str, timeout: float) -> float:
     raise AssertionError(f"mode {wanted} not seen within {timeout} s (last {mavutil.mode_string_v10(last)})")
 
 
-def test_a_companion_killed_mid_flight_leaves_the_sitl_in_its_failsafe(tmp_path):
+@contextmanager
+def flying_in_real_time(run_dir: Path):
+    """A real-time SITL with a ground station on its second port, and a companion flying in OFFBOARD."""
     cfg = CONFIGS / "demo.toml"
     p1, p2 = free_udp_port(), free_udp_port()
     with sitl(cfg, f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}", clock="realtime"):
         station = gcs(p2)
         comp = companion("run", "--connect", f"udpout:127.0.0.1:{p1}", "--config", str(cfg), "--log",
-                         str(tmp_path), "--duration", "60", background=True)
+                         str(run_dir), "--duration", "60", background=True)
         try:
             wait_mode(station, "OFFBOARD", 60)
-            time.sleep(1.0)
-            comp.send_signal(signal.SIGKILL)  # no goodbye: the setpoints just stop
-            killed = time.monotonic()
-            held = wait_mode(station, "LOITER", 10)
-            assert held - killed >= 0.8  # COM_OF_LOSS_T = 1 s of silence first
-            wait_mode(station, "LAND", 20)  # then PX4 lands
+            yield station, comp
         finally:
             stop(comp)
             station.close()
+
+
+def test_a_companion_killed_mid_flight_leaves_the_sitl_in_its_failsafe(tmp_path):
+    with flying_in_real_time(tmp_path) as (station, comp):
+        time.sleep(1.0)
+        comp.send_signal(signal.SIGKILL)  # no goodbye: the setpoints just stop
+        killed = time.monotonic()
+        held = wait_mode(station, "LOITER", 10)
+        assert held - killed >= 0.8  # COM_OF_LOSS_T = 1 s of silence first
+        wait_mode(station, "LAND", 20)  # then PX4 lands
 
 
 def test_sigterm_leaves_the_vehicle_safe(tmp_path):
-    cfg = CONFIGS / "demo.toml"
-    p1, p2 = free_udp_port(), free_udp_port()
-    with sitl(cfg, f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}", clock="realtime"):
-        station = gcs(p2)
-        comp = companion("run", "--connect", f"udpout:127.0.0.1:{p1}", "--config", str(cfg), "--log",
-                         str(tmp_path), "--duration", "60", background=True)
-        try:
-            wait_mode(station, "OFFBOARD", 60)
-            time.sleep(0.5)
-            comp.send_signal(signal.SIGTERM)
-            _, err = comp.communicate(timeout=30)
-            assert comp.returncode == 130, err
-            assert "Traceback" not in err
-            wait_mode(station, "LOITER", 5)  # mission.on_error = hold, asked for before it exited
-        finally:
-            stop(comp)
-            station.close()
+    with flying_in_real_time(tmp_path) as (station, comp):
+        time.sleep(0.5)
+        comp.send_signal(signal.SIGTERM)
+        _, err = comp.communicate(timeout=30)
+        assert comp.returncode == 130, err
+        assert "Traceback" not in err
+        wait_mode(station, "LOITER", 5)  # mission.on_error = hold, asked for before it exited
     s = summary(tmp_path)
     assert s["outcome"]["result"] == "interrupted" and "LOITER" in s["left_vehicle"]
     assert s["loop"]["steps"] > 100
 
 
 def test_stale_state_means_no_commands(tmp_path):
-    cfg = CONFIGS / "demo.toml"
-    p1, p2 = free_udp_port(), free_udp_port()
-    with sitl(cfg, f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}", clock="realtime"):
-        station = gcs(p2)
-        comp = companion("run", "--connect", f"udpout:127.0.0.1:{p1}", "--config", str(cfg), "--log",
-                         str(tmp_path), "--duration", "60", background=True)
-        try:
-            wait_mode(station, "OFFBOARD", 60)
-            time.sleep(1.0)
-            # Stop the payload-angle stream on every link (the SITL's default stream rate parameter).
-            station.mav.param_set_send(1, 1, b"SIM_SR_PAYLOAD", 0.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
-            _, err = comp.communicate(timeout=60)
-        finally:
-            stop(comp)
-            station.close()
+    with flying_in_real_time(tmp_path) as (station, comp):
+        time.sleep(1.0)
+        # Stop the payload-angle stream on every link (the SITL's default stream rate parameter).
+        station.mav.param_set_send(1, 1, b"SIM_SR_PAYLOAD", 0.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        _, err = comp.communicate(timeout=60)
     assert comp.returncode == 1 and "stale state" in err and "Traceback" not in err
     # No setpoint left the companion more than a period after the last payload sample arrived.
     tlog = mavutil.mavlink_connection(str(tmp_path / "session.tlog"))

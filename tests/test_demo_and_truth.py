@@ -5,8 +5,6 @@ state it controls on slungload/<id>/state, both through a zenoh router this test
 """
 
 import json
-import os
-import socket
 import time
 from pathlib import Path
 
@@ -14,13 +12,7 @@ import numpy as np
 
 from companion.monitor import Board, Listener
 from tests.procs import ROOT, companion, free_udp_port, sitl
-from tests.test_telemetry_live import router, wait_until
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.test_telemetry_live import free_port as free_tcp_port, router, wait_until
 
 
 def test_truth_and_estimate_are_published_during_a_flight(tmp_path):
