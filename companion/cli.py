@@ -3,21 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
 from slungload.errors import CompanionError, ConfigError
 
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return v
+from companion.argtypes import positive_seconds
 
 
 def load_scenario(path: str, controller: str | None = None):
@@ -93,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="run the closed loop offline (in-process, no MAVLink)")
     s.add_argument("--config", required=True, help="scenario TOML (see configs/)")
     s.add_argument("--out", required=True, help="output directory")
-    s.add_argument("--duration", type=_positive_float, help="override simulation.duration [s]")
+    s.add_argument("--duration", type=positive_seconds, help="override simulation.duration [s]")
     s.add_argument("--controller", choices=("paper", "improved", "lqr"), help="override controller.type")
     s.add_argument("--no-plots", action="store_true", help="skip figures and animation")
     s.set_defaults(func=cmd_simulate)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from slungload.errors import CompanionError
 
+from companion.argtypes import positive_seconds
 from companion.paths import shipped_config
 
 SITL_START_TIMEOUT_S = 20.0
@@ -147,7 +148,7 @@ def add_parser(sub) -> None:
     d = sub.add_parser("demo", help="start the SITL, fly the paper scenario over MAVLink, write the report")
     d.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
     d.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
-    d.add_argument("--duration", type=float, help="flight length [s] (default: the scenario's, 100 s)")
+    d.add_argument("--duration", type=positive_seconds, help="flight length [s] (default: the scenario's, 100 s)")
     d.add_argument("--no-telemetry", action="store_true", help="no zenoh router, no telemetry")
     d.add_argument("--config", help=argparse.SUPPRESS)  # another scenario, for development
     d.set_defaults(func=run)

@@ -27,6 +27,7 @@ import time
 from collections import deque
 from datetime import datetime
 
+from companion.argtypes import positive_seconds
 from slungload.errors import CompanionError
 from slungload.telemetry import (
     DEFAULT_ENDPOINT, KEY_PREFIX, MODES, RETRY_S, SOURCES, PayloadError, check_endpoint, check_vehicle_id,
@@ -398,19 +399,6 @@ def render(board: Board, now: float, where: str, connected: bool, style: Style, 
 
 # ------------------------------------------------------------------------------------------------------- the command
 
-def seconds(text: str) -> float:
-    """An argparse type: a positive, finite number of seconds."""
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return v
-
-
 def add_parser(sub) -> None:
     m = sub.add_parser("monitor", help="live view of the zenoh telemetry of one or many vehicles (docs/telemetry.md)")
     m.add_argument("--vehicle", default="*", help="vehicle id to show, or * for all (default)")
@@ -420,8 +408,8 @@ def add_parser(sub) -> None:
     m.add_argument("--config", help="take the endpoints and mode from this scenario's [telemetry]")
     m.add_argument("--jsonl", action="store_true", help="stream the samples as JSON lines to stdout (no dashboard)")
     m.add_argument("--record", metavar="FILE", help="record every sample to FILE (JSON lines; companion report FILE)")
-    m.add_argument("--duration", type=seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
-    m.add_argument("--stale", type=seconds, default=STALE_AFTER, metavar="S",
+    m.add_argument("--duration", type=positive_seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    m.add_argument("--stale", type=positive_seconds, default=STALE_AFTER, metavar="S",
                    help=f"show a source as stale after S silent seconds (default {STALE_AFTER:g})")
     m.add_argument("--allow-non-loopback", action="store_true",
                    help="accept endpoints that are not on this machine (off by default)")

@@ -17,7 +17,7 @@ import time
 
 from slungload.errors import CompanionError
 from slungload.telemetry import DEFAULT_ENDPOINT, check_endpoint, zenoh_config
-from companion.monitor import seconds
+from companion.argtypes import positive_seconds
 
 
 def add_parser(sub) -> None:
@@ -26,7 +26,7 @@ def add_parser(sub) -> None:
                    help=f"endpoint to listen on, repeatable (default {DEFAULT_ENDPOINT})")
     r.add_argument("--allow-non-loopback", action="store_true",
                    help="accept endpoints that are not on this machine (off by default)")
-    r.add_argument("--duration", type=seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)")
+    r.add_argument("--duration", type=positive_seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C/SIGTERM)")
     r.set_defaults(func=run)
 
 

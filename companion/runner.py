@@ -22,6 +22,7 @@ from slungload.errors import CompanionError
 from slungload.link import mavlink, open_link, parse_endpoint
 from slungload.references import GridReference
 
+from companion.argtypes import positive_seconds
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
 from companion.mavlink.adapters import ADAPTERS, InnerLoopModel
@@ -284,12 +285,6 @@ def write_flight(out: Path, scn, log: FlightLog, loop, session: Session, tlog: M
     tlog.save(out / "session.tlog")
 
 
-def _positive_float(text: str) -> float:
-    from companion.cli import _positive_float as check
-
-    return check(text)
-
-
 def add_parser(sub) -> None:
     r = sub.add_parser("run", help="fly a scenario over MAVLink (the SITL or a real autopilot)")
     r.add_argument("--connect", required=True, help="endpoint: udpout:127.0.0.1:14540, tcp:127.0.0.1:5760, "
@@ -299,7 +294,7 @@ def add_parser(sub) -> None:
     r.add_argument("--setpoint", choices=tuple(ADAPTERS), help="override mavlink.setpoint")
     r.add_argument("--autopilot", choices=("auto", "px4", "ardupilot"), default="auto")
     r.add_argument("--arm", action="store_true", help="arm and take off when the vehicle is on the ground")
-    r.add_argument("--duration", type=_positive_float, help="flight length [s] (default mission.duration_s or simulation.duration)")
+    r.add_argument("--duration", type=positive_seconds, help="flight length [s] (default mission.duration_s or simulation.duration)")
     r.add_argument("--log", help="run directory (default runs/NAME-TIMESTAMP)")
     r.add_argument("--lockstep", action="store_true",
                    help="the autopilot is the SITL in lockstep: keep its clock running during every wait")
