@@ -17,6 +17,7 @@ from pymavlink import mavutil
 
 from sitl.harness import ROOT, Client, SitlProcess, free_port, start, write_config
 from sitl.log import TRUTH_COLUMNS
+from tests.procs import stop
 from slungload.link import mavlink as m
 
 LANDED = '[sitl]\npersonality = "px4"\nstart = "landed"\nlockstep_rate_hz = 500.0\n'
@@ -171,12 +172,7 @@ def test_serial_link_over_a_pty_pair(tmp_path):
             finally:
                 c.close()
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop(proc, timeout=10)  # SIGTERM by its pid, then SIGKILL
 
 
 def test_realtime_clock_runs_without_setpoints(tmp_path):
@@ -249,9 +245,4 @@ def test_an_undrained_serial_port_does_not_block_the_other_links(tmp_path):
             finally:
                 gcs.close()
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop(proc, timeout=10)  # SIGTERM by its pid, then SIGKILL

@@ -15,26 +15,24 @@ AP_LANDED = '[sitl]\npersonality = "ardupilot"\nstart = "landed"\nlockstep_rate_
 STATE_IDS = (32, 30, 31, 105, 250)
 
 
-@pytest.fixture
-def px4(tmp_path):
-    c, p, _ = start(tmp_path, PX4_LANDED)
+def _client(tmp_path, sitl_section: str):
+    c, p, _ = start(tmp_path, sitl_section)
     try:
         c.wait_heartbeat()
         yield c
     finally:
         p.stop()
         c.close()
+
+
+@pytest.fixture
+def px4(tmp_path):
+    yield from _client(tmp_path, PX4_LANDED)
 
 
 @pytest.fixture
 def ap(tmp_path):
-    c, p, _ = start(tmp_path, AP_LANDED)
-    try:
-        c.wait_heartbeat()
-        yield c
-    finally:
-        p.stop()
-        c.close()
+    yield from _client(tmp_path, AP_LANDED)
 
 
 def every_step(c):
