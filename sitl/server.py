@@ -46,13 +46,10 @@ class Server:
         self.events = None
         self.truth_pub = None
         try:
-            if telemetry is not None and telemetry.enabled:
-                # Lockstep runs faster than real time: the truth rate then applies to the wall clock.
-                self.truth_pub = TruthPublisher(telemetry, pace=telemetry.resolved_pace(clock == "lockstep"))
+            # The links first: a port in use or a missing device is then the one line the user sees, never
+            # preceded by the telemetry's "cannot reach zenoh" warning.
             if self.log_dir is not None:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
-                self.truth = TruthLog(self.log_dir / "truth.csv")
-                self.events = open(self.log_dir / "events.txt", "w")
             s = cfg.settings
             for i, ep in enumerate(parsed):
                 tlog = None if self.log_dir is None else self.log_dir / f"link{i}.tlog"
@@ -60,6 +57,12 @@ class Server:
                     tlog.unlink()
                 self.links.append(open_link(ep, source_system=s.sysid, source_component=s.compid, baud=baud,
                                             allow_remote=allow_remote, tlog=tlog))
+            if self.log_dir is not None:
+                self.truth = TruthLog(self.log_dir / "truth.csv")
+                self.events = open(self.log_dir / "events.txt", "w")
+            if telemetry is not None and telemetry.enabled:
+                # Lockstep runs faster than real time: the truth rate then applies to the wall clock.
+                self.truth_pub = TruthPublisher(telemetry, pace=telemetry.resolved_pace(clock == "lockstep"))
             self.ap = Autopilot(cfg, rate_hz, self.links, lockstep=(clock == "lockstep"), truth_log=self.truth,
                                 event_log=self.events, truth_pub=self.truth_pub)
         except BaseException:
