@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.demo import free_udp_port, lockstep_cpus, stop
+from companion.demo import LockstepPlacement, free_udp_port, lockstep_placement, stop
 from companion.paths import ROOT, shipped_config
 
 
@@ -39,18 +39,18 @@ def _config_at(rate_hz: float, tmp: Path) -> Path:
     return path
 
 
-def _fly(config: Path, out: Path, clock: str, duration: float, pin: bool, zenoh: str | None = None) -> dict:
-    """One flight; telemetry to the router at `zenoh` (both sides), or none."""
+def _fly(config: Path, out: Path, clock: str, duration: float, placement: LockstepPlacement | None = None,
+         zenoh: str | None = None) -> dict:
+    """One flight; telemetry to the router at `zenoh` (both sides), or none; lockstep threads per `placement`."""
     port = free_udp_port()
-    cpu = lockstep_cpus()[0] if (pin and clock == "lockstep") else None
     tele = ["--zenoh-connect", zenoh] if zenoh else ["--no-telemetry"]
     cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
-           "--clock", clock, *tele] + (["--pin-cpu", str(cpu)] if cpu is not None else [])
+           "--clock", clock, *tele] + (placement.sitl_args() if placement else [])
     sitl = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         run = [sys.executable, "-m", "companion.cli", "run", "--connect", f"udpout:127.0.0.1:{port}", "--config",
                str(config), "--log", str(out), "--duration", str(duration), *tele]
-        run += (["--lockstep"] if clock == "lockstep" else []) + (["--pin-cpu", str(cpu)] if cpu is not None else [])
+        run += (["--lockstep"] if clock == "lockstep" else []) + (placement.run_args() if placement else [])
         r = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=30 + 20 * duration)
         if r.returncode != 0:
             raise RuntimeError(f"companion run failed ({r.returncode}): {r.stderr[-2000:]}")
@@ -75,16 +75,24 @@ def _cpus():
 
 def bench_lockstep(args) -> int:
     _header("lockstep", args)
+    best = lockstep_placement()  # what `companion demo` uses
+    placements = []
+    if best.busy_poll:
+        placements.append(("busy-polling, one CPU each (the demo's placement)", best))
+    if best.control_cpu is not None:
+        placements.append(("blocking, both main threads on one CPU",
+                           LockstepPlacement(best.control_cpu, best.control_cpu, False)))
+    placements.append(("blocking, not pinned", None))
     with tempfile.TemporaryDirectory() as tmp:
-        for pin in (True, False):
+        for k, (label, placement) in enumerate(placements):
             walls, rates = [], []
             for i in range(args.repeat):
-                s = _fly(shipped_config("demo"), Path(tmp) / f"run{i}{pin}", "lockstep", 100.0, pin)
+                s = _fly(shipped_config("demo"), Path(tmp) / f"run{k}-{i}", "lockstep", 100.0, placement)
                 walls.append(s["wall_time_s"])
                 rates.append(s["loop"]["steps"] / s["wall_time_s"])
-            print(f"lockstep 100 s at 500 Hz ({'both main threads on one CPU' if pin else 'not pinned'}), "
-                  f"telemetry off: wall p50 {_pct(walls, 50):.1f} s, p90 {_pct(walls, 90):.1f} s; "
-                  f"real-time factor p50 {100 / _pct(walls, 50):.1f}x; steps/s p50 {_pct(rates, 50):.0f}")
+            print(f"lockstep 100 s at 500 Hz ({label}), telemetry off: wall p50 {_pct(walls, 50):.1f} s, "
+                  f"p90 {_pct(walls, 90):.1f} s; real-time factor p50 {100 / _pct(walls, 50):.1f}x; "
+                  f"steps/s p50 {_pct(rates, 50):.0f}")
     return 0
 
 
@@ -108,7 +116,7 @@ def bench_realtime(args) -> int:
         try:
             for i in range(2 * args.repeat):
                 tele = endpoint if i % 2 else None
-                s = _fly(cfg, Path(tmp) / f"run{i}", "realtime", 60.0, pin=False, zenoh=tele)
+                s = _fly(cfg, Path(tmp) / f"run{i}", "realtime", 60.0, zenoh=tele)
                 lp = s["loop"]
                 print(f"real time 60 s at 250 Hz, telemetry {'on (router, both sides)' if tele else 'off'}: "
                       f"{lp['steps']} steps, receive-to-send latency "

@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from slungload.errors import CompanionError
@@ -43,32 +44,50 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:
             proc.wait(timeout)
 
 
-def lockstep_cpus() -> tuple[int | None, set]:
-    """(the CPU for the SITL's and the companion's main threads in lockstep, the CPUs for everything else).
+@dataclass(frozen=True)
+class LockstepPlacement:
+    """Where the two lockstep main threads run, and whether they busy-poll.
 
-    The two main threads hand every step to each other: on one CPU a hand-over is a context switch, across
-    CPUs a wake-up of the other one, which on this project's virtual machines costs more than the step
-    itself (docs/performance.md).  Everything else (the zenoh router, the telemetry threads) goes to the other
-    CPUs so it does not preempt them.  (None, all) where affinity is not available or there is one CPU.
+    The SITL's simulation thread and the companion's control thread hand every step to each other.  A
+    sleeping thread woken from another CPU costs more than the step itself on this project's virtual
+    machines; two threads on one CPU pay a context switch and each other's cache misses instead.  Each on a
+    CPU of its own, busy-polling for the other's next message, is the fastest by far (docs/performance.md).
+    Everything else (the zenoh router, the telemetry threads) is left to the scheduler.
     """
+
+    sitl_cpu: int | None
+    control_cpu: int | None
+    busy_poll: bool
+
+    def sitl_args(self) -> list[str]:
+        args = [] if self.sitl_cpu is None else ["--pin-cpu", str(self.sitl_cpu)]
+        return args + (["--busy-poll"] if self.busy_poll else [])
+
+    def run_args(self) -> list[str]:
+        args = [] if self.control_cpu is None else ["--pin-cpu", str(self.control_cpu)]
+        return args + (["--busy-poll"] if self.busy_poll else [])
+
+
+def lockstep_placement() -> LockstepPlacement:
+    """Two CPUs of this process's set, busy-polling; with one CPU (or no affinity), neither pinned nor busy
+    (two busy-pollers on one CPU would each spin through the other's turn)."""
     try:
-        cpus = os.sched_getaffinity(0)
+        cpus = sorted(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        return None, set()
+        return LockstepPlacement(None, None, False)
     if len(cpus) < 2:
-        return None, cpus
-    main = max(cpus)
-    return main, cpus - {main}
+        return LockstepPlacement(None, None, False)
+    return LockstepPlacement(cpus[-2], cpus[-1], True)
 
 
-def start_sitl(config: Path, port: int, realtime: bool, log_dir: Path, cpu: int | None,
-               telemetry: bool = True, others: set | None = None) -> subprocess.Popen:
+def start_sitl(config: Path, port: int, realtime: bool, log_dir: Path, placement: LockstepPlacement | None,
+               telemetry: bool = True) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
            "--clock", "realtime" if realtime else "lockstep", "--log", str(log_dir)]
     if not telemetry:
         cmd.append("--no-telemetry")
-    if cpu is not None:
-        cmd += ["--pin-cpu", str(cpu)]
+    if placement is not None:
+        cmd += placement.sitl_args()
     err = open(log_dir.parent / "sitl.stderr.txt", "w")
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
 
@@ -103,17 +122,16 @@ def run(args) -> int:
     # Compile (or load) the shared numeric kernels here first: two processes writing numba's cache for the
     # same functions at once can corrupt it.
     simulate.run(scn, duration=0.01)
-    cpu, others = (None, set()) if args.realtime else lockstep_cpus()
-    if cpu is not None:
-        os.sched_setaffinity(0, others)  # this process and the threads it starts: the control thread moves to `cpu`
+    placement = None if args.realtime else lockstep_placement()
     router = None if args.no_telemetry else host_router()
     sitl = None
     try:
-        sitl = start_sitl(config, port, args.realtime, out / "sitl", cpu, telemetry=not args.no_telemetry,
-                          others=others)
+        sitl = start_sitl(config, port, args.realtime, out / "sitl", placement, telemetry=not args.no_telemetry)
         flight = argparse.Namespace(connect=f"udpout:127.0.0.1:{port}", baud=115200, config=str(config), setpoint=None,
                                     autopilot="auto", arm=False, duration=args.duration, log=str(out),
-                                    lockstep=not args.realtime, pin_cpu=cpu, no_telemetry=args.no_telemetry)
+                                    lockstep=not args.realtime, no_telemetry=args.no_telemetry,
+                                    pin_cpu=placement.control_cpu if placement else None,
+                                    busy_poll=placement.busy_poll if placement else False)
         code = runner.run(flight)
     finally:
         if sitl is not None:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from slungload.contract import PAYLOAD_NAME  # noqa: F401  (the contract the state comes from)
-from slungload.errors import CompanionError
+from slungload.errors import CompanionError, ConfigError
 from slungload.link import mavlink, open_link, parse_endpoint
 from slungload.references import GridReference
 
@@ -116,6 +116,8 @@ def run(args) -> int:
     mission = scn.settings["mission"]
     setpoint = args.setpoint or ms.setpoint
     duration = args.duration or mission.duration_s or scn.duration
+    if getattr(args, "busy_poll", False) and not args.lockstep:
+        raise ConfigError("--busy-poll", "applies to --lockstep only (in real time the loop waits for the period)")
     endpoint = parse_endpoint(args.connect)
     controller = scn.build_controller()
     rate = controller.rate_hz
@@ -144,10 +146,17 @@ def run(args) -> int:
         tele.status(link="up", session=name, mode=mode or session.mode, armed=session.armed)
         tele.event(f"companion: {name}", "info")
 
-    session = Session(link, ms, on_event=on_event)
+    session = Session(link, ms, on_event=on_event, busy_poll=getattr(args, "busy_poll", False))
+    unpinned = None
     if getattr(args, "pin_cpu", None) is not None:
         # This (the control) thread only: the telemetry sender thread, started above, keeps the other CPUs.
-        os.sched_setaffinity(threading.get_native_id(), {args.pin_cpu})
+        unpinned = os.sched_getaffinity(0)
+        try:
+            os.sched_setaffinity(threading.get_native_id(), {args.pin_cpu})
+        except (OSError, ValueError) as exc:
+            tele.close()
+            link.close()
+            raise ConfigError("--pin-cpu", f"cannot run on CPU {args.pin_cpu}: {exc}") from None
     log = FlightLog(FLIGHT_COLUMNS)
     loop = None
     engaged = False
@@ -253,6 +262,9 @@ def run(args) -> int:
                 left = f"could not leave offboard: {exc}"
             say(left)
         link.close()
+        if unpinned is not None:
+            # `companion demo` goes on in this thread (the report): give it every CPU again.
+            os.sched_setaffinity(threading.get_native_id(), unpinned)
         tele.status(link="closed", session=outcome["result"])
         tele.close()
         wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
@@ -299,6 +311,10 @@ def add_parser(sub) -> None:
     r.add_argument("--lockstep", action="store_true",
                    help="the autopilot is the SITL in lockstep: keep its clock running during every wait")
     r.add_argument("--pin-cpu", type=int, metavar="N",
-                   help="run the control thread on CPU N; in lockstep put the SITL on the same CPU (docs/performance.md)")
+                   help="run the control thread on CPU N (docs/performance.md)")
+    r.add_argument("--busy-poll", action="store_true",
+                   help="with --lockstep: poll for the next state set without sleeping (for up to 2 ms) instead of "
+                        "blocking; for a control thread and a SITL (`sitl --busy-poll`) pinned to two different CPUs, "
+                        "the fastest lockstep (docs/performance.md)")
     telemetry_config.add_arguments(r)
     r.set_defaults(func=run)

@@ -38,8 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--allow-remote", action="store_true",
                     help="allow endpoints beyond loopback (off: only 127.0.0.0/8 and localhost)")
     ap.add_argument("--pin-cpu", type=int, metavar="N",
-                    help="run the simulation thread on CPU N (lockstep: the companion's control thread on the same "
-                         "one; docs/performance.md)")
+                    help="run the simulation thread on CPU N (docs/performance.md)")
+    ap.add_argument("--busy-poll", action="store_true",
+                    help="lockstep only: poll for the next setpoint without sleeping (for up to 2 ms) instead of "
+                         "blocking; with --pin-cpu on a CPU of its own, away from the companion's (which busy-polls "
+                         "too), the fastest lockstep (docs/performance.md)")
     telemetry.add_arguments(ap)
     return ap
 
@@ -80,11 +83,14 @@ def _run(args) -> int:
             raise ConfigError("--speed", "applies to --clock realtime only")
         if not (0 < args.speed <= 1000):
             raise ConfigError("--speed", f"must be in (0, 1000], got {args.speed}")
+    if args.busy_poll and args.clock != "lockstep":
+        raise ConfigError("--busy-poll", "applies to --clock lockstep only")
     if args.baud <= 0:
         raise ConfigError("--baud", f"must be positive, got {args.baud}")
     tele = telemetry.apply_arguments(cfg.telemetry, args)
     server = Server(cfg, args.mavlink, baud=args.baud, clock=args.clock, speed=args.speed or 1.0, rate_hz=rate,
-                    log_dir=args.log, allow_remote=args.allow_remote, telemetry=tele)
+                    log_dir=args.log, allow_remote=args.allow_remote, telemetry=tele,
+                    busy_poll=args.busy_poll)
     if args.pin_cpu is not None:
         try:
             # This thread only: the telemetry sender, started by the Server, keeps the other CPUs.

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from sitl.autopilot import Autopilot
 from sitl.log import TruthLog
-from slungload.link import Link, open_link, parse_endpoint
+from slungload.link import BUSY_POLL_S, Link, open_link, parse_endpoint, wait_for_input
 from slungload.telemetry import TruthPublisher
 
 KEEPALIVE_S = 1.0
@@ -32,8 +32,11 @@ class Server:
     """Open everything, run until SIGTERM/SIGINT (or `stop()`), close everything."""
 
     def __init__(self, cfg, endpoints: list[str], *, baud: int = 115200, clock: str = "lockstep", speed: float = 1.0,
-                 rate_hz: float, log_dir: str | None = None, allow_remote: bool = False, telemetry=None):
+                 rate_hz: float, log_dir: str | None = None, allow_remote: bool = False, telemetry=None,
+                 busy_poll: bool = False):
         self.cfg = cfg
+        # Lockstep on a CPU of its own: spin briefly for the companion's setpoint instead of sleeping.
+        self.busy_s = BUSY_POLL_S if busy_poll else 0.0
         self.clock = clock
         self.speed = speed
         self.stopping = False
@@ -86,10 +89,7 @@ class Server:
             for fd in fds:
                 self._poller.register(fd, select.POLLIN)
             self._poll_fds = fds
-        try:
-            self._poller.poll(max(0.0, timeout) * 1000.0)
-        except (InterruptedError, ValueError, OSError):
-            pass
+        wait_for_input(self._poller, max(0.0, timeout), self.busy_s)
 
     def run(self) -> None:
         signal.signal(signal.SIGTERM, self.stop)

@@ -25,6 +25,13 @@ returns every message decoded, in order.  Frames that fail (bad CRC,
 malformed, bytes between frames) are counted in `stats` and dropped.
 `recv_match` is not used: it throws away every message it does not match.
 
+Waiting: `wait_for_input(poller, timeout, busy_s)` blocks until a link has
+input; with ``busy_s`` it first polls without sleeping for up to that long.
+A lockstep pair on two CPUs then sees each other's messages at once instead
+of paying the wake-up of a sleeping process on another CPU, which on virtual
+machines costs more than a whole simulation step (docs/performance.md).  It
+costs a CPU per side while it spins: never for two busy-pollers on one CPU.
+
 Logging: with ``tlog`` every message sent and received is appended to a
 .tlog in pymavlink's format (8-byte big-endian microsecond wall-clock
 timestamp, then the raw frame), which `mavutil.mavlink_connection(path)`
@@ -35,6 +42,7 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import select
 import socket
 import struct
 import time
@@ -52,10 +60,32 @@ mavlink = mavutil.mavlink
 from slungload.errors import CompanionError  # noqa: E402
 
 __all__ = ["mavlink", "Endpoint", "EndpointError", "LinkError", "LinkStats", "Link", "open_link", "parse_endpoint",
-           "TlogWriter"]
+           "TlogWriter", "wait_for_input", "BUSY_POLL_S"]
 
 STREAM_CHUNK = 4096  # bytes read per call from a byte stream (TCP, serial)
 UDP_MAX = 65535
+BUSY_POLL_S = 0.002  # lockstep peers answer within ~0.2 ms; past this the peer is stalled: sleep instead
+
+
+def wait_for_input(poller: select.poll, timeout: float, busy_s: float = 0.0) -> None:
+    """Return when a descriptor registered in `poller` is readable or `timeout` s have passed.
+
+    With `busy_s` > 0 the first `busy_s` of the wait poll without sleeping (see the module docstring)."""
+    if busy_s > 0.0:
+        start = time.monotonic()
+        end = start + min(busy_s, timeout)
+        now = start
+        while now < end:
+            if poller.poll(0):
+                return
+            now = time.monotonic()
+        timeout -= now - start
+        if timeout <= 0.0:
+            return
+    try:
+        poller.poll(timeout * 1000.0)
+    except (InterruptedError, ValueError, OSError):
+        pass
 
 
 class EndpointError(CompanionError):

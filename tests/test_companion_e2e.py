@@ -24,6 +24,7 @@ from pymavlink import mavutil
 
 from companion import simulate
 from companion.cli import load_scenario
+from companion.demo import lockstep_placement
 from companion.mavlink.session import EXIT_LINK_LOST
 from tests.procs import ROOT, companion, free_udp_port, pty_pair, sitl, stop
 
@@ -48,18 +49,22 @@ def config_with(tmp_path: Path, base: str, extra: str = "", replace: dict | None
     return p
 
 
-def fly(config: Path, run_dir: Path, *args: str, clock="lockstep", sitl_extra=(), timeout=300.0):
+def fly(config: Path, run_dir: Path, *args: str, clock="lockstep", sitl_extra=(), timeout=300.0, placement=None):
     port = free_udp_port()
-    with sitl(config, f"udpin:127.0.0.1:{port}", clock=clock, extra=sitl_extra):
+    with sitl(config, f"udpin:127.0.0.1:{port}", clock=clock, extra=(*sitl_extra, *placement.sitl_args())
+              if placement else sitl_extra):
         flags = ["--lockstep"] if clock == "lockstep" else []
+        flags += placement.run_args() if placement else []
         return companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(config), "--log",
                          str(run_dir), *flags, *args, timeout=timeout)
 
 
-@pytest.mark.parametrize("name", ["improved", "paper"])
-def test_lockstep_flight_matches_the_offline_simulator(tmp_path, name):
+# `improved` flies as `companion demo` does (busy-polling, one CPU each, where there are two CPUs), `paper` with
+# both sides blocking: the same numbers either way.
+@pytest.mark.parametrize("name,placement", [("improved", lockstep_placement()), ("paper", None)])
+def test_lockstep_flight_matches_the_offline_simulator(tmp_path, name, placement):
     duration = 60.0  # through the disturbances that start at 50 s
-    r = fly(CONFIGS / f"{name}.toml", tmp_path, "--duration", str(duration))
+    r = fly(CONFIGS / f"{name}.toml", tmp_path, "--duration", str(duration), placement=placement)
     assert r.returncode == 0, r.stderr
     flown = summary(tmp_path)
     assert flown["outcome"] == {"result": "ok"}
@@ -252,6 +257,8 @@ def test_stale_state_means_no_commands(tmp_path):
     (["--connect", "udpout:127.0.0.1:notaport"], 2, "port"),
     (["--duration", "-1"], 2, "--duration"),
     (["--setpoint", "torque"], 2, "--setpoint"),
+    (["--busy-poll"], 2, "--busy-poll: applies to --lockstep only"),
+    (["--lockstep", "--no-telemetry", "--pin-cpu", "100000"], 2, "--pin-cpu: cannot run on CPU 100000"),
 ])
 def test_bad_arguments_get_clear_errors(tmp_path, args, code, words):
     base = {"--connect": "udpout:127.0.0.1:9", "--config": str(CONFIGS / "demo.toml"), "--log": str(tmp_path)}

@@ -53,6 +53,8 @@ def test_config_errors_name_the_key(tmp_path):
                 "--rate: must divide plant.rate_hz")
     clean_error(sitl_cmd("--config", "configs/paper.toml", "--mavlink", "udpout:127.0.0.1:1", "--speed", "2"), 2,
                 "--speed")
+    clean_error(sitl_cmd("--config", "configs/paper.toml", "--mavlink", "udpout:127.0.0.1:1", "--clock", "realtime",
+                         "--busy-poll"), 2, "--busy-poll: applies to --clock lockstep only")
 
 
 def test_endpoint_errors_are_clean(tmp_path):

@@ -6,7 +6,10 @@ import time
 
 import pytest
 
-from slungload.link import EndpointError, LinkError, mavlink, open_link, parse_endpoint
+import select
+import threading
+
+from slungload.link import EndpointError, LinkError, mavlink, open_link, parse_endpoint, wait_for_input
 from pymavlink import mavutil
 
 
@@ -148,3 +151,36 @@ def test_tcp_client_can_leave_and_another_connect():
         assert server.peer_left == 2
     finally:
         server.close()
+
+
+@pytest.mark.parametrize("busy_s", [0.0, 0.002])
+def test_wait_for_input_returns_on_input_or_at_the_timeout(busy_s):
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    tx.bind(("127.0.0.1", 0))
+    poller = select.poll()
+    poller.register(rx.fileno(), select.POLLIN)
+    try:
+        t0 = time.monotonic()
+        wait_for_input(poller, 0.05, busy_s)  # nothing comes: the whole timeout, busy part included
+        assert time.monotonic() - t0 >= 0.05 - 1e-3
+        tx.sendto(b"x", rx.getsockname())
+        deadline = time.monotonic() + 5.0
+        while not poller.poll(0):  # loopback delivery is asynchronous
+            assert time.monotonic() < deadline
+        t0 = time.monotonic()
+        wait_for_input(poller, 30.0, busy_s)  # input already there
+        assert time.monotonic() - t0 < 15.0
+        rx.recv(16)
+        # Input that comes after the busy part: the blocking part wakes on it.
+        sender = threading.Timer(0.1, lambda: tx.sendto(b"y", rx.getsockname()))
+        sender.start()
+        t0 = time.monotonic()
+        wait_for_input(poller, 30.0, busy_s)
+        assert 0.05 < time.monotonic() - t0 < 15.0
+        assert rx.recv(16) == b"y"
+        sender.join()
+    finally:
+        rx.close()
+        tx.close()

@@ -21,6 +21,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from slungload.errors import CompanionError  # noqa: E402
+from slungload.link import BUSY_POLL_S, wait_for_input  # noqa: E402
 
 from companion.mavlink.settings import MavlinkSettings  # noqa: E402
 from companion.mavlink.state import StateAssembler  # noqa: E402
@@ -62,8 +63,13 @@ class Ack:
 
 
 class Session:
-    def __init__(self, link, settings: MavlinkSettings, clock=time.monotonic, on_event=None):
+    def __init__(self, link, settings: MavlinkSettings, clock=time.monotonic, on_event=None,
+                 busy_poll: bool = False):
         self.link = link
+        # Lockstep with the SITL on another CPU: spin briefly for its next state set instead of sleeping.
+        self.busy_s = BUSY_POLL_S if busy_poll else 0.0
+        self._poller = None
+        self._poll_fd = None
         self.settings = settings
         self.clock = clock
         self.on_event = on_event or (lambda text, severity: None)
@@ -101,7 +107,11 @@ class Session:
             if fd is None:
                 time.sleep(min(timeout, 0.001))
             else:
-                select.select([fd], [], [], timeout)
+                if fd != self._poll_fd:  # a TCP link's descriptor changes when it reconnects
+                    self._poller = select.poll()
+                    self._poller.register(fd, select.POLLIN)
+                    self._poll_fd = fd
+                wait_for_input(self._poller, timeout, self.busy_s)
             msgs = self.link.poll()
         now = self.clock()
         for m in msgs:
