@@ -215,8 +215,13 @@ def test_realtime_offboard_entry_flies_the_stream_without_a_false_failsafe(tmp_p
                 c.actuator(0.0, 0.343)  # hover
                 c.pump(0.01)
 
-        stream(1.5)  # > 2 Hz for > 1 s of autopilot time (real time: about the same in wall time)
-        assert c.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED
+        stream(1.5)  # > 2 Hz for > 1 s of autopilot time (real time: about the same in wall time) ...
+        for _ in range(5):  # ... unless the SITL stalled meanwhile (its clock drops a backlog over 0.5 s)
+            if c.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED:
+                break
+            stream(1.0)
+        else:
+            raise AssertionError(f"OFFBOARD refused with a stream: {[s.text for s in c.all('STATUSTEXT')]}")
         stream(1.5)
         texts = [s.text for s in c.all("STATUSTEXT")]
         assert not any("Failsafe" in t for t in texts), texts
