@@ -19,8 +19,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from slungload.errors import CompanionError
-
 from companion.argtypes import positive_seconds
 from companion.paths import shipped_config
 

@@ -153,7 +153,7 @@ def _verdict(ok: bool) -> str:
 
 def _page(table: dict, sections: list[str], ab: dict, backend: str, wall: float) -> str:
     p = table["paper"]
-    pp, pi, pl = p["paper"], p["improved"], p["lqr"]
+    pp, pi = p["paper"], p["improved"]
     dx, dz = ab["paper_dx_only"], ab["paper_dz_only"]
     dz_is_cause = dz["e_F_rms_after_m"] > 10 * dx["e_F_rms_after_m"]
     lines = [

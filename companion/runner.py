@@ -8,15 +8,13 @@ out; 130 interrupted (Ctrl-C or SIGTERM; the vehicle is left safe first).
 from __future__ import annotations
 
 import math
-import os
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
-import numpy as np
 
+from slungload.affinity import cpu_index, pin_this_thread, unpin_this_thread
 from slungload.contract import PAYLOAD_NAME  # noqa: F401  (the contract the state comes from)
 from slungload.errors import CompanionError, ConfigError
 from slungload.link import mavlink, open_link, parse_endpoint
@@ -149,10 +147,9 @@ def run(args) -> int:
     session = Session(link, ms, on_event=on_event, busy_poll=getattr(args, "busy_poll", False))
     unpinned = None
     if getattr(args, "pin_cpu", None) is not None:
-        # This (the control) thread only: the telemetry sender thread, started above, keeps the other CPUs.
-        unpinned = os.sched_getaffinity(0)
         try:
-            os.sched_setaffinity(threading.get_native_id(), {args.pin_cpu})
+            # After the telemetry publisher: its sender thread keeps the other CPUs.
+            unpinned = pin_this_thread(args.pin_cpu)
         except (OSError, ValueError) as exc:
             tele.close()
             link.close()
@@ -263,8 +260,7 @@ def run(args) -> int:
             say(left)
         link.close()
         if unpinned is not None:
-            # `companion demo` goes on in this thread (the report): give it every CPU again.
-            os.sched_setaffinity(threading.get_native_id(), unpinned)
+            unpin_this_thread(unpinned)  # `companion demo` goes on in this thread (the report)
         tele.status(link="closed", session=outcome["result"])
         tele.close()
         wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
@@ -310,7 +306,7 @@ def add_parser(sub) -> None:
     r.add_argument("--log", help="run directory (default runs/NAME-TIMESTAMP)")
     r.add_argument("--lockstep", action="store_true",
                    help="the autopilot is the SITL in lockstep: keep its clock running during every wait")
-    r.add_argument("--pin-cpu", type=int, metavar="N",
+    r.add_argument("--pin-cpu", type=cpu_index, metavar="N",
                    help="run the control thread on CPU N (docs/performance.md)")
     r.add_argument("--busy-poll", action="store_true",
                    help="with --lockstep: poll for the next state set without sleeping (for up to 2 ms) instead of "

@@ -22,7 +22,7 @@ from companion.config import Scenario
 from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SAT_TAU, OUT_SAT_U1, OUT_SIGMA, OUT_SIZE, WORK_SIZE
 from companion.controllers.lqr import lqr_kernel
 from companion.controllers.sliding import sliding_mode_kernel
-from companion.metrics import COL, LOG_COLUMNS, summarize
+from companion.metrics import LOG_COLUMNS, summarize
 
 N_COLS = len(LOG_COLUMNS)
 KERNEL_SLIDING, KERNEL_LQR = 0, 1

@@ -16,7 +16,7 @@ import time
 from typing import NamedTuple
 
 from slungload.telemetry import (
-    DEFAULT_RATES, PACES, SEVERITIES, Decimator, PublisherBase, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
+    DEFAULT_RATES, PACES, Decimator, PublisherBase, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
     json_number, reference_body, state_body,
 )
 

@@ -11,11 +11,10 @@ exit non-zero (2 for bad input, 1 for the rest); never a traceback.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import threading
 
 from slungload import telemetry
+from slungload.affinity import cpu_index, pin_this_thread
 from slungload.errors import CompanionError, ConfigError
 
 
@@ -37,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--log", metavar="DIR", help="write truth.csv, link<i>.tlog, events.txt, status.json")
     ap.add_argument("--allow-remote", action="store_true",
                     help="allow endpoints beyond loopback (off: only 127.0.0.0/8 and localhost)")
-    ap.add_argument("--pin-cpu", type=int, metavar="N",
+    ap.add_argument("--pin-cpu", type=cpu_index, metavar="N",
                     help="run the simulation thread on CPU N (docs/performance.md)")
     ap.add_argument("--busy-poll", action="store_true",
                     help="lockstep only: poll for the next setpoint without sleeping (for up to 2 ms) instead of "
@@ -93,8 +92,7 @@ def _run(args) -> int:
                     busy_poll=args.busy_poll)
     if args.pin_cpu is not None:
         try:
-            # This thread only: the telemetry sender, started by the Server, keeps the other CPUs.
-            os.sched_setaffinity(threading.get_native_id(), {args.pin_cpu})
+            pin_this_thread(args.pin_cpu)  # after the Server: its telemetry thread keeps the other CPUs
         except (OSError, ValueError) as exc:
             server.close()
             raise ConfigError("--pin-cpu", f"cannot run on CPU {args.pin_cpu}: {exc}") from None

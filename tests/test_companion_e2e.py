@@ -11,7 +11,6 @@ metrics agree to 10 % before the disturbances (after them it loses sliding in bo
 import json
 import os
 import signal
-import subprocess
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -258,7 +257,7 @@ def test_stale_state_means_no_commands(tmp_path):
     (["--duration", "-1"], 2, "--duration"),
     (["--setpoint", "torque"], 2, "--setpoint"),
     (["--busy-poll"], 2, "--busy-poll: applies to --lockstep only"),
-    (["--lockstep", "--no-telemetry", "--pin-cpu", "100000"], 2, "--pin-cpu: cannot run on CPU 100000"),
+    (["--lockstep", "--pin-cpu", "100000"], 2, "--pin-cpu: CPU 100000 is not one this process may run on"),
 ])
 def test_bad_arguments_get_clear_errors(tmp_path, args, code, words):
     base = {"--connect": "udpout:127.0.0.1:9", "--config": str(CONFIGS / "demo.toml"), "--log": str(tmp_path)}

@@ -1,7 +1,5 @@
 """Controllers: the paper's laws as published (corrected), the improved options, LQR, gains, closed loop."""
 
-import copy
-import math
 import tomllib
 
 import numpy as np

@@ -5,10 +5,7 @@ state it controls on slungload/<id>/state, both through a zenoh router this test
 """
 
 import json
-import time
 from pathlib import Path
-
-import numpy as np
 
 from companion.monitor import Board, Listener
 from tests.procs import ROOT, companion, free_udp_port, sitl

@@ -55,6 +55,9 @@ def test_config_errors_name_the_key(tmp_path):
                 "--speed")
     clean_error(sitl_cmd("--config", "configs/paper.toml", "--mavlink", "udpout:127.0.0.1:1", "--clock", "realtime",
                          "--busy-poll"), 2, "--busy-poll: applies to --clock lockstep only")
+    r = sitl_cmd("--config", "configs/paper.toml", "--mavlink", "udpout:127.0.0.1:1", "--pin-cpu", "100000")
+    assert r.returncode == 2 and "--pin-cpu: CPU 100000 is not one this process may run on" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
 
 
 def test_endpoint_errors_are_clean(tmp_path):
