@@ -141,12 +141,34 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
     return written
 
 
+GIF_COLORS = 64
+# The moving parts of Fig. 12, in RGB: they get palette entries of their own.
+GIF_INK = {"trace": (255, 160, 60), "body": (31, 119, 180), "cable": (70, 70, 70), "payload": (255, 127, 14),
+           "text": (0, 0, 0)}
+
+
+def _with_ink(image, ink: dict):
+    """`image` (RGB) as a palette image of GIF_COLORS colours, the last len(ink) of them `ink`'s; and the
+    palette index of each ink."""
+    base = image.quantize(colors=GIF_COLORS - len(ink))
+    palette = base.getpalette()[: 3 * (GIF_COLORS - len(ink))]
+    n = len(palette) // 3
+    index = {}
+    for i, (key, rgb) in enumerate(ink.items()):
+        index[key] = n + i
+        palette += list(rgb)
+    base.putpalette(palette)
+    return base, index
+
+
 def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float | None, name: str) -> Path:
     """Fig. 12: the quadrotor and its payload moving in the x-z plane, as a GIF.
 
     Matplotlib draws the axes and the reference once; Pillow draws the moving
     parts on copies of that background (redrawing the whole figure per frame
-    costs ~0.1 s a frame).
+    costs ~0.1 s a frame).  The background is reduced to a palette once, with
+    the moving parts' colours appended, and frames are drawn in palette
+    indices: quantizing every frame instead took two thirds of the time.
     """
     import matplotlib.pyplot as plt
     from PIL import Image, ImageDraw
@@ -174,6 +196,7 @@ def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float
     ax.legend(fontsize=7, loc="lower right")
     fig.canvas.draw()
     background = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
+    background, ink = _with_ink(background, GIF_INK)
     height = background.height
     to_px = ax.transData.transform
     text_at = (float(ax.bbox.x0) + 6, float(height - ax.bbox.y1) + 6)
@@ -189,14 +212,14 @@ def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float
         d = ImageDraw.Draw(img)
         trace = px(xp[: k + 1: max(1, k // 400 or 1)], zp[: k + 1: max(1, k // 400 or 1)])
         if len(trace) > 1:
-            d.line(trace, fill=(255, 160, 60), width=1)
+            d.line(trace, fill=ink["trace"], width=1)
         c, s_ = math.cos(th[k]), math.sin(th[k])
         # Arms perpendicular to the thrust direction (sin theta, cos theta).
-        d.line(px([x[k] - arm * c, x[k] + arm * c], [z[k] + arm * s_, z[k] - arm * s_]), fill=(31, 119, 180), width=4)
-        d.line(px([x[k], xp[k]], [z[k], zp[k]]), fill=(70, 70, 70), width=1)
+        d.line(px([x[k] - arm * c, x[k] + arm * c], [z[k] + arm * s_, z[k] - arm * s_]), fill=ink["body"], width=4)
+        d.line(px([x[k], xp[k]], [z[k], zp[k]]), fill=ink["cable"], width=1)
         (u, v), = px([xp[k]], [zp[k]])
-        d.ellipse([u - 4, v - 4, u + 4, v + 4], fill=(255, 127, 14))
-        d.text(text_at, f"t = {t[k]:6.1f} s", fill=(0, 0, 0))
-        frames.append(img.quantize(colors=64))
+        d.ellipse([u - 4, v - 4, u + 4, v + 4], fill=ink["payload"])
+        d.text(text_at, f"t = {t[k]:6.1f} s", fill=ink["text"])
+        frames.append(img)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / GIF_FPS), loop=0)
     return path

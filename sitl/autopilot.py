@@ -397,21 +397,23 @@ class Autopilot:
         v = self.vehicle
         log = self.truth_log
         pub = self.truth_pub
+        moved = False
         if (log is not None or pub is not None) and v.world_running and not v.crashed:
             # The state at the start of the step, with the inputs and disturbance applied over it.
             t0 = v.t_world
             s0 = v.state.copy()
             moved = v.tick()
-            if moved:
-                if log is not None:
-                    log.add(t0, s0, v.applied, v.dist, v.t_boot - v.dt)
-                if pub is not None:
-                    pub.publish(t0, s0, v.dist)
         else:
             v.tick()
         self.steps += 1
         self.measure()
         self.send_due()
+        if moved:
+            # After the state set is sent: in lockstep the companion computes meanwhile.
+            if log is not None:
+                log.add(t0, s0, v.applied, v.dist, v.t_boot - v.dt)
+            if pub is not None:
+                pub.publish(t0, s0, v.dist)
 
     # --- messages in ---------------------------------------------------------------------------------------------
 

@@ -63,8 +63,14 @@ def test_figures_and_animation(sim_dir):
     assert gif.read_bytes()[:6] == b"GIF89a"
     from PIL import Image
 
+    from companion.report import GIF_INK
+
     with Image.open(gif) as im:
         assert im.n_frames > 50
+        for k in (0, im.n_frames // 2, im.n_frames - 1):  # every frame shows the vehicle and its payload
+            im.seek(k)
+            colours = {rgb for _, rgb in im.convert("RGB").getcolors(maxcolors=4096)}
+            assert GIF_INK["body"] in colours and GIF_INK["payload"] in colours and GIF_INK["cable"] in colours, k
 
 
 def test_report_rerenders_a_run(sim_dir):

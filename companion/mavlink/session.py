@@ -32,6 +32,8 @@ EXIT_LINK_LOST = 3
 EXIT_REFUSED = 4
 EXIT_TIMEOUT = 5
 
+HEARTBEAT_ASK_S = 0.1  # while connecting: how often to ask for the autopilot's heartbeat
+
 AUTOPILOTS = {mavlink.MAV_AUTOPILOT_PX4: "px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}
 # The modes a mission uses, by autopilot: (hold, offboard, land).
 MODES = {"px4": {"hold": "LOITER", "offboard": "OFFBOARD", "land": "LAND"},
@@ -181,8 +183,25 @@ class Session:
 
     # --- verbs ----------------------------------------------------------------------------------------------
     def connect(self) -> str:
-        """Wait for the autopilot's heartbeat; return its kind (px4, ardupilot, generic)."""
-        self.wait(lambda: self.heartbeat is not None, self.settings.heartbeat_timeout_s, "the autopilot's heartbeat")
+        """Wait for the autopilot's heartbeat; return its kind (px4, ardupilot, generic).
+
+        Meanwhile it asks for one (MAV_CMD_REQUEST_MESSAGE, broadcast) every HEARTBEAT_ASK_S: an autopilot
+        that only now hears of us (a UDP server learns its peers from their first datagram) answers at
+        once instead of at its next 1 Hz heartbeat."""
+        next_ask = -math.inf
+
+        def heard() -> bool:
+            nonlocal next_ask
+            if self.heartbeat is not None:
+                return True
+            now = self.clock()
+            if now >= next_ask:
+                next_ask = now + HEARTBEAT_ASK_S
+                self.send(self.mav.command_long_encode(0, 0, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                       mavlink.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0))
+            return False
+
+        self.wait(heard, self.settings.heartbeat_timeout_s, "the autopilot's heartbeat")
         return self.autopilot
 
     @property
