@@ -244,16 +244,8 @@ class Link:
 
     def write(self, frames, count: int) -> None:
         """Write packed frame(s): bytes, or a list of bytes written together; each is logged."""
-        if isinstance(frames, (bytes, bytearray)):
-            data = frames
-            if self.tlog is not None:
-                self.tlog.write(frames)
-        else:
-            data = b"".join(frames)
-            if self.tlog is not None:
-                usec = int(time.time() * 1.0e6)
-                for f in frames:
-                    self.tlog.write(f, usec)
+        single = isinstance(frames, (bytes, bytearray))
+        data = frames if single else b"".join(frames)
         self.stats.tx_messages += count
         self.stats.tx_bytes += len(data)
         try:
@@ -267,6 +259,14 @@ class Link:
                 self.conn.write(data)
         except Exception:  # noqa: BLE001 - OSError, pyserial's SerialTimeoutException: the write is lost
             self.stats.tx_dropped += 1
+        # Logged after the write, so in lockstep the peer already works on it.
+        if self.tlog is not None:
+            if single:
+                self.tlog.write(frames)
+            else:
+                usec = int(time.time() * 1.0e6)
+                for f in frames:
+                    self.tlog.write(f, usec)
 
     # --- receiving -----------------------------------------------------------------------------------------------
 
