@@ -58,12 +58,14 @@ class LockstepPlacement:
     busy_poll: bool
 
     def sitl_args(self) -> list[str]:
-        args = [] if self.sitl_cpu is None else ["--pin-cpu", str(self.sitl_cpu)]
-        return args + (["--busy-poll"] if self.busy_poll else [])
+        return self._args(self.sitl_cpu)
 
     def run_args(self) -> list[str]:
-        args = [] if self.control_cpu is None else ["--pin-cpu", str(self.control_cpu)]
-        return args + (["--busy-poll"] if self.busy_poll else [])
+        return self._args(self.control_cpu)
+
+    def _args(self, cpu: int | None) -> list[str]:
+        """The `--pin-cpu`/`--busy-poll` flags, the same for `sitl` and `companion run`."""
+        return ([] if cpu is None else ["--pin-cpu", str(cpu)]) + (["--busy-poll"] if self.busy_poll else [])
 
 
 def lockstep_placement() -> LockstepPlacement:

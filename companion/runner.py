@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 
-from slungload.affinity import cpu_index, pin_this_thread, unpin_this_thread
+from slungload import affinity
 from slungload.contract import PAYLOAD_NAME  # noqa: F401  (the contract the state comes from)
 from slungload.errors import CompanionError, ConfigError
 from slungload.link import mavlink, open_link, parse_endpoint
@@ -149,7 +149,7 @@ def run(args) -> int:
     if getattr(args, "pin_cpu", None) is not None:
         try:
             # After the telemetry publisher: its sender thread keeps the other CPUs.
-            unpinned = pin_this_thread(args.pin_cpu)
+            unpinned = affinity.pin_this_thread(args.pin_cpu)
         except (OSError, ValueError) as exc:
             tele.close()
             link.close()
@@ -207,8 +207,9 @@ def run(args) -> int:
         phase("preroll")
         stream_for(session, neutral, mission.preroll_s, args.lockstep)
         reference = GridReference(scn.reference, rate, duration + 5.0)
+        # Telemetry off: the loop builds no samples at all for it.
         loop = FlightLoop(session, controller, reference, adapter, scn.model.as_array(), args.lockstep, log,
-                          telemetry=tele)
+                          telemetry=tele if tele_cfg.enabled else None)
         loop.duration = duration
         session.on_state = loop  # from the mode request on, every state set is the controller's
         try:
@@ -260,7 +261,7 @@ def run(args) -> int:
             say(left)
         link.close()
         if unpinned is not None:
-            unpin_this_thread(unpinned)  # `companion demo` goes on in this thread (the report)
+            affinity.unpin_this_thread(unpinned)  # `companion demo` goes on in this thread (the report)
         tele.status(link="closed", session=outcome["result"])
         tele.close()
         wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
@@ -306,11 +307,6 @@ def add_parser(sub) -> None:
     r.add_argument("--log", help="run directory (default runs/NAME-TIMESTAMP)")
     r.add_argument("--lockstep", action="store_true",
                    help="the autopilot is the SITL in lockstep: keep its clock running during every wait")
-    r.add_argument("--pin-cpu", type=cpu_index, metavar="N",
-                   help="run the control thread on CPU N (docs/performance.md)")
-    r.add_argument("--busy-poll", action="store_true",
-                   help="with --lockstep: poll for the next state set without sleeping (for up to 2 ms) instead of "
-                        "blocking; for a control thread and a SITL (`sitl --busy-poll`) pinned to two different CPUs, "
-                        "the fastest lockstep (docs/performance.md)")
+    affinity.add_arguments(r, "control thread", "the next state set")
     telemetry_config.add_arguments(r)
     r.set_defaults(func=run)

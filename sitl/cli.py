@@ -13,8 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from slungload import telemetry
-from slungload.affinity import cpu_index, pin_this_thread
+from slungload import affinity, telemetry
 from slungload.errors import CompanionError, ConfigError
 
 
@@ -36,12 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--log", metavar="DIR", help="write truth.csv, link<i>.tlog, events.txt, status.json")
     ap.add_argument("--allow-remote", action="store_true",
                     help="allow endpoints beyond loopback (off: only 127.0.0.0/8 and localhost)")
-    ap.add_argument("--pin-cpu", type=cpu_index, metavar="N",
-                    help="run the simulation thread on CPU N (docs/performance.md)")
-    ap.add_argument("--busy-poll", action="store_true",
-                    help="lockstep only: poll for the next setpoint without sleeping (for up to 2 ms) instead of "
-                         "blocking; with --pin-cpu on a CPU of its own, away from the companion's (which busy-polls "
-                         "too), the fastest lockstep (docs/performance.md)")
+    affinity.add_arguments(ap, "simulation thread", "the next setpoint")
     telemetry.add_arguments(ap)
     return ap
 
@@ -92,7 +86,7 @@ def _run(args) -> int:
                     busy_poll=args.busy_poll)
     if args.pin_cpu is not None:
         try:
-            pin_this_thread(args.pin_cpu)  # after the Server: its telemetry thread keeps the other CPUs
+            affinity.pin_this_thread(args.pin_cpu)  # after the Server: its telemetry thread keeps the other CPUs
         except (OSError, ValueError) as exc:
             server.close()
             raise ConfigError("--pin-cpu", f"cannot run on CPU {args.pin_cpu}: {exc}") from None

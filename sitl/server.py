@@ -14,14 +14,13 @@ replace the active one; heartbeats at 1 Hz of the autopilot's clock.
 from __future__ import annotations
 
 import json
-import select
 import signal
 import time
 from pathlib import Path
 
 from sitl.autopilot import Autopilot
 from sitl.log import TruthLog
-from slungload.link import BUSY_POLL_S, Link, open_link, parse_endpoint, wait_for_input
+from slungload.link import InputWaiter, Link, open_link, parse_endpoint
 from slungload.telemetry import TruthPublisher
 
 KEEPALIVE_S = 1.0
@@ -36,12 +35,10 @@ class Server:
                  busy_poll: bool = False):
         self.cfg = cfg
         # Lockstep on a CPU of its own: spin briefly for the companion's setpoint instead of sleeping.
-        self.busy_s = BUSY_POLL_S if busy_poll else 0.0
+        self.waiter = InputWaiter(busy_poll, idle_s=MAX_IDLE_WAIT_S)
         self.clock = clock
         self.speed = speed
         self.stopping = False
-        self._poller = None
-        self._poll_fds = ()
         self.log_dir = Path(log_dir) if log_dir else None
         parsed = [parse_endpoint(e, allow_remote) for e in endpoints]  # all validated before any is opened
         self.links: list[Link] = []
@@ -79,17 +76,8 @@ class Server:
         return [fd for fd in (lk.fileno() for lk in self.links) if fd is not None]
 
     def _wait(self, timeout: float) -> None:
-        """Block until a link has input or `timeout` s pass (a poll object, rebuilt when the descriptors change)."""
-        fds = tuple(self._fds())
-        if not fds:
-            time.sleep(min(timeout, MAX_IDLE_WAIT_S))
-            return
-        if fds != self._poll_fds:
-            self._poller = select.poll()
-            for fd in fds:
-                self._poller.register(fd, select.POLLIN)
-            self._poll_fds = fds
-        wait_for_input(self._poller, max(0.0, timeout), self.busy_s)
+        """Block until a link has input or `timeout` s pass."""
+        self.waiter.wait(self._fds(), timeout)
 
     def run(self) -> None:
         signal.signal(signal.SIGTERM, self.stop)

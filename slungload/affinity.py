@@ -1,4 +1,4 @@
-"""CPU placement of a program's main thread (`--pin-cpu`), shared by `sitl` and `companion run`.
+"""CPU placement of a program's main thread (`--pin-cpu`, `--busy-poll`), shared by `sitl` and `companion run`.
 
 Only the calling thread is pinned: threads started before (the telemetry sender, zenoh's runtime) keep the
 other CPUs.  docs/performance.md says why the lockstep pair is placed as it is.
@@ -32,6 +32,15 @@ def cpu_index(text: str) -> int:
         raise argparse.ArgumentTypeError(f"CPU {cpu} is not one this process may run on "
                                          f"({', '.join(str(c) for c in sorted(cpus))})")
     return cpu
+
+
+def add_arguments(parser: argparse.ArgumentParser, thread: str, waits_for: str) -> None:
+    """`--pin-cpu N` (the `thread` on CPU N) and `--busy-poll` (lockstep: spin for `waits_for`)."""
+    parser.add_argument("--pin-cpu", type=cpu_index, metavar="N", help=f"run the {thread} on CPU N (docs/performance.md)")
+    parser.add_argument("--busy-poll", action="store_true",
+                        help=f"lockstep only: poll for {waits_for} without sleeping (for up to 2 ms) instead of "
+                             "blocking; with the SITL and the companion both busy-polling, pinned to two different "
+                             "CPUs, the fastest lockstep (docs/performance.md)")
 
 
 def pin_this_thread(cpu: int) -> set[int]:

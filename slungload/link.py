@@ -25,8 +25,9 @@ returns every message decoded, in order.  Frames that fail (bad CRC,
 malformed, bytes between frames) are counted in `stats` and dropped.
 `recv_match` is not used: it throws away every message it does not match.
 
-Waiting: `wait_for_input(poller, timeout, busy_s)` blocks until a link has
-input; with ``busy_s`` it first polls without sleeping for up to that long.
+Waiting: `InputWaiter(busy_poll).wait(fds, timeout)` blocks until a link
+has input; with ``busy_poll`` it first polls without sleeping, for up to
+BUSY_POLL_S.
 A lockstep pair on two CPUs then sees each other's messages at once instead
 of paying the wake-up of a sleeping process on another CPU, which on virtual
 machines costs more than a whole simulation step (docs/performance.md).  It
@@ -60,32 +61,54 @@ mavlink = mavutil.mavlink
 from slungload.errors import CompanionError  # noqa: E402
 
 __all__ = ["mavlink", "Endpoint", "EndpointError", "LinkError", "LinkStats", "Link", "open_link", "parse_endpoint",
-           "TlogWriter", "wait_for_input", "BUSY_POLL_S"]
+           "TlogWriter", "InputWaiter", "BUSY_POLL_S"]
 
 STREAM_CHUNK = 4096  # bytes read per call from a byte stream (TCP, serial)
 UDP_MAX = 65535
 BUSY_POLL_S = 0.002  # lockstep peers answer within ~0.2 ms; past this the peer is stalled: sleep instead
 
 
-def wait_for_input(poller: select.poll, timeout: float, busy_s: float = 0.0) -> None:
-    """Return when a descriptor registered in `poller` is readable or `timeout` s have passed.
+class InputWaiter:
+    """Waits until one of a set of descriptors has input: one `select.poll` object, rebuilt when the set
+    changes (a TCP link's descriptor changes when its peer reconnects).
 
-    With `busy_s` > 0 the first `busy_s` of the wait poll without sleeping (see the module docstring)."""
-    if busy_s > 0.0:
-        start = time.monotonic()
-        end = start + min(busy_s, timeout)
-        now = start
-        while now < end:
-            if poller.poll(0):
-                return
-            now = time.monotonic()
-        timeout -= now - start
-        if timeout <= 0.0:
+    With ``busy_poll`` the first BUSY_POLL_S of a wait poll without sleeping (see the module docstring).
+    With no descriptor at all (a TCP listener before its client) a wait sleeps, at most ``idle_s``."""
+
+    def __init__(self, busy_poll: bool = False, idle_s: float = 0.001):
+        self.busy_s = BUSY_POLL_S if busy_poll else 0.0
+        self.idle_s = idle_s
+        self._fds: tuple = ()
+        self._poller = None
+
+    def wait(self, fds, timeout: float) -> None:
+        """Return when a descriptor of `fds` is readable or `timeout` s have passed."""
+        timeout = max(0.0, timeout)
+        fds = tuple(fds)
+        if not fds:
+            time.sleep(min(timeout, self.idle_s))
             return
-    try:
-        poller.poll(timeout * 1000.0)
-    except (InterruptedError, ValueError, OSError):
-        pass
+        if fds != self._fds:
+            self._poller = select.poll()
+            for fd in fds:
+                self._poller.register(fd, select.POLLIN)
+            self._fds = fds
+        poller = self._poller
+        if self.busy_s > 0.0:
+            start = time.monotonic()
+            end = start + min(self.busy_s, timeout)
+            now = start
+            while now < end:
+                if poller.poll(0):
+                    return
+                now = time.monotonic()
+            timeout -= now - start
+            if timeout <= 0.0:
+                return
+        try:
+            poller.poll(timeout * 1000.0)
+        except (InterruptedError, ValueError, OSError):
+            pass
 
 
 class EndpointError(CompanionError):

@@ -6,10 +6,9 @@ import time
 
 import pytest
 
-import select
 import threading
 
-from slungload.link import EndpointError, LinkError, mavlink, open_link, parse_endpoint, wait_for_input
+from slungload.link import EndpointError, InputWaiter, LinkError, mavlink, open_link, parse_endpoint
 from pymavlink import mavutil
 
 
@@ -153,34 +152,38 @@ def test_tcp_client_can_leave_and_another_connect():
         server.close()
 
 
-@pytest.mark.parametrize("busy_s", [0.0, 0.002])
-def test_wait_for_input_returns_on_input_or_at_the_timeout(busy_s):
-    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    rx.bind(("127.0.0.1", 0))
-    tx.bind(("127.0.0.1", 0))
-    poller = select.poll()
-    poller.register(rx.fileno(), select.POLLIN)
+@pytest.mark.parametrize("busy_poll", [False, True])
+def test_input_waiter_returns_on_input_or_at_the_timeout(busy_poll):
+    rx, rx2, tx = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3))
+    for sk in (rx, rx2, tx):
+        sk.bind(("127.0.0.1", 0))
+    waiter = InputWaiter(busy_poll)
     try:
         t0 = time.monotonic()
-        wait_for_input(poller, 0.05, busy_s)  # nothing comes: the whole timeout, busy part included
+        waiter.wait([rx.fileno()], 0.05)  # nothing comes: the whole timeout, busy part included
         assert time.monotonic() - t0 >= 0.05 - 1e-3
         tx.sendto(b"x", rx.getsockname())
-        deadline = time.monotonic() + 5.0
-        while not poller.poll(0):  # loopback delivery is asynchronous
-            assert time.monotonic() < deadline
         t0 = time.monotonic()
-        wait_for_input(poller, 30.0, busy_s)  # input already there
+        waiter.wait([rx.fileno()], 30.0)  # input there (or on its way)
         assert time.monotonic() - t0 < 15.0
-        rx.recv(16)
+        assert rx.recv(16) == b"x"
         # Input that comes after the busy part: the blocking part wakes on it.
         sender = threading.Timer(0.1, lambda: tx.sendto(b"y", rx.getsockname()))
         sender.start()
         t0 = time.monotonic()
-        wait_for_input(poller, 30.0, busy_s)
+        waiter.wait([rx.fileno()], 30.0)
         assert 0.05 < time.monotonic() - t0 < 15.0
         assert rx.recv(16) == b"y"
         sender.join()
+        # Another descriptor set (a reconnected TCP link): the waiter watches the new one.
+        tx.sendto(b"z", rx2.getsockname())
+        t0 = time.monotonic()
+        waiter.wait([rx2.fileno()], 30.0)
+        assert time.monotonic() - t0 < 15.0
+        assert rx2.recv(16) == b"z"
+        t0 = time.monotonic()
+        waiter.wait([], 0.5)  # no descriptor: a short sleep, not the whole timeout
+        assert time.monotonic() - t0 < 0.4
     finally:
-        rx.close()
-        tx.close()
+        for sk in (rx, rx2, tx):
+            sk.close()

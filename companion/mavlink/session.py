@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import os
-import select
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
@@ -21,7 +20,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from slungload.errors import CompanionError  # noqa: E402
-from slungload.link import BUSY_POLL_S, wait_for_input  # noqa: E402
+from slungload.link import InputWaiter  # noqa: E402
 
 from companion.mavlink.settings import MavlinkSettings  # noqa: E402
 from companion.mavlink.state import StateAssembler  # noqa: E402
@@ -69,9 +68,7 @@ class Session:
                  busy_poll: bool = False):
         self.link = link
         # Lockstep with the SITL on another CPU: spin briefly for its next state set instead of sleeping.
-        self.busy_s = BUSY_POLL_S if busy_poll else 0.0
-        self._poller = None
-        self._poll_fd = None
+        self.waiter = InputWaiter(busy_poll)
         self.settings = settings
         self.clock = clock
         self.on_event = on_event or (lambda text, severity: None)
@@ -106,14 +103,7 @@ class Session:
         msgs = self.link.poll()
         if not msgs and timeout > 0:
             fd = self.link.fileno()
-            if fd is None:
-                time.sleep(min(timeout, 0.001))
-            else:
-                if fd != self._poll_fd:  # a TCP link's descriptor changes when it reconnects
-                    self._poller = select.poll()
-                    self._poller.register(fd, select.POLLIN)
-                    self._poll_fd = fd
-                wait_for_input(self._poller, timeout, self.busy_s)
+            self.waiter.wait(() if fd is None else (fd,), timeout)
             msgs = self.link.poll()
         now = self.clock()
         for m in msgs:
