@@ -10,10 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from slungload.config import MISSING, Section, read_document
+from slungload.io.config import MISSING, Section, read_document
 from slungload.errors import ConfigError
 from slungload.scenario import World, parse_world
-from slungload.telemetry import parse_section as parse_telemetry
+from slungload.io.telemetry import parse_section as parse_telemetry
 
 from companion.controllers import (
     Channel, Controller, LqrController, LqrSettings, SlidingModeController, SlidingModeSettings, paper_settings,
@@ -123,6 +123,19 @@ def parse(data: dict, path: str = "<config>") -> Scenario:
     return Scenario(**world.__dict__, controller=controller, raw=data, settings=settings)
 
 
-def load(path: str | Path) -> Scenario:
-    """Read and validate a TOML config file."""
-    return parse(read_document(path), str(path))
+def load(path: str | Path, controller: str | None = None) -> Scenario:
+    """Read and validate a TOML config file, optionally flown by another controller type.
+
+    With `controller`, its `[controller.<type>]` table must be in the file.
+    """
+    if controller is None:
+        return parse(read_document(path), str(path))
+    scn = parse(read_document(path), str(path))  # validate the file as it is first
+    data = read_document(path)
+    data["controller"]["type"] = controller
+    if controller not in data["controller"]:
+        raise ConfigError(f"controller.{controller}", f"--controller {controller} needs a [controller.{controller}] "
+                                                      f"table in {path}")
+    out = parse(data, str(path))
+    out.name = f"{scn.name}-{controller}" if controller != scn.controller.type else scn.name
+    return out

@@ -1,6 +1,6 @@
 """A .tlog kept in memory during a flight and written once it ends (no file I/O in the control loop).
 
-Same interface as `slungload.link.TlogWriter` (write, flush, close), so a
+Same interface as `slungload.io.link.TlogWriter` (write, flush, close), so a
 `Link` takes it in place of the file writer.
 """
 

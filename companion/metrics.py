@@ -63,3 +63,20 @@ def summarize(log: np.ndarray, disturbance_start: float) -> dict:
     }
     # JSON has no nan: report missing values as null.
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
+
+
+def print_key_metrics(s: dict) -> None:
+    """The key metrics of a summary, as the demo, simulate and run print them."""
+    def mm(k):
+        v = s.get(k)
+        return "   n/a" if v is None else f"{1e3 * v:8.3f}"
+
+    print(f"  e_F rms  before {mm('e_F_rms_before_m')} mm   after {mm('e_F_rms_after_m')} mm")
+    print(f"  e_z rms  before {mm('e_z_rms_before_m')} mm   after {mm('e_z_rms_after_m')} mm")
+    if s.get("alpha_max_abs_rad") is not None:
+        print(f"  max |alpha| {s['alpha_max_abs_rad']:.4f} rad   max |theta| {s['theta_max_abs_rad']:.4f} rad")
+        print(f"  u1 in [{s['u1_min_N']:.2f}, {s['u1_max_N']:.2f}] N, total variation "
+              f"{s['u1_total_variation_N_per_s']:.1f} N/s;  max |tau| {s['tau_max_abs_Nm']:.4f} N m")
+    if s.get("real_time_factor"):
+        backend = f" ({s['backend']})" if s.get("backend") else ""
+        print(f"  wall {s['wall_time_s']:.3f} s, {s['real_time_factor']:.0f}x real time{backend}")

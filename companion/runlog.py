@@ -1,4 +1,4 @@
-"""Writing a run directory: log.csv, summary.json (and, through `companion.report`, the figures)."""
+"""Writing a run directory: log.csv, summary.json (and, through `companion.ground.report`, the figures)."""
 
 from __future__ import annotations
 

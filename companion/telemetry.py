@@ -6,7 +6,7 @@ rates on the sample time), copies the few numbers it needs, and appends them
 to a bounded queue: a few microseconds hot, about 15 us p50 in a sleeping
 250 Hz loop on the 2-core test machine (docs/performance.md), no system call,
 and it never waits on the network.  A background thread
-(`slungload.telemetry.Sender`) encodes and publishes under
+(`slungload.io.telemetry.Sender`) encodes and publishes under
 ``slungload/<vehicle>/<topic>``; docs/telemetry.md has the schema.
 """
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from typing import NamedTuple
 
-from slungload.telemetry import (
+from slungload.io.telemetry import (
     DEFAULT_RATES, PACES, Decimator, PublisherBase, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
     json_number, reference_body, state_body,
 )
@@ -36,7 +36,7 @@ class TelemetryPublisher(PublisherBase):
 
     ``TelemetryPublisher(config, vehicle_id)``: `config` is a
     `TelemetryConfig` (``config_from_document(scenario.raw)``, then
-    ``slungload.telemetry.apply_arguments`` for the CLI flags); `vehicle_id`
+    ``slungload.io.telemetry.apply_arguments`` for the CLI flags); `vehicle_id`
     overrides ``config.vehicle_id``.  With ``config.enabled`` false every
     method is a no-op.
     """

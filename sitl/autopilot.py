@@ -22,7 +22,7 @@ from sitl.params import INT8, INT16, INT32, REAL32, Param, ParamTable
 from sitl.vehicle import SEV_CRITICAL, SEV_ERROR, SEV_NOTICE, SEV_WARNING, Vehicle
 from slungload import frames
 from slungload.contract import ACTUATOR_GROUP, PAYLOAD_NAME
-from slungload.link import Link, mavlink
+from slungload.io.link import Link, mavlink
 
 FORCE_MAGIC = 21196
 STREAM_MSG = {"local_position_ned": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
@@ -87,7 +87,7 @@ class Autopilot:
         self.lockstep = lockstep
         self.truth_log = truth_log
         self.event_log = event_log
-        self.truth_pub = truth_pub  # slungload.telemetry.TruthPublisher: the true state for monitors
+        self.truth_pub = truth_pub  # slungload.io.telemetry.TruthPublisher: the true state for monitors
         self.sessions = [Session(link) for link in links]
         r = self.vehicle.rate_hz
         self._rate_int = int(r) if float(r).is_integer() and 1_000_000 % int(r) == 0 else 0

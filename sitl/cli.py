@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from slungload import affinity, telemetry
+from slungload.io import affinity, telemetry
 from slungload.errors import CompanionError, ConfigError
 
 
@@ -97,7 +97,7 @@ def _run(args) -> int:
 
 
 def _sitl_table(path):
-    from slungload.config import read_document
+    from slungload.io.config import read_document
 
     data = read_document(path)
     return data.get("sitl") if isinstance(data.get("sitl"), dict) else None

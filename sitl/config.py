@@ -11,10 +11,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from slungload.config import Section, read_document
+from slungload.io.config import Section, read_document
 from slungload.errors import ConfigError
 from slungload.scenario import World, parse_world
-from slungload.telemetry import TelemetryConfig, config_from_document
+from slungload.io.telemetry import TelemetryConfig, config_from_document
 
 PERSONALITIES = ("px4", "ardupilot")
 STARTS = ("landed", "airborne")

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from sitl.plant import clamp_inputs, rk4_steps
+from slungload.plant import clamp_inputs, rk4_steps
 from slungload.jit import njit
 
 # What the inner loop is asked to do over one period.

@@ -2,7 +2,7 @@
 
 `SitlProcess` starts ``python -m sitl.cli`` and stops it by its own pid on
 every exit path (a context manager).  `Client` is a small pymavlink client
-on `slungload.link` that keeps every message it receives and whose every
+on `slungload.io.link` that keeps every message it receives and whose every
 wait has a deadline that raises with what it did see.
 """
 
@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from slungload.link import mavlink, open_link
+from slungload.io.link import mavlink, open_link
 
 ROOT = Path(__file__).resolve().parent.parent
 STATE_TYPES = frozenset(("LOCAL_POSITION_NED", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "DEBUG_VECT"))

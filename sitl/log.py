@@ -3,7 +3,7 @@
 Each row holds the state at world time ``t`` and the inputs applied from
 ``t`` over the next period (u1, the mean tau, the disturbances), as the
 offline simulator's log does, plus ``t_boot``, the autopilot clock at ``t``.
-The MAVLink sessions go to ``DIR/link<i>.tlog`` (slungload.link).
+The MAVLink sessions go to ``DIR/link<i>.tlog`` (slungload.io.link).
 """
 
 from __future__ import annotations

@@ -20,8 +20,8 @@ from pathlib import Path
 
 from sitl.autopilot import Autopilot
 from sitl.log import TruthLog
-from slungload.link import InputWaiter, Link, open_link, parse_endpoint
-from slungload.telemetry import TruthPublisher
+from slungload.io.link import InputWaiter, Link, open_link, parse_endpoint
+from slungload.io.telemetry import TruthPublisher
 
 KEEPALIVE_S = 1.0
 MAX_IDLE_WAIT_S = 0.1

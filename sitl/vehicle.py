@@ -32,7 +32,7 @@ import numpy as np
 from sitl.config import SitlSettings, check_rate
 from sitl.control import ATTITUDE, DIRECT, RATE, PositionController, advance
 from sitl.personality import PERSONALITIES, Mode
-from sitl.plant import Plant, accel_and_tension, cable_tension
+from slungload.plant import Plant, accel_and_tension, cable_tension
 from slungload import flatness, frames
 from slungload.contract import Normalization
 from slungload.references import REF_F, REF_Z

@@ -2,7 +2,7 @@
 
 The flat output of the horizontal dynamics is ``F = x - l alpha`` (a multiple
 of row 8 of the inverse of the Kronecker-ordered controllability matrix, see
-`companion.model.flat_output_rows`).  As in python-control's ``flatsys``, a
+`slungload.model.flat_output_rows`).  As in python-control's ``flatsys``, a
 flat system is a pair of maps between the state and the *flag*, the flat
 output with its derivatives::
 

@@ -1,7 +1,7 @@
 """Physical parameters of the quadrotor with a cable-suspended payload.
 
-One definition for both sides: the SITL's world (`sitl.plant`) and the
-companion's model (`companion.model`) each hold an instance, and they may
+One definition for both sides: the SITL's world (`slungload.plant`) and the
+companion's model (`slungload.model`) each hold an instance, and they may
 differ (model mismatch studies).
 """
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from slungload import flatness
-from slungload.config import MISSING, Section, check_top_level, read_document
+from slungload.io.config import MISSING, Section, check_top_level, read_document
 from slungload.errors import ConfigError
 from slungload.params import PhysicalParams
 from slungload.references import REF_F, REF_Z, Hold, Reference, Signal, Sinusoid, Transport

@@ -11,7 +11,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from companion.demo import free_udp_port, stop  # noqa: F401  (the tests use both)
+from companion.studies.demo import free_udp_port, stop  # noqa: F401  (the tests use both)
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")

@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from companion import simulate
-from companion.cli import load_scenario
-from companion.demo import lockstep_placement
+from companion.studies import simulate
+from companion.config import load as load_scenario
+from companion.studies.demo import lockstep_placement
 from companion.mavlink.session import EXIT_LINK_LOST
 from tests.procs import ROOT, companion, free_udp_port, pty_pair, sitl, stop
 

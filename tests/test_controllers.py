@@ -5,7 +5,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from companion import config, model, simulate
+from companion import config
+from slungload import model
+from companion.studies import simulate
 from slungload import flatness
 from companion.controllers import Channel, LqrController, LqrSettings, SlidingModeController, SlidingModeSettings
 from companion.controllers.gains import coefficients_from_poles, check_hurwitz
@@ -14,7 +16,7 @@ from slungload.errors import ConfigError
 from companion.metrics import COL
 from slungload.references import REF_F, REF_SIZE, REF_Z, Reference, Sinusoid
 from slungload.params import TABLE_I
-from sitl.plant import Plant
+from slungload.plant import Plant
 
 P = TABLE_I
 ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent

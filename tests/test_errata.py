@@ -2,7 +2,7 @@
 
 Each test transcribes an equation as printed, shows that it contradicts the
 symbolic derivation or the paper's own statements, and that the corrected
-form in `companion.model` / `slungload.flatness` does not.
+form in `slungload.model` / `slungload.flatness` does not.
 """
 
 import math
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from companion import model
+from slungload import model
 from slungload import flatness
 from slungload.params import TABLE_I
 from tests.symbolic import equations_of_motion

@@ -6,9 +6,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 IO_MODULES = {"socket", "subprocess", "threading", "asyncio", "logging", "pymavlink", "zenoh", "csv", "json", "io",
               "sys", "os", "time", "signal", "select", "serial", "matplotlib"}
-PURE = ["companion/model.py", "slungload/flatness.py", "slungload/references.py", "companion/controllers/base.py",
+PURE = ["slungload/model.py", "slungload/flatness.py", "slungload/references.py", "companion/controllers/base.py",
         "companion/controllers/gains.py", "companion/controllers/kernels.py", "companion/controllers/sliding.py",
-        "companion/controllers/lqr.py", "sitl/plant.py", "slungload/params.py"]
+        "companion/controllers/lqr.py", "slungload/plant.py", "slungload/params.py"]
 
 
 def imports(path: Path) -> set[str]:

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from companion import model
+from slungload import model
 from slungload import flatness
 from slungload.params import TABLE_I, PhysicalParams
-from sitl.plant import Plant, derivatives, mechanical_energy
+from slungload.plant import Plant, derivatives, mechanical_energy
 from tests.symbolic import equations_of_motion
 
 P = TABLE_I

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from companion import model
+from slungload import model
 from slungload.params import TABLE_I, PhysicalParams
-from sitl.plant import Plant, clamp_inputs
+from slungload.plant import Plant, clamp_inputs
 
 P = TABLE_I
 
@@ -81,7 +81,8 @@ def test_duration_must_be_whole_plant_steps():
 
 SNIPPET = """
 import json, sys
-from companion import config, simulate
+from companion import config
+from companion.studies import simulate
 scn = config.load(sys.argv[1])
 r = simulate.run(scn, duration=3.0)
 print(json.dumps(r.log[::50].tolist()))

@@ -63,7 +63,7 @@ def test_figures_and_animation(sim_dir):
     assert gif.read_bytes()[:6] == b"GIF89a"
     from PIL import Image
 
-    from companion.report import GIF_INK
+    from companion.ground.report import GIF_INK
 
     with Image.open(gif) as im:
         assert im.n_frames > 50

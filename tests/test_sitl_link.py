@@ -1,4 +1,4 @@
-"""slungload.link: endpoint rules, loopback binding, every message dispatched, bad input counted, .tlog."""
+"""slungload.io.link: endpoint rules, loopback binding, every message dispatched, bad input counted, .tlog."""
 
 import os
 import socket
@@ -8,7 +8,7 @@ import pytest
 
 import threading
 
-from slungload.link import EndpointError, InputWaiter, LinkError, mavlink, open_link, parse_endpoint
+from slungload.io.link import EndpointError, InputWaiter, LinkError, mavlink, open_link, parse_endpoint
 from pymavlink import mavutil
 
 

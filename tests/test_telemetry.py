@@ -15,13 +15,13 @@ import pytest
 
 from companion import config as companion_config
 from companion.controllers.base import Command
-from companion.monitor import Board, Style, bar, render, sparkline
-from companion.recording import convert
+from companion.ground.monitor import Board, Style, bar, render, sparkline
+from companion.ground.recording import convert
 from companion.telemetry import LoopTiming, TelemetryPublisher
-from slungload.config import Section
+from slungload.io.config import Section
 from slungload.errors import ConfigError
 from slungload.references import REF_SIZE
-from slungload.telemetry import (
+from slungload.io.telemetry import (
     DEFAULT_ENDPOINT, HEADER, SCHEMA, SCHEMA_VERSION, Decimator, PayloadError, TelemetryConfig, add_arguments,
     apply_arguments, check_endpoint, control_body, decode, encode, parse_section, reference_body, state_body,
     truth_body, zenoh_config,
@@ -138,11 +138,11 @@ def test_every_zenoh_config_has_scouting_and_gossip_off_and_explicit_endpoints()
 
 
 def test_zenoh_configs_are_made_only_by_the_factory():
-    # Every zenoh configuration must go through slungload.telemetry.zenoh_config (scouting off, loopback).
+    # Every zenoh configuration must go through slungload.io.telemetry.zenoh_config (scouting off, loopback).
     offenders = []
     for top in ("companion", "sitl", "slungload"):
         for path in (ROOT / top).rglob("*.py"):
-            if path == ROOT / "slungload" / "telemetry.py":
+            if path == ROOT / "slungload" / "io" / "telemetry.py":
                 continue
             for node in ast.walk(ast.parse(path.read_text())):
                 if isinstance(node, ast.Attribute) and node.attr in ("Config", "insert_json5", "from_json5",
@@ -315,10 +315,10 @@ def test_sparklines_and_bars():
 # ------------------------------------------------------------------------------------------------------ recordings
 
 def test_a_recording_converts_to_a_run_directory_that_companion_report_renders(tmp_path):
-    from companion import report
+    from companion.ground import report
 
     rec = tmp_path / "flight.jsonl"
-    lines = [json.dumps({"recording": "slungload.telemetry", "v": 1, "started": 0.0})]
+    lines = [json.dumps({"recording": "slungload.io.telemetry", "v": 1, "started": 0.0})]
     dt = 0.004
     for k in range(300):
         t = k * dt

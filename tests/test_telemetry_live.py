@@ -24,10 +24,10 @@ import pytest
 import zenoh
 
 from companion.controllers.base import Command
-from companion.monitor import Board, Listener, Style, render
+from companion.ground.monitor import Board, Listener, Style, render
 from companion.telemetry import LoopTiming, TelemetryPublisher
 from slungload.references import REF_SIZE
-from slungload.telemetry import TelemetryConfig, TruthPublisher, encode, state_body, zenoh_config
+from slungload.io.telemetry import TelemetryConfig, TruthPublisher, encode, state_body, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.004  # 250 Hz
@@ -189,7 +189,7 @@ def test_a_restarted_publisher_is_shown_stale_then_live_again():
 
 def test_without_a_router_publishing_neither_hangs_nor_crashes_and_connects_when_one_appears(caplog):
     ep = f"tcp/127.0.0.1:{free_port()}"
-    caplog.set_level(logging.WARNING, logger="slungload.telemetry")
+    caplog.set_level(logging.WARNING, logger="slungload.io.telemetry")
     pub = TelemetryPublisher(cfg(ep), "lonely")
     truth = TruthPublisher(cfg(ep), "lonely")
     try:
@@ -217,7 +217,7 @@ def test_without_a_router_publishing_neither_hangs_nor_crashes_and_connects_when
 
 
 def test_a_peer_without_anyone_to_talk_to_reports_once_and_closes(caplog):
-    caplog.set_level(logging.WARNING, logger="slungload.telemetry")
+    caplog.set_level(logging.WARNING, logger="slungload.io.telemetry")
     pub = TelemetryPublisher(TelemetryConfig(mode="peer", connect=(f"tcp/127.0.0.1:{free_port()}",)), "alone")
     try:
         Loop(pub).step(100)
@@ -366,7 +366,7 @@ def test_router_monitor_jsonl_and_record_as_subprocesses_then_report(tmp_path):
         assert {"state", "control", "reference", "status", "events"} <= topics
         assert all(s["vehicle"] == "sub1" and s["v"] == 1 and "rx" in s for s in samples)
         lines = rec.read_text().splitlines()
-        assert json.loads(lines[0])["recording"] == "slungload.telemetry" and len(lines) == len(samples) + 1
+        assert json.loads(lines[0])["recording"] == "slungload.io.telemetry" and len(lines) == len(samples) + 1
         # companion report renders the recording.
         rep = subprocess.run(companion("report", str(rec), "--no-animation"), capture_output=True, text=True,
                              env=env(), cwd=ROOT, timeout=120)

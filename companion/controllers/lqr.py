@@ -26,7 +26,7 @@ from companion.controllers.base import (
 from companion.controllers.kernels import saturate_output, step_dt
 from slungload.errors import ConfigError
 from slungload.flatness import state_from_flag, thrust_from_flag, torque_from_flag
-from companion.model import linearization
+from slungload.model import linearization
 from slungload.references import REF_F, REF_Z
 
 N_AUG = 10

@@ -36,7 +36,7 @@ from companion.controllers.base import (
 )
 from companion.controllers.kernels import saturate_output, sign, step_dt
 from slungload.flatness import flag_from_state
-from companion.model import f_z, g_z
+from slungload.model import f_z, g_z
 from slungload.references import REF_F, REF_Z
 
 SWITCHING = {"sign": 0, "boundary": 1, "super_twisting": 2}

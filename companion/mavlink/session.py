@@ -20,7 +20,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from slungload.errors import CompanionError  # noqa: E402
-from slungload.link import InputWaiter  # noqa: E402
+from slungload.io.link import InputWaiter  # noqa: E402
 
 from companion.mavlink.settings import MavlinkSettings  # noqa: E402
 from companion.mavlink.state import StateAssembler  # noqa: E402

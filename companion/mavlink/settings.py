@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from slungload.config import Section
+from slungload.io.config import Section
 
 SETPOINTS = ("actuator", "rates", "attitude")
 

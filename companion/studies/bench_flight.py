@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.demo import LockstepPlacement, free_udp_port, lockstep_placement, stop
+from companion.studies.demo import LockstepPlacement, free_udp_port, lockstep_placement, stop
 from companion.paths import ROOT, shipped_config
 
 

@@ -14,10 +14,10 @@ import time
 from pathlib import Path
 
 
-from slungload import affinity
+from slungload.io import affinity
 from slungload.contract import PAYLOAD_NAME  # noqa: F401  (the contract the state comes from)
 from slungload.errors import CompanionError, ConfigError
-from slungload.link import mavlink, open_link, parse_endpoint
+from slungload.io.link import mavlink, open_link, parse_endpoint
 from slungload.references import GridReference
 
 from companion.argtypes import positive_seconds
@@ -30,7 +30,7 @@ from companion.memtlog import MemoryTlog
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import TelemetryPublisher
-from slungload import telemetry as telemetry_config
+from slungload.io import telemetry as telemetry_config
 
 # Streams a companion does not need at the control rate; turned off so neither side spends time on them.
 UNUSED_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU)
@@ -107,7 +107,7 @@ def take_off(session: Session, altitude: float, mission, hold_thrust) -> None:
 
 
 def run(args) -> int:
-    from companion.cli import load_scenario
+    from companion.config import load as load_scenario
 
     scn = load_scenario(args.config)
     ms = scn.settings["mavlink"]

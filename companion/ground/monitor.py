@@ -3,7 +3,7 @@
 Three parts, usable separately:
 
 * `Board`, the receiving model: checks every payload against the schema
-  (`slungload.telemetry.decode`; malformed ones are skipped and counted),
+  (`slungload.io.telemetry.decode`; malformed ones are skipped and counted),
   keeps the latest sample per vehicle and topic, per-topic rates, ages and
   lost-sample counts (from sequence gaps), and notices restarts (a new run id)
   and silence (stale);
@@ -29,7 +29,7 @@ from datetime import datetime
 
 from companion.argtypes import positive_seconds
 from slungload.errors import CompanionError
-from slungload.telemetry import (
+from slungload.io.telemetry import (
     DEFAULT_ENDPOINT, KEY_PREFIX, MODES, RETRY_S, SOURCES, PayloadError, check_endpoint, check_vehicle_id,
     config_from_document, decode, zenoh_config,
 )
@@ -42,7 +42,7 @@ HISTORY = 60  # sparkline points, one per redraw
 REDRAW_TTY = 0.2  # [s] (5 Hz)
 REDRAW_PLAIN = 1.0  # [s] when stdout is not a terminal
 MAX_PENDING_LINES = 200_000  # --jsonl/--record lines waiting for the writer; beyond this they are dropped
-RECORDING = "slungload.telemetry"  # the "recording" field of a recording's first line
+RECORDING = "slungload.io.telemetry"  # the "recording" field of a recording's first line
 TOPIC_ORDER = ("state", "reference", "control", "timing", "status", "events", "truth")
 SPARK = "▁▂▃▄▅▆▇█"
 SPARK_ASCII = "_.-~=+*#"
@@ -172,7 +172,7 @@ class Listener:
     """A zenoh session subscribed to ``slungload/<vehicle>/*`` that feeds a `Board`.
 
     The session is opened in a background thread, retried every
-    `slungload.telemetry.RETRY_S` while no router answers, so a monitor can
+    `slungload.io.telemetry.RETRY_S` while no router answers, so a monitor can
     start before the router and the companion.  `on_sample(sample)` is called
     (from zenoh's thread) for every accepted sample.
     """
@@ -419,7 +419,7 @@ def add_parser(sub) -> None:
 def _settings(args):
     connect, mode, allow = None, None, args.allow_non_loopback
     if args.config:
-        from slungload.config import read_document
+        from slungload.io.config import read_document
 
         cfg = config_from_document(read_document(args.config))
         connect, mode, allow = cfg.connect, cfg.mode, allow or cfg.allow_non_loopback

@@ -22,9 +22,9 @@ CORE_TARGETS = {
 
 def bench_core(args) -> int:
     """The 100 s paper scenario offline: wall time per run and the `improved` targets."""
-    from companion.cli import load_scenario
+    from companion.config import load as load_scenario
     from companion.paths import shipped_config
-    from companion import simulate
+    from companion.studies import simulate
     from slungload.jit import backend
 
     print(f"# companion bench core --repeat {args.repeat}")
@@ -71,8 +71,8 @@ TARGETS = {"core": bench_core}
 
 
 def bench_telemetry(args) -> int:
-    """Telemetry publishing inside a 250 Hz control loop (companion/telemetry_bench.py)."""
-    from companion.telemetry_bench import run
+    """Telemetry publishing inside a 250 Hz control loop (companion/studies/telemetry_bench.py)."""
+    from companion.studies.telemetry_bench import run
 
     return run(args)
 
@@ -82,11 +82,11 @@ TARGETS["telemetry"] = bench_telemetry
 
 def _flight(name):
     def target(args) -> int:
-        from companion import bench_flight
+        from companion.studies import bench_flight
 
         return getattr(bench_flight, f"bench_{name}")(args)
 
-    target.__doc__ = f"The MAVLink path: {name} (companion/bench_flight.py)."
+    target.__doc__ = f"The MAVLink path: {name} (companion/studies/bench_flight.py)."
     return target
 
 

@@ -66,8 +66,8 @@ def _figure(plt, title, ylabel):
 
 def render_recording(path: str | Path, animation: bool = True) -> list[Path]:
     """A telemetry recording (`companion monitor --record FILE`): convert it to run directories beside it
-    (`companion.recording`) and render each."""
-    from companion.recording import convert
+    (`companion.ground.recording`) and render each."""
+    from companion.ground.recording import convert
 
     return [p for run_dir in convert(path) for p in render(run_dir, animation)]
 
@@ -223,3 +223,17 @@ def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float
         frames.append(img)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / GIF_FPS), loop=0)
     return path
+
+
+def cmd_report(args) -> int:
+    """`companion report`: re-render the figures and animation of a run directory or recording."""
+    paths = render(args.dir, animation=not args.no_animation)
+    print(f"wrote {len(paths)} files under {args.dir}")
+    return 0
+
+
+def add_parser(sub) -> None:
+    r = sub.add_parser("report", help="render the figures and animation of a run directory")
+    r.add_argument("dir", help="run directory holding log.csv, or a telemetry recording (companion monitor --record)")
+    r.add_argument("--no-animation", action="store_true")
+    r.set_defaults(func=cmd_report)

@@ -96,7 +96,7 @@ def host_router():
     """A zenoh router on the default telemetry endpoint, in this process; None if one already listens there."""
     import zenoh
 
-    from slungload.telemetry import DEFAULT_ENDPOINT, zenoh_config
+    from slungload.io.telemetry import DEFAULT_ENDPOINT, zenoh_config
 
     try:
         session = zenoh.open(zenoh_config("router", listen=(DEFAULT_ENDPOINT,)))
@@ -109,8 +109,11 @@ def host_router():
 
 
 def run(args) -> int:
-    from companion import report, runner, simulate
-    from companion.cli import load_scenario, print_key_metrics
+    from companion.ground import report
+    from companion import mission as runner
+    from companion.studies import simulate
+    from companion.config import load as load_scenario
+    from companion.metrics import print_key_metrics
 
     config = Path(args.config) if args.config else shipped_config("demo")
     scn = load_scenario(str(config))  # fail on a bad config before starting anything

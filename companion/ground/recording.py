@@ -1,6 +1,6 @@
 """Telemetry recordings (`companion monitor --record FILE`) turned into run directories for `companion report`.
 
-A recording is JSON lines: a header line (``{"recording": "slungload.telemetry", ...}``)
+A recording is JSON lines: a header line (``{"recording": "slungload.io.telemetry", ...}``)
 then one received sample per line (the payload of docs/telemetry.md plus
 ``rx``, the receive time).  `convert` writes, for each vehicle and companion
 run in it, a run directory with ``log.csv`` in the columns of
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from slungload.errors import CompanionError
-from slungload.telemetry import DIST_FIELDS, KEY_PREFIX, STATE_FIELDS, PayloadError, decode
+from slungload.io.telemetry import DIST_FIELDS, KEY_PREFIX, STATE_FIELDS, PayloadError, decode
 from companion.metrics import LOG_COLUMNS, summarize
 from companion.runlog import write_log, write_summary
 
@@ -44,7 +44,7 @@ def read(path: str | Path) -> tuple[dict, int]:
             header = json.loads(first)
         except ValueError:
             header = None
-        if not isinstance(header, dict) or header.get("recording") != "slungload.telemetry":
+        if not isinstance(header, dict) or header.get("recording") != "slungload.io.telemetry":
             raise CompanionError(f"{path} is neither a run directory nor a telemetry recording "
                                  f"(companion monitor --record)")
         for line in fh:

@@ -8,7 +8,7 @@ cable angle from the downward vertical, payload at
 physical inputs (force ``fx, fz`` on the body, pitch torque ``tq``).
 
 The equations are written with the cable tension (Newton on each body), an
-independent route from the Euler-Lagrange form in ``companion.model``; tests
+independent route from the Euler-Lagrange form in ``slungload.model``; tests
 check the two, and a symbolic derivation, against each other.  Integration is
 fixed-step RK4 at the plant rate with inputs held over each step.
 """

@@ -35,7 +35,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 
-from slungload.config import Section
+from slungload.io.config import Section
 from slungload.errors import ConfigError
 from slungload.references import F_ORDER, REF_F, REF_Z, Z_ORDER
 
@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 SCHEMA_VERSION = 1
 KEY_PREFIX = "slungload"
 ENCODING = "application/json"  # the zenoh encoding of every payload (schema: ENCODING_SCHEMA)
-ENCODING_SCHEMA = f"slungload.telemetry.v{SCHEMA_VERSION}"
+ENCODING_SCHEMA = f"slungload.io.telemetry.v{SCHEMA_VERSION}"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_VEHICLE = "uav1"
 MODES = ("client", "peer")

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sitl.plant import clamp_inputs, rk4_steps
+from slungload.plant import clamp_inputs, rk4_steps
 from slungload.jit import backend, njit
 from slungload.references import REF_F, REF_Z
 
@@ -144,3 +144,43 @@ def stderr_progress(every_s: float = 1.0):
                   file=sys.stderr, flush=True)
 
     return report
+
+
+def cmd_simulate(args) -> int:
+    """`companion simulate`: fly a scenario offline and write its run directory."""
+    from pathlib import Path
+
+    from companion import config
+    from companion.ground import report
+    from companion.metrics import print_key_metrics
+    from companion.runlog import params_dict, write_log, write_summary
+
+    scn = config.load(args.config, args.controller)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    duration = args.duration if args.duration is not None else scn.duration
+    print(f"simulating {scn.name}: controller {scn.controller.type} at {scn.controller.rate_hz:g} Hz, "
+          f"plant at {scn.plant_rate_hz:g} Hz, {duration:g} s", file=sys.stderr)
+    result = run(scn, duration=duration, progress=stderr_progress())
+    summary = dict(result.summary, name=scn.name, model=params_dict(scn.model), plant=params_dict(scn.plant))
+    write_log(out / "log.csv", result.log)
+    write_summary(out / "summary.json", summary)
+    if result.diverged_at is not None:
+        print(f"warning: the state stopped being finite at t = {result.diverged_at:.3f} s", file=sys.stderr)
+    if not args.no_plots and result.log.shape[0] > 1:
+        report.render(out)
+    print_key_metrics(summary)
+    print(f"wrote {out}/log.csv, summary.json" + ("" if args.no_plots else ", figures/, animation.gif"))
+    return 0
+
+
+def add_parser(sub) -> None:
+    from companion.argtypes import positive_seconds
+
+    s = sub.add_parser("simulate", help="run the closed loop offline (in-process, no MAVLink)")
+    s.add_argument("--config", required=True, help="scenario TOML (see configs/)")
+    s.add_argument("--out", required=True, help="output directory")
+    s.add_argument("--duration", type=positive_seconds, help="override simulation.duration [s]")
+    s.add_argument("--controller", choices=("paper", "improved", "lqr"), help="override controller.type")
+    s.add_argument("--no-plots", action="store_true", help="skip figures and animation")
+    s.set_defaults(func=cmd_simulate)

@@ -37,7 +37,7 @@ import numpy as np
 
 from slungload import flatness
 from slungload.references import REF_F, REF_Z
-from slungload.telemetry import (
+from slungload.io.telemetry import (
     DEFAULT_RATES, Decimator, TelemetryConfig, control_body, encode, key_expr, reference_body, state_body, zenoh_config,
 )
 from companion.telemetry import LoopTiming, TelemetryPublisher
@@ -130,7 +130,7 @@ class _Proc:
 
 def subscriber_main(endpoint: str) -> int:
     """A subscriber process: the monitor's receiving code, until SIGTERM; prints its counts as JSON."""
-    from companion.monitor import Board, Listener
+    from companion.ground.monitor import Board, Listener
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -206,7 +206,7 @@ def run(args) -> int:
         rows.append(("none", 0, _loop(ctrl, states, refs, None, steps), None))
         for n_sub in (0, SUBSCRIBERS):
             for design in ("queued", "woken", "direct"):
-                subs = [_Proc([sys.executable, "-m", "companion.telemetry_bench", "subscribe", ep])
+                subs = [_Proc([sys.executable, "-m", "companion.studies.telemetry_bench", "subscribe", ep])
                         for _ in range(n_sub)]
                 procs.extend(subs)
                 for s in subs:
@@ -255,6 +255,6 @@ def run(args) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "subscribe":
         sys.exit(subscriber_main(sys.argv[2]))
-    print("usage: python -m companion.telemetry_bench subscribe ENDPOINT (the bench's subscriber processes)",
+    print("usage: python -m companion.studies.telemetry_bench subscribe ENDPOINT (the bench's subscriber processes)",
           file=sys.stderr)
     sys.exit(2)

@@ -16,7 +16,7 @@ import threading
 import time
 
 from slungload.errors import CompanionError
-from slungload.telemetry import DEFAULT_ENDPOINT, check_endpoint, zenoh_config
+from slungload.io.telemetry import DEFAULT_ENDPOINT, check_endpoint, zenoh_config
 from companion.argtypes import positive_seconds
 
 

@@ -1,0 +1,1 @@
+"""Study and development tools: the offline simulator, `companion results`, benchmarks and the demo."""
