@@ -10,11 +10,9 @@ refused with the numbers and with the rates that would fit.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from slungload.io.dialect import mavlink  # noqa: E402
 
 from slungload.errors import CompanionError  # noqa: E402
 

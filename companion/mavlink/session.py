@@ -10,14 +10,12 @@ saying what did not happen, and the link-lost check runs inside every pump.
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
 
-os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from slungload.io.dialect import mavlink  # noqa: E402
 
 from slungload.errors import CompanionError  # noqa: E402
 from slungload.io.link import InputWaiter  # noqa: E402

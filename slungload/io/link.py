@@ -49,14 +49,7 @@ import struct
 import time
 from dataclasses import dataclass, field
 
-# pymavlink picks its wire protocol at import time.
-os.environ["MAVLINK20"] = "1"
-
-from pymavlink import mavutil  # noqa: E402
-
-# The dialect module the connections parse with (pymavlink's default, a superset of common): build messages
-# and read constants from it.
-mavlink = mavutil.mavlink
+from slungload.io.dialect import mavlink, mavutil
 
 from slungload.errors import CompanionError  # noqa: E402
 
