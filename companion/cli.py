@@ -12,28 +12,52 @@ import sys
 from slungload.errors import CompanionError
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Subcommands that run the numeric kernels: they say once when those run as plain Python.
+KERNEL_COMMANDS = ("run", "demo", "simulate", "bench", "results")
+
+# Subcommand -> the module that defines its parser (`add_parser(sub)`) and runs it, and its one-line help.
+# Only the module of the subcommand asked for is imported, so `companion run --help` does not pay for numpy,
+# matplotlib or zenoh.
+COMMANDS = {
+    "run": ("companion.mission", "fly a scenario over MAVLink (the SITL or a real autopilot)"),
+    "demo": ("companion.studies.demo", "start the SITL, fly the paper scenario over MAVLink, write the report"),
+    "simulate": ("companion.studies.simulate", "run the closed loop offline (in-process, no MAVLink)"),
+    "report": ("companion.ground.report", "render the figures and animation of a run directory"),
+    "monitor": ("companion.ground.monitor", "live view of the zenoh telemetry of one or many vehicles"),
+    "router": ("companion.ground.router", "host a zenoh router for the telemetry"),
+    "bench": ("companion.studies.bench", "benchmarks and target checks (docs/performance.md)"),
+    "results": ("companion.studies.results", "regenerate docs/results.md: paper vs improved vs lqr"),
+}
+
+
+def _requested(argv: list[str]) -> str | None:
+    """The subcommand named on the command line (the first argument that is one), if any."""
+    return next((a for a in argv if a in COMMANDS), None)
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; with `argv`, only the named subcommand's module is imported (all of them without)."""
+    import importlib
+
     p = argparse.ArgumentParser(prog="companion", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    from companion import mission
-    from companion.ground import monitor, report, router
-    from companion.studies import bench, demo, results, simulate
-
-    mission.add_parser(sub)
-    demo.add_parser(sub)
-    simulate.add_parser(sub)
-    report.add_parser(sub)
-    monitor.add_parser(sub)
-    router.add_parser(sub)
-    bench.add_parser(sub)
-    results.add_parser(sub)
+    wanted = None if argv is None else _requested(argv)
+    for name, (module, help_text) in COMMANDS.items():
+        if argv is None or name == wanted:
+            importlib.import_module(module).add_parser(sub)
+        else:
+            sub.add_parser(name, help=help_text)
     return p
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
+    if args.command in KERNEL_COMMANDS:
+        from slungload.jit import slow_path_notice
+
+        if (notice := slow_path_notice()) is not None:
+            print(f"companion: {notice}", file=sys.stderr)
     try:
         return args.func(args)
     except CompanionError as exc:

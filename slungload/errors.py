@@ -15,3 +15,12 @@ class ConfigError(CompanionError):
     def __init__(self, key: str, message: str):
         self.key = key
         super().__init__(f"{key}: {message}" if key else message)
+
+
+class MissingExtraError(CompanionError):
+    """A feature whose optional dependency is not installed; the message names the extra to install."""
+
+    exit_code = 2
+
+    def __init__(self, feature: str, module: str, extra: str):
+        super().__init__(f"{feature} needs {module}, which is not installed: pip install 'slungload[{extra}]'")

@@ -12,8 +12,9 @@ from __future__ import annotations
 import os
 
 ENABLED = False
+DISABLED_BY_ENV = os.environ.get("SLUNGLOAD_JIT", "1") == "0"
 
-if os.environ.get("SLUNGLOAD_JIT", "1") != "0":
+if not DISABLED_BY_ENV:
     try:
         import numba as _numba
 
@@ -33,3 +34,11 @@ def njit(fn):
 def backend() -> str:
     """Name of the kernel backend in use, for reports and benchmarks."""
     return f"numba {_numba.__version__}" if ENABLED else "python"
+
+
+def slow_path_notice() -> str | None:
+    """What a command that runs kernels says once when they run as plain Python (None when compiled)."""
+    if ENABLED:
+        return None
+    why = "SLUNGLOAD_JIT=0 is set" if DISABLED_BY_ENV else "numba is not installed (pip install 'slungload[fast]')"
+    return f"note: {why}: the numeric kernels run as plain Python, about 100x slower, with the same results"

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slungload.errors import CompanionError
+from slungload.errors import CompanionError, MissingExtraError
 from companion.metrics import LOG_COLUMNS
 
 MAX_POINTS = 4000  # per plotted line; longer logs are shown as a min/max envelope
@@ -64,6 +64,18 @@ def _figure(plt, title, ylabel):
     return fig, ax
 
 
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend; a clean error when the `plots` extra is missing."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise MissingExtraError("figures (or pass --no-plots)", "matplotlib", "plots") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def render_recording(path: str | Path, animation: bool = True) -> list[Path]:
     """A telemetry recording (`companion monitor --record FILE`): convert it to run directories beside it
     (`companion.ground.recording`) and render each."""
@@ -76,10 +88,7 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
     """Write the figures (and the animation) of the run in `run_dir`; return the paths written."""
     if Path(run_dir).is_file():
         return render_recording(run_dir, animation)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     run_dir = Path(run_dir)
     log = read_log(run_dir / "log.csv")

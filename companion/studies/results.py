@@ -28,13 +28,10 @@ def _mm(v):
 
 
 def _fig(runs: dict, title: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    from companion.ground.report import plot_series, pyplot
     from companion.metrics import COL
-    from companion.ground.report import plot_series
+
+    plt = pyplot()
 
     fig, axes = plt.subplots(5, 1, figsize=(8, 10), dpi=90, sharex=True)
     for ax, (col, label) in zip(axes, (("e_F", "e_F [m]"), ("e_z", "e_z [m]"), ("alpha", "alpha [rad]"),
