@@ -17,7 +17,9 @@ from pathlib import Path
 from slungload.io import affinity
 from slungload.contract import PAYLOAD_NAME  # noqa: F401  (the contract the state comes from)
 from slungload.errors import CompanionError, ConfigError
-from slungload.io.link import mavlink, open_link, parse_endpoint
+from slungload.io.endpoints import parse_mavlink_endpoint
+from slungload.io.link import mavlink, open_link
+from slungload.io.tlog import TlogWriter
 from slungload.references import GridReference
 
 from companion.argtypes import positive_seconds
@@ -26,7 +28,6 @@ from companion.mavlink import budget
 from companion.mavlink.adapters import ADAPTERS, InnerLoopModel
 from companion.mavlink.flight import FlightLoop, Neutral, leave_safe, normalization, stream_for, wait_state
 from companion.mavlink.session import MODES, LinkLost, Refused, Session, SessionError
-from companion.memtlog import MemoryTlog
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import TelemetryPublisher
@@ -116,7 +117,7 @@ def run(args) -> int:
     duration = args.duration or mission.duration_s or scn.duration
     if getattr(args, "busy_poll", False) and not args.lockstep:
         raise ConfigError("--busy-poll", "applies to --lockstep only (in real time the loop waits for the period)")
-    endpoint = parse_endpoint(args.connect)
+    endpoint = parse_mavlink_endpoint(args.connect)
     controller = scn.build_controller()
     rate = controller.rate_hz
     state_rate = ms.state_rate_hz or rate
@@ -127,7 +128,7 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     tele_cfg = telemetry_config.apply_arguments(scn.settings["telemetry"], args)
-    tlog = MemoryTlog()
+    tlog = TlogWriter()
     link = open_link(endpoint, source_system=ms.system_id, source_component=ms.component_id, baud=args.baud)
     link.tlog = tlog  # in memory during the flight, written at the end
     # In lockstep the loop runs several times faster than real time: rates on the wall clock keep live
@@ -272,7 +273,7 @@ def run(args) -> int:
     return code
 
 
-def write_flight(out: Path, scn, log: FlightLog, loop, session: Session, tlog: MemoryTlog, outcome: dict,
+def write_flight(out: Path, scn, log: FlightLog, loop, session: Session, tlog: TlogWriter, outcome: dict,
                  setpoint: str, left, duration: float, wall_s: float | None) -> None:
     arr = log.array()
     write_log(out / "log.csv", arr, FLIGHT_COLUMNS)

@@ -20,8 +20,10 @@ from pathlib import Path
 
 from sitl.autopilot import Autopilot
 from sitl.log import TruthLog
-from slungload.io.link import InputWaiter, Link, open_link, parse_endpoint
+from slungload.io.endpoints import parse_mavlink_endpoint
+from slungload.io.link import Link, open_link
 from slungload.io.telemetry import TruthPublisher
+from slungload.io.waiter import InputWaiter
 
 KEEPALIVE_S = 1.0
 MAX_IDLE_WAIT_S = 0.1
@@ -40,7 +42,7 @@ class Server:
         self.speed = speed
         self.stopping = False
         self.log_dir = Path(log_dir) if log_dir else None
-        parsed = [parse_endpoint(e, allow_remote) for e in endpoints]  # all validated before any is opened
+        parsed = [parse_mavlink_endpoint(e, allow_remote) for e in endpoints]  # all validated before any is opened
         self.links: list[Link] = []
         self.truth = None
         self.events = None

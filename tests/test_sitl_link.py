@@ -1,15 +1,20 @@
-"""slungload.io.link: endpoint rules, loopback binding, every message dispatched, bad input counted, .tlog."""
+"""slungload.io.link, .endpoints, .waiter, .tlog: endpoint rules, loopback binding, every message dispatched, bad
+input counted, .tlog, waiting for input."""
 
 import os
+import select
 import socket
+import threading
 import time
 
 import pytest
 
-import threading
-
-from slungload.io.link import EndpointError, InputWaiter, LinkError, mavlink, open_link, parse_endpoint
-from pymavlink import mavutil
+from slungload.io import waiter as waiter_module
+from slungload.io.endpoints import EndpointError, check_zenoh_endpoint, is_loopback, parse_mavlink_endpoint
+from slungload.io.link import LinkError, mavlink, open_link
+from slungload.io.tlog import TlogWriter
+from slungload.io.waiter import InputWaiter
+from slungload.io.dialect import mavutil
 
 
 def wait_poll(link, n, timeout=10.0):
@@ -39,15 +44,31 @@ def hb():
 
 
 def test_endpoints_are_loopback_unless_allowed():
-    assert parse_endpoint("udpout:127.0.0.1:14540").kind == "udpout"
-    assert parse_endpoint("tcpin:localhost:5760").port == 5760
+    assert parse_mavlink_endpoint("udpout:127.0.0.1:14540").kind == "udpout"
+    assert parse_mavlink_endpoint("tcpin:localhost:5760").port == 5760
     for bad in ("udpin:0.0.0.0:14540", "tcpin:0.0.0.0:5760", "udpout:10.0.0.2:14540", "udpbcast:127.0.0.255:1",  # loopback-ok: a refusal (or its doc), not a use
                 "udp:127.0.0.1:1", "udpout:127.0.0.1:notaport", "udpout:127.0.0.1:70000", "bogus", ""):
         with pytest.raises(EndpointError):
-            parse_endpoint(bad)
-    assert parse_endpoint("udpin:0.0.0.0:14540", allow_remote=True).host == "0.0.0.0"  # loopback-ok: a refusal (or its doc), not a use
+            parse_mavlink_endpoint(bad)
+    assert parse_mavlink_endpoint("udpin:0.0.0.0:14540", allow_remote=True).host == "0.0.0.0"  # loopback-ok: a refusal (or its doc), not a use
     with pytest.raises(EndpointError):
-        parse_endpoint("udpbcast:127.0.0.255:1", allow_remote=True)  # loopback-ok: a refusal (or its doc), not a use
+        parse_mavlink_endpoint("udpbcast:127.0.0.255:1", allow_remote=True)  # loopback-ok: a refusal (or its doc), not a use
+
+
+def test_mavlink_and_zenoh_endpoints_share_one_loopback_policy():
+    from slungload.errors import ConfigError
+
+    for host in ("127.0.0.1", "127.3.4.5", "localhost"):
+        assert is_loopback(host)
+        assert parse_mavlink_endpoint(f"udpin:{host}:14540").host == host
+        assert check_zenoh_endpoint(f"tcp/{host}:7447", "k")
+    for host in ("0.0.0.0", "10.0.0.2", "example.com"):  # loopback-ok: refusals
+        assert not is_loopback(host)
+        with pytest.raises(EndpointError):
+            parse_mavlink_endpoint(f"udpin:{host}:14540")
+        with pytest.raises(ConfigError):
+            check_zenoh_endpoint(f"tcp/{host}:7447", "k")
+    assert is_loopback("::1") and check_zenoh_endpoint("tcp/[::1]:7447", "k")
 
 
 def test_udpout_binds_loopback_before_sending(pair):
@@ -112,6 +133,32 @@ def test_tlog_holds_sent_and_received_and_pymavlink_replays_it(tmp_path):
     assert types == [("HEARTBEAT", 255), ("SYSTEM_TIME", 1)]
 
 
+def test_an_in_memory_tlog_is_saved_once_and_pymavlink_replays_it(tmp_path):
+    tlog = TlogWriter()  # the companion's: nothing is written until the flight ends
+    server = open_link("udpin:127.0.0.1:0", source_system=1, source_component=1, tlog=tlog)
+    client = open_link(f"udpout:127.0.0.1:{server.local_address()[1]}", source_system=255, source_component=190)
+    try:
+        client.send_all([hb(), mavlink.MAVLink_system_time_message(1, 2)])
+        wait_poll(server, 2)
+        server.send(mavlink.MAVLink_ping_message(3, 4, 0, 0))
+    finally:
+        client.close()
+        server.close()  # closing the link keeps an in-memory log's records
+    path = tmp_path / "session.tlog"
+    assert tlog.save(path) == path.stat().st_size > 0
+    log = mavutil.mavlink_connection(str(path))
+    types = []
+    while (m := log.recv_match()) is not None:
+        types.append(m.get_type())
+    assert types == ["HEARTBEAT", "SYSTEM_TIME", "PING"]
+    on_file = TlogWriter(tmp_path / "file.tlog")
+    try:
+        with pytest.raises(ValueError):
+            on_file.save(tmp_path / "other.tlog")  # a file-backed log is written as it goes
+    finally:
+        on_file.close()
+
+
 def test_open_errors_are_clean(tmp_path):
     holder = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 0)
@@ -152,8 +199,12 @@ def test_tcp_client_can_leave_and_another_connect():
         server.close()
 
 
+def readable(sock) -> bool:
+    return bool(select.select([sock], [], [], 0)[0])
+
+
 @pytest.mark.parametrize("busy_poll", [False, True])
-def test_input_waiter_returns_on_input_or_at_the_timeout(busy_poll):
+def test_input_waiter_returns_on_input_or_at_the_timeout(busy_poll, monkeypatch):
     rx, rx2, tx = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3))
     for sk in (rx, rx2, tx):
         sk.bind(("127.0.0.1", 0))
@@ -162,28 +213,26 @@ def test_input_waiter_returns_on_input_or_at_the_timeout(busy_poll):
         t0 = time.monotonic()
         waiter.wait([rx.fileno()], 0.05)  # nothing comes: the whole timeout, busy part included
         assert time.monotonic() - t0 >= 0.05 - 1e-3
+        # A wait returns with input there (the 30 s timeouts are never reached: each wait ends on its input).
         tx.sendto(b"x", rx.getsockname())
-        t0 = time.monotonic()
-        waiter.wait([rx.fileno()], 30.0)  # input there (or on its way)
-        assert time.monotonic() - t0 < 15.0
-        assert rx.recv(16) == b"x"
+        waiter.wait([rx.fileno()], 30.0)
+        assert readable(rx) and rx.recv(16) == b"x"
         # Input that comes after the busy part: the blocking part wakes on it.
         sender = threading.Timer(0.1, lambda: tx.sendto(b"y", rx.getsockname()))
         sender.start()
-        t0 = time.monotonic()
         waiter.wait([rx.fileno()], 30.0)
-        assert 0.05 < time.monotonic() - t0 < 15.0
-        assert rx.recv(16) == b"y"
+        assert readable(rx) and rx.recv(16) == b"y"
         sender.join()
         # Another descriptor set (a reconnected TCP link): the waiter watches the new one.
         tx.sendto(b"z", rx2.getsockname())
-        t0 = time.monotonic()
         waiter.wait([rx2.fileno()], 30.0)
-        assert time.monotonic() - t0 < 15.0
-        assert rx2.recv(16) == b"z"
-        t0 = time.monotonic()
-        waiter.wait([], 0.5)  # no descriptor: a short sleep, not the whole timeout
-        assert time.monotonic() - t0 < 0.4
+        assert readable(rx2) and rx2.recv(16) == b"z"
     finally:
         for sk in (rx, rx2, tx):
             sk.close()
+    # No descriptor (a TCP listener before its client): a short sleep of idle_s, not the whole timeout.
+    slept = []
+    monkeypatch.setattr(waiter_module, "sleep", slept.append)
+    InputWaiter(busy_poll, idle_s=0.001).wait([], 0.5)
+    InputWaiter(busy_poll, idle_s=0.001).wait([], 0.0002)
+    assert slept == [0.001, 0.0002]

@@ -7,107 +7,36 @@
     link.stats.crc_errors, link.stats.bad_frames   # bad input, counted
     link.close()
 
-Endpoints (pymavlink's syntax; pymavlink's `mavutil` opens the transport):
-
-* ``udpout:HOST:PORT`` sends to HOST:PORT and receives the replies.  pymavlink
-  leaves the socket unbound, so the kernel would bind it to 0.0.0.0; it is
-  bound to 127.0.0.1 first (to 0.0.0.0 only with ``allow_remote``).
-* ``udpin:HOST:PORT`` listens; it replies to every peer it has heard from.
-* ``tcpin:HOST:PORT`` listens for one TCP client; ``tcp:HOST:PORT`` connects.
-* a serial device path (a real port, or a pty) at ``baud``.
-
-Anything that would listen on, or bind to, an address other than loopback is
-refused unless ``allow_remote=True``; UDP broadcast endpoints are always refused.
+Endpoints are pymavlink's syntax (`slungload.io.endpoints` has the grammar and the loopback policy);
+pymavlink's `mavutil` opens the transport.  pymavlink leaves a ``udpout`` socket unbound, so the kernel
+would bind it to 0.0.0.0; it is bound to 127.0.0.1 first (to 0.0.0.0 only with ``allow_remote``).
 
 Reading: `poll()` never blocks.  It drains the transport (each datagram, or
 each chunk of a byte stream), feeds the bytes to pymavlink's parser and
 returns every message decoded, in order.  Frames that fail (bad CRC,
 malformed, bytes between frames) are counted in `stats` and dropped.
 `recv_match` is not used: it throws away every message it does not match.
-
-Waiting: `InputWaiter(busy_poll).wait(fds, timeout)` blocks until a link
-has input; with ``busy_poll`` it first polls without sleeping, for up to
-BUSY_POLL_S.
-A lockstep pair on two CPUs then sees each other's messages at once instead
-of paying the wake-up of a sleeping process on another CPU, which on virtual
-machines costs more than a whole simulation step (docs/performance.md).  It
-costs a CPU per side while it spins: never for two busy-pollers on one CPU.
+Waiting for input on several links: `slungload.io.waiter.InputWaiter`.
 
 Logging: with ``tlog`` every message sent and received is appended to a
-.tlog in pymavlink's format (8-byte big-endian microsecond wall-clock
-timestamp, then the raw frame), which `mavutil.mavlink_connection(path)`
-replays.
+.tlog (`slungload.io.tlog`).
 """
 
 from __future__ import annotations
 
-import ipaddress
 import os
-import select
-import socket
-import struct
-import time
 from dataclasses import dataclass, field
 
+from slungload.errors import CompanionError
 from slungload.io.dialect import mavlink, mavutil
+from slungload.io.endpoints import (
+    MAVLINK_NETWORK_KINDS, EndpointError, MavlinkEndpoint, is_loopback, parse_mavlink_endpoint,
+)
+from slungload.io.tlog import TlogWriter, wall_usec
 
-from slungload.errors import CompanionError  # noqa: E402
-
-__all__ = ["mavlink", "Endpoint", "EndpointError", "LinkError", "LinkStats", "Link", "open_link", "parse_endpoint",
-           "TlogWriter", "InputWaiter", "BUSY_POLL_S"]
+__all__ = ["mavlink", "LinkError", "LinkStats", "Link", "open_link"]
 
 STREAM_CHUNK = 4096  # bytes read per call from a byte stream (TCP, serial)
-UDP_MAX = 65535
-BUSY_POLL_S = 0.002  # lockstep peers answer within ~0.2 ms; past this the peer is stalled: sleep instead
-
-
-class InputWaiter:
-    """Waits until one of a set of descriptors has input: one `select.poll` object, rebuilt when the set
-    changes (a TCP link's descriptor changes when its peer reconnects).
-
-    With ``busy_poll`` the first BUSY_POLL_S of a wait poll without sleeping (see the module docstring).
-    With no descriptor at all (a TCP listener before its client) a wait sleeps, at most ``idle_s``."""
-
-    def __init__(self, busy_poll: bool = False, idle_s: float = 0.001):
-        self.busy_s = BUSY_POLL_S if busy_poll else 0.0
-        self.idle_s = idle_s
-        self._fds: tuple = ()
-        self._poller = None
-
-    def wait(self, fds, timeout: float) -> None:
-        """Return when a descriptor of `fds` is readable or `timeout` s have passed."""
-        timeout = max(0.0, timeout)
-        fds = tuple(fds)
-        if not fds:
-            time.sleep(min(timeout, self.idle_s))
-            return
-        if fds != self._fds:
-            self._poller = select.poll()
-            for fd in fds:
-                self._poller.register(fd, select.POLLIN)
-            self._fds = fds
-        poller = self._poller
-        if self.busy_s > 0.0:
-            start = time.monotonic()
-            end = start + min(self.busy_s, timeout)
-            now = start
-            while now < end:
-                if poller.poll(0):
-                    return
-                now = time.monotonic()
-            timeout -= now - start
-            if timeout <= 0.0:
-                return
-        try:
-            poller.poll(timeout * 1000.0)
-        except (InterruptedError, ValueError, OSError):
-            pass
-
-
-class EndpointError(CompanionError):
-    """An endpoint string that is malformed or not allowed (a bad argument)."""
-
-    exit_code = 2
 
 
 class LinkError(CompanionError):
@@ -116,66 +45,47 @@ class LinkError(CompanionError):
     exit_code = 1
 
 
-@dataclass(frozen=True)
-class Endpoint:
-    """A parsed endpoint: ``kind`` is udpout, udpin, tcpin, tcp or serial."""
+# --- where pymavlink has no public API ----------------------------------------------------------------------------
+# mavutil's connection objects expose their socket only as the attribute `port` (a TCP listener's as `listen`, the
+# peers an udpin has heard as `clients`), and its parser has no reset.  Every use of those internals is here.
 
-    kind: str
-    host: str = ""
-    port: int = 0
-    device: str = ""
-    text: str = ""
-
-    @property
-    def listens(self) -> bool:
-        return self.kind in ("udpin", "tcpin")
+def _socket(conn):
+    """The connected socket of a mavutil UDP or TCP connection; None for a tcpin before its client."""
+    return conn.port
 
 
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
+def _bound_socket(conn):
+    """The socket bound to the local address: a tcpin's listener, else the connection's socket."""
+    return getattr(conn, "listen", None) or conn.port
+
+
+def _has_peer(conn, kind: str) -> bool:
+    """tcpin: a client is attached; udpin: a peer has been heard."""
+    return conn.port is not None if kind == "tcpin" else bool(conn.clients)
+
+
+def _bind_before_send(conn, host: str) -> None:
+    """Bind a udpout socket before its first send: mavudp leaves it unbound, and the kernel would bind it to
+    every interface."""
+    conn.port.bind((host, 0))
+
+
+def _listen_again(conn) -> None:
+    """A tcpin client left (EOF): close its socket and watch the listener for the next one, as an autopilot's
+    TCP port does.  mavtcpin does this itself only on a read error, not on EOF."""
     try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+        conn.port.close()
+    except OSError:
+        pass
+    conn.port = None
+    conn.fd = conn.listen.fileno()
 
 
-def parse_endpoint(text: str, allow_remote: bool = False) -> Endpoint:
-    """Validate an endpoint string; raise EndpointError naming what is wrong."""
-    if not isinstance(text, str) or not text:
-        raise EndpointError("empty MAVLink endpoint")
-    kind, sep, rest = text.partition(":")
-    if kind in ("udpbcast", "mcast", "udp", "tcp+", "ws", "wss", "wsserver", "uds", "unix"):  # loopback-ok: a refusal (or its doc), not a use
-        raise EndpointError(f"endpoint {text!r}: {kind}: is not supported "
-                            "(use udpout:, udpin:, tcpin:, tcp: or a serial device path)")
-    if kind in ("udpout", "udpin", "tcpin", "tcp") and sep:
-        host, sep2, port_s = rest.rpartition(":")
-        if not sep2 or not host:
-            raise EndpointError(f"endpoint {text!r}: expected {kind}:HOST:PORT")
-        try:
-            port = int(port_s)
-        except ValueError:
-            raise EndpointError(f"endpoint {text!r}: port {port_s!r} is not a number") from None
-        if not 0 <= port <= 65535 or (port == 0 and kind in ("udpout", "tcp")):
-            raise EndpointError(f"endpoint {text!r}: port {port} out of range")
-        if host not in ("localhost", "0.0.0.0") and not _looks_like_ip(host):
-            raise EndpointError(f"endpoint {text!r}: host {host!r} must be an IPv4 address or localhost")
-        if not allow_remote and not _is_loopback(host):
-            raise EndpointError(f"endpoint {text!r}: {host} is not a loopback address; "
-                                "only loopback is allowed unless remote endpoints are explicitly enabled")
-        return Endpoint(kind=kind, host=host, port=port, text=text)
-    if text.startswith("/") or text.startswith("."):
-        return Endpoint(kind="serial", device=text, text=text)
-    raise EndpointError(f"endpoint {text!r}: expected udpout:HOST:PORT, udpin:HOST:PORT, tcpin:HOST:PORT, "
-                        "tcp:HOST:PORT or a serial device path")
-
-
-def _looks_like_ip(host: str) -> bool:
-    try:
-        ipaddress.IPv4Address(host)
-        return True
-    except ValueError:
-        return False
+def _drop_partial_frame(mav) -> None:
+    """Forget the bytes of an unfinished frame in pymavlink's parser (the state `MAVLink.__init__` sets)."""
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
 
 
 @dataclass
@@ -197,26 +107,6 @@ class LinkStats:
         return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
 
 
-class TlogWriter:
-    """Append frames to a .tlog: 8-byte big-endian microseconds, then the raw frame."""
-
-    def __init__(self, path):
-        self._fh = open(path, "ab")
-        self._pack = struct.Struct(">Q").pack
-
-    def write(self, frame: bytes, usec: int | None = None) -> None:
-        if usec is None:
-            usec = int(time.time() * 1.0e6)
-        self._fh.write(self._pack(usec))
-        self._fh.write(frame)
-
-    def flush(self) -> None:
-        self._fh.flush()
-
-    def close(self) -> None:
-        self._fh.close()
-
-
 class Link:
     """A MAVLink 2 connection: pack-and-send, non-blocking receive of every message, counters, .tlog.
 
@@ -224,7 +114,7 @@ class Link:
     methods build messages; its ``seq`` and ids stamp what `send` packs).
     """
 
-    def __init__(self, endpoint: Endpoint, conn, tlog: TlogWriter | None):
+    def __init__(self, endpoint: MavlinkEndpoint, conn, tlog: TlogWriter | None):
         self.endpoint = endpoint
         self.conn = conn  # the pymavlink mavfile (transport)
         self.mav = conn.mav
@@ -236,7 +126,7 @@ class Link:
         self._datagrams = endpoint.kind in ("udpin", "udpout")
         self._serial = endpoint.kind == "serial"
         if self._serial:
-            os.set_blocking(conn.port.fd, False)
+            os.set_blocking(conn.fd, False)
         self._read = self._read_datagram if self._datagrams else self._read_stream
 
     # --- sending -------------------------------------------------------------------------------------------------
@@ -268,7 +158,7 @@ class Link:
             if self._serial:
                 # pyserial's write retries EAGAIN forever (even with write_timeout 0): write to its non-blocking
                 # descriptor directly, so a port nobody drains drops data instead of stalling the caller.
-                n = os.write(self.conn.port.fd, data)
+                n = os.write(self.conn.fd, data)
                 if n < len(data):
                     self.stats.tx_dropped += 1
             else:
@@ -280,9 +170,7 @@ class Link:
             if single:
                 self.tlog.write(frames)
             else:
-                usec = int(time.time() * 1.0e6)
-                for f in frames:
-                    self.tlog.write(f, usec)
+                self.tlog.write_all(frames)
 
     # --- receiving -----------------------------------------------------------------------------------------------
 
@@ -293,38 +181,33 @@ class Link:
 
     def _read_datagram(self) -> bytes:
         try:
-            data = self.conn.port.recv(UDP_MAX) if not self.conn.udp_server else self.conn.recv()
-        except (BlockingIOError, InterruptedError):
-            return b""
-        except OSError:  # ICMP port unreachable of a peer that is not there (yet): not data
+            data = self.conn.recv()  # one datagram; "" when none waits or the peer is not there (yet)
+        except OSError:  # anything else the socket reports is not data either
             return b""
         return data or b""
 
     def _read_stream(self) -> bytes:
         conn = self.conn
-        if self.endpoint.kind == "tcpin" and conn.port is None:
-            conn.recv(0)  # accepts a waiting client, if any
-            if conn.port is None:
+        if self._serial:
+            try:
+                return conn.recv(STREAM_CHUNK) or b""
+            except Exception:  # noqa: BLE001 - pyserial's SerialException: a port that went away
                 return b""
-        sock = conn.port
+        if self.endpoint.kind == "tcpin" and not _has_peer(conn, "tcpin"):
+            conn.recv(0)  # accepts a waiting client, if any
+            if not _has_peer(conn, "tcpin"):
+                return b""
+        # Read the socket itself: mavtcp prints and reconnects on EOF, and mavtcpin does not notice EOF.
         try:
-            data = sock.read(STREAM_CHUNK) if self.endpoint.kind == "serial" else sock.recv(STREAM_CHUNK)
+            data = _socket(conn).recv(STREAM_CHUNK)
         except (BlockingIOError, InterruptedError):
             return b""
-        except Exception:  # a reset connection or a serial port that went away
+        except OSError:  # a reset connection
             data = b""
-            if self.endpoint.kind == "serial":
-                return b""
         if not data and self.endpoint.kind == "tcpin":
-            # The client left (EOF): listen for the next one, as an autopilot's TCP port does.
-            try:
-                sock.close()
-            except OSError:
-                pass
-            conn.port = None
-            conn.fd = conn.listen.fileno()
+            _listen_again(conn)
             self.peer_left += 1
-        return data or b""
+        return data
 
     def poll(self, max_reads: int = 64) -> list:
         """Every message that has arrived, in order; never blocks.  Bad frames are counted, not returned."""
@@ -342,18 +225,16 @@ class Link:
                 # A datagram holds whole frames: a partial one left over is malformed, and carrying it
                 # into the next datagram would corrupt that datagram's first (good) frame.
                 self.stats.bad_frames += 1
-                mav.buf = bytearray()
-                mav.buf_index = 0
-                mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                _drop_partial_frame(mav)
         return out
 
     def _accept(self, msgs, out) -> None:
         st = self.stats
         tlog = self.tlog
-        usec = int(time.time() * 1.0e6) if tlog is not None else 0
+        usec = wall_usec() if tlog is not None else 0
         for m in msgs:
-            mid = m._header.msgId if m._header is not None else -1
-            if m.get_type() == "BAD_DATA":
+            kind = m.get_type()
+            if kind == "BAD_DATA":
                 reason = getattr(m, "reason", "") or ""
                 if "CRC" in reason or "signature" in reason:
                     st.crc_errors += 1
@@ -362,11 +243,11 @@ class Link:
                 continue
             if tlog is not None:
                 tlog.write(bytes(m.get_msgbuf()), usec)
-            if mid < 0 or m.get_type().startswith("UNKNOWN_"):
+            if kind.startswith("UNKNOWN_"):
                 st.unknown_messages += 1
                 continue
-            src = (m._header.srcSystem, m._header.srcComponent)
-            seq = m._header.seq
+            src = (m.get_srcSystem(), m.get_srcComponent())
+            seq = m.get_seq()
             last = st._last_seq.get(src)
             if last is not None:
                 st.seq_lost += (seq - last - 1) & 0xFF
@@ -379,18 +260,15 @@ class Link:
     @property
     def peer_connected(self) -> bool:
         """TCP: a client is attached.  UDP out/serial: always.  UDP in: a peer has been heard."""
-        if self.endpoint.kind == "tcpin":
-            return self.conn.port is not None
-        if self.endpoint.kind == "udpin":
-            return bool(self.conn.clients)
-        return True
+        return _has_peer(self.conn, self.endpoint.kind) if self.endpoint.listens else True
 
     def local_address(self):
         """(host, port) the socket is bound to (handy with port 0), or None for serial."""
-        sock = getattr(self.conn, "listen", None) or getattr(self.conn, "port", None)
+        if self._serial:
+            return None
         try:
-            return sock.getsockname()
-        except (AttributeError, OSError):
+            return _bound_socket(self.conn).getsockname()
+        except OSError:
             return None
 
     def close(self) -> None:
@@ -411,33 +289,25 @@ class Link:
         self.close()
 
 
-def open_link(endpoint: str | Endpoint, *, source_system: int, source_component: int, baud: int = 115200,
+def open_link(endpoint: str | MavlinkEndpoint, *, source_system: int, source_component: int, baud: int = 115200,
               allow_remote: bool = False, tlog=None) -> Link:
     """Open a MAVLink 2 link; raise EndpointError for a bad endpoint, LinkError if it cannot be opened.
 
     `tlog` is a path (appended to) or a TlogWriter (shared by several links), or None.
     """
-    ep = endpoint if isinstance(endpoint, Endpoint) else parse_endpoint(endpoint, allow_remote)
+    ep = endpoint if isinstance(endpoint, MavlinkEndpoint) else parse_mavlink_endpoint(endpoint, allow_remote)
     if not (1 <= source_system <= 255 and 0 <= source_component <= 255):
         raise EndpointError(f"source ids out of range: system {source_system}, component {source_component}")
     if ep.kind == "serial" and not (isinstance(baud, int) and baud > 0):
         raise EndpointError(f"baud must be a positive integer, got {baud!r}")
     try:
-        if ep.kind == "udpout":
-            conn = mavutil.mavlink_connection(f"udpout:{ep.host}:{ep.port}", source_system=source_system,
-                                              source_component=source_component)
-            # Bind before the first send, else the kernel binds the socket to every interface.
-            conn.port.bind(("0.0.0.0" if allow_remote and not _is_loopback(ep.host) else "127.0.0.1", 0))
-        elif ep.kind == "udpin":
-            conn = mavutil.mavlink_connection(f"udpin:{ep.host}:{ep.port}", source_system=source_system,
-                                              source_component=source_component)
-        elif ep.kind == "tcpin":
-            conn = mavutil.mavlink_connection(f"tcpin:{ep.host}:{ep.port}", source_system=source_system,
-                                              source_component=source_component)
-        elif ep.kind == "tcp":
-            conn = mavutil.mavlink_connection(f"tcp:{ep.host}:{ep.port}", source_system=source_system,
-                                              source_component=source_component, retries=1)
-            conn.port.setblocking(False)
+        if ep.kind in MAVLINK_NETWORK_KINDS:
+            # One connection attempt for tcp: a refused connect is an error to report, not to sleep over.
+            retries = {"retries": 1} if ep.kind == "tcp" else {}
+            conn = mavutil.mavlink_connection(f"{ep.kind}:{ep.host}:{ep.port}", source_system=source_system,
+                                              source_component=source_component, **retries)
+            if ep.kind == "udpout":
+                _bind_before_send(conn, "0.0.0.0" if allow_remote and not is_loopback(ep.host) else "127.0.0.1")
         else:
             if not os.path.exists(ep.device):
                 raise LinkError(f"cannot open {ep.device}: no such device")
@@ -447,7 +317,7 @@ def open_link(endpoint: str | Endpoint, *, source_system: int, source_component:
                                               source_component=source_component)
     except CompanionError:
         raise
-    except (OSError, socket.error) as exc:
+    except OSError as exc:
         raise LinkError(f"cannot open {ep.text}: {exc.strerror or exc}") from None
     except Exception as exc:  # pyserial's SerialException and the like
         raise LinkError(f"cannot open {ep.text}: {exc}") from None
