@@ -16,11 +16,11 @@ import time
 from typing import NamedTuple
 
 from slungload.io.telemetry import (
-    DEFAULT_RATES, PACES, Decimator, PublisherBase, Sender, TelemetryConfig, check_extra, config_from_document, control_body,
-    json_number, reference_body, state_body,
+    DEFAULT_RATES, PACES, Decimator, PublisherBase, Sender, TelemetryConfig, check_extra, control_body, json_number,
+    reference_body, state_body,
 )
 
-__all__ = ["LoopTiming", "TelemetryPublisher", "TelemetryConfig", "config_from_document"]
+__all__ = ["LoopTiming", "TelemetryPublisher"]
 
 
 class LoopTiming(NamedTuple):
@@ -35,7 +35,7 @@ class TelemetryPublisher(PublisherBase):
     """The companion's telemetry: call from the control loop; never blocks; safe without a router; closeable.
 
     ``TelemetryPublisher(config, vehicle_id)``: `config` is a
-    `TelemetryConfig` (``config_from_document(scenario.raw)``, then
+    `TelemetryConfig` (the scenario's ``[telemetry]``, then
     ``slungload.io.telemetry.apply_arguments`` for the CLI flags); `vehicle_id`
     overrides ``config.vehicle_id``.  With ``config.enabled`` false every
     method is a no-op.

@@ -7,7 +7,8 @@ state it controls on slungload/<id>/state, both through a zenoh router this test
 import json
 from pathlib import Path
 
-from companion.ground.monitor import Board, Listener
+from companion.ground.board import Board
+from companion.ground.listener import Listener
 from tests.procs import ROOT, companion, free_udp_port, sitl
 from tests.test_telemetry_live import free_port as free_tcp_port, router, wait_until
 

@@ -15,16 +15,18 @@ import pytest
 
 from companion import config as companion_config
 from companion.controllers.base import Command
-from companion.ground.monitor import Board, Style, bar, render, sparkline
-from companion.ground.recording import convert
+from companion.ground.board import Board
+from companion.ground.recording import convert, header_line
+from companion.ground.screen import Style, bar, render, sparkline
 from companion.telemetry import LoopTiming, TelemetryPublisher
 from slungload.io.config import Section
 from slungload.errors import ConfigError
 from slungload.references import REF_SIZE
+from slungload.io.endpoints import check_zenoh_endpoint
 from slungload.io.telemetry import (
     DEFAULT_ENDPOINT, HEADER, SCHEMA, SCHEMA_VERSION, Decimator, PayloadError, TelemetryConfig, add_arguments,
-    apply_arguments, check_endpoint, control_body, decode, encode, parse_section, reference_body, state_body,
-    truth_body, zenoh_config,
+    apply_arguments, control_body, decode, encode, parse_section, reference_body, state_body, truth_body,
+    zenoh_config,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -90,7 +92,7 @@ def test_non_loopback_endpoints_need_the_explicit_switch():
     cfg = parse({"allow_non_loopback": True, "connect": ["tcp/192.168.1.20:7447"]})
     assert cfg.connect == ("tcp/192.168.1.20:7447",)
     for ep in ("tcp/127.0.0.1:7447", "tcp/127.3.4.5:1", "tcp/localhost:7447", "tcp/[::1]:7447"):
-        assert check_endpoint(ep, "k") == ep
+        assert check_zenoh_endpoint(ep, "k") == ep
 
 
 def test_the_companion_config_validates_the_telemetry_section():
@@ -138,11 +140,12 @@ def test_every_zenoh_config_has_scouting_and_gossip_off_and_explicit_endpoints()
 
 
 def test_zenoh_configs_are_made_only_by_the_factory():
-    # Every zenoh configuration must go through slungload.io.telemetry.zenoh_config (scouting off, loopback).
+    # Every zenoh configuration must go through the factory, slungload.io.telemetry.session.zenoh_config
+    # (scouting off, loopback).
     offenders = []
     for top in ("companion", "sitl", "slungload"):
         for path in (ROOT / top).rglob("*.py"):
-            if path == ROOT / "slungload" / "io" / "telemetry.py":
+            if path == ROOT / "slungload" / "io" / "telemetry" / "session.py":
                 continue
             for node in ast.walk(ast.parse(path.read_text())):
                 if isinstance(node, ast.Attribute) and node.attr in ("Config", "insert_json5", "from_json5",
@@ -318,7 +321,7 @@ def test_a_recording_converts_to_a_run_directory_that_companion_report_renders(t
     from companion.ground import report
 
     rec = tmp_path / "flight.jsonl"
-    lines = [json.dumps({"recording": "slungload.io.telemetry", "v": 1, "started": 0.0})]
+    lines = [header_line("slungload/*/*", ["tcp/127.0.0.1:7447"])]
     dt = 0.004
     for k in range(300):
         t = k * dt
@@ -363,9 +366,9 @@ def test_docs_list_every_schema_field_and_config_key():
         return set(re.findall(r"^\| `([A-Za-z_0-9.]+)` \|", section, flags=re.M))
 
     by_topic = {s.split()[0].strip("`:"): rows(s.split("\n## ")[0]) for s in sections[1:]}
-    assert {f for f, *_ in HEADER} <= by_topic["Every"]
+    assert {f.name for f in HEADER} <= by_topic["Every"]
     for topic, spec in SCHEMA.items():
-        assert {f for f, *_ in spec} == by_topic[topic], topic
+        assert {f.name for f in spec} == by_topic[topic], topic
     keys = rows(text.split("## Configuration")[1].split("\n## ")[0])
     expected = {f.name for f in fields(TelemetryConfig) if f.name != "rates"} | \
         {f"rates.{t}" for t in TelemetryConfig().rates}

@@ -24,7 +24,10 @@ import pytest
 import zenoh
 
 from companion.controllers.base import Command
-from companion.ground.monitor import Board, Listener, Style, render
+from companion.ground.board import Board
+from companion.ground.listener import Listener
+from companion.ground.recording import FORMAT
+from companion.ground.screen import Style, render
 from companion.telemetry import LoopTiming, TelemetryPublisher
 from slungload.references import REF_SIZE
 from slungload.io.telemetry import TelemetryConfig, TruthPublisher, encode, state_body, zenoh_config
@@ -366,7 +369,7 @@ def test_router_monitor_jsonl_and_record_as_subprocesses_then_report(tmp_path):
         assert {"state", "control", "reference", "status", "events"} <= topics
         assert all(s["vehicle"] == "sub1" and s["v"] == 1 and "rx" in s for s in samples)
         lines = rec.read_text().splitlines()
-        assert json.loads(lines[0])["recording"] == "slungload.io.telemetry" and len(lines) == len(samples) + 1
+        assert json.loads(lines[0])["recording"] == FORMAT and len(lines) == len(samples) + 1
         # companion report renders the recording.
         rep = subprocess.run(companion("report", str(rec), "--no-animation"), capture_output=True, text=True,
                              env=env(), cwd=ROOT, timeout=120)

@@ -1,8 +1,9 @@
-"""Telemetry recordings (`companion monitor --record FILE`) turned into run directories for `companion report`.
+"""Telemetry recordings: the file `companion monitor --record FILE` writes, and its conversion to run
+directories for `companion report`.
 
-A recording is JSON lines: a header line (``{"recording": "slungload.io.telemetry", ...}``)
-then one received sample per line (the payload of docs/telemetry.md plus
-``rx``, the receive time).  `convert` writes, for each vehicle and companion
+A recording is JSON lines: a header line (`header_line`: ``{"recording": FORMAT, "v": 1, ...}``) then one
+received sample per line (`sample_line`: the payload of docs/telemetry.md plus ``rx``, the receive time).
+`Recorder` writes one, `read` reads one back.  `convert` writes, for each vehicle and companion
 run in it, a run directory with ``log.csv`` in the columns of
 `companion.metrics.LOG_COLUMNS` (the state's times; control and reference
 interpolated onto them, exact where the times coincide, as they do at the
@@ -15,18 +16,50 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 from slungload.errors import CompanionError
-from slungload.io.telemetry import DIST_FIELDS, KEY_PREFIX, STATE_FIELDS, PayloadError, decode
+from slungload.io.telemetry import DIST_FIELDS, STATE_FIELDS, PayloadError, decode, key_expr
 from companion.metrics import LOG_COLUMNS, summarize
 from companion.runlog import write_log, write_summary
 
+FORMAT = "slungload.io.telemetry"  # the header's "recording" field (the name recordings have always carried)
+FORMAT_VERSION = 1
 EXTRA_COLUMNS = ("sat_u1", "sat_tau")
 TRUTH_COLUMNS = ("t",) + STATE_FIELDS + DIST_FIELDS
+
+
+def header_line(key_expr: str, connect) -> str:
+    """A recording's first line: what it is, what was subscribed to and where, and when it started."""
+    return json.dumps({"recording": FORMAT, "v": FORMAT_VERSION, "key_expr": key_expr, "connect": list(connect),
+                       "started": time.time()})
+
+
+def sample_line(sample: dict) -> str:
+    """One received sample as a line (without the newline), stamped with its receive time ``rx``."""
+    return json.dumps({**sample, "rx": time.time()}, separators=(",", ":"))
+
+
+class Recorder:
+    """Writes a recording: the header at once, then lines of samples as they are handed over."""
+
+    def __init__(self, path: str | Path, key_expr: str, connect):
+        try:
+            self._fh = open(path, "w")
+        except OSError as exc:
+            raise CompanionError(f"cannot record to {path}: {exc.strerror}") from None
+        self._fh.write(header_line(key_expr, connect) + "\n")
+
+    def write(self, text: str) -> None:
+        """Lines of `sample_line`, each ending in a newline."""
+        self._fh.write(text)
+
+    def close(self) -> None:
+        self._fh.close()
 
 
 def read(path: str | Path) -> tuple[dict, int]:
@@ -44,13 +77,13 @@ def read(path: str | Path) -> tuple[dict, int]:
             header = json.loads(first)
         except ValueError:
             header = None
-        if not isinstance(header, dict) or header.get("recording") != "slungload.io.telemetry":
+        if not isinstance(header, dict) or header.get("recording") != FORMAT:
             raise CompanionError(f"{path} is neither a run directory nor a telemetry recording "
                                  f"(companion monitor --record)")
         for line in fh:
             try:
                 d = json.loads(line)
-                d = decode(f"{KEY_PREFIX}/{d['vehicle']}/{d['topic']}", line) if isinstance(d, dict) else None
+                d = decode(key_expr(d["vehicle"], d["topic"]), line) if isinstance(d, dict) else None
             except (ValueError, KeyError, TypeError, PayloadError):
                 d = None
             if d is None:

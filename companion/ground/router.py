@@ -16,7 +16,8 @@ import threading
 import time
 
 from slungload.errors import CompanionError
-from slungload.io.telemetry import DEFAULT_ENDPOINT, check_endpoint, zenoh_config
+from slungload.io.endpoints import check_zenoh_endpoint
+from slungload.io.telemetry import DEFAULT_ENDPOINT, error_text, zenoh_config
 from companion.argtypes import positive_seconds
 
 
@@ -33,7 +34,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import zenoh
 
-    listen = tuple(check_endpoint(ep, "--listen", args.allow_non_loopback) for ep in (args.listen or [DEFAULT_ENDPOINT]))
+    listen = tuple(check_zenoh_endpoint(ep, "--listen", args.allow_non_loopback) for ep in (args.listen or [DEFAULT_ENDPOINT]))
     stop = threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():
@@ -44,7 +45,7 @@ def run(args) -> int:
             session = zenoh.open(zenoh_config("router", listen=listen, allow_non_loopback=args.allow_non_loopback))
         except zenoh.ZError as exc:
             raise CompanionError(f"cannot start a zenoh router on {', '.join(listen)}: "
-                                 f"{str(exc).split(' at /')[0].strip()}") from None
+                                 f"{error_text(exc)}") from None
         try:
             print(f"companion router: listening on {', '.join(listen)} (zid {session.zid()}); Ctrl-C to stop",
                   file=sys.stderr, flush=True)

@@ -130,7 +130,8 @@ class _Proc:
 
 def subscriber_main(endpoint: str) -> int:
     """A subscriber process: the monitor's receiving code, until SIGTERM; prints its counts as JSON."""
-    from companion.ground.monitor import Board, Listener
+    from companion.ground.board import Board
+    from companion.ground.listener import Listener
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -1,0 +1,231 @@
+"""The telemetry payload schema, version `SCHEMA_VERSION` (docs/telemetry.md): key expressions, the topics and
+their typed fields, the bodies built from the programs' values, `encode` and the checking `decode`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+from slungload.references import F_ORDER, REF_F, REF_Z, Z_ORDER
+
+SCHEMA_VERSION = 1
+KEY_PREFIX = "slungload"
+ENCODING = "application/json"  # the zenoh encoding of every payload (schema: ENCODING_SCHEMA)
+ENCODING_SCHEMA = f"slungload.io.telemetry.v{SCHEMA_VERSION}"
+SOURCES = ("companion", "sitl")
+SEVERITIES = ("debug", "info", "notice", "warning", "error", "critical")
+# Topics published under slungload/<vehicle>/<topic>.  `events` are sent as they happen; `status` on every change
+# and repeated at its rate; the others are streams at a rate per topic.
+TOPICS = ("state", "reference", "control", "timing", "status", "events", "truth")
+RELIABLE_TOPICS = ("status", "events")  # rare and wanted: never dropped for congestion or a full queue
+
+
+def key_expr(vehicle: str, topic: str) -> str:
+    return f"{KEY_PREFIX}/{vehicle}/{topic}"
+
+
+class Kind(Enum):
+    """The JSON type of a field."""
+
+    NUMBER = "number"  # a JSON number, or null where the value was not finite (or is unknown)
+    INTEGER = "integer"
+    BOOL = "bool"
+    STRING = "string"
+
+
+_PYTHON_TYPES = {Kind.NUMBER: (int, float), Kind.INTEGER: (int,), Kind.BOOL: (bool,), Kind.STRING: (str,)}
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a payload: `length` makes it a list of that many values; `optional` fields may be null."""
+
+    name: str
+    kind: Kind
+    unit: str = ""
+    meaning: str = ""
+    length: int | None = None
+    optional: bool = False
+
+    @property
+    def type_name(self) -> str:
+        """As docs/telemetry.md writes it: ``number``, ``number[7]``, ``integer?``."""
+        return self.kind.value + (f"[{self.length}]" if self.length is not None else "") + ("?" if self.optional else "")
+
+    def accepts(self, value) -> bool:
+        if value is None and self.optional:
+            return True
+        if self.length is None:
+            return _scalar_ok(value, self.kind)
+        return isinstance(value, list) and len(value) == self.length and all(_scalar_ok(v, self.kind) for v in value)
+
+
+def _scalar_ok(value, kind: Kind) -> bool:
+    if value is None:
+        return kind is Kind.NUMBER
+    if isinstance(value, bool):  # a bool is a Python int, but not a JSON number
+        return kind is Kind.BOOL
+    return isinstance(value, _PYTHON_TYPES[kind])
+
+
+NUMBER, INTEGER, BOOL, STRING = Kind.NUMBER, Kind.INTEGER, Kind.BOOL, Kind.STRING
+
+STATE_FIELDS = ("x", "xd", "z", "zd", "theta", "thetad", "alpha", "alphad")
+STATE_UNITS = ("m", "m/s", "m", "m/s", "rad", "rad/s", "rad", "rad/s")
+STATE_MEANINGS = ("position, forward", "velocity, forward", "altitude, up", "climb rate", "pitch angle",
+                  "pitch rate", "cable (payload) angle", "cable angle rate")
+DIST_FIELDS = ("dist_fx", "dist_fz", "dist_tau")
+
+HEADER = (
+    Field("v", INTEGER, "", f"schema version, {SCHEMA_VERSION}"),
+    Field("vehicle", STRING, "", "vehicle id (the <vehicle> of the key expression)"),
+    Field("topic", STRING, "", "topic (the <topic> of the key expression)"),
+    Field("source", STRING, "", "publishing program: companion or sitl"),
+    Field("run", STRING, "", "random id of the publishing session; a new one means the program restarted"),
+    Field("seq", INTEGER, "", "sample number on this topic in this run, from 0 (gaps are lost samples)"),
+    Field("t", NUMBER, "s", "sample time on the publisher's clock (controller or simulation time); null before the "
+                            "first step"),
+    Field("wall", NUMBER, "s", "Unix time when the publisher handed the sample over"),
+)
+SCHEMA = {
+    "state": tuple(Field(f, NUMBER, u, m) for f, u, m in zip(STATE_FIELDS, STATE_UNITS, STATE_MEANINGS)),
+    "reference": (
+        Field("F_d", NUMBER, "m, m/s, ..., m/s^6", "flat-output reference F_d and its derivatives 1..6",
+              length=F_ORDER + 1),
+        Field("z_d", NUMBER, "m, m/s, m/s^2, m/s^3", "altitude reference z_d and its derivatives 1..3",
+              length=Z_ORDER + 1),
+    ),
+    "control": (
+        Field("u1", NUMBER, "N", "total thrust command"),
+        Field("tau", NUMBER, "N m", "pitch torque command"),
+        Field("s", NUMBER, "m/s", "altitude sliding variable (null where the controller has none)"),
+        Field("sigma", NUMBER, "m/s^5", "flat-output sliding variable (null where none)"),
+        Field("e_F", NUMBER, "m", "flat-output error F - F_d"),
+        Field("e_z", NUMBER, "m", "altitude error z - z_d"),
+        Field("sat_u1", BOOL, "", "thrust clipped to its limits"),
+        Field("sat_tau", BOOL, "", "torque clipped to its limits"),
+    ),
+    "timing": (
+        Field("period", NUMBER, "s", "time since the previous step began (last step)"),
+        Field("period_max", NUMBER, "s", "largest period since the previous timing sample"),
+        Field("latency", NUMBER, "s", "state received to setpoint sent, last step (compute + send)"),
+        Field("latency_max", NUMBER, "s", "largest latency since the previous timing sample"),
+        Field("overruns", INTEGER, "", "steps so far that overran their period (the loop's count)", optional=True),
+        Field("steps", INTEGER, "", "steps handed to telemetry so far"),
+        Field("dropped", INTEGER, "", "samples telemetry did not publish so far (queue full or zenoh unreachable)"),
+    ),
+    "status": (
+        Field("link", STRING, "", "MAVLink link state (e.g. up, down)", optional=True),
+        Field("session", STRING, "", "companion session state (e.g. connecting, active, closed)", optional=True),
+        Field("mode", STRING, "", "flight mode", optional=True),
+        Field("armed", BOOL, "", "vehicle armed", optional=True),
+    ),
+    "events": (
+        Field("text", STRING, "", "what happened"),
+        Field("severity", STRING, "", "one of " + ", ".join(SEVERITIES)),
+    ),
+    "truth": tuple(Field(f, NUMBER, u, f"true {m}") for f, u, m in zip(STATE_FIELDS, STATE_UNITS, STATE_MEANINGS)) + (
+        Field("dist_fx", NUMBER, "N", "disturbance force along x on the body (null if not given)"),
+        Field("dist_fz", NUMBER, "N", "disturbance force along z on the body (null if not given)"),
+        Field("dist_tau", NUMBER, "N m", "disturbance pitch torque (null if not given)"),
+    ),
+}
+HEADER_NAMES = frozenset(f.name for f in HEADER)
+
+
+# ------------------------------------------------------------------------------------------------------ bodies
+
+def json_number(v):
+    """A float for JSON: non-finite values (and None) become null."""
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def state_body(values) -> dict:
+    if len(values) != len(STATE_FIELDS):
+        raise ValueError(f"a state has {len(STATE_FIELDS)} values, got {len(values)}")
+    return dict(zip(STATE_FIELDS, map(json_number, values)))
+
+
+def reference_body(ref) -> dict:
+    if len(ref) < REF_Z + Z_ORDER + 1:
+        raise ValueError(f"a reference sample has {REF_Z + Z_ORDER + 1} values, got {len(ref)}")
+    return {"F_d": [json_number(v) for v in ref[REF_F:REF_F + F_ORDER + 1]],
+            "z_d": [json_number(v) for v in ref[REF_Z:REF_Z + Z_ORDER + 1]]}
+
+
+def control_body(cmd) -> dict:
+    return {"u1": json_number(cmd.u1), "tau": json_number(cmd.tau), "s": json_number(cmd.s),
+            "sigma": json_number(cmd.sigma), "e_F": json_number(cmd.e_F), "e_z": json_number(cmd.e_z),
+            "sat_u1": bool(cmd.sat_u1), "sat_tau": bool(cmd.sat_tau)}
+
+
+def truth_body(raw) -> dict:
+    values, dist = raw
+    body = state_body(values)
+    if dist is not None and len(dist) != len(DIST_FIELDS):
+        raise ValueError(f"a disturbance has {len(DIST_FIELDS)} values [fx, fz, tau], got {len(dist)}")
+    body.update(zip(DIST_FIELDS, map(json_number, dist) if dist is not None else (None, None, None)))
+    return body
+
+
+def check_extra(fields: dict) -> dict:
+    """Extra status fields must be JSON scalars (strings, booleans, finite numbers, null)."""
+    for k, v in fields.items():
+        if not isinstance(k, str) or k in HEADER_NAMES:
+            raise ValueError(f"status field {k!r} is not allowed")
+        if not (v is None or isinstance(v, (str, bool, int)) or (isinstance(v, float) and math.isfinite(v))):
+            raise ValueError(f"status field {k!r} must be a string, boolean, finite number or None, got {v!r}")
+    return fields
+
+
+# ------------------------------------------------------------------------------------------------------ payloads
+
+def encode(vehicle: str, topic: str, source: str, run: str, seq: int, t, wall: float, body: dict) -> bytes:
+    """One payload: the header fields, then the topic's fields, as compact UTF-8 JSON."""
+    payload = {"v": SCHEMA_VERSION, "vehicle": vehicle, "topic": topic, "source": source, "run": run, "seq": seq,
+               "t": json_number(t), "wall": wall}
+    payload.update(body)
+    return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+
+
+class PayloadError(ValueError):
+    """A payload that does not follow the schema (the reason is the message)."""
+
+
+def decode(key: str, payload: bytes) -> dict:
+    """The sample of a payload received on `key`, checked against the schema; raises PayloadError.
+
+    Unknown fields are kept (readers ignore what they do not know); a missing
+    or mistyped field, another schema version, or a header that disagrees with
+    the key expression is an error.
+    """
+    parts = str(key).split("/")
+    if len(parts) != 3 or parts[0] != KEY_PREFIX:
+        raise PayloadError(f"key {key!r} is not {KEY_PREFIX}/<vehicle>/<topic>")
+    try:
+        d = json.loads(payload)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise PayloadError(f"not JSON: {exc}") from None
+    if not isinstance(d, dict):
+        raise PayloadError(f"expected a JSON object, got {type(d).__name__}")
+    if d.get("v") != SCHEMA_VERSION or isinstance(d.get("v"), bool):
+        raise PayloadError(f"schema version {d.get('v')!r}, this reader knows {SCHEMA_VERSION}")
+    for f in HEADER:
+        if f.name not in d or not f.accepts(d[f.name]):
+            raise PayloadError(f"header field {f.name!r} missing or not a {f.type_name}")
+    if d["vehicle"] != parts[1] or d["topic"] != parts[2]:
+        raise PayloadError(f"header says {d['vehicle']}/{d['topic']} but the key is {key}")
+    if d["topic"] not in SCHEMA:
+        raise PayloadError(f"unknown topic {d['topic']!r}")
+    for f in SCHEMA[d["topic"]]:
+        if f.name not in d or not f.accepts(d[f.name]):
+            raise PayloadError(f"{d['topic']}.{f.name} missing or not a {f.type_name}")
+    if d["topic"] == "events" and d["severity"] not in SEVERITIES:
+        raise PayloadError(f"events.severity {d['severity']!r} is not one of {', '.join(SEVERITIES)}")
+    return d

@@ -1,0 +1,266 @@
+"""Handing telemetry samples to zenoh without making the caller wait: `Decimator` (a topic's rate) and
+`Sender` (a session owned by a background thread, fed through a bounded queue).
+
+The caller's hand-off is a few list operations and a deque append, and never waits on the network, a
+missing router or a slow subscriber; encoding and publishing happen in the thread.
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import math
+import secrets
+import threading
+import time
+from collections import deque
+
+from slungload.io.telemetry.config import DEFAULT_RATES, TelemetryConfig, check_vehicle_id
+from slungload.io.telemetry.schema import ENCODING, ENCODING_SCHEMA, RELIABLE_TOPICS, SCHEMA, SOURCES, encode, key_expr
+from slungload.io.telemetry.session import RETRY_S, error_text, zenoh_config
+
+log = logging.getLogger(__name__)
+
+
+class Decimator:
+    """Let samples through at about `rate_hz`, judged on the sample time (a rate at or above the step rate passes every step).
+
+    Slots are a fixed schedule (the average rate is exact); a step is due when
+    it falls within half a step (or half a period, if shorter) before its
+    slot, so a loop at the topic's rate with jitter up to a sixth of its
+    period publishes every step, and a faster loop is cut to the rate.
+    """
+
+    __slots__ = ("period", "next_due", "last_t")
+
+    def __init__(self, rate_hz: float):
+        self.period = 1.0 / rate_hz if rate_hz > 0 else math.inf
+        self.next_due = -math.inf
+        self.last_t = -math.inf
+
+    def due(self, t: float) -> bool:
+        if self.period == math.inf:
+            return False
+        if t < self.last_t:  # the clock went back (a new run): start over
+            self.next_due = -math.inf
+        step = t - self.last_t
+        self.last_t = t
+        if t < self.next_due - 0.5 * min(self.period, step):
+            return False
+        # Keep the schedule (average rate exact) unless we fell a whole period behind it.
+        self.next_due = self.next_due + self.period if t - self.next_due < self.period else t + self.period
+        return True
+
+
+CLOSE_LINGER_S = 0.1  # [s] the last samples are in zenoh's queue when the publishers are undeclared
+
+
+class Sender:
+    """A zenoh session for one publishing program, owned by a background thread and fed by a bounded queue.
+
+    `submit_step` appends ``(t, wall, ((topic, raw), ...))`` to the queue (when
+    the queue is full the step is dropped and counted); it makes no system
+    call unless ``flush_interval`` is 0, when it also wakes the thread.  The
+    thread looks at the queue every ``flush_interval`` s, turns each `raw`
+    into the topic's fields with ``bodies[topic]``, encodes and ``put()``s.
+    Opening the session, a missing router (reported once, retried every
+    `RETRY_S`) and slow subscribers (zenoh's congestion control drops) are all
+    the thread's business.  The latest status is repeated at the status rate
+    so that a monitor that joins late sees it.
+    """
+
+    def __init__(self, config: TelemetryConfig, vehicle_id: str | None, source: str, bodies: dict):
+        if source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}")
+        self.config = config
+        self.vehicle_id = check_vehicle_id(vehicle_id if vehicle_id is not None else config.vehicle_id, "vehicle_id")
+        self.source = source
+        self.run = secrets.token_hex(4)
+        self.dropped = 0  # samples not published: queue full, or zenoh unreachable
+        self.published = 0
+        self.connected = False
+        self.error: str | None = None  # the last connection or publishing error, for `stats()`
+        self._bodies = {"status": dict, "events": dict, **bodies}
+        self._seq = dict.fromkeys(self._bodies, 0)
+        self._queue: deque = deque()
+        self._cap = config.queue
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._closed = False
+        self._bad_sample_reported = False
+        # None: the caller wakes the thread at every step; else the thread looks every `_poll` s by itself.
+        self._poll = config.flush_interval or None
+        self._status: dict | None = None
+        self._status_t = None
+        rate = config.rates.get("status", DEFAULT_RATES["status"])
+        self._status_period = 1.0 / rate if rate > 0 else None
+        self._thread = threading.Thread(target=self._run, name=f"telemetry-{source}-{self.vehicle_id}", daemon=True)
+        self._thread.start()
+        atexit.register(self.close, 1.0)  # a program that forgets close() still sends its last samples
+
+    # --- the caller's side (any thread): cheap, never blocks
+    def submit(self, topic: str, t, wall: float, raw) -> None:
+        if topic in RELIABLE_TOPICS and not self._closed:
+            # Rare and wanted: never dropped for a full queue (the cap bounds the streams, not these).
+            self._queue.append((t, wall, ((topic, raw),)))
+            self._wake.set()
+            return
+        self.submit_step(t, wall, ((topic, raw),))
+
+    def submit_step(self, t, wall: float, samples) -> None:
+        """Hand over the samples of one step, ``((topic, raw), ...)`` all at time `t`: one queue entry."""
+        if self._closed:
+            return
+        q = self._queue
+        if len(q) >= self._cap:
+            self.dropped += len(samples)
+            return
+        q.append((t, wall, samples))
+        # The thread drains until the queue is empty before it waits again, so only the entry that finds the
+        # queue empty needs to wake it (a wake-up costs the caller a futex call, the rest is a deque append).
+        if len(q) == 1 and (self._poll is None or samples[0][0] in RELIABLE_TOPICS):
+            self._wake.set()
+
+    def stats(self) -> dict:
+        return {"vehicle": self.vehicle_id, "source": self.source, "run": self.run, "connected": self.connected,
+                "published": self.published, "dropped": self.dropped, "queued": len(self._queue),
+                "error": self.error}
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Publish what is queued (within `timeout`), close the session and stop the thread; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        atexit.unregister(self.close)
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            log.warning("telemetry (%s %s): the sender did not stop within %.1f s; abandoning it",
+                        self.source, self.vehicle_id, timeout)
+
+    # --- the thread
+    def _open_session(self):
+        import zenoh
+
+        cfg = self.config
+        return zenoh.open(zenoh_config(cfg.mode, cfg.listen, cfg.connect, cfg.allow_non_loopback))
+
+    def _where(self) -> str:
+        eps = list(self.config.connect) + [f"listen {e}" for e in self.config.listen]
+        return f"{', '.join(eps)} ({self.config.mode})"
+
+    def _merge_status(self, t, raw) -> dict:
+        self._status = {**(self._status or {f.name: None for f in SCHEMA["status"]}), **raw}
+        self._status_t = t
+        return self._status
+
+    def _discard_queue(self) -> None:
+        q = self._queue
+        while q:
+            t, _, samples = q.popleft()
+            for topic, raw in samples:
+                if topic == "status":
+                    self._merge_status(t, raw)  # kept: the heartbeat publishes it once connected
+                else:
+                    self.dropped += 1
+
+    def _connect(self):
+        import zenoh
+
+        reported = False
+        while not self._stop.is_set():
+            try:
+                session = self._open_session()
+            except zenoh.ZError as exc:
+                self.error = error_text(exc)
+                if not reported:
+                    log.warning("telemetry (%s %s): cannot reach zenoh at %s: %s; retrying every %g s, samples are "
+                                "dropped meanwhile", self.source, self.vehicle_id, self._where(), self.error, RETRY_S)
+                    reported = True
+                self._discard_queue()
+                self._stop.wait(RETRY_S)
+                continue
+            self.error = None
+            if reported:
+                log.warning("telemetry (%s %s): connected to zenoh at %s", self.source, self.vehicle_id, self._where())
+            elif self.config.mode == "peer" and not (session.info.routers_zid() or session.info.peers_zid()):
+                # A peer opens without anyone to talk to and keeps trying to connect: say so once.
+                log.warning("telemetry (%s %s): no zenoh router or peer at %s yet; publishing anyway, it will connect "
+                            "when one appears", self.source, self.vehicle_id, self._where())
+            return session
+        return None
+
+    def _run(self) -> None:
+        import zenoh
+
+        try:
+            session = self._connect()
+            if session is None:
+                return
+            try:
+                self.connected = True
+                encoding = zenoh.Encoding(ENCODING).with_schema(ENCODING_SCHEMA)
+                # Streams may drop under congestion; the rare status and events must arrive.
+                pubs = {topic: session.declare_publisher(
+                    key_expr(self.vehicle_id, topic), encoding=encoding,
+                    congestion_control=zenoh.CongestionControl.BLOCK if topic in RELIABLE_TOPICS
+                    else zenoh.CongestionControl.DROP)
+                    for topic in self._bodies}
+                self._serve(pubs)
+                for pub in pubs.values():
+                    pub.undeclare()
+                time.sleep(CLOSE_LINGER_S)
+            finally:
+                self.connected = False
+                session.close()
+        except Exception as exc:  # telemetry must never take the program down: report, stop publishing
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.error("telemetry (%s %s): stopped publishing: %s", self.source, self.vehicle_id, self.error)
+            self._closed = True
+
+    def _serve(self, pubs) -> None:
+        next_beat = time.monotonic() + (self._status_period or math.inf)
+        while True:
+            self._wake.wait(min(self._poll or 1.0, max(0.0, next_beat - time.monotonic())))
+            self._wake.clear()
+            stopping = self._stop.is_set()
+            self._drain(pubs)
+            now = time.monotonic()
+            if self._status is not None and now >= next_beat:
+                self._publish(pubs, "status", self._status_t, time.time(), self._status)
+            if now >= next_beat:
+                next_beat = now + self._status_period
+            if stopping:
+                return
+
+    def _drain(self, pubs) -> None:
+        q = self._queue
+        while q:
+            t, wall, samples = q.popleft()
+            for topic, raw in samples:
+                if topic == "status":
+                    raw = self._merge_status(t, raw)
+                try:
+                    body = self._bodies[topic](raw)
+                    payload = encode(self.vehicle_id, topic, self.source, self.run, self._seq[topic], t, wall, body)
+                except (TypeError, ValueError, AttributeError, IndexError) as exc:
+                    # A sample the caller got wrong (e.g. a state of the wrong length) is skipped, not fatal.
+                    self.dropped += 1
+                    if not self._bad_sample_reported:
+                        self._bad_sample_reported = True
+                        log.error("telemetry (%s %s): skipped a %s sample that cannot be encoded: %s (reported once)",
+                                  self.source, self.vehicle_id, topic, exc)
+                    continue
+                self._put(pubs, topic, payload)
+                # Give the GIL back between samples so a caller waiting for it (the control loop) waits at most
+                # one sample's encoding, not a whole backlog's.
+                time.sleep(0)
+
+    def _publish(self, pubs, topic: str, t, wall: float, body: dict) -> None:
+        self._put(pubs, topic, encode(self.vehicle_id, topic, self.source, self.run, self._seq[topic], t, wall, body))
+
+    def _put(self, pubs, topic: str, payload: bytes) -> None:
+        self._seq[topic] += 1
+        pubs[topic].put(payload)
+        self.published += 1
