@@ -80,10 +80,11 @@ def listeners(endpoint: str, n: int = 1, stale_after: float = 1.0, mode: str = "
 
 
 class Loop:
-    """A fake 250 Hz control loop that publishes every step (paced on the monotonic clock)."""
+    """A fake 250 Hz control loop that publishes every step, paced on the monotonic clock while `paced` (unpaced,
+    the sample times still advance by DT a step, so every step is due at the default rates)."""
 
     def __init__(self, pub: TelemetryPublisher):
-        self.pub, self.k, self.next = pub, 0, time.monotonic()
+        self.pub, self.k, self.next, self.paced = pub, 0, time.monotonic(), True
 
     def step(self, n: int = 1):
         for _ in range(n):
@@ -91,6 +92,8 @@ class Loop:
             state = np.array([t, 0.1, 2.0, 0.0, 0.01, 0.0, 0.02, 0.0])
             self.pub.publish_step(t, state, REF, CMD, LoopTiming(DT, 1e-4, 0))
             self.k += 1
+            if not self.paced:
+                continue
             self.next += DT
             delay = self.next - time.monotonic()
             if delay > 0:
@@ -110,32 +113,43 @@ def cfg(endpoint: str, **kw) -> TelemetryConfig:
 
 # ------------------------------------------------------------------------------------------------------ in-process
 
-def test_one_publisher_three_monitors_each_get_99_percent_at_250_hz():
+def test_one_publisher_three_monitors_each_get_every_sample():
+    # Delivery is counted exactly, independent of the machine's load: the loop publishes in bursts of BURST
+    # steps (each burst a few kB, far below what zenoh's transmission queues hold, so its congestion control
+    # never has a reason to drop) and waits for every monitor to have the burst before the next one.  The
+    # delivered fraction at 250 Hz, under load, is measured by `companion bench telemetry`.
     ep = f"tcp/127.0.0.1:{free_port()}"
+    BURST, BURSTS = 10, 20
 
     def seqs(got, topic):
         return {d["seq"] for d in list(got) if d["topic"] == topic}
 
     with router(ep), listeners(ep, 3) as (boards, received):
-        pub = TelemetryPublisher(cfg(ep), "fan")
+        # flush_interval = 0: the sender thread is woken by each burst instead of looking every 10 ms.
+        pub = TelemetryPublisher(cfg(ep, flush_interval=0.0), "fan")
         try:
             loop = Loop(pub)
-            # Warm-up: until every monitor hears the publisher (routes are set up once its session joins).
+            # Warm-up at 250 Hz: until every monitor hears the publisher (routes are set up once its session
+            # joins), and has everything published so far (nothing is in flight when the bursts begin).
             loop.step_until(lambda: all(seqs(got, "state") and seqs(got, "control") for got in received), 15,
                             "all monitors to hear the publisher")
-            first = loop.k  # on a 250 Hz loop at 250 Hz, step k is sample number k on state and control
-            loop.step(750)  # 3 s
-            last = loop.k - 1
+            warm = loop.k - 1
+            wait_until(lambda: all(max(seqs(got, t)) >= warm for got in received for t in ("state", "control")),
+                       15, "the warm-up samples to arrive")
+            loop.paced = False
+            first = loop.k  # every step is due at 250 Hz: step k is sample number k on state and control
+            for _ in range(BURSTS):
+                loop.step(BURST)
+                last = loop.k - 1
+                wait_until(lambda: all(last in seqs(got, t) for got in received for t in ("state", "control")),
+                           15, f"every monitor to receive sample {last}")
         finally:
             pub.close()
-        wait_until(lambda: all(max(seqs(got, t)) >= last for got in received for t in ("state", "control")), 15,
-                   "the last samples to arrive")
-    expected = last - first + 1
     for i, got in enumerate(received):
         for topic in ("state", "control"):
-            n = len({q for q in seqs(got, topic) if first <= q <= last})
-            assert n >= 0.99 * expected, f"monitor {i} got {n}/{expected} {topic} samples"
-        assert boards[i].malformed == 0
+            missing = set(range(first, last + 1)) - seqs(got, topic)
+            assert not missing, f"monitor {i} lost {topic} samples {sorted(missing)}"
+        assert boards[i].malformed == 0 and boards[i].vehicles["fan"].topics["state"].lost == 0
     assert pub.stats()["dropped"] == 0
 
 
