@@ -21,6 +21,8 @@ from slungload.io.telemetry.session import RETRY_S, error_text, zenoh_config
 
 log = logging.getLogger(__name__)
 
+CLOSE_LINGER_S = 0.1  # [s] the last samples are in zenoh's queue when the publishers are undeclared
+
 
 class Decimator:
     """Let samples through at about `rate_hz`, judged on the sample time (a rate at or above the step rate passes every step).
@@ -50,9 +52,6 @@ class Decimator:
         # Keep the schedule (average rate exact) unless we fell a whole period behind it.
         self.next_due = self.next_due + self.period if t - self.next_due < self.period else t + self.period
         return True
-
-
-CLOSE_LINGER_S = 0.1  # [s] the last samples are in zenoh's queue when the publishers are undeclared
 
 
 class Sender:
