@@ -19,6 +19,13 @@ def sign(x):
 
 
 @njit
+def integrate(mem, slot, rate, dt, enabled):
+    """One Euler step of the integrator `mem[slot]`; held when not `enabled` (e.g. its actuator clipped)."""
+    if enabled and dt > 0.0:
+        mem[slot] += rate * dt
+
+
+@njit
 def step_dt(mem, t, max_dt):
     """Time since the previous update (0 on the first, and after a gap longer than `max_dt`)."""
     dt = 0.0
@@ -31,9 +38,24 @@ def step_dt(mem, t, max_dt):
     return dt
 
 
+# mem[MEM_SAT] holds what the previous step clipped, as bits (a float, like the rest of `mem`).
+SAT_U1 = 1  # thrust clipped
+SAT_TAU = 2  # torque clipped
+
+
+@njit
+def free_inputs(mem):
+    """(thrust free, torque free): which actuator the previous step left within its limits.
+
+    Anti-windup: an integrator acting through an actuator holds while that actuator is clipped.
+    """
+    bits = int(mem[MEM_SAT])
+    return (bits & SAT_U1) == 0, (bits & SAT_TAU) == 0
+
+
 @njit
 def saturate_output(u1, tau, u1_max, tau_max, mem, out):
-    """Clip to the actuator limits, flag what was clipped, and remember it for anti-windup."""
+    """Clip to the actuator limits, flag what was clipped, and remember it for anti-windup (`free_inputs`)."""
     sat_u1 = 0.0
     sat_tau = 0.0
     if not (u1 >= 0.0):  # also catches nan
@@ -55,4 +77,4 @@ def saturate_output(u1, tau, u1_max, tau_max, mem, out):
     out[OUT_TAU] = tau
     out[OUT_SAT_U1] = sat_u1
     out[OUT_SAT_TAU] = sat_tau
-    mem[MEM_SAT] = sat_u1 + 2.0 * sat_tau
+    mem[MEM_SAT] = sat_u1 * SAT_U1 + sat_tau * SAT_TAU

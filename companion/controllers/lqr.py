@@ -20,10 +20,8 @@ import scipy.linalg
 from slungload.jit import njit
 from slungload.params import PhysicalParams
 
-from companion.controllers.base import (
-    MEM_SAT, MEM_SIZE, OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, Controller,
-)
-from companion.controllers.kernels import saturate_output, step_dt
+from companion.controllers.base import MEM_SIZE, OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, Controller
+from companion.controllers.kernels import free_inputs, integrate, saturate_output, step_dt
 from slungload.errors import ConfigError
 from slungload.flatness import state_from_flag, thrust_from_flag, torque_from_flag
 from slungload.model import linearization
@@ -42,12 +40,9 @@ def lqr_kernel(cp, p, mem, t, s, ref, work, out):
     state_from_flag(ref[REF_F:REF_F + 6], ref[REF_Z], ref[REF_Z + 1], p, work)
     e_F = (s[0] - p[2] * s[6]) - ref[REF_F]
     e_z = s[2] - ref[REF_Z]
-    sat = mem[MEM_SAT]
-    if dt > 0.0:
-        if sat < 2.0:
-            mem[MEM_INT_F] += e_F * dt
-        if sat != 1.0 and sat != 3.0:
-            mem[MEM_INT_Z] += e_z * dt
+    u1_free, tau_free = free_inputs(mem)
+    integrate(mem, MEM_INT_F, e_F, dt, tau_free)
+    integrate(mem, MEM_INT_Z, e_z, dt, u1_free)
     u1 = thrust_from_flag(ref[REF_Z + 2], p)
     tau = torque_from_flag(ref[REF_F + 4], ref[REF_F + 6], p)
     for i in range(8):

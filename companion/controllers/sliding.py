@@ -1,24 +1,38 @@
 """Sliding-mode control of the altitude and of the flat output F = x - l alpha.
 
 One kernel serves the paper's controller and the improved one; the paper is
-the special case with every improvement switched off.
+the special case with every improvement switched off.  The kernel composes
+parts named after what they are in the paper:
 
-Altitude (paper eqs. (39)-(47), corrected g_z)::
+* `free_inputs`     which actuators the previous step left unclipped (anti-windup),
+* `altitude_law`    the altitude law, paper eqs. (39)-(47) with the corrected g_z,
+* `swing_observer`  (improved) F^(4), F^(5) from the applied thrust and an observed swing disturbance,
+* `flat_law`        the flat-output law, paper eqs. (48)-(56) with the corrected torque gain K6,
+* `saturate_output` the actuator limits.
 
-    s  = e_z' + c0 e_z [+ c1 int e_z]
-    u1 = (z_d'' - c0 e_z' [- c1 e_z] [- f_z] - w(s)) / g_z(theta, alpha)
+Altitude::
 
-Flat output (paper eqs. (48)-(56), corrected torque gain K6)::
+    s  = e_z' + c0 e_z [+ c1 int e_z]                                       (41), c0 = lambda
+    u1 = (z_d'' - c0 e_z' [- c1 e_z] [- f_z] - w(s)) / g_z(theta, alpha)    (47)
 
-    sigma = e^(5) + c0 e^(4) + ... + c4 e [+ c5 int e]
-    u2    = F_d^(6) - (c0 e^(5) + ... + c4 e' [+ c5 e]) [+ a F^(4)] - w(sigma)
-    tau   = u2 / K6
+Flat output::
+
+    sigma = e^(5) + c0 e^(4) + c1 e^(3) + c2 e'' + c3 e' + c4 e [+ c5 int e]      (50)
+    u2    = F_d^(6) - (c0 e^(5) + c1 e^(4) + ... + c4 e' [+ c5 e]) - w(sigma)    (56)
+    tau   = I_theta (M l u2 / (g U) [+ F^(4) / g])
+          = (u2 [+ a F^(4)]) / K6 at the hover thrust U = (M + m_c) g
+
+The surface gains run opposite to the paper's: **c_k is gamma_(4-k)**, so
+``c0 = gamma_4`` multiplies e^(4), ..., ``c4 = gamma_0`` multiplies e (the
+configuration's ``sigma_gains`` lists them in this order, gamma_4 first).
+``c5`` is the integral gain, which the paper does not have.
 
 ``w`` is the switching term: ``rho sign(x)`` (the paper), ``rho sat(x / phi)``
-(boundary layer) or super-twisting ``k1 sqrt|x| sign(x) + v, v' = k2 sign(x)``.
-``f_z`` (gravity and the swing's centripetal term) and ``-a F^(4)`` are known
-terms; the paper lumps them into the "unknown" disturbances xi_z, xi_x.
-Integrators (int e, v) stop while the actuator they drive is saturated.
+(boundary layer) or super-twisting ``k1 sqrt|x| sign(x) + v, v' = k2 sign(x)``,
+each plus ``q x`` (proportional reaching).  ``f_z`` (gravity and the swing's
+centripetal term) and ``-a F^(4)`` are known terms; the paper lumps them into
+the "unknown" disturbances xi_z, xi_x.  Integrators (int e, v) hold while the
+actuator they drive is saturated.
 """
 
 from __future__ import annotations
@@ -32,18 +46,19 @@ from slungload.jit import njit
 from slungload.params import P_G, P_I, P_L, P_M, P_MC, PhysicalParams
 
 from companion.controllers.base import (
-    MEM_SAT, MEM_SIZE, OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, OUT_U1, Controller,
+    MEM_SIZE, OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, OUT_U1, Controller,
 )
-from companion.controllers.kernels import saturate_output, sign, step_dt
+from companion.controllers.kernels import free_inputs, integrate, saturate_output, sign, step_dt
 from slungload.flatness import flag_from_state
 from slungload.model import f_z, g_z
 from slungload.references import REF_F, REF_Z
 
-SWITCHING = {"sign": 0, "boundary": 1, "super_twisting": 2}
+SIGN, BOUNDARY, SUPER_TWISTING = 0.0, 1.0, 2.0
+SWITCHING = {"sign": SIGN, "boundary": BOUNDARY, "super_twisting": SUPER_TWISTING}
 
 # Layout of the parameter array.
 CZ_C0, CZ_C1, CZ_MODE, CZ_RHO, CZ_PHI, CZ_K1, CZ_K2, CZ_FF = range(8)
-CF_C0 = 8  # c0 .. c5 at 8 .. 13 (c5 multiplies the integral; 0 when off)
+CF_C0 = 8  # c0 .. c5 at 8 .. 13 (c_k = gamma_(4-k); c5 multiplies the integral, 0 when off)
 CF_MODE, CF_RHO, CF_PHI, CF_K1, CF_K2, CF_COMP = range(14, 20)
 C_U1_MAX, C_TAU_MAX, C_MAX_DT, CF_OBS, CZ_Q, CF_Q = 20, 21, 22, 23, 24, 25
 CP_SIZE = 26
@@ -56,9 +71,10 @@ assert MEM_OBS_D < MEM_SIZE
 
 @njit
 def switching_term(mode, x, rho, phi, k1, v, q):
-    if mode == 0.0:
+    """w(x) of the sliding variable x, with `v` the super-twisting integral."""
+    if mode == SIGN:
         return rho * sign(x) + q * x
-    if mode == 1.0:
+    if mode == BOUNDARY:
         r = x / phi
         if r > 1.0:
             r = 1.0
@@ -69,52 +85,11 @@ def switching_term(mode, x, rho, phi, k1, v, q):
 
 
 @njit
-def sliding_mode_kernel(cp, p, mem, t, s, ref, work, out):
-    dt = step_dt(mem, t, cp[C_MAX_DT])
-    flag_from_state(s, p, work)
-    e0 = work[0] - ref[REF_F]
-    e1 = work[1] - ref[REF_F + 1]
-    e2 = work[2] - ref[REF_F + 2]
-    e3 = work[3] - ref[REF_F + 3]
-    M = p[P_M]
-    l = p[P_L]
-    g = p[P_G]
-    mt = M + p[P_MC]
-    th = s[4]
-    al = s[6]
-    U = mt * g  # thrust assumed by the linear model
-    wo = cp[CF_OBS]
-    if wo > 0.0:
-        # Swing-acceleration disturbance observer: alpha'' = U sin(theta - alpha) / (M l) + d, where d holds
-        # what the model does not know (body forces such as wind, model mismatch).  With the applied thrust U
-        # and d, F^(4) = g alpha'' no longer hides a force on the body.
-        if mem[MEM_INIT_U] != 0.0:
-            U = mem[MEM_U1]
-        alpha_dd = U * math.sin(th - al) / (M * l)
-        if mem[MEM_OBS_INIT] == 0.0:
-            mem[MEM_OBS_W] = s[7]
-            mem[MEM_OBS_INIT] = 1.0
-        elif dt > 0.0:
-            innov = s[7] - mem[MEM_OBS_W]
-            mem[MEM_OBS_D] += wo * wo * innov * dt
-            mem[MEM_OBS_W] += (alpha_dd + mem[MEM_OBS_D] + 2.0 * wo * innov) * dt
-        work[4] = g * (alpha_dd + mem[MEM_OBS_D])
-        work[5] = g * U * math.cos(th - al) * (s[5] - s[7]) / (M * l)
-    e4 = work[4] - ref[REF_F + 4]
-    e5 = work[5] - ref[REF_F + 5]
+def altitude_law(cp, p, mem, s, ref, dt, u1_free):
+    """(u1, s, e_z) of the altitude law (47); steps int e_z and the super-twisting v while the thrust is free."""
     ez = s[2] - ref[REF_Z]
     ezd = s[3] - ref[REF_Z + 1]
-    sat = mem[MEM_SAT]
-    u1_free = sat != 1.0 and sat != 3.0
-    tau_free = sat < 2.0
-
-    if dt > 0.0:
-        if cp[CZ_C1] != 0.0 and u1_free:
-            mem[MEM_INT_Z] += ez * dt
-        if cp[CF_C0 + 5] != 0.0 and tau_free:
-            mem[MEM_INT_F] += e0 * dt
-
-    # Altitude.
+    integrate(mem, MEM_INT_Z, ez, dt, cp[CZ_C1] != 0.0 and u1_free)
     sz = ezd + cp[CZ_C0] * ez + cp[CZ_C1] * mem[MEM_INT_Z]
     v = ref[REF_Z + 2] - cp[CZ_C0] * ezd - cp[CZ_C1] * ez
     if cp[CZ_FF] != 0.0:
@@ -123,27 +98,87 @@ def sliding_mode_kernel(cp, p, mem, t, s, ref, work, out):
     gz = g_z(s[4], s[6], p)
     # Beyond ~90 degrees of tilt thrust cannot lift: ask for the limit rather than divide by ~0.
     u1 = v / gz if gz > 1e-6 else cp[C_U1_MAX]
+    if cp[CZ_MODE] == SUPER_TWISTING:
+        integrate(mem, MEM_V_Z, cp[CZ_K2] * sign(sz), dt, u1_free)
+    return u1, sz, ez
 
-    # Flat output.
-    c = cp[CF_C0:CF_C0 + 6]
+
+@njit
+def swing_observer(wo, p, mem, s, dt):
+    """(F^(4), F^(5), U): the flag's top two entries from the applied thrust U and an observed disturbance.
+
+    The linear flag map takes F^(4) = K (theta - alpha), which hides any force on the body.  Here
+    F^(4) = g alpha'' with alpha'' = U sin(theta - alpha) / (M l) + d, where U is the thrust applied at the
+    previous step (the hover thrust before the first) and d holds what the model does not know (body forces
+    such as wind, model mismatch), estimated by a second-order observer of alpha' with bandwidth `wo` [rad/s].
+    """
+    M = p[P_M]
+    l = p[P_L]
+    g = p[P_G]
+    U = (M + p[P_MC]) * g
+    if mem[MEM_INIT_U] != 0.0:
+        U = mem[MEM_U1]
+    th = s[4]
+    al = s[6]
+    alpha_dd = U * math.sin(th - al) / (M * l)
+    if mem[MEM_OBS_INIT] == 0.0:
+        mem[MEM_OBS_W] = s[7]
+        mem[MEM_OBS_INIT] = 1.0
+    elif dt > 0.0:
+        innov = s[7] - mem[MEM_OBS_W]
+        mem[MEM_OBS_D] += wo * wo * innov * dt
+        mem[MEM_OBS_W] += (alpha_dd + mem[MEM_OBS_D] + 2.0 * wo * innov) * dt
+    F4 = g * (alpha_dd + mem[MEM_OBS_D])
+    F5 = g * U * math.cos(th - al) * (s[5] - s[7]) / (M * l)
+    return F4, F5, U
+
+
+@njit
+def flat_law(cp, p, mem, flag, F4, F5, U, ref, dt, tau_free):
+    """(tau, sigma, e_F) of the flat-output law (56); steps int e_F and the super-twisting v while the torque is free.
+
+    `flag` holds F .. F^(3) of the state; `F4`, `F5` are the F^(4), F^(5) the law uses (of the state, or the
+    swing observer's) and `U` the thrust they assume.
+    """
+    e0 = flag[0] - ref[REF_F]
+    e1 = flag[1] - ref[REF_F + 1]
+    e2 = flag[2] - ref[REF_F + 2]
+    e3 = flag[3] - ref[REF_F + 3]
+    e4 = F4 - ref[REF_F + 4]
+    e5 = F5 - ref[REF_F + 5]
+    c = cp[CF_C0:CF_C0 + 6]  # c_k = gamma_(4-k), c5 the integral gain
+    integrate(mem, MEM_INT_F, e0, dt, c[5] != 0.0 and tau_free)
     sigma = e5 + c[0] * e4 + c[1] * e3 + c[2] * e2 + c[3] * e1 + c[4] * e0 + c[5] * mem[MEM_INT_F]
     u2 = ref[REF_F + 6] - (c[0] * e5 + c[1] * e4 + c[2] * e3 + c[3] * e2 + c[4] * e1 + c[5] * e0)
     u2 -= switching_term(cp[CF_MODE], sigma, cp[CF_RHO], cp[CF_PHI], cp[CF_K1], mem[MEM_V_F], cp[CF_Q])
+    M = p[P_M]
+    l = p[P_L]
+    g = p[P_G]
     # theta'' = M l F^(6) / (g U) + alpha'', with alpha'' = F^(4) / g: the known term, kept or (as the paper) dropped.
-    tau = p[P_I] * (M * l * u2 / (g * U) + (work[4] / g if cp[CF_COMP] != 0.0 else 0.0))
+    # At the hover thrust M l / (g U) = 1 / (K6 I_theta); written with U so the observer's thrust carries through.
+    tau = p[P_I] * (M * l * u2 / (g * U) + (F4 / g if cp[CF_COMP] != 0.0 else 0.0))
+    if cp[CF_MODE] == SUPER_TWISTING:
+        integrate(mem, MEM_V_F, cp[CF_K2] * sign(sigma), dt, tau_free)
+    return tau, sigma, e0
 
-    if dt > 0.0:
-        if cp[CZ_MODE] == 2.0 and u1_free:
-            mem[MEM_V_Z] += cp[CZ_K2] * sign(sz) * dt
-        if cp[CF_MODE] == 2.0 and tau_free:
-            mem[MEM_V_F] += cp[CF_K2] * sign(sigma) * dt
 
+@njit
+def sliding_mode_kernel(cp, p, mem, t, s, ref, work, out):
+    dt = step_dt(mem, t, cp[C_MAX_DT])
+    u1_free, tau_free = free_inputs(mem)
+    u1, sz, ez = altitude_law(cp, p, mem, s, ref, dt, u1_free)
+    flag_from_state(s, p, work)  # work[0:6]: the flag of the measured state (linear map)
+    if cp[CF_OBS] > 0.0:
+        F4, F5, U = swing_observer(cp[CF_OBS], p, mem, s, dt)
+    else:
+        F4, F5, U = work[4], work[5], (p[P_M] + p[P_MC]) * p[P_G]  # the linear model's: hover thrust
+    tau, sigma, e_F = flat_law(cp, p, mem, work, F4, F5, U, ref, dt, tau_free)
     saturate_output(u1, tau, cp[C_U1_MAX], cp[C_TAU_MAX], mem, out)
-    mem[MEM_U1] = out[OUT_U1]
+    mem[MEM_U1] = out[OUT_U1]  # the applied thrust, for the swing observer's next step
     mem[MEM_INIT_U] = 1.0
     out[OUT_S] = sz
     out[OUT_SIGMA] = sigma
-    out[OUT_EF] = e0
+    out[OUT_EF] = e_F
     out[OUT_EZ] = ez
 
 
@@ -151,7 +186,7 @@ def sliding_mode_kernel(cp, p, mem, t, s, ref, work, out):
 class Channel:
     """Settings of one sliding channel (altitude or flat output)."""
 
-    surface: tuple[float, ...]  # c0, c1, ...; with `integral` the last multiplies the integral of the error
+    surface: tuple[float, ...]  # c0, c1, ... (flat: c_k = gamma_(4-k)); with `integral` the last multiplies int e
     integral: bool = False
     switching: str = "sign"  # sign | boundary | super_twisting
     rho: float = 0.0  # sign and boundary gain [altitude m/s^2, flat m/s^6]
@@ -170,7 +205,11 @@ class SlidingModeSettings:
 
 
 def paper_settings(lam: float, rho: float, rho1: float, gammas) -> SlidingModeSettings:
-    """The paper's laws (47) and (56): sign switching, nothing known compensated, no integral."""
+    """The paper's laws (47) and (56): sign switching, nothing known compensated, no integral.
+
+    `lam` is lambda of (41), `rho` and `rho1` the switching gains of (47) and (56), `gammas` the surface (50)
+    as (gamma_4, gamma_3, gamma_2, gamma_1, gamma_0), which become c0 .. c4.
+    """
     return SlidingModeSettings(
         altitude=Channel(surface=(float(lam),), switching="sign", rho=float(rho)),
         flat=Channel(surface=tuple(float(g) for g in gammas), switching="sign", rho=float(rho1)),
