@@ -10,11 +10,13 @@ output with its derivatives::
     reverse  (F, ..., F^(5)) and (z, z') -> state
     input    F^(4), F^(6), z'' -> (u1, tau)
 
-with, for K = g^2 (M + m_c) / (M l) and K6 = K / I_theta::
+with the gains of the chain (`flat_gains`, defined only there)::
 
     F''   = g alpha                 F^(3) = g alphad
     F^(4) = K (theta - alpha)       F^(5) = K (thetad - alphad)
-    F^(6) = K6 tau - a F^(4),       a = g (M + m_c) / (M l)
+    F^(6) = K6 tau - a F^(4)
+
+    K = g^2 (M + m_c) / (M l),   K6 = K / I_theta,   a = g (M + m_c) / (M l)
 
 The altitude is flat by itself (z, with u1 = (M + m_c)(g + z'') at the
 linearization point).
@@ -31,12 +33,26 @@ FLAG_ORDER = 6  # F, F', ..., F^(5): the flag that the state determines
 
 
 @njit
-def flag_from_state(s, p, out):
-    """Write (F, F', ..., F^(5)) of state `s` into `out` (length >= 6)."""
+def flat_gains(p):
+    """(K, K6, a) of the flat chain for the parameter array `p` (`PhysicalParams.as_array`).
+
+    K  = g^2 (M + m_c) / (M l)  [m/s^4/rad]  F^(4) = K (theta - alpha)
+    K6 = K / I_theta                         torque gain of F^(6) = K6 tau - a F^(4)
+    a  = g (M + m_c) / (M l)    [1/s^2]      the known term; sqrt(a) is the swing frequency at hover
+    """
     M = p[P_M]
     l = p[P_L]
     g = p[P_G]
-    K = g * g * (M + p[P_MC]) / (M * l)
+    mt = M + p[P_MC]
+    return g * g * mt / (M * l), g * g * mt / (M * l * p[P_I]), g * mt / (M * l)
+
+
+@njit
+def flag_from_state(s, p, out):
+    """Write (F, F', ..., F^(5)) of state `s` into `out` (length >= 6)."""
+    l = p[P_L]
+    g = p[P_G]
+    K = flat_gains(p)[0]
     out[0] = s[0] - l * s[6]
     out[1] = s[1] - l * s[7]
     out[2] = g * s[6]
@@ -48,10 +64,9 @@ def flag_from_state(s, p, out):
 @njit
 def state_from_flag(F, z, zd, p, out):
     """Write the state consistent with flag `F` (length >= 6) and altitude (z, zd) into `out`."""
-    M = p[P_M]
     l = p[P_L]
     g = p[P_G]
-    K = g * g * (M + p[P_MC]) / (M * l)
+    K = flat_gains(p)[0]
     out[6] = F[2] / g
     out[7] = F[3] / g
     out[0] = F[0] + l * out[6]
@@ -65,12 +80,7 @@ def state_from_flag(F, z, zd, p, out):
 @njit
 def torque_from_flag(F4, F6, p):
     """Pitch torque that produces F^(6) given F^(4): tau = (F^(6) + a F^(4)) / K6."""
-    M = p[P_M]
-    l = p[P_L]
-    g = p[P_G]
-    mt = M + p[P_MC]
-    K6 = g * g * mt / (M * l * p[P_I])
-    a = g * mt / (M * l)
+    _, K6, a = flat_gains(p)
     return (F6 + a * F4) / K6
 
 

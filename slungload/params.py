@@ -2,12 +2,12 @@
 
 One definition for both sides: the SITL's world (`slungload.plant`) and the
 companion's model (`slungload.model`) each hold an instance, and they may
-differ (model mismatch studies).
+differ (model mismatch studies).  The gains derived from them for the flat
+chain (K, K6, a) are `slungload.flatness.flat_gains`.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,26 +37,6 @@ class PhysicalParams:
     def hover_thrust(self) -> float:
         """Equilibrium thrust (M + m_c) g [N]."""
         return (self.M + self.m_c) * self.g
-
-    @property
-    def K(self) -> float:
-        """F^(4) = K (theta - alpha) with K = g^2 (M + m_c) / (M l) [m/s^4/rad]."""
-        return self.g**2 * (self.M + self.m_c) / (self.M * self.l)
-
-    @property
-    def K6(self) -> float:
-        """Torque gain of the flat chain F^(6) = K6 tau - a F^(4): K6 = g^2 (M + m_c) / (M l I_theta)."""
-        return self.K / self.I_theta
-
-    @property
-    def a(self) -> float:
-        """Coefficient of the known term -a F^(4): a = g (M + m_c) / (M l) [1/s^2]."""
-        return self.g * (self.M + self.m_c) / (self.M * self.l)
-
-    @property
-    def swing_omega(self) -> float:
-        """Payload swing frequency with the vehicle attitude held, sqrt(a) [rad/s]."""
-        return math.sqrt(self.a)
 
 
 TABLE_I = PhysicalParams(M=0.5, m_c=0.2, l=0.3, g=9.8, I_theta=0.1)

@@ -19,6 +19,7 @@ from slungload.params import TABLE_I
 from slungload.plant import Plant
 
 P = TABLE_I
+K, K6, a = flatness.flat_gains(P.as_array())
 ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 
 
@@ -67,7 +68,7 @@ def test_paper_controller_is_eqs_47_and_56_with_corrected_coefficients():
     sigma = e[5] + gam[0] * e[4] + gam[1] * e[3] + gam[2] * e[2] + gam[3] * e[1] + gam[4] * e[0]
     u2 = ref[REF_F + 6] - (gam[0] * e[5] + gam[1] * e[4] + gam[2] * e[3] + gam[3] * e[2] + gam[4] * e[1]) \
         - rho1 * np.sign(sigma)
-    tau = u2 / P.K6
+    tau = u2 / K6
     assert cmd.s == pytest.approx(sz) and cmd.sigma == pytest.approx(sigma)
     assert cmd.u1 == pytest.approx(min(max(u1, 0.0), 20.0))
     assert cmd.tau == pytest.approx(tau, rel=1e-12)
@@ -97,8 +98,8 @@ def test_compensation_of_the_known_term_changes_the_torque_by_a_F4():
     ref = np.zeros(REF_SIZE)
     ref[REF_Z] = 2.0
     d_tau = mk(True).update(0, s, ref).tau - mk(False).update(0, s, ref).tau
-    F4 = P.K * (s[4] - s[6])
-    assert d_tau == pytest.approx(P.a * F4 / P.K6, rel=1e-9)
+    F4 = K * (s[4] - s[6])
+    assert d_tau == pytest.approx(a * F4 / K6, rel=1e-9)
 
 
 def test_commands_are_clipped_and_flagged():

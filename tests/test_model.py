@@ -12,6 +12,7 @@ from slungload.plant import Plant, derivatives, mechanical_energy
 from tests.symbolic import equations_of_motion
 
 P = TABLE_I
+K, K6, a = flatness.flat_gains(P.as_array())
 rng = np.random.default_rng(12345)
 
 
@@ -70,13 +71,13 @@ def test_small_swing_period_matches_the_linear_one():
         plant.step(P.hover_thrust, 0.0)
         alphas.append(plant.state[6])
         times.append(plant.t)
-    a = np.array(alphas)
+    al = np.array(alphas)
     t = np.array(times)
-    up = np.where((a[:-1] < 0) & (a[1:] >= 0))[0]
+    up = np.where((al[:-1] < 0) & (al[1:] >= 0))[0]
     # Interpolated upward zero crossings.
-    tc = t[up] - a[up] * (t[up + 1] - t[up]) / (a[up + 1] - a[up])
+    tc = t[up] - al[up] * (t[up + 1] - t[up]) / (al[up + 1] - al[up])
     period = np.mean(np.diff(tc))
-    linear = 2 * math.pi / math.sqrt(P.a)  # from A[7, 6] = -g (M + m_c) / (M l)
+    linear = 2 * math.pi / math.sqrt(a)  # from A[7, 6] = -g (M + m_c) / (M l)
     assert period == pytest.approx(linear, rel=2e-4)
 
 
@@ -108,7 +109,7 @@ def test_flat_outputs_are_z_and_x_minus_l_alpha():
     np.testing.assert_allclose(F1, (P.M + P.m_c) * np.eye(8)[2], atol=1e-12)  # eq. (26)
     direction = np.zeros(8)
     direction[0], direction[6] = 1.0, -P.l
-    np.testing.assert_allclose(F2, direction / P.K6, rtol=1e-10, atol=1e-14)  # eq. (27) with I_theta in the numerator
+    np.testing.assert_allclose(F2, direction / K6, rtol=1e-10, atol=1e-14)  # eq. (27) with I_theta in the numerator
 
 
 def test_flag_round_trips():
@@ -128,6 +129,6 @@ def test_flag_is_a_chain_of_derivatives_under_the_linear_model():
         F = flatness.flag(s, P)
         dF = flatness.flag(A @ s + B @ u, P)  # the flag map is linear, so this is d/dt F
         np.testing.assert_allclose(dF[:5], F[1:], atol=1e-10)
-        assert dF[5] == pytest.approx(P.K6 * u[1] - P.a * F[4], rel=1e-10, abs=1e-10)
+        assert dF[5] == pytest.approx(K6 * u[1] - a * F[4], rel=1e-10, abs=1e-10)
         # and the input map inverts it
         assert flatness.torque_from_flag(F[4], dF[5], P.as_array()) == pytest.approx(u[1], rel=1e-10, abs=1e-12)

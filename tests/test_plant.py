@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from slungload import model
+from slungload import flatness, model
 from slungload.params import TABLE_I, PhysicalParams
 from slungload.plant import Plant, clamp_inputs
 
@@ -51,7 +51,7 @@ def test_torque_disturbance_is_the_flat_channel():
     plant = Plant(P, 20000, 20, 1, state=[0, 0, 2, 0, 0, 0, 0, 0])
     d = 0.3
     h = 0.02
-    plant.step(P.hover_thrust, 0.0, tq=d / P.K6, duration=h)
+    plant.step(P.hover_thrust, 0.0, tq=d / flatness.flat_gains(P.as_array())[1], duration=h)
     s = plant.state
     F = s[0] - P.l * s[6]
     # Starting at rest, F(t) = d t^6 / 720 + O(t^7).

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from slungload.errors import CompanionError
+from slungload.flatness import flat_gains
+from slungload.params import PhysicalParams
 from companion.metrics import LOG_COLUMNS
 
 MAX_POINTS = 4000  # per plotted line; longer logs are shown as a min/max envelope
@@ -129,7 +131,7 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
         ax.grid(True, alpha=0.3)
     if plant:
         mt = plant["M"] + plant["m_c"]
-        k6 = plant["g"] ** 2 * mt / (plant["M"] * plant["l"] * plant["I_theta"])
+        k6 = flat_gains(PhysicalParams(**plant).as_array())[1]
         axes[1].secondary_yaxis("right", functions=(lambda f: f / mt, lambda d: d * mt)).set_ylabel("d_z [m/s^2]")
         axes[2].secondary_yaxis("right", functions=(lambda q: q * k6, lambda d: d / k6)).set_ylabel("d_x [m/s^6]")
     axes[0].set_title(f"Fig. 11: external disturbances on the body ({name})", fontsize=10)
