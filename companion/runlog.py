@@ -13,7 +13,10 @@ from companion.metrics import LOG_COLUMNS
 
 
 def write_log(path: Path, log: np.ndarray, columns=LOG_COLUMNS) -> None:
-    """CSV with a header row; full double precision for the state, blank for nan."""
+    """CSV with a header row, every value as ``%.10g`` (10 significant digits; ``nan`` for nan).
+
+    The metrics in summary.json are computed from the arrays in memory, at full precision.
+    """
     with open(path, "w") as fh:
         fh.write(",".join(columns) + "\n")
         if log.size:

@@ -18,7 +18,6 @@ Documented in docs/mavlink.md.  Two parts:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from slungload.frames import body_moment_from_tau, tau_from_body_moment
@@ -62,7 +61,3 @@ class Normalization:
     def torque(self, pitch_control: float) -> float:
         """Paper-frame torque [N m] for a normalized FRD pitch control (clipped to [-1, 1])."""
         return tau_from_body_moment(min(1.0, max(-1.0, pitch_control)) * self.tau_max)
-
-
-def finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)

@@ -139,14 +139,6 @@ class Plant:
         self.t = self._steps * self.dt
         return u1, tau
 
-    def tension(self, u1: float, fx: float = 0.0, fz: float = 0.0) -> float:
-        return float(cable_tension(self.state, u1, fx, fz, self._p))
-
-    def accelerations(self, u1: float, tau: float, fx: float = 0.0, fz: float = 0.0, tq: float = 0.0) -> np.ndarray:
-        out = np.zeros(N_STATE)
-        derivatives(self.state, u1, tau, fx, fz, tq, self._p, out)
-        return out
-
 
 def mechanical_energy(s, p: PhysicalParams) -> float:
     """Kinetic plus potential energy of vehicle and payload [J] (potential zero at z = 0)."""

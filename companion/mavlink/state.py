@@ -37,7 +37,7 @@ class Sample:
 
 @dataclass
 class StateAssembler:
-    """Feed it every message (`on_message`); ask it for the state (`latest`)."""
+    """Feed it every message (`on_message`); when `has_new_set`, `take` the state."""
 
     max_age_s: float = 0.2  # a source older than this (receive time) is stale in real time
     samples: dict = field(default_factory=dict)

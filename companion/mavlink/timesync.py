@@ -33,7 +33,3 @@ class TimeSync:
     def offset_ns(self) -> float | None:
         """Autopilot clock minus ours [ns], or None before the first reply."""
         return min(self.samples)[1] if self.samples else None
-
-    @property
-    def rtt_ns(self) -> float | None:
-        return min(self.samples)[0] if self.samples else None

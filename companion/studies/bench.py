@@ -47,7 +47,7 @@ def bench_core(args) -> int:
               f"{statistics.median(walls):.3f} s, p90 {p90:.3f} s, real-time factor "
               f"{100.0 / statistics.median(walls):.0f}x (first call incl. compile/cache {warm:.2f} s)")
     s = results["improved"]
-    hover = 0.7 * 9.8
+    hover = scn.plant.hover_thrust  # every controller above flew the same scenario
     print("\nimproved on the paper scenario:")
     ok_all = True
     for key, (limit, op, scale, label) in CORE_TARGETS.items():
