@@ -22,11 +22,19 @@ if os.environ.get("SLUNGLOAD_JIT", "1") != "0":
         _numba = None
 
 
-def njit(fn):
-    """Compile `fn` with numba when it is available and enabled, else return it."""
+def njit(fn=None, *, refcount: bool = True):
+    """Compile `fn` with numba when it is available and enabled, else return it.
+
+    ``@njit(refcount=False)`` is for kernels that create no arrays: numba then counts no references to the
+    arrays they take (its ``_nrt`` flag), which otherwise costs two atomic operations per array argument
+    whenever such a kernel calls a helper that LLVM does not inline.
+    """
+    if fn is None:
+        return lambda f: njit(f, refcount=refcount)
     if ENABLED:
         # fastmath stays off: IEEE semantics keep the JIT and Python paths equal.
-        return _numba.njit(cache=True, fastmath=False, error_model="numpy")(fn)
+        flags = {} if refcount else {"_nrt": False}
+        return _numba.njit(cache=True, fastmath=False, error_model="numpy", **flags)(fn)
     return fn
 
 
