@@ -95,7 +95,8 @@ def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray) -> np.
             sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
         sig = np.where(active, sig, 0.0)
         if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
-            # tau = d_x / K6, with K6 = K / I_theta evaluated in this order since the first shipped results.
+            # tau = d_x / K6, K6 rounded as K / I_theta: the shipped results were computed so (flat_gains' K6
+            # differs from it in the last bit for Table I).
             out[:, 2] += sig / (flatness.flat_gains(plant.as_array())[0] / plant.I_theta)
         elif d.channel == "d_z":  # the paper's altitude channel, as a vertical force on the body
             out[:, 1] += plant.total_mass * sig
