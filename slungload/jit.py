@@ -34,8 +34,12 @@ def njit(fn=None, *, refcount: bool = True):
         return lambda f: njit(f, refcount=refcount)
     if ENABLED:
         # fastmath stays off: IEEE semantics keep the JIT and Python paths equal.
-        flags = {} if refcount else {"_nrt": False}
-        return _numba.njit(cache=True, fastmath=False, error_model="numpy", **flags)(fn)
+        if not refcount:
+            try:
+                return _numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)(fn)
+            except (KeyError, TypeError):  # a private flag: a numba without it compiles the same code counting
+                pass
+        return _numba.njit(cache=True, fastmath=False, error_model="numpy")(fn)
     return fn
 
 
