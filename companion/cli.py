@@ -16,11 +16,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="companion", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    from companion import mission
+    from companion import config_show, mission
     from companion.ground import monitor, report, router
     from companion.studies import bench, demo, results, simulate
 
     mission.add_parser(sub)
+    config_show.add_parser(sub)
     demo.add_parser(sub)
     simulate.add_parser(sub)
     report.add_parser(sub)

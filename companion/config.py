@@ -1,8 +1,13 @@
 """The companion's configuration: the shared world (`slungload.scenario`) plus the controller.
 
-A bad config fails before anything runs, with a message that names the key
-(`slungload.errors.ConfigError`).  The schema, with units, is documented in
-docs/configuration.md and in the shipped files under configs/.
+A scenario file is read, resolved (`extends`, overrides) and validated as a
+whole by `slungload.io.config` against `slungload.io.schema`; a bad config fails
+before anything runs, with a message that names the key
+(`slungload.errors.ConfigError`).  Here the controller is designed from its
+table: surfaces from gains or poles (refused if not Hurwitz), and the tables
+of every type present are designed too, so switching `controller.type` never
+meets a bad table late.  The schema, with units, is in docs/configuration.md
+and `companion config show`.
 """
 
 from __future__ import annotations
@@ -10,18 +15,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from slungload.io.config import MISSING, Section, read_document
 from slungload.errors import ConfigError
-from slungload.scenario import World, parse_world
-from slungload.io.telemetry import parse_section as parse_telemetry
+from slungload.io import config as scenario_files
+from slungload.scenario import World
 
 from companion.controllers import (
     Channel, Controller, LqrController, LqrSettings, SlidingModeController, SlidingModeSettings, paper_settings,
 )
 from companion.controllers.gains import surface_coefficients
-from companion.controllers.sliding import SWITCHING
-
-CONTROLLER_TYPES = ("paper", "improved", "lqr")
 
 
 @dataclass(frozen=True)
@@ -37,8 +38,9 @@ class Scenario(World):
     """The world plus the controller that flies it."""
 
     controller: ControllerSpec = None
-    raw: dict = field(repr=False, default_factory=dict)  # the document as read
+    raw: dict = field(repr=False, default_factory=dict)  # the document after extends and overrides
     settings: dict = field(repr=False, default_factory=dict)  # validated companion sections: mavlink, mission, ...
+    config: object = field(repr=False, default=None)  # the validated slungload.io.schema.ScenarioConfig
 
     def build_controller(self) -> Controller:
         c = self.controller
@@ -48,94 +50,69 @@ class Scenario(World):
                                      name=c.type)
 
 
-def _channel(sec: Section, order: int) -> Channel:
-    integral = sec.boolean("integral", False)
-    surface = surface_coefficients(sec.data, "gains", "poles", order + int(integral), sec.path)
-    sec.raw("gains", None), sec.raw("poles", None)
-    switching = sec.string("switching", choices=tuple(SWITCHING))
-    ch = Channel(
-        surface=tuple(surface), integral=integral, switching=switching,
-        rho=sec.number("rho", 0.0 if switching == "super_twisting" else MISSING, nonneg=True),
-        phi=sec.number("phi", 1.0 if switching != "boundary" else MISSING, positive=True),
-        k1=sec.number("k1", 0.0 if switching != "super_twisting" else MISSING, nonneg=True),
-        k2=sec.number("k2", 0.0 if switching != "super_twisting" else MISSING, nonneg=True),
-        q=sec.number("q", 0.0, nonneg=True),
-        compensate=sec.boolean("compensate", True),
-        **({"observer": sec.number("observer", 0.0, nonneg=True)} if order == 5 else {}),
-    )
-    sec.done()
-    return ch
+def _surface(table, gains: str, poles: str, order: int, key: str):
+    given = {k: getattr(table, k) for k in (gains, poles) if getattr(table, k) is not None}
+    return surface_coefficients(given, gains, poles, order, key)
 
 
-def _controller_table(sub: Section, ctype: str) -> dict:
+def _channel(ch, order: int, key: str) -> Channel:
+    surface = _surface(ch, "gains", "poles", order + int(ch.integral), key)
+    return Channel(surface=tuple(surface), integral=ch.integral, switching=ch.switching, rho=ch.rho, phi=ch.phi,
+                   k1=ch.k1, k2=ch.k2, q=ch.q, compensate=ch.compensate,
+                   **({"observer": ch.observer} if order == 5 else {}))
+
+
+def _design(ctype: str, table) -> dict:
+    key = f"controller.{ctype}"
     if ctype == "paper":
-        lam = sub.number("lambda", positive=True)
-        gammas = surface_coefficients(sub.data, "sigma_gains", "sigma_poles", 5, sub.path)
-        sub.raw("sigma_gains", None), sub.raw("sigma_poles", None)
-        out = {"sliding": paper_settings(lam, sub.number("rho", positive=True), sub.number("rho1", positive=True),
-                                         gammas)}
-    elif ctype == "improved":
-        out = {"sliding": SlidingModeSettings(altitude=_channel(sub.table("altitude"), 1),
-                                              flat=_channel(sub.table("flat"), 5))}
-    else:
-        out = {"lqr": LqrSettings(q=tuple(sub.numbers("q", 10)), r=tuple(sub.numbers("r", 2)))}
-    sub.done()
-    return out
+        gammas = _surface(table, "sigma_gains", "sigma_poles", 5, key)
+        return {"sliding": paper_settings(table.lambda_, table.rho, table.rho1, gammas)}
+    if ctype == "improved":
+        return {"sliding": SlidingModeSettings(altitude=_channel(table.altitude, 1, f"{key}.altitude"),
+                                               flat=_channel(table.flat, 5, f"{key}.flat"))}
+    return {"lqr": LqrSettings(q=tuple(table.q), r=tuple(table.r))}
 
 
-def parse_controller(sec: Section, plant_rate: float) -> ControllerSpec:
-    ctype = sec.string("type", choices=CONTROLLER_TYPES)
-    rate = sec.number("rate_hz", positive=True)
-    ratio = plant_rate / rate
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise ConfigError(sec.key("rate_hz"),
-                          f"controller rate {rate:g} Hz must divide the plant rate {plant_rate:g} Hz")
-    # Tables for the other types may stay in the file (users switch `type`); they are validated too.
+def controller_spec(c) -> ControllerSpec:
+    """Design the controller of a validated [controller] (and check the tables of the other types)."""
     spec = {}
-    for other in CONTROLLER_TYPES:
-        sub = sec.table(other, required=other == ctype)
-        if sub is not None:
-            table = _controller_table(sub, other)
-            if other == ctype:
-                spec = table
-    sec.done()
-    return ControllerSpec(type=ctype, rate_hz=rate, **spec)
+    for ctype in ("paper", "improved", "lqr"):
+        table = getattr(c, ctype)
+        if table is not None:
+            designed = _design(ctype, table)
+            if ctype == c.type:
+                spec = designed
+    return ControllerSpec(type=c.type, rate_hz=c.rate_hz, **spec)
 
 
-def _mavlink_sections() -> dict:
-    from companion.mavlink.settings import parse_mavlink, parse_mission
-
-    return {"mavlink": parse_mavlink, "mission": parse_mission}
-
-
-# Sections the companion owns besides [controller]: name -> validator(Section) returning its settings.
-OTHER_SECTIONS: dict[str, object] = {"telemetry": parse_telemetry}
+def build(resolved: scenario_files.Resolved) -> Scenario:
+    """The scenario of a validated file."""
+    cfg = resolved.config
+    world = scenario_files.world(resolved)
+    settings = {"mavlink": cfg.mavlink, "mission": cfg.mission, "telemetry": cfg.telemetry.build()}
+    return Scenario(**world.__dict__, controller=controller_spec(cfg.controller), raw=resolved.document,
+                    settings=settings, config=cfg)
 
 
 def parse(data: dict, path: str = "<config>") -> Scenario:
-    """Validate a parsed TOML document and build the scenario."""
-    world = parse_world(data, path)
-    top = Section(data, "")
-    controller = parse_controller(top.table("controller"), world.plant_rate_hz)
-    settings = {}
-    for sect, validate in {**_mavlink_sections(), **OTHER_SECTIONS}.items():
-        settings[sect] = validate(Section(data.get(sect, {}), sect))
-    return Scenario(**world.__dict__, controller=controller, raw=data, settings=settings)
+    """Validate a parsed TOML document (without `extends`) and build the scenario."""
+    return build(scenario_files.Resolved(path, data, scenario_files.validate(data, path)))
 
 
-def load(path: str | Path, controller: str | None = None) -> Scenario:
-    """Read and validate a TOML config file, optionally flown by another controller type.
-
-    With `controller`, its `[controller.<type>]` table must be in the file.
-    """
+def load(path: str | Path, controller: str | None = None, overrides=None) -> Scenario:
+    """Read and validate a scenario (a path or a shipped name) with `overrides`, optionally flown by another
+    controller type (an override of controller.type; its `[controller.<type>]` table must be in the file)."""
+    resolved = scenario_files.load(path, overrides)
+    scn = build(resolved)
     if controller is None:
-        return parse(read_document(path), str(path))
-    scn = parse(read_document(path), str(path))  # validate the file as it is first
-    data = read_document(path)
-    data["controller"]["type"] = controller
-    if controller not in data["controller"]:
+        return scn
+    if not isinstance(resolved.document.get("controller"), dict) or controller not in resolved.document["controller"]:
         raise ConfigError(f"controller.{controller}", f"--controller {controller} needs a [controller.{controller}] "
-                                                      f"table in {path}")
-    out = parse(data, str(path))
+                                                      f"table in {resolved.path}")
+    out = build(scenario_files.load(resolved.path, [*_pairs(overrides), ("controller.type", controller)]))
     out.name = f"{scn.name}-{controller}" if controller != scn.controller.type else scn.name
     return out
+
+
+def _pairs(overrides) -> list:
+    return list(overrides.items()) if isinstance(overrides, dict) else list(overrides or ())

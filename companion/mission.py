@@ -17,6 +17,7 @@ from pathlib import Path
 from slungload.io import affinity
 from slungload.contract import PAYLOAD_NAME  # noqa: F401  (the contract the state comes from)
 from slungload.errors import CompanionError, ConfigError
+from slungload.io.config import add_set_argument
 from slungload.io.link import mavlink, open_link, parse_endpoint
 from slungload.references import GridReference
 
@@ -109,7 +110,7 @@ def take_off(session: Session, altitude: float, mission, hold_thrust) -> None:
 def run(args) -> int:
     from companion.config import load as load_scenario
 
-    scn = load_scenario(args.config)
+    scn = load_scenario(args.config, overrides=args.overrides)
     ms = scn.settings["mavlink"]
     mission = scn.settings["mission"]
     setpoint = args.setpoint or ms.setpoint
@@ -299,7 +300,8 @@ def add_parser(sub) -> None:
     r.add_argument("--connect", required=True, help="endpoint: udpout:127.0.0.1:14540, tcp:127.0.0.1:5760, "
                                                     "udpin:127.0.0.1:14550, or a serial device")
     r.add_argument("--baud", type=int, default=921600, help="serial baud rate (default 921600)")
-    r.add_argument("--config", required=True)
+    r.add_argument("--config", required=True, help="scenario: a shipped name (paper, demo, ...) or a TOML file")
+    add_set_argument(r)
     r.add_argument("--setpoint", choices=tuple(ADAPTERS), help="override mavlink.setpoint")
     r.add_argument("--autopilot", choices=("auto", "px4", "ardupilot"), default="auto")
     r.add_argument("--arm", action="store_true", help="arm and take off when the vehicle is on the ground")

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl.config import STATE_STREAMS
+from slungload.io.schema import STATE_STREAMS
 from sitl.params import INT8, INT16, INT32, REAL32, Param, ParamTable
 from sitl.vehicle import SEV_CRITICAL, SEV_ERROR, SEV_NOTICE, SEV_WARNING, Vehicle
 from slungload import frames

@@ -1,8 +1,8 @@
 """`sitl`: run the autopilot stand-in on a scenario config (docs/sitl.md).
 
-    sitl --config configs/paper.toml --mavlink udpout:127.0.0.1:14540 [--mavlink tcpin:127.0.0.1:5760 ...]
-         [--baud N] [--personality px4|ardupilot] [--clock lockstep|realtime] [--speed X] [--rate HZ]
-         [--sysid N] [--log DIR] [--allow-remote]
+    sitl --config paper|path/to/scenario.toml --mavlink udpout:127.0.0.1:14540 [--mavlink tcpin:127.0.0.1:5760 ...]
+         [--set KEY=VALUE ...] [--baud N] [--personality px4|ardupilot] [--clock lockstep|realtime] [--speed X]
+         [--rate HZ] [--sysid N] [--log DIR] [--allow-remote]
 
 Expected failures (bad config, bad endpoint, port in use) print one line and
 exit non-zero (2 for bad input, 1 for the rest); never a traceback.
@@ -14,23 +14,26 @@ import argparse
 import sys
 
 from slungload.io import affinity, telemetry
+from slungload.io.config import add_set_argument
 from slungload.errors import CompanionError, ConfigError
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="sitl", description="Pure-Python SITL of a slung-load quadrotor that "
                                  "speaks MAVLink 2 like PX4 or ArduPilot.")
-    ap.add_argument("--config", required=True, help="scenario TOML (world sections + [sitl])")
+    ap.add_argument("--config", required=True, help="scenario: a shipped name (paper, demo, ...) or a TOML file; "
+                    "the whole file is validated, [sitl] configures this program")
+    add_set_argument(ap)
     ap.add_argument("--mavlink", action="append", required=True, metavar="ENDPOINT",
                     help="udpout:HOST:PORT, udpin:HOST:PORT, tcpin:HOST:PORT, tcp:HOST:PORT or a serial device; "
                          "repeat for several links")
     ap.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
-    ap.add_argument("--personality", choices=("px4", "ardupilot"), help="override [sitl].personality")
+    ap.add_argument("--personality", choices=("px4", "ardupilot"), help="override sitl.personality (same as "
+                    "--set sitl.personality=...)")
     ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--speed", type=float, help="real-time speed factor (realtime clock only; default 1)")
     ap.add_argument("--rate", type=float, metavar="HZ",
-                    help="lockstep/controller rate; default [sitl].lockstep_rate_hz, else [controller].rate_hz, "
-                         "else 250")
+                    help="lockstep/controller rate; default sitl.lockstep_rate_hz, else controller.rate_hz")
     ap.add_argument("--sysid", type=int, help="MAVLink system id (default [sitl].sysid, 1)")
     ap.add_argument("--log", metavar="DIR", help="write truth.csv, link<i>.tlog, events.txt, status.json")
     ap.add_argument("--allow-remote", action="store_true",
@@ -52,15 +55,13 @@ def main(argv=None) -> int:
 
 
 def _run(args) -> int:
+    from slungload.io.schema import check_rate
     from sitl import config
     from sitl.server import Server
 
-    cfg = config.load(args.config)
+    overrides = [*args.overrides, *([("sitl.personality", args.personality)] if args.personality else [])]
+    cfg = config.load(args.config, overrides)
     s = cfg.settings
-    if args.personality:
-        s.personality = args.personality
-        if "streams_at_boot" not in ((_sitl_table(args.config)) or {}):
-            s.streams_at_boot = s.personality == "px4"
     if args.sysid is not None:
         if not 1 <= args.sysid <= 255:
             raise ConfigError("--sysid", f"must be in 1..255, got {args.sysid}")
@@ -70,7 +71,7 @@ def _run(args) -> int:
         if not (args.rate > 0 and args.rate < float("inf")):
             raise ConfigError("--rate", f"must be positive, got {args.rate}")
         rate = args.rate
-    config.check_rate(rate, cfg.world.plant_rate_hz, "--rate" if args.rate is not None else "sitl.lockstep_rate_hz")
+    check_rate(rate, cfg.world.plant_rate_hz, "--rate" if args.rate is not None else "sitl.lockstep_rate_hz")
     if args.speed is not None:
         if args.clock != "realtime":
             raise ConfigError("--speed", "applies to --clock realtime only")
@@ -94,13 +95,6 @@ def _run(args) -> int:
           flush=True)
     server.run()
     return 0
-
-
-def _sitl_table(path):
-    from slungload.io.config import read_document
-
-    data = read_document(path)
-    return data.get("sitl") if isinstance(data.get("sitl"), dict) else None
 
 
 if __name__ == "__main__":

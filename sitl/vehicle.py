@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from sitl.config import SitlSettings, check_rate
+from slungload.io.schema import SitlSettings, check_rate
 from sitl.control import ATTITUDE, DIRECT, RATE, PositionController, advance
 from sitl.personality import PERSONALITIES, Mode
 from slungload.plant import Plant, accel_and_tension, cable_tension

@@ -3,24 +3,21 @@
 What the world needs from a config: the plant's parameters and limits (which
 default to the controller's model in [vehicle], and may differ: model
 mismatch), its integration rate, the references (to start on them), the
-initial state, the disturbances as physical inputs, and the duration.
+initial state, the disturbances as physical inputs, and the duration.  The
+config files are read and validated in `slungload.io.config`, which builds
+the `World`; nothing here reads a file.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from slungload import flatness
-from slungload.io.config import MISSING, Section, check_top_level, read_document
-from slungload.errors import ConfigError
 from slungload.params import PhysicalParams
-from slungload.references import REF_F, REF_Z, Hold, Reference, Signal, Sinusoid, Transport
-
-PARAM_KEYS = ("M", "m_c", "l", "g", "I_theta")
+from slungload.references import REF_F, REF_Z, Reference
 
 
 @dataclass(frozen=True)
@@ -101,94 +98,3 @@ def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray) -> np.
         else:
             out[:, {"fx": 0, "fz": 1, "tau": 2}[d.channel]] += sig
     return out
-
-
-def _params(sec: Section, base: PhysicalParams | None) -> PhysicalParams:
-    vals = {}
-    for k in PARAM_KEYS:
-        default = MISSING if base is None else getattr(base, k)
-        vals[k] = sec.number(k, default, positive=True)
-    return PhysicalParams(**vals)
-
-
-def _limits(sec: Section, base: Limits | None) -> Limits:
-    return Limits(
-        u1_max=sec.number("u1_max", MISSING if base is None else base.u1_max, positive=True),
-        tau_max=sec.number("tau_max", MISSING if base is None else base.tau_max, positive=True),
-    )
-
-
-def _signal(sec: Section) -> Signal:
-    kind = sec.string("kind", choices=("sinusoid", "hold", "transport"))
-    if kind == "sinusoid":
-        sig = Sinusoid(offset=sec.number("offset", 0.0), amplitude=sec.number("amplitude"),
-                       period=sec.number("period", positive=True), phase=sec.number("phase", 0.0))
-    elif kind == "hold":
-        sig = Hold(value=sec.number("value"))
-    else:
-        sig = Transport(start=sec.number("start"), end=sec.number("end"), t_start=sec.number("t_start", nonneg=True),
-                        duration=sec.number("duration", positive=True))
-    sec.done()
-    return sig
-
-
-def _disturbance(sec: Section) -> Disturbance:
-    channel = sec.string("channel", choices=("d_x", "d_z", "fx", "fz", "tau"))
-    kind = sec.string("kind", choices=("uniform", "constant", "gust"))
-    start = sec.number("start", 0.0, nonneg=True)
-    stop = sec.number("stop", math.inf)
-    if stop <= start:
-        raise ConfigError(sec.key("stop"), f"must be after start ({start} s)")
-    kw = {}
-    if kind == "uniform":
-        kw["low"] = sec.number("low")
-        kw["high"] = sec.number("high")
-        if kw["high"] < kw["low"]:
-            raise ConfigError(sec.key("high"), "must be >= low")
-        kw["hold"] = sec.number("hold", positive=True)
-        kw["seed"] = sec.integer("seed", lo=0)
-    else:
-        kw["value"] = sec.number("value")
-        if kind == "gust":
-            kw["duration"] = sec.number("duration", positive=True)
-    sec.done()
-    return Disturbance(channel=channel, kind=kind, start=start, stop=stop, **kw)
-
-
-def parse_world(data: dict, path: str = "<config>") -> World:
-    """Validate the world's sections of a scenario document (and that no top-level key is unknown)."""
-    check_top_level(data)
-    top = Section(data, "")
-    name = top.string("name", Path(path).stem)
-    vsec = top.table("vehicle")
-    model = _params(vsec, None)
-    limits = _limits(vsec, None)
-    vsec.done()
-
-    psec = top.table("plant", required=False) or Section({}, "plant")
-    plant = _params(psec, model)
-    plant_limits = _limits(psec, limits)
-    plant_rate = psec.number("rate_hz", 2000.0, positive=True)
-    psec.done()
-
-    rsec = top.table("reference")
-    reference = Reference(F=_signal(rsec.table("F")), z=_signal(rsec.table("z")))
-    rsec.done()
-
-    isec = top.table("initial", required=False) or Section({}, "initial")
-    mode = isec.string("mode", "on_reference", choices=("on_reference", "state"))
-    given = np.array(isec.numbers("state", 8)) if mode == "state" else None
-    isec.done()
-
-    disturbances = [_disturbance(d) for d in top.tables("disturbance")]
-
-    ssec = top.table("simulation", required=False) or Section({}, "simulation")
-    duration = ssec.number("duration", 100.0, positive=True)
-    ssec.done()
-    return World(path=path, name=name, model=model, limits=limits, plant=plant, plant_limits=plant_limits,
-                 plant_rate_hz=plant_rate, reference=reference, initial_mode=mode, initial_state_given=given,
-                 disturbances=disturbances, duration=duration)
-
-
-def load_world(path: str | Path) -> World:
-    return parse_world(read_document(path), str(path))

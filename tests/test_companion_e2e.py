@@ -38,13 +38,10 @@ def flight_log(run_dir: Path) -> np.ndarray:
     return np.loadtxt(run_dir / "log.csv", delimiter=",", skiprows=1, ndmin=2)
 
 
-def config_with(tmp_path: Path, base: str, extra: str = "", replace: dict | None = None) -> Path:
-    text = (CONFIGS / f"{base}.toml").read_text()
-    for old, new in (replace or {}).items():
-        assert old in text, old
-        text = text.replace(old, new)
+def config_with(tmp_path: Path, base: str, extra: str = "") -> Path:
+    """The shipped scenario `base` with the TOML tables of `extra` on top (through `extends`)."""
     p = tmp_path / f"{base}-test.toml"
-    p.write_text(text + "\n" + extra)
+    p.write_text(f'extends = "{base}"\nname = "{base}"\n{extra}')
     return p
 
 
@@ -93,8 +90,8 @@ ARDUPILOT = '\n[sitl.hold]\nguid_options = 8\n'
 @pytest.mark.parametrize("setpoint,personality", [("actuator", "px4"), ("rates", "px4"), ("attitude", "px4"),
                                                   ("rates", "ardupilot"), ("attitude", "ardupilot")])
 def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp_path, setpoint, personality):
-    cfg = config_with(tmp_path, "demo", ARDUPILOT if personality == "ardupilot" else "",
-                      {'personality = "px4"': f'personality = "{personality}"'})
+    cfg = config_with(tmp_path, "demo", f'[sitl]\npersonality = "{personality}"\n'
+                      + (ARDUPILOT if personality == "ardupilot" else ""))
     r = fly(cfg, tmp_path / "run", "--setpoint", setpoint, "--duration", "12")
     assert r.returncode == 0, r.stderr
     s = summary(tmp_path / "run")
@@ -106,7 +103,7 @@ def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp
 
 
 def test_ardupilot_without_thrust_option_is_refused(tmp_path):
-    cfg = config_with(tmp_path, "demo", "", {'personality = "px4"': 'personality = "ardupilot"'})
+    cfg = config_with(tmp_path, "demo", '[sitl]\npersonality = "ardupilot"\n')
     r = fly(cfg, tmp_path / "run", "--setpoint", "rates", "--duration", "2")
     assert r.returncode == 1
     assert "GUID_OPTIONS" in r.stderr and "Traceback" not in r.stderr

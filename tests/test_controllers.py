@@ -1,7 +1,5 @@
 """Controllers: the paper's laws as published (corrected), the improved options, LQR, gains, closed loop."""
 
-import tomllib
-
 import numpy as np
 import pytest
 
@@ -19,18 +17,10 @@ from slungload.params import TABLE_I
 from slungload.plant import Plant
 
 P = TABLE_I
-ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 
 
 def load(name, **override):
-    data = tomllib.loads((ROOT / "configs" / f"{name}.toml").read_text())
-    for path, value in override.items():
-        node = data
-        keys = path.split("__")
-        for k in keys[:-1]:
-            node = node[k]
-        node[keys[-1]] = value
-    return config.parse(data, f"{name}.toml")
+    return config.load(name, overrides={path.replace("__", "."): value for path, value in override.items()})
 
 
 def test_poles_give_the_paper_gains():

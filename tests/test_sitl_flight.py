@@ -13,7 +13,7 @@ from slungload import frames
 from slungload.contract import Normalization
 from slungload.io.link import mavlink as m
 from slungload.params import TABLE_I
-from slungload.scenario import load_world
+from sitl.config import load as load_sitl
 
 STATE_IDS = (32, 30, 31, 105, 250)
 NORM = Normalization(u1_max=20.0, tau_max=1.0)
@@ -110,7 +110,7 @@ def test_lockstep_is_deterministic(run):
 def test_airborne_start_holds_the_world_until_offboard(run):
     c, p, log = run(airborne(), log=True)
     every_step(c)
-    s0 = load_world("configs/paper.toml").initial_state()
+    s0 = load_sitl("paper").world.initial_state()
     law = hover_law()
     first = c.lockstep(1, law)
     held = c.lockstep(200, law)  # setpoints in AUTO.LOITER: ignored, the autopilot clock runs, the world does not

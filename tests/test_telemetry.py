@@ -6,7 +6,6 @@ import ast
 import json
 import math
 import re
-import tomllib
 from dataclasses import fields
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from companion.controllers.base import Command
 from companion.ground.monitor import Board, Style, bar, render, sparkline
 from companion.ground.recording import convert
 from companion.telemetry import LoopTiming, TelemetryPublisher
-from slungload.io.config import Section
+from slungload.io.config import Section, read_document
 from slungload.errors import ConfigError
 from slungload.references import REF_SIZE
 from slungload.io.telemetry import (
@@ -94,7 +93,7 @@ def test_non_loopback_endpoints_need_the_explicit_switch():
 
 
 def test_the_companion_config_validates_the_telemetry_section():
-    data = tomllib.loads((ROOT / "configs" / "improved.toml").read_text())
+    data = read_document("improved")
     assert companion_config.parse(dict(data)).settings["telemetry"] == TelemetryConfig()
     data["telemetry"] = {"mode": "multicast"}
     with pytest.raises(ConfigError) as exc:

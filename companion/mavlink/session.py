@@ -20,7 +20,7 @@ from slungload.io.dialect import mavlink  # noqa: E402
 from slungload.errors import CompanionError  # noqa: E402
 from slungload.io.link import InputWaiter  # noqa: E402
 
-from companion.mavlink.settings import MavlinkSettings  # noqa: E402
+from slungload.io.schema import MavlinkSettings  # noqa: E402
 from companion.mavlink.state import StateAssembler  # noqa: E402
 from companion.mavlink.timesync import TimeSync  # noqa: E402
 

@@ -30,12 +30,10 @@ def _pct(values, q) -> float:
 
 
 def _config_at(rate_hz: float, tmp: Path) -> Path:
-    """configs/demo.toml with the controller and lockstep rates changed."""
-    text = shipped_config("demo").read_text()
-    text = text.replace("rate_hz = 500.0             # control rate", f"rate_hz = {rate_hz:.1f}             # control rate")
-    text = text.replace("lockstep_rate_hz = 500.0", f"lockstep_rate_hz = {rate_hz:.1f}")
+    """The shipped demo with the controller and lockstep rates changed (a file that extends it)."""
     path = tmp / f"demo-{rate_hz:g}.toml"
-    path.write_text(text)
+    path.write_text(f'extends = "demo"\nname = "demo"\n[controller]\nrate_hz = {float(rate_hz)!r}\n'
+                    f'[sitl]\nlockstep_rate_hz = {float(rate_hz)!r}\n')
     return path
 
 

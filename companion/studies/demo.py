@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from companion.argtypes import positive_seconds
-from companion.paths import shipped_config
+from slungload.io.config import add_set_argument, write_resolved
 
 SITL_START_TIMEOUT_S = 20.0
 
@@ -115,7 +115,7 @@ def run(args) -> int:
     from companion.config import load as load_scenario
     from companion.metrics import print_key_metrics
 
-    config = Path(args.config) if args.config else shipped_config("demo")
+    config = write_resolved(args.config or "demo", args.overrides, Path(args.out) / "scenario.toml")  # both sides fly it
     scn = load_scenario(str(config))  # fail on a bad config before starting anything
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -132,7 +132,7 @@ def run(args) -> int:
         sitl = start_sitl(config, port, args.realtime, out / "sitl", placement, telemetry=not args.no_telemetry)
         flight = argparse.Namespace(connect=f"udpout:127.0.0.1:{port}", baud=115200, config=str(config), setpoint=None,
                                     autopilot="auto", arm=False, duration=args.duration, log=str(out),
-                                    lockstep=not args.realtime, no_telemetry=args.no_telemetry,
+                                    lockstep=not args.realtime, no_telemetry=args.no_telemetry, overrides=[],
                                     pin_cpu=placement.control_cpu if placement else None,
                                     busy_poll=placement.busy_poll if placement else False)
         code = runner.run(flight)
@@ -172,4 +172,5 @@ def add_parser(sub) -> None:
     d.add_argument("--duration", type=positive_seconds, help="flight length [s] (default: the scenario's, 100 s)")
     d.add_argument("--no-telemetry", action="store_true", help="no zenoh router, no telemetry")
     d.add_argument("--config", help=argparse.SUPPRESS)  # another scenario, for development
+    add_set_argument(d)
     d.set_defaults(func=run)

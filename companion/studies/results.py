@@ -6,9 +6,11 @@ simulator here; rerun the command after changing a controller or a config.
 
 from __future__ import annotations
 
+import json
 import sys
-import tomllib
 from pathlib import Path
+
+from slungload.io.config import read_document
 
 from companion.paths import CONFIGS, DOCS
 
@@ -16,11 +18,11 @@ CONTROLLERS = ("paper", "improved", "lqr")
 
 
 def _scenario_key(path: Path) -> str:
-    """Configs that differ only in controller.type (and name) describe the same scenario."""
-    data = tomllib.loads(path.read_text())
+    """Configs that differ only in controller.type (and name) once resolved (extends) describe the same scenario."""
+    data = read_document(path)
     data.pop("name", None)
     data["controller"].pop("type", None)
-    return repr(sorted(data.items(), key=lambda kv: kv[0]))
+    return json.dumps(data, sort_keys=True)
 
 
 def _mm(v):
@@ -75,7 +77,7 @@ def generate(out: Path = DOCS / "results.md") -> Path:
         table[scenario] = {c: r.summary for c, r in runs.items()}
         fig_path = fig_dir / f"{scenario}.png"
         _fig(runs, f"{scenario}: paper vs improved vs lqr", fig_path)
-        first = tomllib.loads(main.read_text())
+        first = read_document(main)  # resolved: a file that extends another states only what differs
         header = []
         for line in main.read_text().splitlines():
             if not line.startswith("#"):

@@ -155,7 +155,7 @@ def cmd_simulate(args) -> int:
     from companion.metrics import print_key_metrics
     from companion.runlog import params_dict, write_log, write_summary
 
-    scn = config.load(args.config, args.controller)
+    scn = config.load(args.config, args.controller, args.overrides)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     duration = args.duration if args.duration is not None else scn.duration
@@ -176,9 +176,11 @@ def cmd_simulate(args) -> int:
 
 def add_parser(sub) -> None:
     from companion.argtypes import positive_seconds
+    from slungload.io.config import add_set_argument
 
     s = sub.add_parser("simulate", help="run the closed loop offline (in-process, no MAVLink)")
-    s.add_argument("--config", required=True, help="scenario TOML (see configs/)")
+    s.add_argument("--config", required=True, help="scenario: a shipped name (paper, demo, ...) or a TOML file")
+    add_set_argument(s)
     s.add_argument("--out", required=True, help="output directory")
     s.add_argument("--duration", type=positive_seconds, help="override simulation.duration [s]")
     s.add_argument("--controller", choices=("paper", "improved", "lqr"), help="override controller.type")

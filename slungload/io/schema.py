@@ -1,0 +1,552 @@
+"""The scenario schema: every section of a scenario file defined once, with its types, units, bounds and defaults.
+
+One pydantic model per table (`ScenarioConfig` is the whole file).  Every
+program validates the whole file with it, whichever sections it uses, so a
+typo in [controller] stops the SITL as it stops the companion.  Strict types:
+a number is never a string or a boolean; NaN and infinities are refused
+everywhere.  Each leaf carries its unit and meaning (`unit()`, the field's
+description), which `companion config show` prints.
+
+Cross-field rules are checked here too (a controller or lockstep rate must
+divide the plant rate, exactly one of gains or poles, ...); they raise
+`FieldError` so the message names the key.  What needs the controller design
+(Hurwitz surfaces, the LQR gain) is checked by the companion when it builds
+the controller (`companion.config`).  `slungload.io.config` reads the files and
+turns a validation error into one `ConfigError` line.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, ClassVar, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from slungload.io import telemetry as _telemetry
+from slungload.errors import ConfigError
+
+# Streamed messages and their [sitl.streams] keys; the state set is sent in this order, PAYLOAD last.
+STATE_STREAMS = ("local_position_ned", "attitude", "attitude_quaternion", "highres_imu", "payload")
+
+
+class FieldError(ValueError):
+    """A cross-field rule broken at `field` (a key relative to the model that raises it, dots allowed)."""
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        super().__init__(message)
+
+
+def check_rate(rate_hz: float, plant_rate_hz: float, key: str) -> int:
+    """Plant steps per period of `rate_hz`; the period must be a whole number of plant steps."""
+    n = plant_rate_hz / rate_hz
+    if round(n) < 1 or abs(n - round(n)) > 1e-9 * n:
+        raise ConfigError(key, f"must divide plant.rate_hz ({plant_rate_hz:g} Hz), got {rate_hz:g} Hz")
+    return int(round(n))
+
+
+def _divides(rate_hz: float, plant_rate_hz: float, key: str) -> None:
+    try:
+        check_rate(rate_hz, plant_rate_hz, key)
+    except ConfigError as exc:
+        raise FieldError(key, str(exc).split(": ", 1)[1]) from None
+
+
+def num(default: Any = ..., unit: str = "", doc: str = "", **bounds) -> Any:
+    """A field with its unit and meaning (shown by `companion config show`) and its bounds (gt, ge, le, ...)."""
+    return Field(default, description=doc, json_schema_extra={"unit": unit}, **bounds)
+
+
+def unit(model: type[BaseModel], name: str) -> str:
+    extra = model.model_fields[name].json_schema_extra
+    return extra.get("unit", "") if isinstance(extra, dict) else ""
+
+
+class Table(BaseModel):
+    """A TOML table: strict types, unknown keys refused, finite numbers only."""
+
+    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False, populate_by_name=True)
+
+
+# ------------------------------------------------------------------------------------------------- the world
+
+class Vehicle(Table):
+    """[vehicle]: the controller's model of the vehicle (Table I for the paper)."""
+
+    M: float = num(unit="kg", doc="quadrotor mass", gt=0)
+    m_c: float = num(unit="kg", doc="payload mass", gt=0)
+    l: float = num(unit="m", doc="cable length", gt=0)  # noqa: E741  (the paper's name)
+    g: float = num(unit="m/s^2", doc="gravity", gt=0)
+    I_theta: float = num(unit="kg m^2", doc="pitch inertia", gt=0)
+    u1_max: float = num(unit="N", doc="maximum total thrust (the controller clips to [0, u1_max])", gt=0)
+    tau_max: float = num(unit="N m", doc="maximum |pitch torque|", gt=0)
+
+
+class Plant(Table):
+    """[plant]: the simulated world; keys left out take the [vehicle] values (set them for model mismatch)."""
+
+    M: float | None = num(None, "kg", "quadrotor mass (default vehicle.M)", gt=0)
+    m_c: float | None = num(None, "kg", "payload mass (default vehicle.m_c)", gt=0)
+    l: float | None = num(None, "m", "cable length (default vehicle.l)", gt=0)  # noqa: E741
+    g: float | None = num(None, "m/s^2", "gravity (default vehicle.g)", gt=0)
+    I_theta: float | None = num(None, "kg m^2", "pitch inertia (default vehicle.I_theta)", gt=0)
+    u1_max: float | None = num(None, "N", "maximum total thrust (default vehicle.u1_max)", gt=0)
+    tau_max: float | None = num(None, "N m", "maximum |pitch torque| (default vehicle.tau_max)", gt=0)
+    rate_hz: float = num(2000.0, "Hz", "RK4 integration rate; inputs are held over each step", gt=0)
+
+
+class Sinusoid(Table):
+    kind: Literal["sinusoid"] = num(doc="sinusoid | hold | transport")
+    offset: float = num(0.0, "m", "offset + amplitude sin(2 pi t / period + phase)")
+    amplitude: float = num(unit="m", doc="amplitude")
+    period: float = num(unit="s", doc="period", gt=0)
+    phase: float = num(0.0, "rad", "phase at t = 0")
+
+
+class Hold(Table):
+    kind: Literal["hold"] = num(doc="sinusoid | hold | transport")
+    value: float = num(unit="m", doc="constant value")
+
+
+class Transport(Table):
+    kind: Literal["transport"] = num(doc="sinusoid | hold | transport")
+    start: float = num(unit="m", doc="value before the move")
+    end: float = num(unit="m", doc="value after the move")
+    t_start: float = num(unit="s", doc="time the move starts", ge=0)
+    duration: float = num(unit="s", doc="rest-to-rest move (degree-13 smoothstep)", gt=0)
+
+
+Signal = Annotated[Union[Sinusoid, Hold, Transport], Field(discriminator="kind")]
+
+
+class ReferenceTables(Table):
+    """[reference]: the flat output F = x - l alpha [m] and the altitude z (up) [m]."""
+
+    F: Signal = num(doc="flat output F = x - l alpha [m]")
+    z: Signal = num(doc="altitude, z up [m]")
+
+
+class Initial(Table):
+    """[initial]: where the world starts."""
+
+    mode: Literal["on_reference", "state"] = num(
+        "on_reference", doc="on_reference: the state consistent with the flat reference at t = 0 | state")
+    state: list[float] | None = num(None, "SI, paper frame", "[x, xd, z, zd, theta, thetad, alpha, alphad] "
+                                    "(mode = \"state\")", min_length=8, max_length=8)
+
+    @model_validator(mode="after")
+    def _state_with_mode(self):
+        if self.mode == "state" and self.state is None:
+            raise FieldError("state", "missing required key (mode = \"state\")")
+        if self.mode != "state" and self.state is not None:
+            raise FieldError("state", f"only with mode = \"state\" (mode is {self.mode!r})")
+        return self
+
+
+_CHANNEL_DOC = "d_x [m/s^6] | d_z [m/s^2] | fx [N] | fz [N] | tau [N m]"
+Channel = Literal["d_x", "d_z", "fx", "fz", "tau"]
+
+
+class _Source(Table):
+    kind: str = num(doc="uniform | constant | gust")  # each kind narrows it to its Literal
+    channel: Channel = num(doc=_CHANNEL_DOC)
+    start: float = num(0.0, "s", "active from", ge=0)
+    stop: float | None = num(None, "s", "active until (default: forever)")
+
+    @model_validator(mode="after")
+    def _interval(self):
+        if self.stop is not None and self.stop <= self.start:
+            raise FieldError("stop", f"must be after start ({self.start:g} s)")
+        return self
+
+
+class Uniform(_Source):
+    kind: Literal["uniform"] = num(doc="uniform | constant | gust")
+    low: float = num(unit="channel unit", doc="lowest value")
+    high: float = num(unit="channel unit", doc="highest value")
+    hold: float = num(unit="s", doc="a new random value every `hold` s", gt=0)
+    seed: int = num(unit="", doc="random seed (the same run every time)", ge=0)
+
+    @model_validator(mode="after")
+    def _range(self):
+        if self.high < self.low:
+            raise FieldError("high", "must be >= low")
+        return self
+
+
+class Constant(_Source):
+    kind: Literal["constant"] = num(doc="uniform | constant | gust")
+    value: float = num(unit="channel unit", doc="constant level")
+
+
+class Gust(_Source):
+    kind: Literal["gust"] = num(doc="uniform | constant | gust")
+    value: float = num(unit="channel unit", doc="peak of the 1 - cos bump")
+    duration: float = num(unit="s", doc="gust length", gt=0)
+
+
+DisturbanceSource = Annotated[Union[Uniform, Constant, Gust], Field(discriminator="kind")]
+
+
+class Simulation(Table):
+    """[simulation]: the offline run."""
+
+    duration: float = num(100.0, "s", "length of an offline run (--duration overrides)", gt=0)
+
+
+# -------------------------------------------------------------------------------------------- the controller
+
+def _check_surface(model: BaseModel, gains: str, poles: str, order: int) -> None:
+    """Exactly one of `gains` or `poles`, with `order` values (Hurwitz is checked by the controller design)."""
+    g, p = getattr(model, gains), getattr(model, poles)
+    if (g is None) == (p is None):
+        raise FieldError(gains, f"give exactly one of '{gains}' or '{poles}'")
+    name, values = (gains, g) if g is not None else (poles, p)
+    if len(values) != order:
+        raise FieldError(name, f"expected {order} values for this surface, got {len(values)}")
+
+
+def _check_poles(values):
+    """A pole is a number or a complex string like '-2+1j' (its conjugate given too)."""
+    for v in values or ():
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if isinstance(v, str):
+            try:
+                ok = math.isfinite(abs(complex(v.replace(" ", ""))))
+            except ValueError:
+                ok = False
+        if not ok:
+            raise ValueError(f"a pole must be a finite number or a complex string like '-2+1j', got {v!r}")
+    return values
+
+
+class PaperLaw(Table):
+    """[controller.paper]: laws (47) and (56) as published, coefficients corrected."""
+
+    lambda_: float = Field(..., alias="lambda", description="slope of s = e_z' + lambda e_z",
+                           json_schema_extra={"unit": "1/s"}, gt=0)
+    rho: float = num(unit="m/s^2", doc="altitude switching gain", gt=0)
+    rho1: float = num(unit="m/s^6", doc="flat-output switching gain", gt=0)
+    sigma_gains: list[float] | None = num(None, "1/s^k", "gains [gamma_4, ..., gamma_0] of sigma (or sigma_poles)")
+    sigma_poles: list[Any] | None = num(None, "1/s", "the 5 poles of sigma, e.g. (s + 2)^5 (or sigma_gains)")
+
+    _poles = field_validator("sigma_poles")(_check_poles)
+
+    @model_validator(mode="after")
+    def _surface(self):
+        _check_surface(self, "sigma_gains", "sigma_poles", 5)
+        return self
+
+
+class _Channel(Table):
+    ORDER: ClassVar[int]
+    UNITS: ClassVar[tuple[str, str]]
+
+    integral: bool = num(False, doc="add the integral of the error to the surface (one more pole or gain)")
+    gains: list[float] | None = num(None, "1/s^k", "surface coefficients [c0, c1, ...] (or poles)")
+    poles: list[Any] | None = num(None, "1/s", "roots of the surface polynomial; complex as \"-2+1j\" with "
+                                  "its conjugate (or gains)")
+    switching: Literal["sign", "boundary", "super_twisting"] = num(doc="sign | boundary | super_twisting")
+    rho: float | None = num(None, "", "switching gain (sign, boundary)", ge=0)
+    phi: float | None = num(None, "", "boundary-layer width (boundary)", gt=0)
+    k1: float | None = num(None, "", "super-twisting gain (super_twisting)", ge=0)
+    k2: float | None = num(None, "", "super-twisting gain (super_twisting)", ge=0)
+    q: float = num(0.0, "1/s", "proportional reaching gain: s' = -q s - w(s)", ge=0)
+    compensate: bool = num(True, doc="feed the known terms forward")
+
+    _poles = field_validator("poles")(_check_poles)
+
+    @model_validator(mode="after")
+    def _defaults(self):
+        _check_surface(self, "gains", "poles", self.ORDER + int(self.integral))
+        twisting = self.switching == "super_twisting"
+        # Which keys a switching law needs; the others default to values that switch their term off.
+        for key, needed, default in (("rho", not twisting, 0.0), ("phi", self.switching == "boundary", 1.0),
+                                     ("k1", twisting, 0.0), ("k2", twisting, 0.0)):
+            if getattr(self, key) is None:
+                if needed:
+                    raise FieldError(key, f"missing required key (switching = {self.switching!r})")
+                setattr(self, key, default)
+        return self
+
+
+class AltitudeChannel(_Channel):
+    """[controller.improved.altitude]: s = e_z' + c0 e_z (+ c1 int e_z)."""
+
+    ORDER = 1
+    rho: float | None = num(None, "m/s^2", "switching gain (sign, boundary)", ge=0)
+    phi: float | None = num(None, "m/s", "boundary-layer width (boundary)", gt=0)
+    compensate: bool = num(True, doc="feed gravity and the swing's f_z term forward")
+
+
+class FlatChannel(_Channel):
+    """[controller.improved.flat]: sigma = e^(5) + c0 e^(4) + ... + c4 e (+ c5 int e)."""
+
+    ORDER = 5
+    rho: float | None = num(None, "m/s^6", "switching gain (sign, boundary)", ge=0)
+    phi: float | None = num(None, "m/s^5", "boundary-layer width (boundary)", gt=0)
+    compensate: bool = num(True, doc="cancel the known -a F^(4) term that the paper treats as a disturbance")
+    observer: float = num(0.0, "rad/s", "bandwidth of the swing disturbance observer; 0 turns it off", ge=0)
+
+
+class Improved(Table):
+    """[controller.improved]: the sliding-mode design of this project."""
+
+    altitude: AltitudeChannel = num(doc="altitude channel")
+    flat: FlatChannel = num(doc="flat-output channel")
+
+
+class Lqr(Table):
+    """[controller.lqr]: u = u_ff - K [x - x_ref, int e_F, int e_z], K from the LQR problem."""
+
+    q: list[float] = num(unit="1/value^2", doc="diagonal state weights on [x, xd, z, zd, theta, thetad, alpha, "
+                         "alphad, int e_F, int e_z]", min_length=10, max_length=10)
+    r: list[float] = num(unit="1/N^2, 1/(N m)^2", doc="input weights on [u1, tau]", min_length=2, max_length=2)
+
+
+class Controller(Table):
+    """[controller]: which law flies, and at what rate; the tables of every type are validated."""
+
+    type: Literal["paper", "improved", "lqr"] = num(doc="paper | improved | lqr")
+    rate_hz: float = num(unit="Hz", doc="control rate; must divide plant.rate_hz", gt=0)
+    paper: PaperLaw | None = num(None, doc="the paper's laws")
+    improved: Improved | None = num(None, doc="this project's sliding-mode design")
+    lqr: Lqr | None = num(None, doc="the LQR baseline")
+
+    @model_validator(mode="after")
+    def _table_of_type(self):
+        if getattr(self, self.type) is None:
+            raise FieldError(self.type, f"missing required table (controller.type = {self.type!r})")
+        return self
+
+
+# ------------------------------------------------------------------------------------ the companion's sections
+
+class MavlinkSettings(Table):
+    """[mavlink]: the companion's MAVLink identity and timeouts (docs/mavlink.md)."""
+
+    system_id: int = num(1, doc="our MAVLink system id: the vehicle's (a companion is a component of it)", ge=1,
+                         le=255)
+    component_id: int = num(191, doc="our component id (MAV_COMP_ID_ONBOARD_COMPUTER)", ge=1, le=255)
+    target_system: int = num(0, doc="the autopilot's system id; 0 = take it from the first heartbeat", ge=0, le=255)
+    target_component: int = num(1, doc="the autopilot's component id (MAV_COMP_ID_AUTOPILOT1)", ge=0, le=255)
+    setpoint: Literal["actuator", "rates", "attitude"] = num("actuator", doc="actuator | rates | attitude")
+    heartbeat_timeout_s: float = num(10.0, "s", "wait this long for the autopilot's first heartbeat", gt=0)
+    link_lost_s: float = num(2.0, "s", "no message at all for this long: the link is lost", gt=0)
+    stale_after_s: float = num(0.2, "s", "a state source older than this (real time) stops the controller", gt=0)
+    arm_timeout_s: float = num(60.0, "s", "keep retrying to arm this long (an estimator may take tens of seconds)",
+                               gt=0)
+    command_timeout_s: float = num(1.5, "s", "wait this long for a COMMAND_ACK before retrying", gt=0)
+    state_rate_hz: float = num(0.0, "Hz", "rate to request the state streams at; 0 = the controller rate", ge=0)
+    hover_throttle: float = num(0.0, "", "normalized hover thrust; 0 = read it from the autopilot "
+                                "(MPC_THR_HOVER/MOT_THST_HOVER)", ge=0, le=0.99)
+    rate_loop_bandwidth: float = num(0.0, "rad/s", "the autopilot's pitch-rate loop; 0 = read it from the "
+                                     "autopilot", ge=0)
+    attitude_loop_bandwidth: float = num(0.0, "rad/s", "the autopilot's attitude loop; 0 = read it from the "
+                                         "autopilot", ge=0)
+
+
+class MissionSettings(Table):
+    """[mission]: what the companion does around the flight (docs/mavlink.md)."""
+
+    start: Literal["auto", "ground", "airborne"] = num(
+        "auto", doc="auto | ground | airborne: take off first, or engage from the autopilot's hold")
+    preroll_s: float = num(1.5, "s", "stream setpoints this long (autopilot time) before asking for "
+                           "OFFBOARD/GUIDED", ge=1.05)
+    hold_before_s: float = num(2.0, "s", "after a takeoff, hold this long before engaging", ge=0)
+    takeoff_timeout_s: float = num(60.0, "s", "the takeoff must reach its altitude within this", gt=0)
+    on_complete: Literal["hold", "land"] = num("land", doc="hold | land, when the flight is over")
+    on_error: Literal["hold", "land"] = num("hold", doc="hold | land, when the flight fails")
+    land_timeout_s: float = num(60.0, "s", "the landing must end within this", gt=0)
+    duration_s: float = num(0.0, "s", "flight length; 0 = the scenario's simulation.duration", ge=0)
+
+
+_TD = _telemetry.TelemetryConfig
+
+
+class TelemetryRates(Table):
+    """[telemetry.rates]: per-topic publishing rates; 0 turns a topic off."""
+
+    state: float = num(_telemetry.DEFAULT_RATES["state"], "Hz", "estimated state", ge=0, le=_telemetry.MAX_RATE_HZ)
+    reference: float = num(_telemetry.DEFAULT_RATES["reference"], "Hz", "references", ge=0,
+                           le=_telemetry.MAX_RATE_HZ)
+    control: float = num(_telemetry.DEFAULT_RATES["control"], "Hz", "control outputs", ge=0,
+                         le=_telemetry.MAX_RATE_HZ)
+    timing: float = num(_telemetry.DEFAULT_RATES["timing"], "Hz", "loop timing", ge=0, le=_telemetry.MAX_RATE_HZ)
+    status: float = num(_telemetry.DEFAULT_RATES["status"], "Hz", "status (also sent on every change)", ge=0,
+                        le=_telemetry.MAX_RATE_HZ)
+    truth: float = num(_telemetry.DEFAULT_RATES["truth"], "Hz", "the SITL's true state", ge=0,
+                       le=_telemetry.MAX_RATE_HZ)
+
+
+class Telemetry(Table):
+    """[telemetry]: zenoh telemetry of the companion and the SITL (docs/telemetry.md)."""
+
+    enabled: bool = num(_TD.enabled, doc="publish telemetry")
+    vehicle_id: str = num(_TD.vehicle_id, doc="key expression slungload/<vehicle_id>/<topic>")
+    mode: Literal["client", "peer"] = num(_TD.mode, doc="zenoh session mode: client | peer")
+    connect: list[str] = num(list(_TD.connect), doc="zenoh endpoints tcp/HOST:PORT to connect to")
+    listen: list[str] = num(list(_TD.listen), doc="zenoh endpoints to listen on (peer only)")
+    allow_non_loopback: bool = num(_TD.allow_non_loopback, doc="accept endpoints beyond this machine")
+    queue: int = num(_TD.queue, doc="steps held while the sender is busy or connecting", ge=1, le=1_000_000)
+    flush_interval: float = num(_TD.flush_interval, "s", "the sender looks at its queue this often; 0: every step",
+                                ge=0, le=1.0)
+    rates: TelemetryRates = num(default_factory=TelemetryRates, doc="per-topic rates")
+    pace: Literal["auto", "sample", "wall"] = num(
+        _TD.pace, doc="clock the rates are judged on: sample | wall | auto (wall in lockstep, else sample)")
+
+    @field_validator("connect", "listen", mode="before")
+    @classmethod
+    def _one_endpoint(cls, v):
+        return [v] if isinstance(v, str) else v  # a single endpoint may be written without the list
+
+    def build(self) -> _telemetry.TelemetryConfig:
+        """The `TelemetryConfig` the publishers take, with its whole-configuration checks (endpoints)."""
+        cfg = _TD(enabled=self.enabled, vehicle_id=self.vehicle_id, mode=self.mode, connect=tuple(self.connect),
+                  listen=tuple(self.listen), allow_non_loopback=self.allow_non_loopback, queue=self.queue,
+                  flush_interval=self.flush_interval, rates=self.rates.model_dump(), pace=self.pace)
+        return _telemetry.validate(cfg)
+
+
+# ------------------------------------------------------------------------------------------- the SITL's section
+
+class Streams(Table):
+    """[sitl.streams]: stream rates at boot [Hz], 0 = off (a GCS may change them with SET_MESSAGE_INTERVAL)."""
+
+    sys_status: float = num(1.0, "Hz", "SYS_STATUS", ge=0, le=10000.0)
+    system_time: float = num(1.0, "Hz", "SYSTEM_TIME", ge=0, le=10000.0)
+    local_position_ned: float = num(50.0, "Hz", "LOCAL_POSITION_NED", ge=0, le=10000.0)
+    attitude: float = num(50.0, "Hz", "ATTITUDE", ge=0, le=10000.0)
+    attitude_quaternion: float = num(50.0, "Hz", "ATTITUDE_QUATERNION", ge=0, le=10000.0)
+    highres_imu: float = num(50.0, "Hz", "HIGHRES_IMU", ge=0, le=10000.0)
+    payload: float = num(50.0, "Hz", "DEBUG_VECT \"PAYLOAD\" (cable angle and rate)", ge=0, le=10000.0)
+
+    # The SITL reads and sets rates by stream key (PARAM_SET and SET_MESSAGE_INTERVAL change them live).
+    def __getitem__(self, key: str) -> float:
+        return getattr(self, key)
+
+    def __setitem__(self, key: str, hz: float) -> None:
+        setattr(self, key, hz)
+
+
+class Failsafe(Table):
+    """[sitl.failsafe]"""
+
+    offboard_loss_s: float = num(1.0, "s", "PX4 COM_OF_LOSS_T", gt=0, le=60.0)
+    hold_before_land_s: float = num(5.0, "s", "PX4 COM_FAIL_ACT_T: hold this long after the loss, then land",
+                                    ge=0, le=600.0)
+    guided_timeout_s: float = num(3.0, "s", "ArduPilot GUID_TIMEOUT", ge=0.1, le=60.0)
+    disarm_after_land_s: float = num(2.0, "s", "PX4 COM_DISARM_LAND / ArduPilot DISARM_DELAY after a landing",
+                                     ge=0, le=600.0)
+    disarm_preflight_s: float = num(10.0, "s", "PX4 COM_DISARM_PRFLT: armed on the ground without taking off",
+                                    ge=0, le=600.0)
+
+
+class Inner(Table):
+    """[sitl.inner]: the autopilot's attitude and rate loops."""
+
+    attitude_bandwidth: float = num(6.5, "rad/s", "attitude loop (PX4 MC_PITCH_P, ArduPilot ATC_ANG_PIT_P)", gt=0,
+                                    le=100.0)
+    rate_bandwidth: float = num(40.0, "rad/s", "rate loop", gt=0, le=1000.0)
+    max_rate: float = num(math.radians(220.0), "rad/s", "pitch-rate limit (PX4 MC_PITCHRATE_MAX)", gt=0, le=50.0)
+    max_tilt: float = num(math.radians(35.0), "rad", "tilt limit of the internal position controller", gt=0,
+                          le=1.4)
+
+
+class HoldSettings(Table):
+    """[sitl.hold]: the internal position controller, takeoff and landing."""
+
+    horizontal_bandwidth: float = num(1.0, "rad/s", "internal position controller, x", gt=0, le=10.0)
+    vertical_bandwidth: float = num(2.0, "rad/s", "internal position controller, z", gt=0, le=20.0)
+    takeoff_altitude: float = num(2.5, "m", "above the ground (PX4 MIS_TAKEOFF_ALT)", gt=0, le=100.0)
+    takeoff_speed: float = num(1.0, "m/s", "PX4 MPC_TKO_SPEED", gt=0, le=10.0)
+    land_speed: float = num(0.5, "m/s", "PX4 MPC_LAND_SPEED, ArduPilot LAND_SPEED", gt=0, le=5.0)
+    climb_speed_up: float = num(2.5, "m/s", "ArduPilot WPNAV_SPEED_UP: climb rate at thrust 1 (GUID_OPTIONS bit 3 "
+                                "clear)", gt=0, le=20.0)
+    climb_speed_down: float = num(1.5, "m/s", "ArduPilot WPNAV_SPEED_DN: descent rate at thrust 0", gt=0, le=20.0)
+    guid_options: int = num(0, doc="ArduPilot GUID_OPTIONS (bit 3 = 8: SET_ATTITUDE_TARGET thrust is thrust)",
+                            ge=0, le=2**31 - 1)
+
+
+class Noise(Table):
+    """[sitl.noise]: standard deviations of white noise added to what is sent, and the measurement latency."""
+
+    seed: int = num(0, doc="random seed", ge=0)
+    position: float = num(0.0, "m", "position noise", ge=0, le=100.0)
+    velocity: float = num(0.0, "m/s", "velocity noise", ge=0, le=100.0)
+    attitude: float = num(0.0, "rad", "attitude noise", ge=0, le=100.0)
+    rate: float = num(0.0, "rad/s", "rate noise", ge=0, le=100.0)
+    accel: float = num(0.0, "m/s^2", "acceleration noise", ge=0, le=100.0)
+    payload_angle: float = num(0.0, "rad", "cable angle noise", ge=0, le=100.0)
+    payload_rate: float = num(0.0, "rad/s", "cable rate noise", ge=0, le=100.0)
+    delay_s: float = num(0.0, "s", "measurement latency (sent samples are this old; time fields carry the sample "
+                         "time)", ge=0, le=1.0)
+
+
+class CrashLimits(Table):
+    """[sitl.limits]: what counts as a crash or a limit exceeded."""
+
+    tilt_max: float = num(1.2, "rad", "|theta| beyond this in flight is a crash", gt=0, le=math.pi)
+    touchdown_speed_max: float = num(1.5, "m/s", "descent speed at ground contact beyond this is a crash", gt=0,
+                                     le=100.0)
+    tension_min: float = num(0.0, "N", "cable tension below this (slack cable) is reported as a limit exceeded",
+                             le=1000.0)
+
+
+class SitlSettings(Table):
+    """[sitl]: the autopilot stand-in (docs/sitl.md); mutable, so a PARAM_SET changes the running SITL."""
+
+    personality: Literal["px4", "ardupilot"] = num("px4", doc="px4 | ardupilot")
+    start: Literal["landed", "airborne"] = num("landed", doc="landed | airborne: on the reference, armed, holding")
+    lockstep_rate_hz: float | None = num(None, "Hz", "one lockstep period per setpoint; default controller.rate_hz",
+                                         gt=0)
+    sysid: int = num(1, doc="the autopilot's MAVLink system id", ge=1, le=255)
+    compid: int = num(1, doc="the autopilot's MAVLink component id", ge=1, le=255)
+    estimator_warmup_s: float = num(0.5, "s", "autopilot time before arming is allowed", ge=0, le=600.0)
+    streams_at_boot: bool | None = num(None, doc="stream at boot without being asked; default: px4 yes, "
+                                       "ardupilot no")
+    streams: Streams = num(default_factory=Streams, doc="stream rates")
+    failsafe: Failsafe = num(default_factory=Failsafe, doc="failsafes")
+    inner: Inner = num(default_factory=Inner, doc="inner loops")
+    hold: HoldSettings = num(default_factory=HoldSettings, doc="position hold, takeoff, landing")
+    noise: Noise = num(default_factory=Noise, doc="sensor noise")
+    limits: CrashLimits = num(default_factory=CrashLimits, doc="crash limits")
+
+    @model_validator(mode="after")
+    def _personality_defaults(self):
+        if self.streams_at_boot is None:
+            self.streams_at_boot = self.personality == "px4"
+        return self
+
+
+# -------------------------------------------------------------------------------------------------- the file
+
+class ScenarioConfig(Table):
+    """A scenario file: the world, the controller, and the settings of every program that flies it."""
+
+    name: str = num(doc="scenario name (default: the file name; not inherited through extends)")
+    extends: str | None = num(None, doc="file (relative to this one) or shipped name this one changes; "
+                              "resolved when the file is read")
+    vehicle: Vehicle = num(doc="the controller's model")
+    plant: Plant = num(default_factory=Plant, doc="the simulated world")
+    reference: ReferenceTables = num(doc="references")
+    initial: Initial = num(default_factory=Initial, doc="initial state")
+    disturbance: list[DisturbanceSource] = num(default_factory=list, doc="disturbances, summed")
+    simulation: Simulation = num(default_factory=Simulation, doc="offline run")
+    controller: Controller = num(doc="the controller")
+    mission: MissionSettings = num(default_factory=MissionSettings, doc="the companion's mission")
+    mavlink: MavlinkSettings = num(default_factory=MavlinkSettings, doc="the companion's MAVLink link")
+    telemetry: Telemetry = num(default_factory=Telemetry, doc="zenoh telemetry")
+    sitl: SitlSettings = num(default_factory=SitlSettings, doc="the SITL")
+
+    @model_validator(mode="after")
+    def _rates(self):
+        if self.extends is not None:
+            raise FieldError("extends", "is resolved when a file is read (slungload.io.config.read_document); "
+                                        "this document was not")
+        _divides(self.controller.rate_hz, self.plant.rate_hz, "controller.rate_hz")
+        if self.sitl.lockstep_rate_hz is None:
+            self.sitl.lockstep_rate_hz = self.controller.rate_hz
+        else:
+            _divides(self.sitl.lockstep_rate_hz, self.plant.rate_hz, "sitl.lockstep_rate_hz")
+        return self
