@@ -13,6 +13,7 @@ import math
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from pymavlink import mavutil  # noqa: E402
 from slungload.io.dialect import mavlink  # noqa: E402
@@ -20,9 +21,11 @@ from slungload.io.dialect import mavlink  # noqa: E402
 from slungload.errors import CompanionError  # noqa: E402
 from slungload.io.link import InputWaiter  # noqa: E402
 
-from slungload.io.schema import MavlinkSettings  # noqa: E402
 from companion.mavlink.state import StateAssembler  # noqa: E402
 from companion.mavlink.timesync import TimeSync  # noqa: E402
+
+if TYPE_CHECKING:  # the schema (pydantic) is imported when a config is validated, not to build a parser
+    from slungload.io.schema import MavlinkSettings
 
 # Exit codes of `companion run` (docs/mavlink.md).
 EXIT_LINK_LOST = 3
