@@ -65,7 +65,7 @@ def unit(model: type[BaseModel], name: str) -> str:
 class Table(BaseModel):
     """A TOML table: strict types, unknown keys refused, finite numbers only."""
 
-    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False, populate_by_name=True)
+    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 
 
 # ------------------------------------------------------------------------------------------------- the world
