@@ -341,3 +341,12 @@ def test_cli_reports_unreadable_and_invalid_toml(tmp_path):
 def test_cli_rejects_bad_arguments():
     out = run_cli("simulate", "--config", "configs/paper.toml", "--out", "/tmp/x", "--duration", "-3")
     assert out.returncode == 2 and "--duration" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_results_groups_configs_by_their_resolved_documents():
+    from companion.studies.results import _scenario_key
+
+    groups = {}
+    for name in sorted(SHIPPED):
+        groups.setdefault(_scenario_key(ROOT / "configs" / f"{name}.toml"), []).append(name)
+    assert sorted(groups.values()) == [["demo"], ["improved", "lqr", "paper"], ["mismatch"], ["transport"], ["wind"]]
