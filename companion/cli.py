@@ -20,6 +20,7 @@ KERNEL_COMMANDS = ("run", "demo", "simulate", "bench", "results")
 # matplotlib or zenoh.
 COMMANDS = {
     "run": ("companion.mission", "fly a scenario over MAVLink (the SITL or a real autopilot)"),
+    "config": ("companion.config_show", "print a scenario config resolved (extends, --set), with units"),
     "demo": ("companion.studies.demo", "start the SITL, fly the paper scenario over MAVLink, write the report"),
     "simulate": ("companion.studies.simulate", "run the closed loop offline (in-process, no MAVLink)"),
     "report": ("companion.ground.report", "render the figures and animation of a run directory"),

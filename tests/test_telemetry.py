@@ -6,7 +6,6 @@ import ast
 import json
 import math
 import re
-import tomllib
 from dataclasses import fields
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from companion.ground.board import Board
 from companion.ground.recording import convert, header_line
 from companion.ground.screen import Style, bar, render, sparkline
 from companion.telemetry import LoopTiming, TelemetryPublisher
-from slungload.io.config import Section
+from slungload.io.config import Section, read_document
 from slungload.errors import ConfigError
 from slungload.references import REF_SIZE
 from slungload.io.endpoints import check_zenoh_endpoint
@@ -96,7 +95,7 @@ def test_non_loopback_endpoints_need_the_explicit_switch():
 
 
 def test_the_companion_config_validates_the_telemetry_section():
-    data = tomllib.loads((ROOT / "configs" / "improved.toml").read_text())
+    data = read_document("improved")
     assert companion_config.parse(dict(data)).settings["telemetry"] == TelemetryConfig()
     data["telemetry"] = {"mode": "multicast"}
     with pytest.raises(ConfigError) as exc:
