@@ -18,13 +18,13 @@ from companion.ground.board import Board
 from companion.ground.recording import convert, header_line
 from companion.ground.screen import Style, bar, render, sparkline
 from companion.telemetry import LoopTiming, TelemetryPublisher
-from slungload.io.config import Section, read_document
+from slungload.io.config import read_document, validate
 from slungload.errors import ConfigError
 from slungload.references import REF_SIZE
 from slungload.io.endpoints import check_zenoh_endpoint
 from slungload.io.telemetry import (
     DEFAULT_ENDPOINT, HEADER, SCHEMA, SCHEMA_VERSION, Decimator, PayloadError, TelemetryConfig, add_arguments,
-    apply_arguments, control_body, decode, encode, parse_section, reference_body, state_body, truth_body,
+    apply_arguments, control_body, decode, encode, reference_body, state_body, truth_body,
     zenoh_config,
 )
 
@@ -32,7 +32,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def parse(table: dict) -> TelemetryConfig:
-    return parse_section(Section(table, "telemetry"))
+    """The [telemetry] table validated as part of a whole scenario, as every program reads it."""
+    doc = read_document("paper")
+    doc["telemetry"] = table
+    return validate(doc, "paper").telemetry.build()
 
 
 def error_key(table: dict) -> str:
@@ -69,7 +72,7 @@ def test_a_full_section_parses():
     ({"connect": ["udp/127.0.0.1:7447"]}, "telemetry.connect[0]", "tcp/HOST:PORT"),
     ({"connect": ["tcp/127.0.0.1:70000"]}, "telemetry.connect[0]", "port"),
     ({"connect": "tcp/127.0.0.1"}, "telemetry.connect[0]", "tcp/HOST:PORT"),
-    ({"connect": [7447]}, "telemetry.connect", "list of endpoint strings"),
+    ({"connect": [7447]}, "telemetry.connect[0]", "expected a string"),
     ({"bogus": 1}, "telemetry.bogus", "unknown key"),
     ({"rates": {"state": 250, "speed": 3}}, "telemetry.rates.speed", "unknown key"),
     ({"rates": {"state": -1}}, "telemetry.rates.state", ">= 0"),

@@ -23,7 +23,7 @@ from companion.ground.recording import Recorder, sample_line
 from companion.ground.screen import Style, render
 from slungload.io.endpoints import check_zenoh_endpoint
 from slungload.io.telemetry import (
-    DEFAULT_ENDPOINT, MODES, RETRY_S, check_vehicle_id, config_from_document, key_expr,
+    DEFAULT_ENDPOINT, MODES, RETRY_S, check_vehicle_id, key_expr,
 )
 
 REDRAW_TTY = 0.2  # [s] (5 Hz)
@@ -51,9 +51,9 @@ def add_parser(sub) -> None:
 def _settings(args):
     connect, mode, allow = None, None, args.allow_non_loopback
     if args.config:
-        from slungload.io.config import read_document
+        from slungload.io.config import load
 
-        cfg = config_from_document(read_document(args.config))
+        cfg = load(args.config).config.telemetry.build()
         connect, mode, allow = cfg.connect, cfg.mode, allow or cfg.allow_non_loopback
     if args.connect:
         connect = tuple(check_zenoh_endpoint(ep, "--connect", allow) for ep in args.connect)

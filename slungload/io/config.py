@@ -5,15 +5,14 @@ configs/ installed as the package `slungload.configs`).  A file may
 ``extends = "paper.toml"`` another (relative to itself, else a shipped name)
 and state only what differs: tables merge key by key, arrays (``[[disturbance]]``
 too) are replaced whole, a table that changes its ``kind`` replaces the base's,
-and ``name`` is not inherited (it defaults to the file's stem).  Overrides (``--set KEY=VALUE``, `apply_overrides`) change the
-resolved document, never the TOML text; the whole document is validated
+and ``name`` is not inherited (it defaults to the file's stem).  Overrides
+(``--set KEY=VALUE``, `apply_overrides`) change the resolved document, never the TOML text; the whole document is validated
 afterwards against `slungload.io.schema`, and the first error becomes one
 `ConfigError` line naming the key path (with a "did you mean" for unknown
 keys).
 
 This module imports pydantic only when it validates, so a parser that adds
-``--set`` stays cheap.  `Section` is the older key-by-key reader that
-`slungload.io.telemetry.parse_section` still uses.
+``--set`` stays cheap.
 """
 
 from __future__ import annotations
@@ -375,83 +374,3 @@ def _toml_value(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return str(v)
-
-
-# ------------------------------------------------------------------------------- the older key-by-key reader
-
-MISSING = object()
-
-
-class Section:
-    """A TOML table being validated: typed getters that name the key, and a check for unknown keys."""
-
-    def __init__(self, data, path: str):
-        if not isinstance(data, dict):
-            raise ConfigError(path, f"expected a table, got {type(data).__name__}")
-        self.data = data
-        self.path = path
-        self._used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.path}.{name}" if self.path else name
-
-    def raw(self, name: str, default=MISSING):
-        self._used.add(name)
-        if name not in self.data:
-            if default is MISSING:
-                raise ConfigError(self.key(name), "missing required key")
-            return default
-        return self.data[name]
-
-    def number(self, name: str, default=MISSING, *, positive=False, nonneg=False, lo=None, hi=None) -> float:
-        v = self.raw(name, default)
-        if name not in self.data:
-            return v  # defaults are trusted
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ConfigError(self.key(name), f"expected a number, got {v!r}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise ConfigError(self.key(name), f"must be finite, got {v}")
-        if positive and v <= 0:
-            raise ConfigError(self.key(name), f"must be positive, got {v}")
-        if nonneg and v < 0:
-            raise ConfigError(self.key(name), f"must be >= 0, got {v}")
-        if lo is not None and v < lo:
-            raise ConfigError(self.key(name), f"must be >= {lo}, got {v}")
-        if hi is not None and v > hi:
-            raise ConfigError(self.key(name), f"must be <= {hi}, got {v}")
-        return v
-
-    def integer(self, name: str, default=MISSING, *, lo=None, hi=None) -> int:
-        v = self.raw(name, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(self.key(name), f"expected an integer, got {v!r}")
-        if lo is not None and v < lo:
-            raise ConfigError(self.key(name), f"must be >= {lo}, got {v}")
-        if hi is not None and v > hi:
-            raise ConfigError(self.key(name), f"must be <= {hi}, got {v}")
-        return v
-
-    def boolean(self, name: str, default=MISSING) -> bool:
-        v = self.raw(name, default)
-        if not isinstance(v, bool):
-            raise ConfigError(self.key(name), f"expected true or false, got {v!r}")
-        return v
-
-    def string(self, name: str, default=MISSING, choices=None) -> str:
-        v = self.raw(name, default)
-        if not isinstance(v, str):
-            raise ConfigError(self.key(name), f"expected a string, got {v!r}")
-        if choices is not None and v not in choices:
-            raise ConfigError(self.key(name), f"must be one of {', '.join(choices)}; got {v!r}")
-        return v
-
-    def table(self, name: str, required=True) -> "Section | None":
-        v = self.raw(name, MISSING if required else None)
-        return None if v is None else Section(v, self.key(name))
-
-    def done(self) -> None:
-        unknown = sorted(set(self.data) - self._used)
-        if unknown:
-            raise ConfigError(self.key(unknown[0]), "unknown key" + (
-                f" (also unknown: {', '.join(unknown[1:])})" if len(unknown) > 1 else ""))

@@ -22,7 +22,7 @@ from typing import Annotated, Any, ClassVar, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from slungload.io import telemetry as _telemetry
+from slungload.io.telemetry import config as _telemetry
 from slungload.errors import ConfigError
 
 # Streamed messages and their [sitl.streams] keys; the state set is sent in this order, PAYLOAD last.

@@ -2,8 +2,7 @@
 
 One concern per module:
 
-* `config`: the ``[telemetry]`` section (`TelemetryConfig`, `validate`, `parse_section`,
-  `config_from_document`) and the publishing programs' flags (`add_arguments`, `apply_arguments`);
+* `config`: the ``[telemetry]`` section (`TelemetryConfig`, `validate`) and the publishing programs' flags (`add_arguments`, `apply_arguments`);
 * `session`: `zenoh_config`, the one place a zenoh configuration is made (scouting off, loopback only
   unless allowed; the endpoint grammar is `slungload.io.endpoints`);
 * `schema`: key expressions, topics, typed fields, `encode` and the checking `decode`;
@@ -16,7 +15,7 @@ modules use are exported here.
 
 from slungload.io.telemetry.config import (
     DEFAULT_ENDPOINT, DEFAULT_RATES, DEFAULT_VEHICLE, MODES, PACES, TelemetryConfig, add_arguments, apply_arguments,
-    check_vehicle_id, config_from_document, parse_section, validate,
+    check_vehicle_id, validate,
 )
 from slungload.io.telemetry.publisher import PublisherBase, TruthPublisher
 from slungload.io.telemetry.schema import (
@@ -29,7 +28,7 @@ from slungload.io.telemetry.session import RETRY_S, error_text, zenoh_config
 
 __all__ = [
     "DEFAULT_ENDPOINT", "DEFAULT_RATES", "DEFAULT_VEHICLE", "MODES", "PACES", "TelemetryConfig", "add_arguments",
-    "apply_arguments", "check_vehicle_id", "config_from_document", "parse_section", "validate",
+    "apply_arguments", "check_vehicle_id", "validate",
     "PublisherBase", "TruthPublisher",
     "DIST_FIELDS", "HEADER", "KEY_PREFIX", "SCHEMA", "SCHEMA_VERSION", "SEVERITIES", "SOURCES", "STATE_FIELDS",
     "TOPICS", "Field", "Kind", "PayloadError", "check_extra", "control_body", "decode", "encode", "json_number",

@@ -8,7 +8,6 @@ import re
 from dataclasses import dataclass, field, replace
 
 from slungload.errors import ConfigError
-from slungload.io.config import Section
 from slungload.io.endpoints import check_zenoh_endpoint
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -76,48 +75,6 @@ def validate(cfg: TelemetryConfig, keys: dict | None = None) -> TelemetryConfig:
     if cfg.queue < 1:
         raise ConfigError(keys["queue"], f"must be >= 1, got {cfg.queue}")
     return cfg
-
-
-def _strings(sec: Section, name: str, default: tuple) -> tuple[str, ...]:
-    v = sec.raw(name, list(default))
-    if isinstance(v, str):
-        v = [v]
-    if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
-        raise ConfigError(sec.key(name), f"expected a list of endpoint strings, got {v!r}")
-    return tuple(v)
-
-
-def parse_section(sec: Section) -> TelemetryConfig:
-    """Validate a ``[telemetry]`` table (the companion registers this in `companion.config.OTHER_SECTIONS`)."""
-    base = TelemetryConfig()
-    rates = dict(DEFAULT_RATES)
-    rsec = sec.table("rates", required=False)
-    if rsec is not None:
-        for topic in DEFAULT_RATES:
-            rates[topic] = rsec.number(topic, DEFAULT_RATES[topic], nonneg=True, hi=MAX_RATE_HZ)
-        rsec.done()
-    allow = sec.boolean("allow_non_loopback", False)
-    cfg = TelemetryConfig(
-        enabled=sec.boolean("enabled", True),
-        vehicle_id=sec.string("vehicle_id", base.vehicle_id),
-        mode=sec.string("mode", base.mode, choices=MODES),
-        connect=_strings(sec, "connect", base.connect),
-        listen=_strings(sec, "listen", base.listen),
-        allow_non_loopback=allow,
-        queue=sec.integer("queue", base.queue, lo=1, hi=1_000_000),
-        flush_interval=sec.number("flush_interval", base.flush_interval, nonneg=True, hi=1.0),
-        rates=rates,
-        pace=sec.string("pace", base.pace, choices=("auto",) + PACES),
-    )
-    sec.done()
-    return validate(cfg)
-
-
-def config_from_document(data: dict) -> TelemetryConfig:
-    """The telemetry configuration of a parsed TOML document (defaults when it has no [telemetry])."""
-    if "telemetry" not in data:
-        return TelemetryConfig()
-    return parse_section(Section(data["telemetry"], "telemetry"))
 
 
 def add_arguments(parser) -> None:
