@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -21,16 +20,6 @@ from slungload.io.link import mavlink, open_link
 
 ROOT = Path(__file__).resolve().parent.parent
 STATE_TYPES = frozenset(("LOCAL_POSITION_NED", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "DEBUG_VECT"))
-
-
-def free_port(kind: str = "udp") -> int:
-    """A port on 127.0.0.1 that was free a moment ago (bind port 0 and read it back)."""
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM)
-    try:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-    finally:
-        s.close()
 
 
 class SitlProcess:

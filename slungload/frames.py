@@ -95,3 +95,8 @@ def specific_force_frd(xdd: float, zdd: float, theta: float, g: float) -> tuple[
     f_d = -zdd - g  # NED acceleration -zdd minus gravity (+g down)
     fx, fz = ned_to_frd(f_n, f_d, pitch_from_theta(theta))
     return fx, 0.0, fz
+
+
+def z_from_down(z_d: float) -> float:
+    """Paper altitude z (up) of a NED Down coordinate (LOCAL_POSITION_NED.z)."""
+    return -z_d

@@ -1,17 +1,20 @@
-"""Test helpers: start the SITL and the companion as real processes on loopback, and always stop them."""
+"""Test helpers: start the SITL and the companion as real processes on loopback, and always stop them.
+
+The SITL's command line and stopping a child come from slungload/io/processes.py, which `companion demo`
+and `companion bench` use too; ports from slungload/io/ports.py.
+"""
 
 from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from companion.studies.demo import free_udp_port, stop  # noqa: F401  (the tests use both)
+from slungload.io.processes import sitl_command, stop
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
@@ -20,11 +23,7 @@ ENV = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
 @contextmanager
 def sitl(config, *endpoints: str, clock: str = "lockstep", extra=(), log_dir=None):
     """A SITL child process; yields the Popen; stopped by its pid on every exit path."""
-    cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--clock", clock, *extra]
-    for ep in endpoints:
-        cmd += ["--mavlink", ep]
-    if log_dir is not None:
-        cmd += ["--log", str(log_dir)]
+    cmd = sitl_command(config, *endpoints, clock=clock, log_dir=log_dir, extra=extra)
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(0.3)
@@ -60,9 +59,4 @@ def pty_pair():
                 paths.append(m.group(1))
         yield paths[0], paths[1]
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop(proc)

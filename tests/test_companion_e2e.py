@@ -23,9 +23,10 @@ from pymavlink import mavutil
 
 from companion.studies import simulate
 from companion.config import load as load_scenario
-from companion.studies.demo import lockstep_placement
-from companion.mavlink.session import EXIT_LINK_LOST
-from tests.procs import ROOT, companion, free_udp_port, pty_pair, sitl, stop
+from companion.mission import Outcome
+from slungload.io.ports import free_udp_port
+from slungload.io.processes import lockstep_placement, stop
+from tests.procs import ROOT, companion, pty_pair, sitl
 
 CONFIGS = ROOT / "configs"
 
@@ -144,7 +145,7 @@ def test_a_sitl_that_dies_mid_flight_is_reported(tmp_path):
             _, err = comp.communicate(timeout=60)
         finally:
             stop(comp)
-    assert comp.returncode == EXIT_LINK_LOST, err
+    assert comp.returncode == Outcome.LINK_LOST.exit_code, err
     assert "link lost" in err and "Traceback" not in err
     assert summary(tmp_path)["outcome"]["result"] == "error"
 

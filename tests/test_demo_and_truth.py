@@ -8,8 +8,9 @@ import json
 from pathlib import Path
 
 from companion.ground.monitor import Board, Listener
-from tests.procs import ROOT, companion, free_udp_port, sitl
-from tests.test_telemetry_live import free_port as free_tcp_port, router, wait_until
+from slungload.io.ports import free_tcp_port, free_udp_port
+from tests.procs import ROOT, companion, sitl
+from tests.test_telemetry_live import router, wait_until
 
 
 def test_truth_and_estimate_are_published_during_a_flight(tmp_path):

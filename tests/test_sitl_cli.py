@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from sitl.harness import ROOT, Client, SitlProcess, free_port, start, write_config
+from sitl.harness import ROOT, Client, SitlProcess, start, write_config
+from slungload.io.ports import free_tcp_port
 from sitl.log import TRUTH_COLUMNS
 from tests.procs import stop
 from slungload.io.link import mavlink as m
@@ -110,7 +111,7 @@ def test_log_outputs_are_readable(tmp_path):
 
 def test_several_links_and_tcp_clients_that_come_and_go(tmp_path):
     gcs = Client("udpin:127.0.0.1:0")
-    tcp_port = free_port("tcp")
+    tcp_port = free_tcp_port()
     cfg = write_config(tmp_path / "s.toml", sitl=LANDED)
     with SitlProcess(["--config", cfg, "--mavlink", f"udpout:127.0.0.1:{gcs.port}", "--mavlink",
                       f"tcpin:127.0.0.1:{tcp_port}"]) as p:

@@ -11,7 +11,6 @@ import logging
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,18 +26,13 @@ from companion.controllers.base import Command
 from companion.ground.monitor import Board, Listener, Style, render
 from companion.telemetry import LoopTiming, TelemetryPublisher
 from slungload.references import REF_SIZE
+from slungload.io.ports import free_tcp_port
 from slungload.io.telemetry import TelemetryConfig, TruthPublisher, encode, state_body, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.004  # 250 Hz
 CMD = Command(u1=6.86, tau=0.001, s=0.01, sigma=math.nan, e_F=1e-3, e_z=-1e-3, sat_u1=False, sat_tau=False)
 REF = np.zeros(REF_SIZE)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(pred, timeout: float, what: str, step: float = 0.02):
@@ -108,7 +102,7 @@ def cfg(endpoint: str, **kw) -> TelemetryConfig:
 # ------------------------------------------------------------------------------------------------------ in-process
 
 def test_one_publisher_three_monitors_each_get_99_percent_at_250_hz():
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
 
     def seqs(got, topic):
         return {d["seq"] for d in list(got) if d["topic"] == topic}
@@ -137,7 +131,7 @@ def test_one_publisher_three_monitors_each_get_99_percent_at_250_hz():
 
 
 def test_a_monitor_that_joins_late_sees_the_data_and_the_repeated_status():
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     with router(ep):
         # flush_interval = 0: the loop wakes the sender at every step (the other hand-off; the default polls).
         pub = TelemetryPublisher(cfg(ep, rates={"status": 5.0, "timing": 10.0}, flush_interval=0.0), "late")
@@ -166,7 +160,7 @@ def test_a_monitor_that_joins_late_sees_the_data_and_the_repeated_status():
 
 
 def test_a_restarted_publisher_is_shown_stale_then_live_again():
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     with router(ep), listeners(ep, stale_after=0.5) as ((board,), _):
         first = TelemetryPublisher(cfg(ep), "phoenix")
         try:
@@ -188,7 +182,7 @@ def test_a_restarted_publisher_is_shown_stale_then_live_again():
 
 
 def test_without_a_router_publishing_neither_hangs_nor_crashes_and_connects_when_one_appears(caplog):
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     caplog.set_level(logging.WARNING, logger="slungload.io.telemetry")
     pub = TelemetryPublisher(cfg(ep), "lonely")
     truth = TruthPublisher(cfg(ep), "lonely")
@@ -218,7 +212,7 @@ def test_without_a_router_publishing_neither_hangs_nor_crashes_and_connects_when
 
 def test_a_peer_without_anyone_to_talk_to_reports_once_and_closes(caplog):
     caplog.set_level(logging.WARNING, logger="slungload.io.telemetry")
-    pub = TelemetryPublisher(TelemetryConfig(mode="peer", connect=(f"tcp/127.0.0.1:{free_port()}",)), "alone")
+    pub = TelemetryPublisher(TelemetryConfig(mode="peer", connect=(f"tcp/127.0.0.1:{free_tcp_port()}",)), "alone")
     try:
         Loop(pub).step(100)
         wait_until(lambda: pub.stats()["connected"], 15, "the peer session to open")
@@ -230,7 +224,7 @@ def test_a_peer_without_anyone_to_talk_to_reports_once_and_closes(caplog):
 
 def test_sitl_truth_events_and_a_peer_to_peer_link_without_router():
     # The SITL's truth reaches a monitor that connects directly to a listening peer (no router at all).
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     truth = TruthPublisher(TelemetryConfig(mode="peer", connect=(), listen=(ep,)), "sim")
     try:
         wait_until(lambda: truth.stats()["connected"], 15, "the SITL's session")
@@ -259,7 +253,7 @@ def test_sitl_truth_events_and_a_peer_to_peer_link_without_router():
 
 
 def test_malformed_payloads_are_skipped_and_counted_live():
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     with router(ep), listeners(ep) as ((board,), (got,)):
         raw = zenoh.open(zenoh_config("client", connect=(ep,)))
         try:
@@ -336,7 +330,7 @@ class Proc:
 
 
 def test_router_monitor_jsonl_and_record_as_subprocesses_then_report(tmp_path):
-    port = free_port()
+    port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     rec = tmp_path / "flight.jsonl"
     procs = []
@@ -380,7 +374,7 @@ def test_router_monitor_jsonl_and_record_as_subprocesses_then_report(tmp_path):
 
 
 def test_monitor_without_router_draws_on_a_pipe_and_exits_cleanly_on_ctrl_c():
-    m = Proc(companion("monitor", "--connect", f"tcp/127.0.0.1:{free_port()}"))
+    m = Proc(companion("monitor", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}"))
     try:
         m.wait_line("listening on", 30)
         wait_until(lambda: "still trying" in m.stderr, 30, "the monitor to report the missing router")
@@ -393,7 +387,7 @@ def test_monitor_without_router_draws_on_a_pipe_and_exits_cleanly_on_ctrl_c():
 
 
 def test_monitor_shows_only_the_vehicle_asked_for_and_stops_after_its_duration():
-    port = free_port()
+    port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
     with router(ep):
         pub = TelemetryPublisher(cfg(ep), "multi1")
@@ -430,7 +424,7 @@ def test_bad_endpoints_and_ids_fail_before_any_network_with_the_flag_named(args,
 
 
 def test_a_router_on_a_port_in_use_fails_cleanly():
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     with router(ep):
         r = subprocess.run(companion("router", "--listen", ep), capture_output=True, text=True, env=env(), cwd=ROOT,
                            timeout=60)

@@ -1,13 +1,15 @@
-"""Fly a scenario over MAVLink: the control loop as a state handler, and the mission around it.
+"""Fly a scenario over MAVLink: the control loop as a state handler, and the mission's verbs around it.
 
-The mission, in small verbs with deadlines (after pymavlink's guided_flight example):
+`Flight` holds one mission against one autopilot; `companion.mission.fly` composes its verbs the way
+pymavlink's guided_flight example reads:
 
-    connect -> identify -> normalization -> streams -> state -> [arm -> take off -> hold]
-            -> pre-roll (setpoints streaming) -> OFFBOARD/GUIDED -> fly -> hold or land
+    with flight.opened():      # link, telemetry, session; on every exit: leave the vehicle safe, write the logs
+        connect -> wait_ready (identity, normalization, streams, a complete state)
+        -> [arm -> take_off (and hold)] -> engage (pre-roll, OFFBOARD/GUIDED) -> fly_scenario -> leave
 
-and a `finally` that leaves the vehicle safe (hold or land, per config) on
-completion, on Ctrl-C/SIGTERM and on any error: while the mode change is
-pending the control loop keeps streaming, so an offboard vehicle never starves.
+Every wait has a deadline that raises.  The teardown of `opened` runs on completion, on Ctrl-C/SIGTERM and
+on any error: while the mode change to hold or land is pending the control loop keeps streaming, so an
+offboard vehicle never starves.
 
 The control loop is `FlightLoop.__call__`, run by `Session.pump` on each new
 complete state set: the same code in lockstep (one step per state set the SITL
@@ -19,22 +21,46 @@ queue; nothing else.
 from __future__ import annotations
 
 import math
+import signal
+import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from slungload import flatness
+from slungload import flatness, frames
 from slungload.contract import Normalization
-from slungload.references import REF_F, REF_Z
+from slungload.errors import CompanionError, ConfigError
+from slungload.io import affinity
+from slungload.io.dialect import GUID_OPTIONS_THRUST, mavlink, telemetry_severity
+from slungload.io.link import open_link, parse_endpoint
+from slungload.references import REF_F, REF_Z, GridReference
 
 from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, OUT_TAU, OUT_U1, Controller, command_from
-from companion.flightlog import FlightLog
-from companion.mavlink.adapters import SetpointAdapter, SetpointError
-from companion.mavlink.session import Refused, Session, SessionError, Timeout
-from companion.telemetry import LoopTiming
+from companion.flightlog import FLIGHT_COLUMNS, FlightLog
+from companion.mavlink import budget
+from companion.mavlink.adapters import ADAPTERS, InnerLoopModel, SetpointAdapter, SetpointError
+from companion.mavlink.session import MODES, LinkLost, Refused, Session, SessionError, Timeout
+from companion.memtlog import MemoryTlog
+from companion.metrics import summarize
+from companion.runlog import params_dict, write_log, write_summary
+from companion.telemetry import LoopTiming, TelemetryPublisher
 
 NAN = math.nan
+EXIT_INTERRUPTED = 130  # Ctrl-C or SIGTERM (128 + SIGINT, as shells report it)
+
+# Streams a companion does not need at the control rate; turned off so neither side spends time on them.
+UNUSED_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU)
+STATE_STREAMS = (("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAV_DATA_STREAM_POSITION),
+                 ("ATTITUDE", mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAV_DATA_STREAM_EXTRA1),
+                 ("DEBUG_VECT", mavlink.MAVLINK_MSG_ID_DEBUG_VECT, None))
+SETPOINT_MESSAGE = {"actuator": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATTITUDE_TARGET",
+                    "attitude": "SET_ATTITUDE_TARGET"}
+# Attitude-loop gain parameters [1/s]: for a P attitude loop this is its bandwidth.
+ATTITUDE_GAIN_PARAM = {"px4": "MC_PITCH_P", "ardupilot": "ATC_ANG_PIT_P"}
+RATE_BANDWIDTH_PARAM = "SIM_RATE_BW"  # the SITL's rate-loop bandwidth (real autopilots: set mavlink.rate_loop_bandwidth)
 
 
 @dataclass
@@ -208,3 +234,308 @@ def leave_safe(session: Session, action: str, modes: dict, keep_streaming) -> st
         return f"switched to {target}"
     except (Refused, Timeout) as exc:
         return f"could not switch to {target}: {exc}"
+
+
+def inner_loop_model(session: Session, scn, ms) -> InnerLoopModel:
+    att = ms.attitude_loop_bandwidth or session.read_param(ATTITUDE_GAIN_PARAM.get(session.autopilot, "")) or 0.0
+    rate = ms.rate_loop_bandwidth or session.read_param(RATE_BANDWIDTH_PARAM) or 0.0
+    if not (att > 0 and rate > 0):
+        raise SessionError("the rates/attitude setpoints need the autopilot's loop bandwidths: set "
+                           "mavlink.attitude_loop_bandwidth and mavlink.rate_loop_bandwidth [rad/s]")
+    return InnerLoopModel(I_theta=scn.model.I_theta, rate_bandwidth=rate, attitude_bandwidth=att)
+
+
+def request_streams(session: Session, rate_hz: float) -> None:
+    for msg_id in UNUSED_STREAMS:
+        session.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)  # a refusal changes nothing
+    for name, msg_id, legacy in STATE_STREAMS:
+        if session.request_message_interval(msg_id, rate_hz):
+            continue
+        if legacy is None:
+            raise Refused(f"the autopilot refused to stream {name} at {rate_hz:g} Hz (SET_MESSAGE_INTERVAL)")
+        session.request_data_stream(legacy, rate_hz)
+
+
+def link_plan(rate_hz: float, setpoint: str) -> budget.Plan:
+    return budget.Plan(rate_hz, tuple(n for n, _, _ in STATE_STREAMS), (SETPOINT_MESSAGE[setpoint],),
+                       {"HEARTBEAT": 1, "SYS_STATUS": 1, "TIMESYNC": 1, "STATUSTEXT": 1},
+                       {"HEARTBEAT": 1, "TIMESYNC": 1})
+
+
+class Interrupted(BaseException):
+    """Ctrl-C or SIGTERM: unwinds through the teardown that leaves the vehicle safe."""
+
+
+def _on_signal(signum, frame):
+    raise Interrupted(signal.Signals(signum).name)
+
+
+def say(text: str) -> None:
+    print(f"companion: {text}", file=sys.stderr, flush=True)
+
+
+class Flight:
+    """One mission against one autopilot, in verbs; `companion.mission.fly` composes them.
+
+    `options` is a `companion.mission.RunOptions`.  Construction checks what can be checked before anything
+    is opened (raising `CompanionError`); `opened()` opens the link, the telemetry and the session, and its
+    teardown decides the outcome (`exit_code`, `outcome`) and writes the run directory (`out`), with the
+    summary in `summary`.
+    """
+
+    def __init__(self, options):
+        self.options = options
+        scn = self.scn = options.scenario
+        self.ms = scn.settings["mavlink"]
+        self.mission = scn.settings["mission"]
+        self.setpoint = options.setpoint or self.ms.setpoint
+        self.duration = options.duration or self.mission.duration_s or scn.duration
+        if options.busy_poll and not options.lockstep:
+            raise ConfigError("--busy-poll", "applies to --lockstep only (in real time the loop waits for the period)")
+        self.endpoint = parse_endpoint(options.connect)
+        self.controller = scn.build_controller()
+        self.rate = self.controller.rate_hz
+        self.state_rate = self.ms.state_rate_hz or self.rate
+        if self.endpoint.kind == "serial":
+            report = budget.check(link_plan(self.state_rate, self.setpoint), options.baud)
+            say(f"link budget: {100 * report['use']:.0f} % of {options.baud} baud at {self.state_rate:g} Hz")
+        self.out = Path(options.log_dir) if options.log_dir else \
+            Path("runs") / f"{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.telemetry_config = options.telemetry or scn.settings["telemetry"]
+        self.modes: dict | None = None  # the autopilot's hold/offboard/land modes, once connected
+        self.loop: FlightLoop | None = None
+        self.neutral: Neutral | None = None
+        self.engaged = False
+        self.left: str | None = None
+        self.exit_code = 1
+        self.outcome = {"result": "error"}
+        self.summary: dict = {}
+
+    # --- the teardown ------------------------------------------------------------------------------------------
+    @contextmanager
+    def opened(self):
+        """The link, the telemetry publisher and the session, open for the verbs.
+
+        On every exit (the verbs done, Ctrl-C or SIGTERM, a `CompanionError`, a bug) it leaves an engaged
+        vehicle in `mission.on_error` while the loop keeps streaming, closes the link and the telemetry and
+        writes the run directory.  Interruptions and `CompanionError`s end here (reported in `exit_code`
+        and `outcome`); anything else propagates after the teardown.
+        """
+        o = self.options
+        self.tlog = MemoryTlog()
+        link = open_link(self.endpoint, source_system=self.ms.system_id, source_component=self.ms.component_id,
+                         baud=o.baud)
+        link.tlog = self.tlog  # in memory during the flight, written at the end
+        # In lockstep the loop runs several times faster than real time: rates on the wall clock keep live
+        # consumers at the configured rate without the publishing thread taking the loop's time (every step is
+        # in the flight log anyway).
+        self.tele = TelemetryPublisher(self.telemetry_config, pace=self.telemetry_config.resolved_pace(o.lockstep))
+        self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll)
+        unpinned = None
+        if o.pin_cpu is not None:
+            try:
+                # After the telemetry publisher: its sender thread keeps the other CPUs.
+                unpinned = affinity.pin_this_thread(o.pin_cpu)
+            except (OSError, ValueError) as exc:
+                self.tele.close()
+                link.close()
+                raise ConfigError("--pin-cpu", f"cannot run on CPU {o.pin_cpu}: {exc}") from None
+        self.log = FlightLog(FLIGHT_COLUMNS)
+        old_term = signal.signal(signal.SIGTERM, _on_signal)
+        old_int = signal.signal(signal.SIGINT, _on_signal)
+        try:
+            yield self
+            self.outcome = {"result": "ok"}
+            self.exit_code = 0
+        except Interrupted as exc:
+            self.outcome = {"result": "interrupted", "reason": str(exc)}
+            say(f"interrupted ({exc})")
+            self.exit_code = EXIT_INTERRUPTED
+        except CompanionError as exc:
+            self.outcome = {"result": "error", "reason": str(exc)}
+            say(f"error: {exc}")
+            self.exit_code = exc.exit_code
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
+            signal.signal(signal.SIGINT, old_int)
+            if self.engaged:
+                self._leave_on_error()
+            link.close()
+            if unpinned is not None:
+                affinity.unpin_this_thread(unpinned)  # `companion demo` goes on in this thread (the report)
+            self.tele.status(link="closed", session=self.outcome["result"])
+            self.tele.close()
+            self.summary = self._write()
+            say(f"wrote {self.out}")
+
+    def _leave_on_error(self) -> None:
+        try:
+            self.left = leave_safe(self.session, self.mission.on_error, self.modes, self.loop)
+        except LinkLost as exc:
+            # The state went stale because the autopilot went silent: that is the failure to report.
+            self.left = f"could not leave offboard: {exc}"
+            if self.exit_code != EXIT_INTERRUPTED:
+                self.exit_code = exc.exit_code
+                self.outcome = {"result": "error", "reason": str(exc)}
+        except CompanionError as exc:
+            self.left = f"could not leave offboard: {exc}"
+        say(self.left)
+
+    def _on_event(self, text: str, severity: int) -> None:
+        say(f"autopilot: {text}")
+        self.tele.event(f"autopilot: {text}", telemetry_severity(severity))
+
+    def _phase(self, name: str, mode: str | None = None) -> None:
+        # The heartbeat (1 Hz) may not show a mode change yet: a phase that made one names it.
+        self.tele.status(link="up", session=name, mode=mode or self.session.mode, armed=self.session.armed)
+        self.tele.event(f"companion: {name}", "info")
+
+    # --- the verbs ---------------------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """The autopilot's heartbeat: its kind must be the one asked for, and one this mission can fly."""
+        session, wanted = self.session, self.options.autopilot
+        kind = session.connect()
+        self._phase("connected")
+        say(f"connected to {kind} system {session.target_system} component {session.target_component}, "
+            f"mode {session.mode}, {'armed' if session.armed else 'disarmed'}")
+        if wanted != "auto" and kind != wanted:
+            raise SessionError(f"--autopilot {wanted} but the heartbeat says {kind}")
+        if kind not in MODES:
+            raise SessionError(f"autopilot kind {kind!r} is not supported (px4 or ardupilot)")
+        self.modes = MODES[kind]
+
+    def wait_ready(self) -> None:
+        """Normalization, loop bandwidths, the state streams and a complete state; the controller compiled."""
+        session, scn, ms = self.session, self.scn, self.ms
+        norm, source = normalization(session, scn.model.hover_thrust, scn.limits.tau_max, ms.hover_throttle)
+        say(f"thrust normalization from {source}: u1_max = {norm.u1_max:.2f} N, hover throttle "
+            f"{norm.hover_throttle(scn.model.hover_thrust):.3f}; torque max {norm.tau_max:g} N m")
+        inner = None
+        if self.setpoint != "actuator":
+            inner = inner_loop_model(session, scn, ms)
+            say(f"autopilot loops: attitude {inner.attitude_bandwidth:g} rad/s, rate {inner.rate_bandwidth:g} rad/s")
+            if session.autopilot == "ardupilot":
+                opts = session.read_param("GUID_OPTIONS")
+                if opts is None or not int(opts) & GUID_OPTIONS_THRUST:
+                    raise SessionError(f"ArduPilot GUID_OPTIONS = {opts}: set bit 3 ({GUID_OPTIONS_THRUST}) so "
+                                       "SET_ATTITUDE_TARGET thrust is thrust, not a climb rate")
+        self.adapter = ADAPTERS[self.setpoint](session.mav, session.target_system, session.target_component, norm,
+                                               inner)
+        request_streams(session, self.state_rate)
+        wait_state(session, 5.0)
+        # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
+        # leave the state stale in real time.
+        self.controller.compute(0.0, scn.initial_state(), scn.reference.sample(0.0))
+        self.controller.reset()
+        self.neutral = Neutral(session, self.adapter, scn.model.hover_thrust)
+        if self.options.lockstep:
+            session.on_state = self.neutral  # keep the SITL's clock running while we wait for anything
+
+    def on_ground(self) -> bool:
+        """Whether the mission starts on the ground (`mission.start`, `auto`: disarmed); raise if it cannot start."""
+        start = self.mission.start
+        if start == "auto":
+            start = "airborne" if self.session.armed else "ground"
+        if start == "ground":
+            if not self.options.arm:
+                raise SessionError("the vehicle is on the ground: pass --arm to arm and take off")
+            return True
+        if not self.session.armed:
+            raise SessionError("mission.start = airborne but the vehicle is not armed")
+        return False
+
+    def arm(self) -> None:
+        """Arm, retrying while the autopilot gets ready (up to `mavlink.arm_timeout_s`)."""
+        self._phase("takeoff")
+        say(f"arming (up to {self.session.settings.arm_timeout_s:g} s while the autopilot gets ready)")
+        self.session.arm()
+
+    def take_off(self) -> None:
+        """Climb with the autopilot's takeoff to the reference's starting altitude, then hold `hold_before_s`."""
+        session, mission = self.session, self.mission
+        altitude = float(self.scn.reference.sample(0.0)[REF_Z])  # paper z, up
+        say(f"taking off to {altitude:.2f} m")
+        result = session.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise Refused(f"takeoff refused ({result}): {session.latest_reason(session.clock() - 2)}")
+
+        def at_altitude():
+            pos = session.assembler.samples.get("position")  # LOCAL_POSITION_NED (x, vx, z, vz)
+            return pos is not None and abs(frames.z_from_down(pos.values[2]) - altitude) < 0.1 \
+                and abs(pos.values[3]) < 0.1
+
+        session.wait(at_altitude, mission.takeoff_timeout_s, f"the vehicle at {altitude:.2f} m")
+        session.set_mode(self.modes["hold"])
+        end = session.clock() + mission.hold_before_s
+        session.wait(lambda: session.clock() >= end, mission.hold_before_s + 5, "the hold before engaging")
+
+    def engage(self) -> None:
+        """Stream setpoints for `mission.preroll_s`, then OFFBOARD/GUIDED with the control loop on every state set."""
+        session, lockstep = self.session, self.options.lockstep
+        offboard = self.modes["offboard"]
+        say(f"streaming setpoints for {self.mission.preroll_s:g} s before {offboard}")
+        self._phase("preroll")
+        stream_for(session, self.neutral, self.mission.preroll_s, lockstep)
+        reference = GridReference(self.scn.reference, self.rate, self.duration + 5.0)
+        # Telemetry off: the loop builds no samples at all for it.
+        self.loop = FlightLoop(session, self.controller, reference, self.adapter, self.scn.model.as_array(), lockstep,
+                               self.log, telemetry=self.tele if self.telemetry_config.enabled else None)
+        self.loop.duration = self.duration
+        session.on_state = self.loop  # from the mode request on, every state set is the controller's
+        try:
+            session.set_mode(offboard)
+        except Refused:
+            session.on_state = self.neutral
+            raise
+        self.engaged = True
+        self._phase("flying", offboard)
+        say(f"{offboard}: flying {self.scn.name} with {self.controller.name} at {self.rate:g} Hz "
+            f"({self.setpoint} setpoints) for {self.duration:g} s")
+
+    def fly_scenario(self) -> None:
+        """Until the scenario's duration is flown; raise if the loop stopped first (stale state, a bad setpoint)."""
+        session, loop = self.session, self.loop
+        # Wall-clock deadline: real time takes the flight's length; lockstep as long as the link allows.
+        budget_s = 30.0 + (self.duration * self.rate * 0.02 if self.options.lockstep else 1.5 * self.duration)
+        session.wait(lambda: loop.finished(session.clock()), budget_s, "the flight to end")
+        if loop.stop_reason:
+            raise SessionError(f"flight stopped: {loop.stop_reason}")
+
+    def leave(self) -> None:
+        """`mission.on_complete`: hold, or land and wait for the disarm."""
+        session = self.session
+        self.left = leave_safe(session, self.mission.on_complete, self.modes, self.loop)
+        self.engaged = False
+        session.on_state = self.neutral if self.options.lockstep else None
+        self._phase(self.left)
+        say(self.left)
+        if self.mission.on_complete == "land":
+            session.wait(lambda: not session.armed, self.mission.land_timeout_s, "landing and disarm")
+            say("landed and disarmed")
+
+    # --- the run directory -------------------------------------------------------------------------------------
+    def _write(self) -> dict:
+        """log.csv, summary.json and session.tlog in `out`; return the summary."""
+        loop, session, scn = self.loop, self.session, self.scn
+        wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
+        arr = self.log.array()
+        write_log(self.out / "log.csv", arr, FLIGHT_COLUMNS)
+        # Metrics over the mission (the log goes on while the mode change after it is pending).
+        flown = arr[arr[:, 0] <= self.duration + 1e-9] if len(arr) else arr
+        summary = summarize(flown[:, : len(FLIGHT_COLUMNS) - 2], scn.disturbance_start) if len(flown) > 1 else {}
+        summary.update({
+            "name": scn.name, "config": scn.path, "controller": scn.controller.type,
+            "controller_rate_hz": scn.controller.rate_hz, "setpoint": self.setpoint, "autopilot": session.autopilot,
+            "model": params_dict(scn.model), "plant": params_dict(scn.plant), "outcome": self.outcome,
+            "left_vehicle": self.left,
+            "loop": loop.stats.as_dict() if loop is not None else None,
+            "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
+            "timesync_offset_ns": session.timesync.offset_ns,
+            "flight_s": float(flown[-1, 0]) if len(flown) else 0.0,
+            "wall_time_s": wall,
+            "real_time_factor": (float(flown[-1, 0]) / wall) if wall and len(flown) else None,
+        })
+        write_summary(self.out / "summary.json", summary)
+        self.tlog.save(self.out / "session.tlog")
+        return summary

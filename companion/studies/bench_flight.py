@@ -1,9 +1,11 @@
 """`companion bench lockstep|realtime|demo`: the MAVLink path, measured with real processes on loopback.
 
-* ``lockstep``: the 100 s paper scenario at 500 Hz (configs/demo.toml) flown by `companion run --lockstep`
-  against `sitl --clock lockstep`: wall time of the flight, steps per second, real-time factor.
+* ``lockstep``: the 100 s paper scenario at 500 Hz (configs/demo.toml) flown in this process (the mission's
+  `fly`, as `companion run --lockstep` does) against `sitl --clock lockstep`: wall time of the flight, steps
+  per second, real-time factor.
 * ``realtime``: 60 s at 250 Hz in real time: receive-to-send latency p50/p90/p99/max and overruns.
-* ``demo``: `companion demo` end to end (SITL start, the 100 s flight, report with figures and animation).
+* ``demo``: the `companion demo` command end to end, as a user runs it (interpreter start-up, loading the
+  numba cache, SITL start, the 100 s flight, report with figures and animation).
 
 Each repeat is one run; the table gives p50 and p90 over the repeats.  This machine stalls at random for
 tens of milliseconds and shares its 2 cores: the spread is part of the result.
@@ -11,18 +13,25 @@ tens of milliseconds and shares its 2 cores: the spread is part of the result.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import platform
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from companion.studies.demo import LockstepPlacement, free_udp_port, lockstep_placement, stop
+from companion.config import load as load_scenario
+from companion.mission import Outcome, RunOptions, fly
 from companion.paths import ROOT, shipped_config
+from slungload.io import affinity
+from slungload.io.ports import free_tcp_port, free_udp_port
+from slungload.io.processes import LockstepPlacement, lockstep_placement, running, sitl_command
 
 
 def _pct(values, q) -> float:
@@ -41,22 +50,26 @@ def _config_at(rate_hz: float, tmp: Path) -> Path:
 
 def _fly(config: Path, out: Path, clock: str, duration: float, placement: LockstepPlacement | None = None,
          zenoh: str | None = None) -> dict:
-    """One flight; telemetry to the router at `zenoh` (both sides), or none; lockstep threads per `placement`."""
+    """One flight's summary; telemetry to the router at `zenoh` (both sides), or none; lockstep threads per
+    `placement`.  The companion's messages are kept for the error."""
+    scn = load_scenario(str(config))
     port = free_udp_port()
     tele = ["--zenoh-connect", zenoh] if zenoh else ["--no-telemetry"]
-    cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--mavlink", f"udpin:127.0.0.1:{port}",
-           "--clock", clock, *tele] + (placement.sitl_args() if placement else [])
-    sitl = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        run = [sys.executable, "-m", "companion.cli", "run", "--connect", f"udpout:127.0.0.1:{port}", "--config",
-               str(config), "--log", str(out), "--duration", str(duration), *tele]
-        run += (["--lockstep"] if clock == "lockstep" else []) + (placement.run_args() if placement else [])
-        r = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=30 + 20 * duration)
-        if r.returncode != 0:
-            raise RuntimeError(f"companion run failed ({r.returncode}): {r.stderr[-2000:]}")
-    finally:
-        stop(sitl)
-    return json.loads((out / "summary.json").read_text())
+    sitl = sitl_command(config, f"udpin:127.0.0.1:{port}", clock=clock,
+                        extra=tele + (placement.sitl_args() if placement else []))
+    telemetry = scn.settings["telemetry"]
+    telemetry = replace(telemetry, connect=(zenoh,)) if zenoh else replace(telemetry, enabled=False)
+    options = RunOptions(connect=f"udpout:127.0.0.1:{port}", scenario=scn, duration=duration, log_dir=out,
+                         lockstep=clock == "lockstep", pin_cpu=placement.control_cpu if placement else None,
+                         busy_poll=placement.busy_poll if placement else False, telemetry=telemetry)
+    said = io.StringIO()
+    with running(sitl, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), \
+            contextlib.redirect_stderr(said):
+        result = fly(options)
+    if result.outcome is not Outcome.COMPLETED:
+        raise RuntimeError(f"the flight failed ({result.outcome.name}, exit {result.exit_code}): "
+                           f"{said.getvalue()[-2000:]}")
+    return result.metrics
 
 
 def _header(name: str, args) -> None:
@@ -65,12 +78,7 @@ def _header(name: str, args) -> None:
 
 
 def _cpus():
-    import os
-
-    try:
-        return os.sched_getaffinity(0)
-    except AttributeError:
-        return {0}
+    return affinity.usable_cpus() or {0}
 
 
 def bench_lockstep(args) -> int:
@@ -96,24 +104,21 @@ def bench_lockstep(args) -> int:
     return 0
 
 
+@contextlib.contextmanager
 def _router():
-    import socket
-
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{sk.getsockname()[1]}"
-    proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "router", "--listen", endpoint], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(1.5)
-    return proc, endpoint
+    """`companion router` on a free loopback port; yields its endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with running([sys.executable, "-m", "companion.cli", "router", "--listen", endpoint], cwd=ROOT,
+                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL):
+        time.sleep(1.5)
+        yield endpoint
 
 
 def bench_realtime(args) -> int:
     _header("realtime", args)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = _config_at(250.0, Path(tmp))
-        router, endpoint = _router()
-        try:
+        with _router() as endpoint:
             for i in range(2 * args.repeat):
                 tele = endpoint if i % 2 else None
                 s = _fly(cfg, Path(tmp) / f"run{i}", "realtime", 60.0, zenoh=tele)
@@ -123,8 +128,6 @@ def bench_realtime(args) -> int:
                       f"p50 {1e3 * lp['latency_p50_s']:.3f} ms, p90 {1e3 * lp['latency_p90_s']:.3f} ms, "
                       f"p99 {1e3 * lp['latency_p99_s']:.3f} ms, max {1e3 * lp['latency_max_s']:.1f} ms; overruns "
                       f"{lp['overruns']} ({100 * lp['overrun_fraction']:.3f} %), missed periods {lp['missed_periods']}")
-        finally:
-            stop(router)
     return 0
 
 

@@ -26,7 +26,6 @@ import math
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -37,6 +36,7 @@ import numpy as np
 
 from slungload import flatness
 from slungload.references import REF_F, REF_Z
+from slungload.io.ports import free_tcp_port
 from slungload.io.telemetry import (
     DEFAULT_RATES, Decimator, TelemetryConfig, control_body, encode, key_expr, reference_body, state_body, zenoh_config,
 )
@@ -46,12 +46,6 @@ RATE_HZ = 250.0
 SUBSCRIBERS = 4
 STEPS_PER_REPEAT = 500  # 2 s at 250 Hz
 WARMUP_STEPS = 250
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _pct(x: np.ndarray, q: float) -> float:
@@ -196,7 +190,7 @@ def run(args) -> int:
     print(f"loop: {RATE_HZ:g} Hz, controller {scn.controller.type} (configs/improved.toml, update()), {steps} timed "
           f"steps per row after {WARMUP_STEPS} warm-up; publishing state, reference, control every step, timing at "
           f"{DEFAULT_RATES['timing']:g} Hz; through a `companion router` process; subscribers in their own processes")
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
     procs: list[_Proc] = []
     rows = []
     try:
