@@ -11,6 +11,8 @@ metrics agree to 10 % before the disturbances (after them it loses sliding in bo
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -283,3 +285,29 @@ def test_bad_config_fails_before_connecting(tmp_path):
     r = companion("run", "--connect", "udpout:127.0.0.1:9", "--config", str(cfg), "--log", str(tmp_path / "r"),
                   timeout=60)
     assert r.returncode == 2 and "mavlink.setpoint" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_every_way_a_flight_ends_has_an_outcome():
+    import companion.mavlink.budget  # noqa: F401  (each module that defines an error class)
+    import slungload.io.link  # noqa: F401
+    from companion.mavlink.flight import EXIT_INTERRUPTED
+    from slungload.errors import CompanionError
+
+    def subclasses(cls):
+        for sub in cls.__subclasses__():
+            yield sub
+            yield from subclasses(sub)
+
+    codes = {cls.exit_code for cls in (CompanionError, *subclasses(CompanionError))}
+    assert codes <= {o.exit_code for o in Outcome}, codes
+    assert Outcome(EXIT_INTERRUPTED) is Outcome.INTERRUPTED and Outcome(0) is Outcome.COMPLETED
+
+
+def test_the_run_and_demo_parsers_load_without_the_flight_runtime():
+    # `companion run --help` must start at once: the modules that define the parsers import no numpy,
+    # pymavlink or controller at load time (fly() does).
+    code = ("import sys, companion.mission, companion.studies.demo; "
+            "print(sorted(m for m in ('numpy', 'pymavlink', 'companion.controllers', 'zenoh') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"

@@ -14,15 +14,15 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass
 
-from pymavlink import mavutil  # noqa: E402
-from slungload.io.dialect import mavlink  # noqa: E402
+from slungload.errors import CompanionError
+from slungload.io.dialect import mavlink  # first: it sets MAVLINK20 before pymavlink loads
+from slungload.io.link import InputWaiter
 
-from slungload.errors import CompanionError  # noqa: E402
-from slungload.io.link import InputWaiter  # noqa: E402
+from pymavlink import mavutil
 
-from companion.mavlink.settings import MavlinkSettings  # noqa: E402
-from companion.mavlink.state import StateAssembler  # noqa: E402
-from companion.mavlink.timesync import TimeSync  # noqa: E402
+from companion.mavlink.settings import MavlinkSettings
+from companion.mavlink.state import StateAssembler
+from companion.mavlink.timesync import TimeSync
 
 # Exit codes of `companion run` (docs/mavlink.md).
 EXIT_LINK_LOST = 3
