@@ -30,8 +30,8 @@ DEFAULT_BAUD = 921600
 class Outcome(enum.Enum):
     """How a flight ended; the value is the exit code of `companion run`.
 
-    The codes are the `exit_code`s of the errors that end a flight (slungload.errors, companion.mavlink.session)
-    and of an interruption (companion.mavlink.flight.EXIT_INTERRUPTED).
+    The codes are the `exit_code`s of the `CompanionError`s that end a flight (tests/test_companion_e2e.py
+    checks that each has its outcome) and of an interruption (companion.mavlink.flight.EXIT_INTERRUPTED).
     """
 
     COMPLETED = 0  # flown and left as `mission.on_complete` says

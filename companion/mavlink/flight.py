@@ -302,8 +302,15 @@ class Flight:
         self.out = Path(options.log_dir) if options.log_dir else \
             Path("runs") / f"{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
         self.out.mkdir(parents=True, exist_ok=True)
-        self.telemetry_config = options.telemetry or scn.settings["telemetry"]
+        self.telemetry_config = scn.settings["telemetry"] if options.telemetry is None else options.telemetry
+        # Opened by `opened()`:
+        self.session: Session | None = None
+        self.tele: TelemetryPublisher | None = None
+        self.tlog: MemoryTlog | None = None
+        self.log: FlightLog | None = None
+        # Set by the verbs:
         self.modes: dict | None = None  # the autopilot's hold/offboard/land modes, once connected
+        self.adapter: SetpointAdapter | None = None
         self.loop: FlightLoop | None = None
         self.neutral: Neutral | None = None
         self.engaged = False
