@@ -24,6 +24,9 @@ from slungload.frames import body_moment_from_tau, tau_from_body_moment
 
 PAYLOAD_NAME = "PAYLOAD"
 
+# The setpoint interfaces a companion can fly an autopilot through (docs/mavlink.md, "Setpoints").
+SETPOINTS = ("actuator", "rates", "attitude")
+
 # SET_ACTUATOR_CONTROL_TARGET group 0 (PX4 "flight control" group) channels.
 ACTUATOR_GROUP = 0
 CH_ROLL, CH_PITCH, CH_YAW, CH_THROTTLE = 0, 1, 2, 3

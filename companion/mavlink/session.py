@@ -15,14 +15,12 @@ from collections import Counter, deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from pymavlink import mavutil  # noqa: E402
-from slungload.io.dialect import mavlink  # noqa: E402
+from slungload.errors import CompanionError
+from slungload.io.dialect import mavlink, mavutil  # first: it sets MAVLINK20 before pymavlink loads
+from slungload.io.waiter import InputWaiter
 
-from slungload.errors import CompanionError  # noqa: E402
-from slungload.io.waiter import InputWaiter  # noqa: E402
-
-from companion.mavlink.state import StateAssembler  # noqa: E402
-from companion.mavlink.timesync import TimeSync  # noqa: E402
+from companion.mavlink.state import StateAssembler
+from companion.mavlink.timesync import TimeSync
 
 if TYPE_CHECKING:  # the schema (pydantic) is imported when a config is validated, not to build a parser
     from slungload.io.schema import MavlinkSettings

@@ -23,6 +23,7 @@ from typing import Annotated, Any, ClassVar, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from slungload.io.telemetry import config as _telemetry
+from slungload.contract import SETPOINTS
 from slungload.errors import ConfigError
 
 # Streamed messages and their [sitl.streams] keys; the state set is sent in this order, PAYLOAD last.
@@ -330,7 +331,7 @@ class MavlinkSettings(Table):
     component_id: int = num(191, doc="our component id (MAV_COMP_ID_ONBOARD_COMPUTER)", ge=1, le=255)
     target_system: int = num(0, doc="the autopilot's system id; 0 = take it from the first heartbeat", ge=0, le=255)
     target_component: int = num(1, doc="the autopilot's component id (MAV_COMP_ID_AUTOPILOT1)", ge=0, le=255)
-    setpoint: Literal["actuator", "rates", "attitude"] = num("actuator", doc="actuator | rates | attitude")
+    setpoint: Literal[SETPOINTS] = num("actuator", doc=" | ".join(SETPOINTS))
     heartbeat_timeout_s: float = num(10.0, "s", "wait this long for the autopilot's first heartbeat", gt=0)
     link_lost_s: float = num(2.0, "s", "no message at all for this long: the link is lost", gt=0)
     stale_after_s: float = num(0.2, "s", "a state source older than this (real time) stops the controller", gt=0)
