@@ -1,8 +1,6 @@
-"""Shared foundations of the companion and the SITL.
+"""Shared foundations of the companion and the SITL: the pure core (the modules of this package) and the shared
+I/O (`slungload.io`).
 
-Both `companion/` (the vehicle's brain) and `sitl/` (the simulated world) import
-this package; neither imports the other.  It holds only what both sides of the
-MAVLink link must agree on: the optional JIT switch for numeric kernels, the
-frame conversion between the paper frame and MAVLink NED/FRD, and the MAVLink
-contract (payload-angle message, setpoint normalization).
+Both `companion/` and `sitl/` import this package; it imports neither, and the core never imports
+`slungload.io` (slungload/README.md, docs/architecture.md).
 """
