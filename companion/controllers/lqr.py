@@ -15,14 +15,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from slungload.jit import njit
 from slungload.params import PhysicalParams
 
 from companion.controllers.base import MEM_SIZE, OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, Controller
 from companion.controllers.kernels import free_inputs, integrate, saturate_output, step_dt
-from slungload.errors import ConfigError
+from slungload.errors import ConfigError, MissingExtraError
 from slungload.flatness import state_from_flag, thrust_from_flag, torque_from_flag
 from slungload.model import linearization
 from slungload.references import REF_F, REF_Z
@@ -88,7 +87,11 @@ def lqr_gain(settings: LqrSettings, model: PhysicalParams, key: str = "controlle
         raise ConfigError(f"{key}.r", "expected 2 finite weights > 0")
     A, B = augmented_linearization(model)
     try:
-        P = scipy.linalg.solve_continuous_are(A, B, np.diag(q), np.diag(r))
+        try:
+            from scipy.linalg import solve_continuous_are  # the `lqr` extra: only this controller needs it
+        except ImportError:
+            raise MissingExtraError("the lqr controller", "scipy", "lqr") from None
+        P = solve_continuous_are(A, B, np.diag(q), np.diag(r))
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ConfigError(f"{key}.q", f"no stabilizing LQR solution for these weights ({exc})") from None
     K = np.diag(1.0 / r) @ B.T @ P
