@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from sitl.harness import SitlProcess  # noqa: E402
 from slungload.jit import backend  # noqa: E402
-from slungload.io.link import mavlink, open_link  # noqa: E402
+from slungload.io.dialect import mavlink  # noqa: E402
+from slungload.io.link import open_link  # noqa: E402
 
 STATE_IDS = (32, 30, 31, 105, 250)
 

@@ -17,7 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from slungload.io.link import mavlink, open_link
+from slungload.io.dialect import mavlink
+from slungload.io.link import open_link
 
 ROOT = Path(__file__).resolve().parent.parent
 STATE_TYPES = frozenset(("LOCAL_POSITION_NED", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "DEBUG_VECT"))

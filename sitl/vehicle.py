@@ -35,20 +35,13 @@ from sitl.personality import PERSONALITIES, Mode
 from slungload.plant import Plant, accel_and_tension, cable_tension
 from slungload import flatness, frames
 from slungload.contract import Normalization
+from slungload.io.dialect import GUID_OPTIONS_THRUST, mavlink
 from slungload.references import REF_F, REF_Z
 from slungload.scenario import World
-
-SEV_EMERGENCY, SEV_ALERT, SEV_CRITICAL, SEV_ERROR, SEV_WARNING, SEV_NOTICE, SEV_INFO = 0, 1, 2, 3, 4, 5, 6
 
 STREAM_GAP_S = 0.5  # a setpoint stream is "present" while setpoints come faster than 2 Hz ...
 STREAM_MIN_S = 1.0  # ... and has been for more than 1 s (PX4's rule for entering OFFBOARD)
 DIST_CHUNK = 16384  # world ticks of disturbance table computed at a time
-
-# SET_ATTITUDE_TARGET type_mask bits
-TM_PITCH_RATE_IGNORE = 2
-TM_THROTTLE_IGNORE = 64
-TM_ATTITUDE_IGNORE = 128
-GUID_OPTION_THRUST = 8  # ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate
 
 
 class Vehicle:
@@ -213,13 +206,13 @@ class Vehicle:
         if not self.world_running and not self.crashed and mode.kind not in ("guided", "hold"):
             self._start_world()
         if old is not mode:
-            self.event(SEV_INFO, f"Mode {mode.name}")
+            self.event(mavlink.MAV_SEVERITY_INFO, f"Mode {mode.name}")
         return True, ""
 
     def _start_world(self) -> None:
         self.world_running = True
         self.world_ticks = 0
-        self.event(SEV_INFO, "World started")
+        self.event(mavlink.MAV_SEVERITY_INFO, "World started")
 
     def arm(self, force: bool) -> tuple[bool, str]:
         if self.armed:
@@ -240,7 +233,7 @@ class Vehicle:
         if self.landed:
             self.home_x = float(self.plant.state[0])
         self.pos.reset()
-        self.event(SEV_INFO, "Armed" + (" (forced)" if force else ""))
+        self.event(mavlink.MAV_SEVERITY_INFO, "Armed" + (" (forced)" if force else ""))
         return True, ""
 
     def disarm(self, force: bool, reason: str = "") -> tuple[bool, str]:
@@ -249,7 +242,8 @@ class Vehicle:
         if not self.landed and not force:
             return False, "Disarming denied: not landed"
         self.armed = False
-        self.event(SEV_INFO, "Disarmed" + (f": {reason}" if reason else (" (forced)" if force else "")))
+        self.event(mavlink.MAV_SEVERITY_INFO,
+                   "Disarmed" + (f": {reason}" if reason else (" (forced)" if force else "")))
         return True, ""
 
     def takeoff(self, altitude: float | None) -> tuple[bool, str]:
@@ -270,7 +264,7 @@ class Vehicle:
             return False, "Takeoff refused: already flying"
         self.takeoff_z = z
         self.guided_sub = "takeoff"
-        self.event(SEV_INFO, f"Takeoff to {z:g} m")
+        self.event(mavlink.MAV_SEVERITY_INFO, f"Takeoff to {z:g} m")
         return True, ""
 
     # --- setpoints -----------------------------------------------------------------------------------------------
@@ -302,9 +296,9 @@ class Vehicle:
 
     def offer_attitude(self, type_mask: int, q, pitch_rate: float, thrust: float) -> tuple[str, str]:
         """SET_ATTITUDE_TARGET: attitude (+ rate feedforward) + thrust, or body rate + thrust."""
-        use_att = not (type_mask & TM_ATTITUDE_IGNORE)
-        use_rate = not (type_mask & TM_PITCH_RATE_IGNORE)
-        use_thrust = not (type_mask & TM_THROTTLE_IGNORE)
+        use_att = not (type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+        use_rate = not (type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE)
+        use_thrust = not (type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE)
         if not (use_att or use_rate):
             return self._reject("attitude setpoint ignores both attitude and rate")
         theta = 0.0
@@ -328,7 +322,7 @@ class Vehicle:
         self._note_valid_setpoint()
         last_u1 = self.cmd[2] if self.cmd_kind is not None else self.hover_thrust
         climb = None
-        if self.pers.name == "ardupilot" and not (self.settings.hold.guid_options & GUID_OPTION_THRUST):
+        if self.pers.name == "ardupilot" and not (self.settings.hold.guid_options & GUID_OPTIONS_THRUST):
             # ArduPilot's default: thrust 0.5 holds the climb rate at 0, 1 climbs at WPNAV_SPEED_UP, 0 sinks.
             h = self.settings.hold
             tn = thrust if use_thrust else 0.5
@@ -353,7 +347,7 @@ class Vehicle:
         self.sp_last_accepted = self.t_boot
         if self.mode.kind == "guided":
             if self.guided_sub != "attitude" and self.guided_sub == "level":
-                self.event(SEV_INFO, "Guided: attitude setpoints resumed")
+                self.event(mavlink.MAV_SEVERITY_INFO, "Guided: attitude setpoints resumed")
             self.guided_sub = "attitude"
             if not self.world_running and not self.crashed:
                 self._start_world()
@@ -370,24 +364,25 @@ class Vehicle:
             self.set_mode(self.pers.by_name(self.pers.hold_mode), internal=True)
             self.failsafe = "offboard_hold"
             self.failsafe_land_at = t + f.hold_before_land_s
-            self.event(SEV_CRITICAL, f"Failsafe: offboard lost for {f.offboard_loss_s:g} s, hold")
+            self.event(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: offboard lost for {f.offboard_loss_s:g} s, hold")
         elif self.failsafe == "offboard_hold" and t >= self.failsafe_land_at - 1e-9:
             self.set_mode(self.pers.by_name("AUTO.LAND"), internal=True)
             self.failsafe = "offboard_land"
-            self.event(SEV_CRITICAL, "Failsafe: landing")
+            self.event(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: landing")
         if kind == "guided" and self.guided_sub == "attitude" and \
                 t - self.sp_last_accepted > f.guided_timeout_s + 1e-9:
             self.guided_sub = "level"
-            self.event(SEV_WARNING, f"Guided: no attitude target for {f.guided_timeout_s:g} s, level, climb rate 0")
+            self.event(mavlink.MAV_SEVERITY_WARNING,
+                       f"Guided: no attitude target for {f.guided_timeout_s:g} s, level, climb rate 0")
         s = self.plant.state
         if kind == "takeoff" and not self.landed and s[2] >= self.takeoff_z - 0.05:
             self.set_mode(self.pers.by_name("AUTO.LOITER"), internal=True)
             self.target_z = self.takeoff_z
-            self.event(SEV_INFO, "Takeoff complete")
+            self.event(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
         if kind == "guided" and self.guided_sub == "takeoff" and not self.landed and s[2] >= self.takeoff_z - 0.05:
             self.guided_sub = "position"
             self.target_x, self.target_z = float(s[0]), self.takeoff_z
-            self.event(SEV_INFO, "Takeoff complete")
+            self.event(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
         if kind == "rtl" and self.rtl_phase == "return" and abs(s[0] - self.home_x) < 0.1 and abs(s[1]) < 0.2:
             self.rtl_phase = "land"
         if self.armed and self.landed:
@@ -465,7 +460,7 @@ class Vehicle:
                 self.landed = False
                 self.landed_at = None
                 self.took_off = True
-                self.event(SEV_INFO, "Lift-off")
+                self.event(mavlink.MAV_SEVERITY_INFO, "Lift-off")
             else:
                 self.applied = (max(0.0, min(u1, self.norm.u1_max)) if self.armed else 0.0, 0.0)
         if not self.landed:
@@ -495,7 +490,7 @@ class Vehicle:
             self.landed = True
             self.landed_at = self.t_boot + self.dt
             self.slack = False
-            self.event(SEV_INFO, f"Landed (touchdown at {max(sink, 0.0):.2f} m/s)")
+            self.event(mavlink.MAV_SEVERITY_INFO, f"Landed (touchdown at {max(sink, 0.0):.2f} m/s)")
             return
         if abs(s[4]) > self.settings.limits.tilt_max:
             self._crash(f"tilt {abs(s[4]):.2f} rad beyond limit {self.settings.limits.tilt_max:g}")
@@ -505,7 +500,7 @@ class Vehicle:
             if not self.slack:
                 self.slack = True
                 self.counters["slack_cable"] += 1
-                self.event(SEV_CRITICAL, f"Limit: cable slack, tension {tension:.2f} N")
+                self.event(mavlink.MAV_SEVERITY_CRITICAL, f"Limit: cable slack, tension {tension:.2f} N")
         else:
             self.slack = False
 
@@ -513,4 +508,4 @@ class Vehicle:
         self.crashed = True
         self.crash_reason = reason
         self.armed = False
-        self.event(SEV_EMERGENCY, f"Crash: {reason}")
+        self.event(mavlink.MAV_SEVERITY_EMERGENCY, f"Crash: {reason}")

@@ -18,7 +18,7 @@ from pymavlink import mavutil
 from sitl.harness import ROOT, Client, SitlProcess, free_port, start, write_config
 from sitl.log import TRUTH_COLUMNS
 from tests.procs import stop
-from slungload.io.link import mavlink as m
+from slungload.io.dialect import mavlink as m
 
 LANDED = '[sitl]\npersonality = "px4"\nstart = "landed"\nlockstep_rate_hz = 500.0\n'
 

@@ -11,7 +11,7 @@ from sitl.harness import start
 from sitl.log import TRUTH_COLUMNS
 from slungload import frames
 from slungload.contract import Normalization
-from slungload.io.link import mavlink as m
+from slungload.io.dialect import mavlink as m
 from slungload.params import TABLE_I
 from slungload.scenario import load_world
 

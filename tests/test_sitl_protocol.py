@@ -8,7 +8,7 @@ import pytest
 from pymavlink import mavutil
 
 from sitl.harness import start
-from slungload.io.link import mavlink as m
+from slungload.io.dialect import mavlink as m
 
 PX4_LANDED = '[sitl]\npersonality = "px4"\nstart = "landed"\nlockstep_rate_hz = 500.0\nestimator_warmup_s = 0.5\n'
 AP_LANDED = '[sitl]\npersonality = "ardupilot"\nstart = "landed"\nlockstep_rate_hz = 500.0\n'
