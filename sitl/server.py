@@ -7,8 +7,16 @@ ending with PAYLOAD.  While no setpoint comes, the current state set is sent
 again once per wall-clock second, so a client that missed it (or has not
 started) can answer; heartbeats are sent once per wall-clock second.
 
-Real time: one period per ``period / speed`` of wall clock; setpoints
-replace the active one; heartbeats at 1 Hz of the autopilot's clock.
+Real time: the autopilot's clock is ``speed`` x the wall time since boot,
+as a real autopilot's boot clock keeps running whatever happens: step k is
+due at ``boot + k * period / speed``.  After a stall (the process not
+scheduled, a slow disk) the SITL steps through the backlog as fast as it
+can, reading its links every `MAX_BATCH` steps, until its clock has caught
+up; nothing is dropped.  Setpoints replace the active one; heartbeats at 1 Hz
+of the autopilot's clock.
+
+Both loops read the wall clock through `monotonic` (``time.monotonic``
+unless a test passes another).
 """
 
 from __future__ import annotations
@@ -20,11 +28,40 @@ from pathlib import Path
 
 from sitl.autopilot import Autopilot
 from sitl.log import TruthLog
+from slungload.io.dialect import mavlink
 from slungload.io.link import InputWaiter, Link, open_link, parse_endpoint
 from slungload.io.telemetry import TruthPublisher
 
 KEEPALIVE_S = 1.0
 MAX_IDLE_WAIT_S = 0.1
+MAX_BATCH = 100  # real time: steps taken between reads of the links while catching up
+
+
+class RealTimeClock:
+    """Real-time pacing: step k is due at ``boot + k * period_s`` of `monotonic`; `steps` counts those taken."""
+
+    def __init__(self, period_s: float, monotonic=time.monotonic):
+        self.period_s = period_s
+        self.monotonic = monotonic
+        self.boot = monotonic()
+        self.steps = 0
+
+    def _deadline(self, k: int) -> float:
+        return self.boot + k * self.period_s
+
+    def due(self) -> int:
+        """Steps due now and not yet taken (the whole backlog after a stall)."""
+        now = self.monotonic()
+        k = int((now - self.boot) / self.period_s)  # the last step due, up to rounding: settled on `_deadline`
+        while self._deadline(k + 1) <= now:
+            k += 1
+        while k >= 0 and self._deadline(k) > now:
+            k -= 1
+        return max(0, k + 1 - self.steps)
+
+    def until_next(self) -> float:
+        """Wall time [s] until the next step is due (<= 0 while behind)."""
+        return self._deadline(self.steps) - self.monotonic()
 
 
 class Server:
@@ -32,8 +69,9 @@ class Server:
 
     def __init__(self, cfg, endpoints: list[str], *, baud: int = 115200, clock: str = "lockstep", speed: float = 1.0,
                  rate_hz: float, log_dir: str | None = None, allow_remote: bool = False, telemetry=None,
-                 busy_poll: bool = False):
+                 busy_poll: bool = False, monotonic=time.monotonic):
         self.cfg = cfg
+        self.monotonic = monotonic
         # Lockstep on a CPU of its own: spin briefly for the companion's setpoint instead of sleeping.
         self.waiter = InputWaiter(busy_poll, idle_s=MAX_IDLE_WAIT_S)
         self.clock = clock
@@ -64,7 +102,7 @@ class Server:
                 # Lockstep runs faster than real time: the truth rate then applies to the wall clock.
                 self.truth_pub = TruthPublisher(telemetry, pace=telemetry.resolved_pace(clock == "lockstep"))
             self.ap = Autopilot(cfg, rate_hz, self.links, lockstep=(clock == "lockstep"), truth_log=self.truth,
-                                event_log=self.events, truth_pub=self.truth_pub)
+                                event_log=self.events, truth_pub=self.truth_pub, monotonic=monotonic)
         except BaseException:
             self.close()
             raise
@@ -80,10 +118,16 @@ class Server:
         self.waiter.wait(self._fds(), timeout)
 
     def run(self) -> None:
+        """`serve` until SIGTERM or SIGINT."""
         signal.signal(signal.SIGTERM, self.stop)
         signal.signal(signal.SIGINT, self.stop)
+        self.serve()
+
+    def serve(self) -> None:
+        """Announce, run the clock's loop until `stop()`, close everything."""
         try:
-            self.ap.say(6, f"SITL {self.ap.pers.name} {self.clock} {self.ap.vehicle.rate_hz:g} Hz ready")
+            self.ap.say(mavlink.MAV_SEVERITY_INFO,
+                        f"SITL {self.ap.pers.name} {self.clock} {self.ap.vehicle.rate_hz:g} Hz ready")
             self.ap.send_heartbeat()
             if self.clock == "lockstep":
                 self._run_lockstep()
@@ -95,7 +139,7 @@ class Server:
     def _run_lockstep(self) -> None:
         ap = self.ap
         sessions = ap.sessions
-        now = time.monotonic()
+        now = self.monotonic()
         last_hb = now
         last_step = now
         last_resend = now
@@ -107,7 +151,7 @@ class Server:
                     if ap.handle(sess, m):
                         ap.step()
                         last_step = 0.0  # refreshed below, once per batch
-            now = time.monotonic()
+            now = self.monotonic()
             if last_step == 0.0:
                 last_step = now
             if now - last_hb >= KEEPALIVE_S:
@@ -123,27 +167,20 @@ class Server:
 
     def _run_realtime(self) -> None:
         ap = self.ap
-        v = ap.vehicle
-        period = v.dt / self.speed
-        next_t = time.monotonic()
+        clock = RealTimeClock(ap.vehicle.dt / self.speed, self.monotonic)
         next_hb_us = 1_000_000
         while not self.stopping:
             for sess in ap.sessions:
                 for m in sess.link.poll():
                     ap.handle(sess, m)
-            now = time.monotonic()
-            n = 0
-            while now >= next_t and n < 100:
+            for _ in range(min(clock.due(), MAX_BATCH)):
                 ap.step()
-                next_t += period
-                n += 1
+                clock.steps += 1
                 if ap.t_us >= next_hb_us:
                     ap.send_heartbeat()
                     next_hb_us += 1_000_000
-            if now - next_t > 0.5:
-                next_t = now  # fell far behind (a stall): drop the backlog rather than sprint
             ap.flush_events()
-            self._wait(min(MAX_IDLE_WAIT_S, next_t - time.monotonic()))
+            self._wait(min(MAX_IDLE_WAIT_S, clock.until_next()))
 
     def status(self) -> dict:
         ap = self.ap

@@ -4,6 +4,7 @@ the serial path over a socat pty pair, and the real-time clock."""
 import json
 import os
 import re
+import select
 import shutil
 import signal
 import socket
@@ -206,34 +207,101 @@ def test_sigterm_exits_zero_and_sigint_too(tmp_path):
             c.close()
 
 
+class FakeWallClock:
+    """The wall clock of an in-process real-time SITL: it moves only when the SITL waits (by the time it asked
+    to wait) or when the test makes the SITL stall; `script(t)` runs at each wait with the time since boot."""
+
+    def __init__(self, server, script, stalls=(), until=3.0):
+        self.t = 1000.0
+        self.boot = self.t
+        self.server = server
+        self.script = script
+        self.stalls = sorted(stalls)  # (time since boot at which the SITL stalls [s], for how long [s])
+        self.until = until
+        self.link_reads = []  # autopilot time [us] each time the SITL's loop came back to its links
+
+    def __call__(self) -> float:
+        return self.t
+
+    def wait(self, fds, timeout) -> None:
+        self.link_reads.append(self.server.ap.t_us)
+        self.t += max(0.0, timeout)
+        if self.stalls and self.t - self.boot >= self.stalls[0][0]:
+            self.t += self.stalls.pop(0)[1]  # the process was not scheduled: the wait returns late
+        self.script(self.t - self.boot, fds)
+        if self.t - self.boot >= self.until:
+            self.server.stop()
+
+
+def realtime_server(tmp_path, sitl, endpoint, script, **kw):
+    """A real-time `Server` in this process on a `FakeWallClock` (no sleeps: fake time passes in its waits)."""
+    from sitl import config
+    from sitl.server import Server
+
+    cfg = config.load(write_config(tmp_path / "rt.toml", sitl=sitl))
+    clock = FakeWallClock(None, script, **kw)
+    server = Server(cfg, [endpoint], clock="realtime", rate_hz=500.0, monotonic=clock)
+    clock.server = server
+    server.waiter = clock
+    return server, clock
+
+
+def test_realtime_clock_keeps_wall_time_through_a_stall(tmp_path):
+    from sitl.server import MAX_BATCH
+
+    with Client("udpin:127.0.0.1:0") as c:
+        server, clock = realtime_server(tmp_path, LANDED, f"udpout:127.0.0.1:{c.port}", lambda t, fds: c.pump(),
+                                        stalls=[(1.0, 2.0)], until=4.0)
+        ap = server.ap
+        server.serve()
+        dt = ap.vehicle.dt
+        # A real autopilot's boot clock does not lose the stall: the SITL stepped through the 2 s backlog.
+        assert ap.steps == pytest.approx((clock.t - clock.boot) / dt, abs=1.0)
+        assert ap.vehicle.t_boot == pytest.approx(clock.t - clock.boot, abs=dt)
+        # ... reading its links at least every MAX_BATCH steps meanwhile, and sending what each step made due.
+        gaps = np.diff(clock.link_reads)
+        assert (gaps >= 0).all() and gaps.max() == MAX_BATCH * round(dt * 1e6)
+        c.pump()
+        times = [m.time_boot_ms for m in c.all("LOCAL_POSITION_NED")]  # PX4 streams at boot, 50 Hz: after the
+        assert times == [2] + list(range(20, times[-1] + 1, 20)) and times[-1] >= 3980  # first step, then on time
+        assert len(c.all("HEARTBEAT")) == 1 + int(ap.vehicle.t_boot)  # at boot, then 1 Hz of autopilot time
+
+
 def test_realtime_offboard_entry_flies_the_stream_without_a_false_failsafe(tmp_path):
     sitl = '[sitl]\npersonality = "px4"\nstart = "airborne"\nlockstep_rate_hz = 500.0\n'
-    c, p, _ = start(tmp_path, sitl, extra=("--clock", "realtime"))
-    try:
-        c.wait_heartbeat()
+    port = free_port()  # the SITL listens on it; the client sends first
+    with Client(f"udpout:127.0.0.1:{port}") as c:
+        sent = {"next": 0.2, "mode": False}
 
-        def stream(seconds):
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                c.actuator(0.0, 0.343)  # hover
-                c.pump(0.01)
+        def script(t, fds):
+            # A hover setpoint every 20 ms of wall time (the ones due during a stall all at once), OFFBOARD
+            # requested after 1.5 s of them.
+            n = 0
+            while sent["next"] <= t:
+                c.actuator(0.0, 0.343)
+                sent["next"] += 0.02
+                n += 1
+            if t >= 1.7 and not sent["mode"]:
+                c.send(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_DO_SET_MODE, 0,
+                                                      m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0))
+                sent["mode"] = True
+                n += 1
+            if n:
+                select.select(fds, [], [], 5.0)  # what was sent is readable before the SITL's loop goes on
+            c.pump()
 
-        stream(1.5)  # > 2 Hz for > 1 s of autopilot time (real time: about the same in wall time) ...
-        for _ in range(5):  # ... unless the SITL stalled meanwhile (its clock drops a backlog over 0.5 s)
-            if c.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED:
-                break
-            stream(1.0)
-        else:
-            raise AssertionError(f"OFFBOARD refused with a stream: {[s.text for s in c.all('STATUSTEXT')]}")
-        stream(1.5)
+        # A stall shorter than the 0.5 s a stream may pause, inside the stream.
+        server, clock = realtime_server(tmp_path, sitl, f"udpin:127.0.0.1:{port}", script, stalls=[(0.9, 0.4)],
+                                        until=3.5)
+        ap = server.ap
+        server.serve()
+        c.pump()
+        ack = c.wait("COMMAND_ACK", lambda a: a.command == m.MAV_CMD_DO_SET_MODE, timeout=0)
         texts = [s.text for s in c.all("STATUSTEXT")]
+        assert ack.result == m.MAV_RESULT_ACCEPTED, texts
         assert not any("Failsafe" in t for t in texts), texts
-        c.clear()
-        hb = c.wait_heartbeat()
-        assert hb.custom_mode == 6 << 16  # still OFFBOARD: the stream that allowed the switch keeps it
-    finally:
-        p.stop()
-        c.close()
+        # Still OFFBOARD 1.8 s later: the stream that allowed the switch keeps it.
+        assert ap.vehicle.mode.name == "OFFBOARD" and ap.vehicle.world_running
 
 
 def test_an_undrained_serial_port_does_not_block_the_other_links(tmp_path):
