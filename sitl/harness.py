@@ -1,7 +1,10 @@
 """Run a SITL child process and talk to it: the support code of the SITL tests and benchmark.
 
 `SitlProcess` starts ``python -m sitl.cli`` and stops it by its own pid on
-every exit path (a context manager).  `Client` is a small pymavlink client
+every exit path (a context manager).  Its telemetry is off unless the test
+asks for it with an endpoint of its own (`sitl_arguments`): a test must never
+publish on the default zenoh endpoint, where a user's ``companion monitor``
+would show it.  `Client` is a small pymavlink client
 on `slungload.io.link` that keeps every message it receives and whose every
 wait has a deadline that raises with what it did see.
 """
@@ -34,17 +37,28 @@ def free_port(kind: str = "udp") -> int:
         s.close()
 
 
-class SitlProcess:
-    """``sitl`` as a child process; `stop()` (or leaving the `with`) ends it by pid."""
+def sitl_arguments(args: list[str], telemetry: bool = False) -> list[str]:
+    """`args` for ``sitl`` with telemetry off; with `telemetry`, `args` must name a private ``--zenoh-connect``."""
+    if not telemetry:
+        return [*args, "--no-telemetry"]
+    if "--zenoh-connect" not in args:
+        raise ValueError("a test SITL publishes telemetry only to an endpoint of its own (--zenoh-connect)")
+    return list(args)
 
-    def __init__(self, args: list[str], env: dict | None = None):
+
+class SitlProcess:
+    """``sitl`` as a child process; `stop()` (or leaving the `with`) ends it by pid.  `telemetry`: see
+    `sitl_arguments`."""
+
+    def __init__(self, args: list[str], env: dict | None = None, telemetry: bool = False):
+        self.args = sitl_arguments(args, telemetry)
         self._err = tempfile.TemporaryFile(mode="w+")
         full_env = dict(os.environ)
         full_env.setdefault("MAVLINK20", "1")
         full_env["PYTHONPATH"] = str(ROOT) + os.pathsep + full_env.get("PYTHONPATH", "")
         if env:
             full_env.update(env)
-        self.proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", *args], cwd=ROOT, env=full_env,
+        self.proc = subprocess.Popen([sys.executable, "-m", "sitl.cli", *self.args], cwd=ROOT, env=full_env,
                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._err)
 
     @property

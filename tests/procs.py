@@ -19,8 +19,11 @@ ENV = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
 
 @contextmanager
 def sitl(config, *endpoints: str, clock: str = "lockstep", extra=(), log_dir=None):
-    """A SITL child process; yields the Popen; stopped by its pid on every exit path."""
+    """A SITL child process; yields the Popen; stopped by its pid on every exit path.  Telemetry off unless
+    `extra` names a private ``--zenoh-connect`` (never the default endpoint a user's monitor listens on)."""
     cmd = [sys.executable, "-m", "sitl.cli", "--config", str(config), "--clock", clock, *extra]
+    if "--zenoh-connect" not in extra:
+        cmd.append("--no-telemetry")
     for ep in endpoints:
         cmd += ["--mavlink", ep]
     if log_dir is not None:

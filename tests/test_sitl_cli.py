@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from sitl.harness import ROOT, Client, SitlProcess, free_port, start, write_config
+from sitl.harness import ROOT, Client, SitlProcess, free_port, sitl_arguments, start, write_config
 from sitl.log import TRUTH_COLUMNS
 from tests.procs import stop
 from slungload.io.dialect import mavlink as m
@@ -25,8 +25,8 @@ LANDED = '[sitl]\npersonality = "px4"\nstart = "landed"\nlockstep_rate_hz = 500.
 
 
 def sitl_cmd(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "sitl.cli", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "sitl.cli", *sitl_arguments(list(args))], capture_output=True,
+                          text=True, cwd=ROOT, timeout=timeout)
 
 
 def clean_error(r, code, *needles):
@@ -59,6 +59,22 @@ def test_config_errors_name_the_key(tmp_path):
     r = sitl_cmd("--config", "configs/paper.toml", "--mavlink", "udpout:127.0.0.1:1", "--pin-cpu", "100000")
     assert r.returncode == 2 and "--pin-cpu: CPU 100000 is not one this process may run on" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_test_sitls_publish_no_telemetry_unless_given_an_endpoint_of_their_own():
+    from sitl.cli import build_parser
+    from slungload.io.telemetry import TelemetryConfig, apply_arguments
+
+    def published(args):
+        return apply_arguments(TelemetryConfig(), build_parser().parse_args(args)).enabled
+
+    base = ["--config", "configs/paper.toml", "--mavlink", "udpout:127.0.0.1:1"]
+    assert published(base)  # the SITL's own default: on, to tcp/127.0.0.1:7447 as uav1
+    assert not published(sitl_arguments(base))
+    private = [*base, "--zenoh-connect", "tcp/127.0.0.1:17447", "--vehicle-id", "testuav"]
+    assert published(sitl_arguments(private, telemetry=True))
+    with pytest.raises(ValueError, match="endpoint of its own"):
+        sitl_arguments(base, telemetry=True)
 
 
 def test_endpoint_errors_are_clean(tmp_path):
