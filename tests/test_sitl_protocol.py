@@ -290,3 +290,46 @@ def announced(gcs):
     """param_count as the vehicle announced it (every PARAM_VALUE carries it); large until one came."""
     pv = gcs.messages.get("PARAM_VALUE")
     return pv.param_count if pv is not None else 10**6
+
+
+# --- the sensor model, in process (sitl/sensors.py is pure) --------------------------------------------------------
+
+def test_state_messages_report_the_measurement_in_ned_and_frd():
+    import numpy as np
+
+    from sitl.sensors import Measurement, StateMessages
+    from slungload import frames
+
+    state = (1.5, 0.4, 2.0, -0.3, 0.1, -0.2, 0.05, 0.3)  # paper frame: 2 m up, sinking, nose down, payload behind
+    msgs = StateMessages(g=9.81)
+    msgs.fill(Measurement(1_234_567, *state, xdd=9.81 * math.tan(0.1), zdd=0.0, tension=4.2))
+    lp, att, attq, imu, pv = (msgs.by_stream[k] for k in ("local_position_ned", "attitude", "attitude_quaternion",
+                                                           "highres_imu", "payload"))
+    assert (lp.time_boot_ms, imu.time_usec, pv.time_usec) == (1234, 1_234_567, 1_234_567)
+    assert (lp.z, lp.vz, att.pitch, pv.x) == (-2.0, 0.3, -0.1, -0.05)  # by hand: z down, nose down = pitch < 0
+    back = frames.state_from_mavlink(lp.x, lp.vx, lp.z, lp.vz, att.pitch, att.pitchspeed, pv.x, pv.y)
+    np.testing.assert_array_equal(back, state)
+    assert frames.pitch_from_quaternion((attq.q1, attq.q2, attq.q3, attq.q4)) == pytest.approx(-0.1)
+    assert attq.pitchspeed == att.pitchspeed == imu.ygyro == 0.2
+    # Hovering tilted, accelerating forward at g tan(theta): the accelerometer reads the thrust axis only.
+    assert (imu.xacc, imu.yacc, imu.zacc) == pytest.approx((0.0, 0.0, -9.81 / math.cos(0.1)), abs=1e-12)
+    assert imu.pressure_alt == 2.0 and imu.abs_pressure < 1013.25 and pv.z == 4.2
+
+
+def test_sensors_add_seeded_noise_and_delay_whole_periods():
+    import numpy as np
+
+    from sitl.config import Noise
+    from sitl.sensors import Sensors
+
+    def run(noise, n=6):
+        s = Sensors(noise, rate_hz=500.0)
+        return [s.sample(k * 2000, np.full(8, float(k)), 10.0 * k, 0.0, 1.0) for k in range(n)]
+
+    clean = run(Noise())
+    assert [m.t_us for m in clean] == [k * 2000 for k in range(6)] and clean[3].state() == (3.0,) * 8
+    late = run(Noise(delay_s=0.004))  # two periods at 500 Hz; the first samples repeat the oldest one
+    assert [m.t_us for m in late] == [0, 0, 0, 2000, 4000, 6000] and late[5].state() == clean[3].state()
+    noisy, again = run(Noise(seed=3, position=0.1)), run(Noise(seed=3, position=0.1))
+    assert [m.x for m in noisy] == [m.x for m in again] != [m.x for m in clean]  # seeded
+    assert [(m.xd, m.theta, m.xdd) for m in noisy] == [(m.xd, m.theta, m.xdd) for m in clean]  # position only
