@@ -26,12 +26,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from sitl.config import STATE_STREAMS  # noqa: E402
 from sitl.harness import SitlProcess  # noqa: E402
+from sitl.streams import STREAM_MSG  # noqa: E402
 from slungload.jit import backend  # noqa: E402
 from slungload.io.dialect import mavlink  # noqa: E402
 from slungload.io.link import open_link  # noqa: E402
 
-STATE_IDS = (32, 30, 31, 105, 250)
+STATE_IDS = tuple(STREAM_MSG[k] for k in STATE_STREAMS)  # the state set, PAYLOAD (DEBUG_VECT) last
 
 
 def run(args) -> list[float]:
@@ -68,7 +70,7 @@ def run(args) -> list[float]:
                 data, addr = sock.recvfrom(65535)
                 link.conn.clients.add(addr)
                 msgs = parse(data) or ()
-                if any(m._header.msgId == 250 for m in msgs):
+                if any(m._header.msgId == STATE_IDS[-1] for m in msgs):
                     n += 1
                     sock.sendto(sp.pack(mav), addr)
                     mav.seq = (mav.seq + 1) & 0xFF
