@@ -49,15 +49,13 @@ class RealTimeClock:
     def _deadline(self, k: int) -> float:
         return self.boot + k * self.period_s
 
-    def due(self) -> int:
-        """Steps due now and not yet taken (the whole backlog after a stall)."""
+    def due(self, limit: int) -> int:
+        """Steps due now and not yet taken (after a stall, the backlog), at most `limit`."""
         now = self.monotonic()
-        k = int((now - self.boot) / self.period_s)  # the last step due, up to rounding: settled on `_deadline`
-        while self._deadline(k + 1) <= now:
-            k += 1
-        while k >= 0 and self._deadline(k) > now:
-            k -= 1
-        return max(0, k + 1 - self.steps)
+        n = 0
+        while n < limit and self._deadline(self.steps + n) <= now:
+            n += 1
+        return n
 
     def until_next(self) -> float:
         """Wall time [s] until the next step is due (<= 0 while behind)."""
@@ -173,7 +171,7 @@ class Server:
             for sess in ap.sessions:
                 for m in sess.link.poll():
                     ap.handle(sess, m)
-            for _ in range(min(clock.due(), MAX_BATCH)):
+            for _ in range(clock.due(MAX_BATCH)):
                 ap.step()
                 clock.steps += 1
                 if ap.t_us >= next_hb_us:
