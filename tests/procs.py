@@ -22,7 +22,10 @@ ENV = dict(os.environ, MAVLINK20="1", PYTHONUNBUFFERED="1")
 
 @contextmanager
 def sitl(config, *endpoints: str, clock: str = "lockstep", extra=(), log_dir=None):
-    """A SITL child process; yields the Popen; stopped by its pid on every exit path."""
+    """A SITL child process; yields the Popen; stopped by its pid on every exit path.  Telemetry off unless
+    `extra` names a private ``--zenoh-connect`` (never the default endpoint a user's monitor listens on)."""
+    if "--zenoh-connect" not in extra:
+        extra = [*extra, "--no-telemetry"]
     cmd = sitl_command(config, *endpoints, clock=clock, log_dir=log_dir, extra=extra)
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
