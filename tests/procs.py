@@ -38,7 +38,13 @@ def sitl(config, *endpoints: str, clock: str = "lockstep", extra=(), log_dir=Non
 
 
 def companion(*args: str, timeout: float = 300.0, background: bool = False):
-    """Run `companion ARGS`; return the CompletedProcess (or the Popen with background=True)."""
+    """Run `companion ARGS`; return the CompletedProcess (or the Popen with background=True).
+
+    `run` and `demo` publish no telemetry unless the test names a private ``--zenoh-connect``: a test must
+    never publish on the default endpoint, where a user's `companion monitor` would show its data.
+    """
+    if args and args[0] in ("run", "demo") and "--zenoh-connect" not in args and "--no-telemetry" not in args:
+        args = (*args, "--no-telemetry")
     cmd = [sys.executable, "-m", "companion.cli", *args]
     if background:
         return subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
