@@ -62,7 +62,9 @@ def fly(config: Path, run_dir: Path, *args: str, clock="lockstep", sitl_extra=()
 # both sides blocking: the same numbers either way.
 @pytest.mark.parametrize("name,placement", [("improved", lockstep_placement()), ("paper", None)])
 def test_lockstep_flight_matches_the_offline_simulator(tmp_path, name, placement):
-    duration = 60.0  # through the disturbances that start at 50 s
+    # improved: through the disturbances that start at 50 s; paper: its checks are on the undisturbed part
+    # and on the chattering, which 20 s show as well as 60.
+    duration = 60.0 if name == "improved" else 20.0
     r = fly(CONFIGS / f"{name}.toml", tmp_path, "--duration", str(duration), placement=placement)
     assert r.returncode == 0, r.stderr
     flown = summary(tmp_path)
