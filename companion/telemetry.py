@@ -127,3 +127,13 @@ class TelemetryPublisher(PublisherBase):
         fields.update(check_extra(extra))
         self._sender.submit("status", self._last_t if t is None else t, time.time(), fields)
 
+
+    def follow_status(self, read) -> None:
+        """Keep the status's fields (e.g. mode, armed) on what `read()` returns, as it changes.
+
+        `read` is called from the telemetry thread every few tens of milliseconds and returns a dict of
+        status fields (None: unknown, left as is); a change is published at once, so the status follows
+        the vehicle even when someone else (a ground station) changes its mode.
+        """
+        if self._sender is not None and self._status_on:
+            self._sender.follow_status(read)

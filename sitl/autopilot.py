@@ -373,7 +373,7 @@ class Autopilot:
         if self.event_log is not None:
             self.event_log.write(f"{self.vehicle.t_boot:.6f} {severity} {text}\n")
         if self.truth_pub is not None:
-            self.truth_pub.event(f"sitl: {text}", TELEMETRY_SEVERITY.get(severity, "info"), t=self.vehicle.t_boot)
+            self.truth_pub.event(text, TELEMETRY_SEVERITY.get(severity, "info"), t=self.vehicle.t_boot)
         data = text.encode("utf-8", "replace")
         chunks = [data[i:i + 50] for i in range(0, len(data), 50)] or [b""]
         if len(chunks) > 1:

@@ -47,8 +47,11 @@ def test_truth_and_estimate_are_published_during_a_flight(tmp_path):
     fields = ("x", "xd", "z", "zd", "theta", "thetad", "alpha", "alphad")
     err = max(abs(truth[t][f] - state[t][f]) for t in common for f in fields)
     assert err < 1e-5  # the estimate is the truth through float32 MAVLink fields
-    texts = [s["text"] for s in topics["events"]]
-    assert any("sitl:" in t for t in texts) and any("companion: flying" in t for t in texts)
+    # Events carry who said them; the text is bare (the monitor adds the origin and the run).
+    said = {(s["source"], s["origin"], s["text"]) for s in topics["events"]}
+    assert ("companion", "companion", "flying") in said and any(src == "sitl" for src, _, _ in said)
+    assert ("companion", "autopilot", "Mode OFFBOARD") in said and ("sitl", "sitl", "Mode OFFBOARD") in said
+    assert not any(text.startswith(("sitl:", "companion:", "autopilot:")) for _, _, text in said)
 
 
 def _processes_mentioning(text: str) -> list[int]:

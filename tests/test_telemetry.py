@@ -189,7 +189,8 @@ def test_every_topic_round_trips_through_the_schema():
     d = roundtrip("status", {"link": "up", "session": None, "mode": "offboard", "armed": True, "battery": 0.8},
                   t=None)
     assert d["t"] is None and d["armed"] is True and d["battery"] == 0.8
-    assert roundtrip("events", {"text": "takeoff", "severity": "notice"})["text"] == "takeoff"
+    d = roundtrip("events", {"text": "takeoff", "severity": "notice", "origin": "autopilot"})
+    assert d["text"] == "takeoff" and d["origin"] == "autopilot"
     # Every documented field of every topic is checked by decode.
     assert set(SCHEMA) == {"state", "reference", "control", "timing", "status", "events", "truth"}
 
@@ -259,24 +260,134 @@ def test_the_board_counts_losses_restarts_staleness_and_malformed_payloads():
     for seq in (0, 1, 2, 5, 6):  # 3 and 4 lost
         assert b.ingest(*payload("state", seq, seq * 0.004), now=10.0 + seq * 0.004) is not None
     v = b.vehicles["uav1"]
-    assert v.topics["state"].count == 5 and v.topics["state"].lost == 2
+    first = v.stream("companion")
+    assert first.run == "run1" and first.topics["state"].count == 5 and first.topics["state"].lost == 2
     assert v.source_state("companion", 10.5, 1.0) == "live"
     assert v.source_state("companion", 11.5, 1.0) == "stale"
     assert v.source_state("sitl", 11.5, 1.0) == "absent"
-    # A restart: a new run id, its sequence numbers start again without counting as lost.
+    # A restart: a new run after the shown one fell silent; its sequence numbers start again, in a stream of its own.
     b.ingest(*payload("state", 0, 0.0, run="run2"), now=20.0)
     b.ingest(*payload("state", 1, 0.004, run="run2"), now=20.004)
-    assert v.restarts["companion"] == 1 and v.runs["companion"] == "run2" and v.topics["state"].lost == 2
-    assert v.source_state("companion", 20.1, 1.0) == "live"
+    second = v.stream("companion")
+    assert v.restarts["companion"] == 1 and second.run == "run2" and second.topics["state"].lost == 0
+    assert v.source_state("companion", 20.1, 1.0) == "live" and not v.conflicts(20.1, 1.0)
+    assert ("companion", "run1") not in v.streams  # the silent run is forgotten
     # Malformed payloads are skipped and counted; the good ones keep flowing.
     assert b.ingest("slungload/uav1/state", b"{broken", now=20.01) is None
     assert b.ingest("slungload/uav1/state", json.dumps(good(v=99)).encode(), now=20.01) is None
     assert b.malformed == 2 and "schema version 99" in b.last_malformed
     assert b.ingest(*payload("state", 2, 0.008, run="run2"), now=20.008) is not None
-    assert b.samples == 8 and v.topics["state"].count == 8
+    assert b.samples == 8 and second.topics["state"].count == 3
+    # A repeated sample is not news.
+    assert b.ingest(*payload("state", 2, 0.008, run="run2"), now=20.009) is None and b.samples == 8
     # Several vehicles at once.
     b.ingest(*payload("truth", 0, 0.0, vehicle="uav2", source="sitl"), now=20.0)
     assert sorted(b.vehicles) == ["uav1", "uav2"]
+
+
+def test_a_run_that_starts_as_the_shown_one_stops_is_a_restart_not_a_conflict():
+    # The companion restarts within the stale window: the new run is heard while the old one still looks live.
+    b = Board(stale_after=1.0)
+    for k in range(10):
+        b.ingest(*payload("state", k, k * 0.004, run="old"), now=10.0 + k * 0.01)
+    for k in range(200):  # the old run said nothing after its last sample at 10.09
+        b.ingest(*payload("state", k, k * 0.004, run="new"), now=10.5 + k * 0.01)
+        assert not b.vehicles["uav1"].conflicts(10.5 + k * 0.01, 1.0)
+    v = b.vehicles["uav1"]
+    assert v.stream("companion").run == "new" and v.restarts["companion"] == 1
+
+
+def test_two_live_runs_under_one_vehicle_id_are_a_conflict_with_their_data_kept_apart():
+    # Two companions (and two SITLs) publish as uav1 at once: the board keeps one stream per run, shows the one
+    # heard first and a conflict naming both runs; nothing is mixed and nothing counts as a restart.
+    b = Board(stale_after=1.0)
+    for k in range(500):
+        now = 10.0 + k * 0.004
+        for run, x, src, topic in (("aaaa1111", 0.0, "companion", "state"), ("bbbb2222", 1.037, "companion", "state"),
+                                   ("s1", 0.0, "sitl", "truth"), ("s2", 1.037, "sitl", "truth")):
+            b.ingest(*payload(topic, k, k * 0.004, run=run, source=src, x=x), now=now)
+    v = b.vehicles["uav1"]
+    now = 10.0 + 499 * 0.004
+    assert v.restarts == {"companion": 0, "sitl": 0}
+    conflicts = v.conflicts(now, 1.0)
+    assert [s.run for s in conflicts["companion"]] == ["aaaa1111", "bbbb2222"]
+    assert [s.run for s in conflicts["sitl"]] == ["s1", "s2"]
+    shown = v.stream("companion")
+    assert shown.run == "aaaa1111" and shown.topics["state"].count == 500 and shown.topics["state"].lost == 0
+    assert v.latest("state")["x"] == 0.0 and v.streams[("companion", "bbbb2222")].latest("state")["x"] == 1.037
+    text = render(b, now, "x", True, Style(False, False), 300)
+    assert "CONFLICT: 2 live companion runs publish as uav1: aaaa1111 (shown), bbbb2222" in text
+    assert "CONFLICT: 2 live sitl runs publish as uav1: s1 (shown), s2" in text
+    assert "restarts" not in text and "estimate - truth   not compared" in text and "-1037" not in text
+    # The shown run stops; the other goes on: it is shown once the first is stale, still no restart, no conflict.
+    for k in range(500, 800):
+        b.ingest(*payload("state", k, k * 0.004, run="bbbb2222"), now=10.0 + k * 0.004)
+    now = 10.0 + 799 * 0.004
+    assert v.stream("companion").run == "bbbb2222" and v.restarts["companion"] == 0
+    assert "companion" not in v.conflicts(now, 1.0)
+
+
+def event(seq, text, wall, run="run1", source="companion", origin=None, severity="info"):
+    body = {"text": text, "severity": severity, "origin": origin or source}
+    return "slungload/uav1/events", encode("uav1", "events", source, run, seq, 1.0, wall, body)
+
+
+@pytest.mark.parametrize("sitl_first", [True, False])
+def test_each_event_is_shown_once_with_who_said_it(sitl_first):
+    b = Board()
+    sitl = event(0, "Mode OFFBOARD", 1.7e9, run="s1", source="sitl")
+    relayed = event(0, "Mode OFFBOARD", 1.7e9 + 0.05, origin="autopilot")  # the companion relays its STATUSTEXT
+    for key, raw in (sitl, relayed) if sitl_first else (relayed, sitl):
+        assert b.ingest(key, raw, now=1.0) is not None
+    assert b.ingest(*relayed, now=1.1) is None and b.ingest(*sitl, now=1.1) is None  # repeats (a query's answer)
+    b.ingest(*event(1, "flying", 1.7e9 + 0.1), now=1.2)
+    b.ingest(*event(2, "PreArm: throttle not low", 1.7e9 + 0.2, origin="autopilot", severity="warning"), now=1.3)
+    b.ingest(*event(1, "Mode OFFBOARD", 1.7e9 + 30, run="s1", source="sitl"), now=1.4)  # later: another event
+    text = render(b, 1.5, "x", True, Style(False, False), 300)
+    lines = [line for line in text.splitlines() if "] " in line]
+    assert [line.split("] ", 1)[1] for line in lines] == [
+        "sitl s1: Mode OFFBOARD (also via companion run1)",
+        "companion run1: flying",
+        "autopilot via companion run1: PreArm: throttle not low",
+        "sitl s1: Mode OFFBOARD",
+    ]
+    assert "sitl: sitl:" not in text and text.count("Mode OFFBOARD") == 2
+
+
+def test_events_from_a_query_fill_the_gap_and_land_in_order():
+    b = Board()
+    b.ingest(*event(0, "a", 100.0), now=1.0)
+    b.ingest(*event(3, "d", 103.0), now=1.0)
+    tv = b.vehicles["uav1"].stream("companion").topics["events"]
+    assert tv.lost == 2
+    for seq in (2, 1):  # the publisher's answer to a query
+        assert b.ingest(*event(seq, {1: "b", 2: "c"}[seq], 100.0 + seq), now=1.1) is not None
+    assert tv.lost == 0 and [e.sample["text"] for e in b.vehicles["uav1"].events] == ["a", "b", "c", "d"]
+
+
+def test_the_status_line_follows_the_newest_status_of_its_run():
+    b = Board()
+    b.ingest(*payload("status", 5, 1.0, mode="OFFBOARD"), now=1.0)
+    assert "mode OFFBOARD" in render(b, 1.0, "x", True, Style(False, False))
+    b.ingest(*payload("status", 6, 1.2, mode="LOITER", armed=True), now=1.2)
+    assert "mode LOITER" in render(b, 1.2, "x", True, Style(False, False))  # the next redraw
+    # An older status (a query's answer that crossed the live one) does not bring OFFBOARD back.
+    assert b.ingest(*payload("status", 4, 0.8, mode="OFFBOARD"), now=1.3) is None
+    text = render(b, 1.3, "x", True, Style(False, False))
+    assert "mode LOITER" in text and "OFFBOARD" not in text
+
+
+def test_an_event_without_origin_decodes_as_said_by_its_source_and_a_bad_origin_is_refused():
+    raw = encode("uav1", "events", "sitl", "r", 0, 0.0, 1.0, {"text": "x", "severity": "info"})
+    assert decode("slungload/uav1/events", raw)["origin"] is None  # a publisher from before the field
+    b = Board()
+    b.ingest("slungload/uav1/events", raw, now=1.0)
+    assert "sitl r: x" in render(b, 1.0, "x", True, Style(False, False))
+    with pytest.raises(PayloadError, match="events.origin"):
+        decode("slungload/uav1/events", encode("uav1", "events", "sitl", "r", 0, 0.0, 1.0,
+                                               {"text": "x", "severity": "info", "origin": "ground"}))
+    with pytest.raises(ValueError, match="origin"):
+        TelemetryPublisher(TelemetryConfig(enabled=False)).event("x", origin="ground")
 
 
 def test_render_shows_values_rates_staleness_and_works_without_a_terminal():
@@ -294,12 +405,12 @@ def test_render_shows_values_rates_staleness_and_works_without_a_terminal():
     plain = render(b, 5.41, "tcp/127.0.0.1:7447 (client)", True, Style(color=False, unicode=False), 200)
     assert "\x1b[" not in plain and all(ord(c) < 128 for c in plain)
     assert "uav1" in plain and "companion LIVE" in plain and "sitl LIVE" in plain and "malformed 1" in plain
-    assert "mode offboard" in plain and "armed yes" in plain and "[warning] companion: hello" in plain
+    assert "mode offboard" in plain and "armed yes" in plain and "[warning] companion run1: hello" in plain
     assert "+1.000 mm" in plain  # e_F = 1e-3 m
     assert "6.860" in plain and "SAT" in plain  # u1, and the torque's saturation flag
     assert "truth -0.0050" in plain  # alpha from the SITL next to the estimate
-    rows = {line.split()[0]: line.split() for line in plain.splitlines() if line.startswith("  state ")}
-    assert float(rows["state"][1]) > 100  # about 250 samples/s
+    rows = {line.split()[1]: line.split() for line in plain.splitlines() if line.startswith("  companion  state ")}
+    assert float(rows["state"][2]) > 100  # about 250 samples/s
     stale = render(b, 9.0, "x", False, Style(color=False, unicode=True), 200)
     assert "companion STALE (silent" in stale and "not connected" in stale
     ansi = render(b, 5.41, "x", True, Style(color=True, unicode=True), 200)

@@ -143,7 +143,7 @@ def test_one_publisher_three_monitors_each_get_every_sample():
         for topic in ("state", "control"):
             missing = set(range(first, last + 1)) - seqs(got, topic)
             assert not missing, f"monitor {i} lost {topic} samples {sorted(missing)}"
-        assert boards[i].malformed == 0 and boards[i].vehicles["fan"].topics["state"].lost == 0
+        assert boards[i].malformed == 0 and boards[i].vehicles["fan"].stream("companion").topics["state"].lost == 0
     assert pub.stats()["dropped"] == 0
 
 
@@ -163,7 +163,7 @@ def test_a_monitor_that_joins_late_sees_the_data_and_the_repeated_status():
                 status = v.latest("status")
                 assert (status["link"], status["session"], status["mode"], status["armed"]) == \
                        ("up", "active", "offboard", True)
-                assert v.latest("state")["t"] > 1.0 - 1e-9 and v.topics["state"].lost == 0
+                assert v.latest("state")["t"] > 1.0 - 1e-9 and v.stream("companion").topics["state"].lost == 0
                 text = render(board, time.monotonic(), ep, True, Style(False, False))
                 assert "companion LIVE" in text and "mode offboard" in text
                 # A step the caller got wrong (a 3-value state) is skipped and counted; publishing goes on.
@@ -172,6 +172,149 @@ def test_a_monitor_that_joins_late_sees_the_data_and_the_repeated_status():
                 seq = v.latest("state")["seq"]
                 loop.step_until(lambda: v.latest("state")["seq"] > seq + 10, 15, "publishing to go on")
                 assert pub.stats()["dropped"] == 1 and board.malformed == 0
+        finally:
+            pub.close()
+
+
+def test_a_monitor_that_joins_after_the_status_and_events_were_sent_still_shows_them():
+    # The status repeat is made too rare to arrive during the test (once every 1000 s), and the publisher
+    # sends nothing after the monitor joins: only its queryable can tell the monitor the mode and the events.
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with router(ep):
+        pub = TelemetryPublisher(cfg(ep, rates={"status": 0.001}), "joiner")
+        try:
+            wait_until(lambda: pub.stats()["connected"], 15, "the publisher to connect")
+            pub.status(link="up", session="flying", mode="OFFBOARD", armed=True)
+            for text in ("connected", "takeoff", "flying"):
+                pub.event(text, "info")
+            pub.event("Mode OFFBOARD", "info", origin="autopilot")
+            wait_until(lambda: pub.stats()["published"] >= 5 and pub.stats()["queued"] == 0, 15, "the publishing")
+            with listeners(ep) as ((board,), (got,)):
+                wait_until(lambda: "joiner" in board.vehicles and len(board.vehicles["joiner"].events) == 4
+                           and board.vehicles["joiner"].latest("status"), 15, "the status and the events")
+                text = render(board, time.monotonic(), ep, True, Style(False, False), 200)
+                run = pub.stats()["run"]
+                assert "mode OFFBOARD" in text and "armed yes" in text and "session flying" in text
+                assert [e.sample["text"] for e in board.vehicles["joiner"].events] == \
+                       ["connected", "takeoff", "flying", "Mode OFFBOARD"]
+                assert f"companion {run}: takeoff" in text and f"autopilot via companion {run}: Mode OFFBOARD" in text
+                assert sorted(d["topic"] for d in got) == ["events"] * 4 + ["status"]  # each once
+        finally:
+            pub.close()
+
+
+def test_a_running_monitor_asks_a_new_publisher_for_its_opening_events_and_shows_each_once():
+    # The lockstep demo's case: the monitor runs first; a new publisher says things at once, possibly before
+    # zenoh's routes to it are set up.  The monitor asks each new run for what it said; each event, heard
+    # live or in the answer, is taken once.
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with router(ep):
+        board, got = Board(), []
+        listener = Listener(board, (ep,), on_sample=got.append)
+        truth = None
+        try:
+            wait_until(lambda: listener.connected and listener.answered == 1, 15, "the monitor's first query")
+            truth = TruthPublisher(cfg(ep), "opening")
+            for k in range(10):
+                truth.event(f"boot {k}", "info")
+            k = 0
+
+            def physics():
+                nonlocal k
+                truth.publish(k * 0.004, np.zeros(8))
+                k += 1
+                time.sleep(0.004)
+                return "opening" in board.vehicles and len(board.vehicles["opening"].events) == 10 \
+                    and listener.answered == 2
+
+            wait_until(physics, 30, "the ten opening events and the answer of the new run", step=0)
+            assert listener.queries == 2  # on connecting, and for the new run
+            run = truth.stats()["run"]
+            events = [d for d in list(got) if d["topic"] == "events"]
+            assert sorted(d["seq"] for d in events) == list(range(10))  # each once, live or answered
+            assert all(d["origin"] == "sitl" and d["run"] == run for d in events)
+            text = render(board, time.monotonic(), ep, True, Style(False, False), 200)
+            assert f"sitl {run}: boot 9" in text and "sitl: sitl" not in text
+        finally:
+            listener.close()
+            if truth is not None:
+                truth.close()
+
+
+def test_after_the_router_comes_back_the_monitor_gets_what_was_said_meanwhile():
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    board = Board()
+    listener = Listener(board, (ep,))
+    pub = TelemetryPublisher(cfg(ep), "outage")
+    try:
+        with router(ep):
+            wait_until(lambda: listener.connected and pub.stats()["connected"], 20, "both to connect")
+            pub.event("before", "info")
+            wait_until(lambda: "outage" in board.vehicles and board.vehicles["outage"].events, 15, "the first event")
+        wait_until(lambda: not listener.connected, 15, "the monitor to notice the router is gone")
+        pub.event("during", "warning")  # published into nowhere: no router
+        pub.status(mode="LOITER")
+        wait_until(lambda: pub.stats()["queued"] == 0, 15, "the publisher to hand them to zenoh")
+        with router(ep):
+            wait_until(lambda: [e.sample["text"] for e in board.vehicles["outage"].events] == ["before", "during"]
+                       and (board.vehicles["outage"].latest("status") or {}).get("mode") == "LOITER", 30,
+                       "the event and the status from the outage, after reconnecting")
+    finally:
+        listener.close()
+        pub.close()
+
+
+def test_two_live_publishers_under_one_vehicle_id_are_shown_as_a_conflict():
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with router(ep), listeners(ep) as ((board,), _):
+        a, b = TelemetryPublisher(cfg(ep), "twin"), TelemetryPublisher(cfg(ep), "twin")
+        try:
+            la, lb = Loop(a), Loop(b)
+
+            def both():
+                la.step(2)
+                lb.step(2)
+                v = board.vehicles.get("twin")
+                return v is not None and "companion" in v.conflicts(time.monotonic(), board.stale_after)
+
+            wait_until(both, 30, "the conflict", step=0)
+            v = board.vehicles["twin"]
+            runs = {s.run for s in v.conflicts(time.monotonic(), board.stale_after)["companion"]}
+            assert runs == {a.stats()["run"], b.stats()["run"]} and v.restarts["companion"] == 0
+            text = render(board, time.monotonic(), ep, True, Style(False, False), 300)
+            assert "CONFLICT: 2 live companion runs publish as twin" in text and "restarts" not in text
+            for run in runs:
+                assert v.streams[("companion", run)].topics["state"].lost == 0  # each run's own sequence
+        finally:
+            a.close()
+            b.close()
+
+
+def test_the_status_follows_the_vehicles_mode_when_someone_else_changes_it():
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    heartbeat = {"mode": "POSCTL", "armed": True}
+    with router(ep), listeners(ep) as ((board,), _):
+        pub = TelemetryPublisher(cfg(ep, rates={"status": 0.001}), "follow")
+        try:
+            pub.follow_status(lambda: dict(heartbeat))
+
+            def mode():
+                v = board.vehicles.get("follow")
+                status = v.latest("status") if v else None
+                return status and status["mode"]
+
+            wait_until(lambda: mode() == "POSCTL", 15, "the first reading")
+            pub.status(session="flying", mode="OFFBOARD")  # what the companion asked for ...
+            heartbeat["mode"] = "OFFBOARD"  # ... and the vehicle confirms
+            wait_until(lambda: mode() == "OFFBOARD", 15, "OFFBOARD")
+            heartbeat["mode"] = "LOITER"  # a ground station takes over: nobody calls status()
+            wait_until(lambda: mode() == "LOITER", 15, "LOITER")
+            assert "mode LOITER" in render(board, time.monotonic(), ep, True, Style(False, False))
+            # A mode announced ahead of a heartbeat that never confirms it gives way to the heartbeat.
+            pub.status(mode="AUTO.LAND")
+            wait_until(lambda: mode() == "AUTO.LAND", 15, "the announced mode")
+            wait_until(lambda: mode() == "LOITER", 15, "the heartbeat's mode again")
+            assert board.vehicles["follow"].latest("status")["session"] == "flying"
         finally:
             pub.close()
 
@@ -185,17 +328,17 @@ def test_a_restarted_publisher_is_shown_stale_then_live_again():
         finally:
             first.close()  # the companion dies
         v = board.vehicles["phoenix"]
-        run1 = v.runs["companion"]
+        run1 = v.stream("companion").run
         wait_until(lambda: v.source_state("companion", time.monotonic(), 0.5) == "stale", 10, "stale")
         assert "companion STALE" in render(board, time.monotonic(), ep, True, Style(False, False))
         second = TelemetryPublisher(cfg(ep), "phoenix")  # ... and comes back with a new run
         try:
-            Loop(second).step_until(lambda: v.runs["companion"] != run1 and
+            Loop(second).step_until(lambda: v.stream("companion").run != run1 and
                                     v.source_state("companion", time.monotonic(), 0.5) == "live", 15, "recovery")
         finally:
             second.close()
-        assert v.restarts["companion"] == 1 and v.runs["companion"] == second.stats()["run"]
-        assert "companion LIVE" in render(board, v.last_rx["companion"], ep, True, Style(False, False))
+        assert v.restarts["companion"] == 1 and v.stream("companion").run == second.stats()["run"]
+        assert "companion LIVE" in render(board, v.stream("companion").last_rx, ep, True, Style(False, False))
 
 
 def test_without_a_router_publishing_neither_hangs_nor_crashes_and_connects_when_one_appears(caplog):
@@ -220,6 +363,9 @@ def test_without_a_router_publishing_neither_hangs_nor_crashes_and_connects_when
                             "the publisher to connect to the new router, and its status")
             assert pub.stats()["connected"]
             assert board.vehicles["lonely"].latest("status")["link"] == "down"  # set while no router: kept
+            # The event of that time was never published, but the publisher kept it for queries.
+            wait_until(lambda: [e.sample["text"] for e in board.vehicles["lonely"].events] == ["no router yet"], 15,
+                       "the event from before the router, through the query")
             assert any("connected to zenoh" in r.getMessage() for r in caplog.records)
     finally:
         pub.close()

@@ -1,8 +1,9 @@
 """The monitor's dashboard as text: plain ANSI on a terminal, plain text (optionally ASCII only) elsewhere.
 
 `render(board, now, ...)` draws every vehicle of a `companion.ground.board.Board`: each source LIVE or
-STALE, status, per-topic rates, ages and losses, the loop's timing, the errors and angles with
-sparklines, the commands with bars, and the last events.
+STALE with its run, a conflict when two runs of one source publish as one vehicle, the status, per-topic
+rates, ages and losses, the loop's timing, the errors and angles with sparklines, the commands with bars,
+and the last events, each with who said it and in which run.
 """
 
 from __future__ import annotations
@@ -10,9 +11,10 @@ from __future__ import annotations
 import math
 from datetime import datetime
 
-from companion.ground.board import Board, VehicleView
+from companion.ground.board import Board, EventView, VehicleView
 from slungload.io.telemetry import HEADER, SCHEMA, SOURCES, TOPICS, key_expr
 
+EVENTS_SHOWN = 6  # the last events drawn per vehicle
 SPARK = "▁▂▃▄▅▆▇█"
 SPARK_ASCII = "_.-~=+*#"
 # Status fields shown on their own: the rest of a status sample are the extra fields a companion adds.
@@ -72,6 +74,23 @@ class Style:
         return self.paint(state.upper(), {"live": "32;1", "stale": "33;1", "absent": "2"}[state])
 
 
+def _who(source: str, run: str) -> str:
+    return f"{source} {run}"
+
+
+def render_event(ev: EventView, style: Style) -> str:
+    """``12:00:01 [info] sitl 1a2b3c4d: Mode OFFBOARD (also via companion 5e6f7a8b)``: who said it, in which run."""
+    d = ev.sample
+    when = datetime.fromtimestamp(d["wall"]).strftime("%H:%M:%S")
+    sev = d["severity"]
+    code = {"warning": "33", "error": "31", "critical": "31;1"}.get(sev)
+    who = _who(d["source"], d["run"])
+    if ev.origin != d["source"]:
+        who = f"{ev.origin} via {who}"
+    also = f" (also via {', '.join(_who(*r) for r in ev.via)})" if ev.via else ""
+    return f"  {when} {style.paint(f'[{sev}]', code) if code else f'[{sev}]'} {who}: {d['text']}{also}"
+
+
 def render_vehicle(v: VehicleView, now: float, stale_after: float, style: Style) -> list[str]:
     u = style.unicode
     lines = []
@@ -80,33 +99,44 @@ def render_vehicle(v: VehicleView, now: float, stale_after: float, style: Style)
         state = v.source_state(src, now, stale_after)
         if state == "absent":
             continue
-        age = now - v.last_rx[src]
+        stream = v.stream(src)
         part = f"{src} {style.state(state)}"
         if state == "stale":
-            part += f" (silent {age:.1f} s)"
-        part += f" run {v.runs.get(src, '?')}"
+            part += f" (silent {now - stream.last_rx:.1f} s)"
+        part += f" run {stream.run}"
         if v.restarts.get(src):
             part += f" restarts {v.restarts[src]}"
         head.append(part)
     st = v.latest("state") or {}
     head.append(f"t {_fmt(st.get('t'), '.3f')} s")
     lines.append("  ".join(head))
-    status = v.latest("status")
-    if status is not None:
+    conflicts = v.conflicts(now, stale_after)
+    for src, runs in conflicts.items():
+        lines.append("  " + style.paint(f"CONFLICT: {len(runs)} live {src} runs publish as {v.vehicle}: "
+                                        f"{runs[0].run} (shown), {', '.join(r.run for r in runs[1:])}; their data "
+                                        f"are kept apart: give each its own vehicle id", "31;1"))
+    for src in SOURCES:
+        stream = v.stream(src)
+        status = stream.latest("status") if stream else None
+        if status is None:
+            continue
         armed = {True: "yes", False: "no"}.get(status.get("armed"), "-")
         extra = [f"{k} {status[k]}" for k in status if k not in _STATUS_KNOWN]
-        lines.append(f"  link {status.get('link') or '-'}   session {status.get('session') or '-'}   "
+        lines.append(f"  {src}  link {status.get('link') or '-'}   session {status.get('session') or '-'}   "
                      f"mode {status.get('mode') or '-'}   armed {armed}" + ("   " + "   ".join(extra) if extra else ""))
-    lines.append(style.paint("  topic        rate/s     age s      recv    lost", "2"))
-    for name in TOPICS:
-        tv = v.topics.get(name)
-        if tv is None:
-            continue
-        age = now - tv.last_rx
-        age_txt = f"{age:9.3f}"
-        if age > stale_after and name not in ("events", "status"):
-            age_txt = style.paint(age_txt, "33")
-        lines.append(f"  {name:10s} {_fmt(tv.rate(now), '8.1f'):>8s} {age_txt} {tv.count:9d} {tv.lost:7d}")
+    lines.append(style.paint("  source     topic        rate/s     age s      recv    lost", "2"))
+    for src in SOURCES:
+        stream = v.stream(src)
+        for name in TOPICS:
+            tv = stream.topics.get(name) if stream else None
+            if tv is None:
+                continue
+            age = now - tv.last_rx
+            age_txt = f"{age:9.3f}"
+            if age > stale_after and name not in ("events", "status"):
+                age_txt = style.paint(age_txt, "33")
+            lines.append(f"  {src:10s} {name:10s} {_fmt(tv.rate(now), '8.1f'):>8s} {age_txt} {tv.count:9d} "
+                         f"{tv.lost:7d}")
     tm = v.latest("timing")
     if tm is not None:
         lines.append(f"  loop  period {_fmt(tm['period'], '.2f', 1e3)} ms (max {_fmt(tm['period_max'], '.2f', 1e3)})"
@@ -144,15 +174,14 @@ def render_vehicle(v: VehicleView, now: float, stale_after: float, style: Style)
                          extra=" " + bar(ctl.get("u1"), 0.0, u1_hi, 16, u) + f" 0..{u1_hi:.3g}" + sat_u1))
         lines.append(row("tau", ctl.get("tau"), "N m", "+.4f",
                          extra=" " + bar(ctl.get("tau"), -tau_hi, tau_hi, 16, u) + f" {'±' if u else '+/-'}{tau_hi:.3g}" + sat_tau))
-    if st and tr:
+    if st and tr and conflicts:
+        # Which companion flies which SITL is unknown while two of either publish as one vehicle.
+        lines.append("  estimate - truth   not compared while the vehicle id is in conflict")
+    elif st and tr:
         dx = None if st.get("x") is None or tr.get("x") is None else st["x"] - tr["x"]
         dz = None if st.get("z") is None or tr.get("z") is None else st["z"] - tr["z"]
         lines.append(f"  estimate - truth   x {_fmt(dx, '+.2f', 1e3)} mm   z {_fmt(dz, '+.2f', 1e3)} mm")
-    for ev in v.events:
-        when = datetime.fromtimestamp(ev["wall"]).strftime("%H:%M:%S")
-        sev = ev["severity"]
-        code = {"warning": "33", "error": "31", "critical": "31;1"}.get(sev)
-        lines.append(f"  {when} {style.paint(f'[{sev}]', code) if code else f'[{sev}]'} {ev['source']}: {ev['text']}")
+    lines.extend(render_event(ev, style) for ev in v.events[-EVENTS_SHOWN:])
     return lines
 
 

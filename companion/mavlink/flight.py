@@ -340,6 +340,7 @@ class Flight:
         # in the flight log anyway).
         self.tele = TelemetryPublisher(self.telemetry_config, pace=self.telemetry_config.resolved_pace(o.lockstep))
         self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll)
+        self.tele.follow_status(lambda s=self.session: {"mode": s.mode, "armed": s.armed} if s.heartbeat else {})
         unpinned = None
         if o.pin_cpu is not None:
             try:
@@ -392,12 +393,12 @@ class Flight:
 
     def _on_event(self, text: str, severity: int) -> None:
         say(f"autopilot: {text}")
-        self.tele.event(f"autopilot: {text}", telemetry_severity(severity))
+        self.tele.event(text, telemetry_severity(severity), origin="autopilot")
 
     def _phase(self, name: str, mode: str | None = None) -> None:
         # The heartbeat (1 Hz) may not show a mode change yet: a phase that made one names it.
         self.tele.status(link="up", session=name, mode=mode or self.session.mode, armed=self.session.armed)
-        self.tele.event(f"companion: {name}", "info")
+        self.tele.event(name, "info")
 
     # --- the verbs ---------------------------------------------------------------------------------------------
     def connect(self) -> None:

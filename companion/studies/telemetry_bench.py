@@ -137,7 +137,9 @@ def subscriber_main(endpoint: str) -> int:
     stop.wait(600)  # the bench stops us long before this
     listener.close()
     with board.lock:
-        out = {name: {t: [tv.count, tv.lost] for t, tv in v.topics.items()} for name, v in board.vehicles.items()}
+        # The companion's run (the bench has one publisher per vehicle id).
+        out = {name: {t: [tv.count, tv.lost] for t, tv in v.stream("companion").topics.items()}
+               for name, v in board.vehicles.items() if v.stream("companion") is not None}
     print(json.dumps({"vehicles": out, "malformed": board.malformed}), flush=True)
     return 0
 

@@ -6,7 +6,8 @@ One concern per module:
 * `session`: `zenoh_config`, the one place a zenoh configuration is made (scouting off, loopback only
   unless allowed; the endpoint grammar is `slungload.io.endpoints`);
 * `schema`: key expressions, topics, typed fields, `encode` and the checking `decode`;
-* `sender`: `Decimator` (a topic's rate) and `Sender` (a background thread fed by a bounded queue);
+* `sender`: `Decimator` (a topic's rate) and `Sender` (a background thread fed by a bounded queue, which also
+  answers queries for the latest status and the recent events);
 * `publisher`: `PublisherBase` and the SITL's `TruthPublisher` (``slungload/<vehicle>/truth``).
 
 The companion's control-loop publisher is `companion.telemetry.TelemetryPublisher`.  The names other
@@ -19,8 +20,8 @@ from slungload.io.telemetry.config import (
 )
 from slungload.io.telemetry.publisher import PublisherBase, TruthPublisher
 from slungload.io.telemetry.schema import (
-    DIST_FIELDS, HEADER, KEY_PREFIX, SCHEMA, SCHEMA_VERSION, SEVERITIES, SOURCES, STATE_FIELDS, TOPICS, Field, Kind,
-    PayloadError, check_extra, control_body, decode, encode, json_number, key_expr, reference_body, state_body,
+    DIST_FIELDS, EVENT_HISTORY, HEADER, KEY_PREFIX, ORIGINS, QUERYABLE_TOPICS, SCHEMA, SCHEMA_VERSION, SEVERITIES,
+    SOURCES, STATE_FIELDS, TOPICS, Field, Kind, PayloadError, check_extra, control_body, decode, encode, json_number, key_expr, reference_body, state_body,
     truth_body,
 )
 from slungload.io.telemetry.sender import Decimator, Sender
@@ -30,8 +31,8 @@ __all__ = [
     "DEFAULT_ENDPOINT", "DEFAULT_RATES", "DEFAULT_VEHICLE", "MODES", "PACES", "TelemetryConfig", "add_arguments",
     "apply_arguments", "check_vehicle_id", "validate",
     "PublisherBase", "TruthPublisher",
-    "DIST_FIELDS", "HEADER", "KEY_PREFIX", "SCHEMA", "SCHEMA_VERSION", "SEVERITIES", "SOURCES", "STATE_FIELDS",
-    "TOPICS", "Field", "Kind", "PayloadError", "check_extra", "control_body", "decode", "encode", "json_number",
+    "DIST_FIELDS", "EVENT_HISTORY", "HEADER", "KEY_PREFIX", "ORIGINS", "QUERYABLE_TOPICS", "SCHEMA", "SCHEMA_VERSION",
+    "SEVERITIES", "SOURCES", "STATE_FIELDS", "TOPICS", "Field", "Kind", "PayloadError", "check_extra", "control_body", "decode", "encode", "json_number",
     "key_expr", "reference_body", "state_body", "truth_body",
     "Decimator", "Sender",
     "RETRY_S", "error_text", "zenoh_config",

@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 from slungload.io.telemetry.config import DEFAULT_RATES, PACES, TelemetryConfig
-from slungload.io.telemetry.schema import SEVERITIES, truth_body
+from slungload.io.telemetry.schema import ORIGINS, SEVERITIES, truth_body
 from slungload.io.telemetry.sender import Decimator, Sender
 
 
@@ -20,13 +20,19 @@ class PublisherBase:
     _sender: "Sender | None" = None
     _last_t = None
 
-    def event(self, text: str, severity: str = "info", *, t: float | None = None) -> None:
-        """Publish an event now (severity: debug, info, notice, warning, error, critical)."""
+    def event(self, text: str, severity: str = "info", *, t: float | None = None, origin: str | None = None) -> None:
+        """Publish an event now (severity: debug, info, notice, warning, error, critical).
+
+        `text` is the bare message: the payload names who said it (`origin`, default this program; "autopilot"
+        for a STATUSTEXT relayed from the autopilot), and the monitor shows that and the publisher's run.
+        """
         if severity not in SEVERITIES:
             raise ValueError(f"severity must be one of {', '.join(SEVERITIES)}, got {severity!r}")
+        if origin is not None and origin not in ORIGINS:
+            raise ValueError(f"origin must be one of {', '.join(ORIGINS)}, got {origin!r}")
         if self._sender is not None:
             self._sender.submit("events", self._last_t if t is None else t, time.time(),
-                                {"text": str(text), "severity": severity})
+                                {"text": str(text), "severity": severity, "origin": origin or self._sender.source})
 
     def stats(self) -> dict:
         """Counters: published, dropped (queue full or unreachable), queued, connected, run id, last error."""

@@ -16,11 +16,17 @@ KEY_PREFIX = "slungload"
 ENCODING = "application/json"  # the zenoh encoding of every payload (schema: ENCODING_SCHEMA)
 ENCODING_SCHEMA = f"slungload.io.telemetry.v{SCHEMA_VERSION}"
 SOURCES = ("companion", "sitl")
+# Who said an event: the publishing program itself (its source), or the autopilot whose STATUSTEXT the companion relays.
+ORIGINS = SOURCES + ("autopilot",)
 SEVERITIES = ("debug", "info", "notice", "warning", "error", "critical")
 # Topics published under slungload/<vehicle>/<topic>.  `events` are sent as they happen; `status` on every change
 # and repeated at its rate; the others are streams at a rate per topic.
 TOPICS = ("state", "reference", "control", "timing", "status", "events", "truth")
 RELIABLE_TOPICS = ("status", "events")  # rare and wanted: never dropped for congestion or a full queue
+# Each publisher also answers queries on these keys (a zenoh queryable): its latest status and its recent events,
+# so a monitor that joins late still gets them (docs/telemetry.md, "Late joiners").
+QUERYABLE_TOPICS = RELIABLE_TOPICS
+EVENT_HISTORY = 32  # the recent events a publisher keeps for queries
 
 
 def key_expr(vehicle: str, topic: str) -> str:
@@ -41,7 +47,8 @@ _PYTHON_TYPES = {Kind.NUMBER: (int, float), Kind.INTEGER: (int,), Kind.BOOL: (bo
 
 @dataclass(frozen=True)
 class Field:
-    """One field of a payload: `length` makes it a list of that many values; `optional` fields may be null."""
+    """One field of a payload: `length` makes it a list of that many values; `optional` fields may be null or
+    absent (a field added within a schema version is optional, so payloads of earlier publishers still decode)."""
 
     name: str
     kind: Kind
@@ -126,6 +133,8 @@ SCHEMA = {
     "events": (
         Field("text", STRING, "", "what happened"),
         Field("severity", STRING, "", "one of " + ", ".join(SEVERITIES)),
+        Field("origin", STRING, "", "who said it: " + ", ".join(ORIGINS) + " (absent: the source itself)",
+              optional=True),
     ),
     "truth": tuple(Field(f, NUMBER, u, f"true {m}") for f, u, m in zip(STATE_FIELDS, STATE_UNITS, STATE_MEANINGS)) + (
         Field("dist_fx", NUMBER, "N", "disturbance force along x on the body (null if not given)"),
@@ -201,9 +210,9 @@ class PayloadError(ValueError):
 def decode(key: str, payload: bytes) -> dict:
     """The sample of a payload received on `key`, checked against the schema; raises PayloadError.
 
-    Unknown fields are kept (readers ignore what they do not know); a missing
-    or mistyped field, another schema version, or a header that disagrees with
-    the key expression is an error.
+    Unknown fields are kept (readers ignore what they do not know); a missing optional field reads as null;
+    a missing or mistyped field, another schema version, or a header that disagrees with the key expression
+    is an error.
     """
     parts = str(key).split("/")
     if len(parts) != 3 or parts[0] != KEY_PREFIX:
@@ -224,8 +233,13 @@ def decode(key: str, payload: bytes) -> dict:
     if d["topic"] not in SCHEMA:
         raise PayloadError(f"unknown topic {d['topic']!r}")
     for f in SCHEMA[d["topic"]]:
-        if f.name not in d or not f.accepts(d[f.name]):
+        if f.optional and f.name not in d:
+            d[f.name] = None
+        elif f.name not in d or not f.accepts(d[f.name]):
             raise PayloadError(f"{d['topic']}.{f.name} missing or not a {f.type_name}")
-    if d["topic"] == "events" and d["severity"] not in SEVERITIES:
-        raise PayloadError(f"events.severity {d['severity']!r} is not one of {', '.join(SEVERITIES)}")
+    if d["topic"] == "events":
+        if d["severity"] not in SEVERITIES:
+            raise PayloadError(f"events.severity {d['severity']!r} is not one of {', '.join(SEVERITIES)}")
+        if d["origin"] is not None and d["origin"] not in ORIGINS:
+            raise PayloadError(f"events.origin {d['origin']!r} is not one of {', '.join(ORIGINS)}")
     return d

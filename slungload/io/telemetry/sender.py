@@ -16,12 +16,18 @@ import time
 from collections import deque
 
 from slungload.io.telemetry.config import DEFAULT_RATES, TelemetryConfig, check_vehicle_id
-from slungload.io.telemetry.schema import ENCODING, ENCODING_SCHEMA, RELIABLE_TOPICS, SCHEMA, SOURCES, encode, key_expr
+from slungload.io.telemetry.schema import (
+    ENCODING, ENCODING_SCHEMA, EVENT_HISTORY, QUERYABLE_TOPICS, RELIABLE_TOPICS, SCHEMA, SOURCES, encode, key_expr,
+)
 from slungload.io.telemetry.session import RETRY_S, error_text, zenoh_config
 
 log = logging.getLogger(__name__)
 
 CLOSE_LINGER_S = 0.1  # [s] the last samples are in zenoh's queue when the publishers are undeclared
+FOLLOW_S = 0.05  # [s] how often a followed status reading is looked at (a mode change shows within a redraw)
+# A status field a caller announced (e.g. the mode it just requested) stands this long against a reading that
+# disagrees without changing (the autopilot's heartbeat comes once a second), then the reading wins.
+FOLLOW_SETTLE_S = 2.0
 
 
 class Decimator:
@@ -64,8 +70,13 @@ class Sender:
     into the topic's fields with ``bodies[topic]``, encodes and ``put()``s.
     Opening the session, a missing router (reported once, retried every
     `RETRY_S`) and slow subscribers (zenoh's congestion control drops) are all
-    the thread's business.  The latest status is repeated at the status rate
-    so that a monitor that joins late sees it.
+    the thread's business.  The latest status is repeated at the status rate,
+    and the session answers queries on the status and events keys with the
+    latest status and the last `EVENT_HISTORY` events (events that could not
+    be published while zenoh was unreachable among them), so that a monitor
+    that joins late, or whose routes to a new publisher are not set up yet,
+    still gets them.  `follow_status` makes status fields follow a reading
+    (the companion's: the autopilot's heartbeat).
     """
 
     def __init__(self, config: TelemetryConfig, vehicle_id: str | None, source: str, bodies: dict):
@@ -91,6 +102,11 @@ class Sender:
         self._poll = config.flush_interval or None
         self._status: dict | None = None
         self._status_t = None
+        # What queries are answered with (encoded payloads); the lock is shared with zenoh's query thread.
+        self._recent_events: deque = deque(maxlen=EVENT_HISTORY)
+        self._status_payload: bytes | None = None
+        self._answers_lock = threading.Lock()
+        self._follow = None  # (read, last reading, since when the status disagrees with it)
         rate = config.rates.get("status", DEFAULT_RATES["status"])
         self._status_period = 1.0 / rate if rate > 0 else None
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{source}-{self.vehicle_id}", daemon=True)
@@ -119,6 +135,17 @@ class Sender:
         # queue empty needs to wake it (a wake-up costs the caller a futex call, the rest is a deque append).
         if len(q) == 1 and (self._poll is None or samples[0][0] in RELIABLE_TOPICS):
             self._wake.set()
+
+    def follow_status(self, read) -> None:
+        """Make status fields follow `read()` (a dict of status fields; None values are ignored).
+
+        The sender thread calls `read` every `FOLLOW_S` s and publishes at once
+        what changed since its previous reading; a field that disagrees with
+        the reading without the reading changing (a value a caller announced
+        ahead of it) is corrected after `FOLLOW_SETTLE_S`.  `read` must be safe
+        to call from another thread.
+        """
+        self._follow = [read, None, None]
 
     def stats(self) -> dict:
         return {"vehicle": self.vehicle_id, "source": self.source, "run": self.run, "connected": self.connected,
@@ -155,13 +182,17 @@ class Sender:
         return self._status
 
     def _discard_queue(self) -> None:
+        """While zenoh is unreachable: streams are dropped; the status is kept for the heartbeat and the events
+        for queries (a monitor gets them once the session is up)."""
         q = self._queue
         while q:
-            t, _, samples = q.popleft()
+            t, wall, samples = q.popleft()
             for topic, raw in samples:
                 if topic == "status":
-                    self._merge_status(t, raw)  # kept: the heartbeat publishes it once connected
+                    self._merge_status(t, raw)
                 else:
+                    if topic == "events":
+                        self._encode(topic, t, wall, raw)
                     self.dropped += 1
 
     def _connect(self):
@@ -199,7 +230,11 @@ class Sender:
                 return
             try:
                 self.connected = True
-                encoding = zenoh.Encoding(ENCODING).with_schema(ENCODING_SCHEMA)
+                self._encoding = encoding = zenoh.Encoding(ENCODING).with_schema(ENCODING_SCHEMA)
+                # Declared before the first put: a monitor that hears a sample can query what came before it.
+                queryables = [session.declare_queryable(key_expr(self.vehicle_id, topic),
+                                                        lambda query, topic=topic: self._answer(query, topic))
+                              for topic in QUERYABLE_TOPICS]
                 # Streams may drop under congestion; the rare status and events must arrive.
                 pubs = {topic: session.declare_publisher(
                     key_expr(self.vehicle_id, topic), encoding=encoding,
@@ -210,6 +245,8 @@ class Sender:
                 for pub in pubs.values():
                     pub.undeclare()
                 time.sleep(CLOSE_LINGER_S)
+                for qa in queryables:
+                    qa.undeclare()
             finally:
                 self.connected = False
                 session.close()
@@ -218,20 +255,64 @@ class Sender:
             log.error("telemetry (%s %s): stopped publishing: %s", self.source, self.vehicle_id, self.error)
             self._closed = True
 
+    def _answer(self, query, topic: str) -> None:
+        """A query that reached the `topic` key (zenoh's thread): the latest status, or the recent events."""
+        with self._answers_lock:
+            payloads = {"status": [self._status_payload] if self._status_payload else [],
+                        "events": list(self._recent_events)}.get(topic, [])
+        key = key_expr(self.vehicle_id, topic)
+        for payload in payloads:
+            query.reply(key, payload, encoding=self._encoding)
+
     def _serve(self, pubs) -> None:
-        next_beat = time.monotonic() + (self._status_period or math.inf)
+        # A status set while zenoh was unreachable is published at once on connecting.
+        next_beat = time.monotonic() if self._status is not None else time.monotonic() + (self._status_period or math.inf)
         while True:
-            self._wake.wait(min(self._poll or 1.0, max(0.0, next_beat - time.monotonic())))
+            timeout = min(self._poll or 1.0, max(0.0, next_beat - time.monotonic()))
+            self._wake.wait(min(timeout, FOLLOW_S) if self._follow else timeout)
             self._wake.clear()
             stopping = self._stop.is_set()
             self._drain(pubs)
+            if self._follow and not stopping:
+                self._follow_status(pubs)
             now = time.monotonic()
             if self._status is not None and now >= next_beat:
                 self._publish(pubs, "status", self._status_t, time.time(), self._status)
             if now >= next_beat:
-                next_beat = now + self._status_period
+                next_beat = now + (self._status_period or math.inf)
             if stopping:
                 return
+
+    def _follow_status(self, pubs) -> None:
+        follow = self._follow
+        read, previous, since = follow
+        try:
+            reading = {k: v for k, v in read().items() if v is not None}
+        except Exception as exc:  # a reader that fails is a bug to report, not a reason to stop publishing
+            log.error("telemetry (%s %s): stopped following the status: %s: %s", self.source, self.vehicle_id,
+                      type(exc).__name__, exc)
+            self._follow = None
+            return
+        status = self._status or {}
+        changed = {k: v for k, v in reading.items() if previous is None or previous.get(k) != v}
+        stale = {k: v for k, v in reading.items() if status.get(k) != v}
+        now = time.monotonic()
+        follow[1] = reading
+        if not stale:
+            follow[2] = None
+            return
+        if changed:
+            fields = {k: v for k, v in stale.items() if k in changed}
+        elif follow[2] is None:
+            follow[2] = now
+            return
+        elif now - follow[2] >= FOLLOW_SETTLE_S:
+            fields = stale
+        else:
+            return
+        follow[2] = None
+        if fields:
+            self._publish(pubs, "status", self._status_t, time.time(), self._merge_status(self._status_t, fields))
 
     def _drain(self, pubs) -> None:
         q = self._queue
@@ -241,8 +322,7 @@ class Sender:
                 if topic == "status":
                     raw = self._merge_status(t, raw)
                 try:
-                    body = self._bodies[topic](raw)
-                    payload = encode(self.vehicle_id, topic, self.source, self.run, self._seq[topic], t, wall, body)
+                    payload = self._encode(topic, t, wall, raw)
                 except (TypeError, ValueError, AttributeError, IndexError) as exc:
                     # A sample the caller got wrong (e.g. a state of the wrong length) is skipped, not fatal.
                     self.dropped += 1
@@ -256,10 +336,22 @@ class Sender:
                 # one sample's encoding, not a whole backlog's.
                 time.sleep(0)
 
+    def _encode(self, topic: str, t, wall: float, raw) -> bytes:
+        """The payload of one sample, numbered; the status and events are kept for queries."""
+        payload = encode(self.vehicle_id, topic, self.source, self.run, self._seq[topic], t, wall,
+                         self._bodies[topic](raw))
+        self._seq[topic] += 1
+        if topic == "events":
+            with self._answers_lock:
+                self._recent_events.append(payload)
+        elif topic == "status":
+            with self._answers_lock:
+                self._status_payload = payload
+        return payload
+
     def _publish(self, pubs, topic: str, t, wall: float, body: dict) -> None:
-        self._put(pubs, topic, encode(self.vehicle_id, topic, self.source, self.run, self._seq[topic], t, wall, body))
+        self._put(pubs, topic, self._encode(topic, t, wall, body))
 
     def _put(self, pubs, topic: str, payload: bytes) -> None:
-        self._seq[topic] += 1
         pubs[topic].put(payload)
         self.published += 1
