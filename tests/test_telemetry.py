@@ -462,6 +462,34 @@ def test_a_recording_converts_to_a_run_directory_that_companion_report_renders(t
     assert (run_dir / "figures" / "fig08_alpha.png") in written and all(p.exists() for p in written)
 
 
+def test_a_recording_pairs_each_companion_run_with_its_own_sitl_and_never_mixes_two(tmp_path):
+    # Two flights under one vehicle id, one after the other (a SITL each), then two SITLs at once.
+    def flight(run, sitl_runs, wall0, x):
+        out = []
+        for k in range(50):
+            t, wall = k * 0.004, wall0 + k * 0.004
+            st = np.array([x, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+            out.append(encode("uav1", "state", "companion", run, k, t, wall, state_body(st)).decode())
+            out.append(encode("uav1", "control", "companion", run, k, t, wall, control_body(CMD)).decode())
+            for s_run in sitl_runs:
+                out.append(encode("uav1", "truth", "sitl", s_run, k, t, wall, truth_body((st.tolist(), None))).decode())
+        return out
+
+    rec = tmp_path / "two.jsonl"
+    lines = [header_line("slungload/*/*", ["tcp/127.0.0.1:7447"])]
+    lines += flight("c1", ["s1"], 1000.0, 1.0) + flight("c2", ["s2"], 2000.0, 2.0) + flight("c3", ["s3", "s4"], 3000.0, 3.0)
+    rec.write_text("\n".join(lines) + "\n")
+    dirs = {d.name: d for d in convert(rec)}
+    assert sorted(dirs) == ["uav1-c1", "uav1-c2", "uav1-c3"]
+    for run, truth_run, x in (("c1", "s1", 1.0), ("c2", "s2", 2.0)):
+        truth = np.genfromtxt(dirs[f"uav1-{run}"] / "truth.csv", delimiter=",", names=True)
+        assert truth.size == 50 and set(truth["x"]) == {x}  # its own SITL only
+        assert json.loads((dirs[f"uav1-{run}"] / "summary.json").read_text())["truth_run"] == truth_run
+    assert not (dirs["uav1-c3"] / "truth.csv").exists()
+    summary = json.loads((dirs["uav1-c3"] / "summary.json").read_text())
+    assert summary["truth_run"] is None and summary["truth_conflict"] == ["s3", "s4"]
+
+
 def test_a_file_that_is_not_a_recording_is_refused(tmp_path):
     from slungload.errors import CompanionError
 

@@ -8,7 +8,8 @@ run in it, a run directory with ``log.csv`` in the columns of
 `companion.metrics.LOG_COLUMNS` (the state's times; control and reference
 interpolated onto them, exact where the times coincide, as they do at the
 default rates), ``summary.json``, and ``truth.csv`` when the SITL published
-its true state.  Disturbances are unknown to the companion: those columns
+its true state (the SITL run that overlaps the companion run in time; none when two SITL runs do, as
+when two of them publish under one vehicle id).  Disturbances are unknown to the companion: those columns
 are nan.
 """
 
@@ -138,6 +139,15 @@ def _lost(samples: list[dict]) -> int:
     return (seqs[-1] - seqs[0] + 1 - len(seqs)) if seqs else 0
 
 
+def _wall_span(samples) -> tuple[float, float] | None:
+    walls = [d["wall"] for d in samples]
+    return (min(walls), max(walls)) if walls else None
+
+
+def _overlap(a, b) -> bool:
+    return a is not None and b is not None and a[0] <= b[1] and b[0] <= a[1]
+
+
 def output_dir(path: Path) -> Path:
     """Where the run directories of a recording go: beside it, named after it."""
     return path.with_suffix("") if path.suffix else path.with_name(path.name + ".d")
@@ -152,19 +162,27 @@ def convert(path: str | Path, out: str | Path | None = None) -> list[Path]:
     for vehicle in sorted(groups):
         runs = groups[vehicle]
         companion_runs = [k for k in runs if k[0] == "companion"]
-        truth = [d for k in runs if k[0] == "sitl" for d in runs[k].get("truth", ())]
+        sitl_runs = {k[1]: runs[k]["truth"] for k in runs if k[0] == "sitl" and runs[k].get("truth")}
         for source, run in companion_runs:
             topics = runs[(source, run)]
             rows, names = log_rows(topics)
             if rows.shape[0] < 2:
                 continue
+            # The SITL run that flew with this companion run: the one whose truth overlaps it in (wall) time.  Two
+            # of them (two SITLs under one vehicle id) are not mixed: no truth.csv then.
+            span = _wall_span(topics.get("state", ()))
+            flew = [r for r, ts in sitl_runs.items() if _overlap(span, _wall_span(ts))]
+            truth = sitl_runs[flew[0]] if len(flew) == 1 else []
             run_dir = out / (vehicle if len(companion_runs) == 1 else f"{vehicle}-{run}")
             run_dir.mkdir(parents=True, exist_ok=True)
             write_log(run_dir / "log.csv", rows, names)
             summary = summarize(rows[:, :len(LOG_COLUMNS)], math.inf)
             summary.update(name=f"{vehicle} (telemetry {run})", vehicle=vehicle, run=run, recording=str(path),
                            received={k: len(v) for k, v in topics.items()},
-                           lost={k: _lost(v) for k, v in topics.items()}, unreadable_lines=bad)
+                           lost={k: _lost(v) for k, v in topics.items()}, unreadable_lines=bad,
+                           truth_run=flew[0] if len(flew) == 1 else None)
+            if len(flew) > 1:
+                summary["truth_conflict"] = sorted(flew)
             write_summary(run_dir / "summary.json", summary)
             if truth:
                 truth.sort(key=lambda d: (d["wall"], d["seq"]))
