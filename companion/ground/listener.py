@@ -82,7 +82,8 @@ class Listener:
             self._take(str(ok.key_expr), ok.payload.to_bytes(), live=False)
 
     def _on_answered(self) -> None:
-        self.answered += 1
+        with self._lock:  # queries may finish in several of zenoh's threads at once
+            self.answered += 1
 
     def _query(self, session, vehicle: str) -> None:
         import zenoh

@@ -267,15 +267,17 @@ class Sender:
     def _serve(self, pubs) -> None:
         # A status set while zenoh was unreachable is published at once on connecting.
         next_beat = time.monotonic() if self._status is not None else time.monotonic() + (self._status_period or math.inf)
+        next_follow = time.monotonic()
         while True:
             timeout = min(self._poll or 1.0, max(0.0, next_beat - time.monotonic()))
             self._wake.wait(min(timeout, FOLLOW_S) if self._follow else timeout)
             self._wake.clear()
             stopping = self._stop.is_set()
             self._drain(pubs)
-            if self._follow and not stopping:
-                self._follow_status(pubs)
             now = time.monotonic()
+            if self._follow and not stopping and now >= next_follow:
+                self._follow_status(pubs)
+                next_follow = now + FOLLOW_S
             if self._status is not None and now >= next_beat:
                 self._publish(pubs, "status", self._status_t, time.time(), self._status)
             if now >= next_beat:
@@ -284,35 +286,32 @@ class Sender:
                 return
 
     def _follow_status(self, pubs) -> None:
-        follow = self._follow
-        read, previous, since = follow
+        """Publish the status fields the followed reading changed; a field that only disagrees with it (announced
+        ahead of the reading) after FOLLOW_SETTLE_S."""
+        follow = self._follow  # [read, the previous reading, since when the status disagrees without a change]
         try:
-            reading = {k: v for k, v in read().items() if v is not None}
+            reading = {k: v for k, v in follow[0]().items() if v is not None}
         except Exception as exc:  # a reader that fails is a bug to report, not a reason to stop publishing
             log.error("telemetry (%s %s): stopped following the status: %s: %s", self.source, self.vehicle_id,
                       type(exc).__name__, exc)
             self._follow = None
             return
+        previous, follow[1] = follow[1], reading
         status = self._status or {}
-        changed = {k: v for k, v in reading.items() if previous is None or previous.get(k) != v}
-        stale = {k: v for k, v in reading.items() if status.get(k) != v}
-        now = time.monotonic()
-        follow[1] = reading
-        if not stale:
+        differ = {k: v for k, v in reading.items() if status.get(k) != v}
+        fields = {k: v for k, v in differ.items() if previous is None or previous.get(k) != v}
+        if not differ:
             follow[2] = None
             return
-        if changed:
-            fields = {k: v for k, v in stale.items() if k in changed}
-        elif follow[2] is None:
-            follow[2] = now
-            return
-        elif now - follow[2] >= FOLLOW_SETTLE_S:
-            fields = stale
-        else:
-            return
+        if not fields:
+            now = time.monotonic()
+            if follow[2] is None:
+                follow[2] = now
+            if now - follow[2] < FOLLOW_SETTLE_S:
+                return
+            fields = differ
         follow[2] = None
-        if fields:
-            self._publish(pubs, "status", self._status_t, time.time(), self._merge_status(self._status_t, fields))
+        self._publish(pubs, "status", self._status_t, time.time(), self._merge_status(self._status_t, fields))
 
     def _drain(self, pubs) -> None:
         q = self._queue
