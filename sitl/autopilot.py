@@ -140,7 +140,7 @@ class Autopilot:
         if self.event_log is not None:
             self.event_log.write(f"{self.vehicle.t_boot:.6f} {severity} {text}\n")
         if self.truth_pub is not None:
-            self.truth_pub.event(f"sitl: {text}", telemetry_severity(severity), t=self.vehicle.t_boot)
+            self.truth_pub.event(text, telemetry_severity(severity), t=self.vehicle.t_boot)
         data = text.encode("utf-8", "replace")
         chunks = [data[i:i + STATUSTEXT_CHUNK] for i in range(0, len(data), STATUSTEXT_CHUNK)] or [b""]
         if len(chunks) > 1:
