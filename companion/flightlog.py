@@ -34,6 +34,10 @@ class FlightLog:
     def __len__(self) -> int:
         return (len(self._chunks) - 1) * CHUNK + self._row
 
+    def last(self) -> np.ndarray:
+        """The latest row (a view; the log must not be empty)."""
+        return self._chunks[-1][self._row - 1]
+
     def array(self) -> np.ndarray:
         full = self._chunks[:-1] + [self._chunks[-1][: self._row]]
         return np.concatenate(full, axis=0) if full else np.zeros((0, len(self.columns)))

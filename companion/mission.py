@@ -21,7 +21,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from companion.config import Scenario
+    from companion.mavlink.flight import Flight
     from slungload.io.telemetry import TelemetryConfig
 
 DEFAULT_BAUD = 921600
@@ -63,6 +66,8 @@ class RunOptions:
     pin_cpu: int | None = None  # run the control thread on this CPU
     baud: int = DEFAULT_BAUD  # serial links
     telemetry: TelemetryConfig | None = None  # None: the scenario's `[telemetry]`
+    # Called with the `Flight` on every pump while the scenario is flown (companion.progress.FlightProgress).
+    progress: Callable[[Flight], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -117,17 +122,38 @@ def fly(options: RunOptions) -> FlightResult:
 def cmd_run(args) -> int:
     """`companion run`: the arguments as `RunOptions`, flown."""
     from companion.config import load as load_scenario
+    from companion.progress import FlightProgress
     from slungload.io import telemetry
 
     scn = load_scenario(args.config, overrides=args.overrides)
+    progress = FlightProgress("run", args.progress)
     options = RunOptions(connect=args.connect, scenario=scn, setpoint=args.setpoint, autopilot=args.autopilot,
                          arm=args.arm, duration=args.duration, log_dir=Path(args.log) if args.log else None,
                          lockstep=args.lockstep, busy_poll=args.busy_poll, pin_cpu=args.pin_cpu, baud=args.baud,
-                         telemetry=telemetry.apply_arguments(scn.settings["telemetry"], args))
-    return fly(options).exit_code
+                         telemetry=telemetry.apply_arguments(scn.settings["telemetry"], args), progress=progress)
+    try:
+        flown = fly(options)
+    finally:
+        progress.close()
+    print_flight_end(flown)
+    return flown.exit_code
+
+
+def print_flight_end(flown: FlightResult) -> None:
+    """How the flight ended, its key metrics (as far as it flew) and where its run directory is (stdout)."""
+    from companion.metrics import print_key_metrics
+
+    s = flown.metrics
+    ended = flown.outcome.name.lower() + (f": {flown.reason}" if flown.reason else "")
+    print(f"\nflight {ended}; flown {s.get('flight_s', 0.0):.2f} s" +
+          (f", vehicle {flown.left_vehicle}" if flown.left_vehicle else ""))
+    if s.get("samples"):
+        print_key_metrics(s)
+    print(f"run directory: {flown.paths.run_dir}")
 
 
 def add_parser(sub) -> None:
+    from companion import progress
     from companion.argtypes import positive_seconds
     from slungload.contract import SETPOINTS
     from slungload.io import affinity, telemetry
@@ -147,5 +173,6 @@ def add_parser(sub) -> None:
     r.add_argument("--lockstep", action="store_true",
                    help="the autopilot is the SITL in lockstep: keep its clock running during every wait")
     affinity.add_arguments(r, "control thread", "the next state set")
+    progress.add_argument(r)
     telemetry.add_arguments(r)
     r.set_defaults(func=cmd_run)

@@ -506,7 +506,8 @@ class Flight:
         session, loop = self.session, self.loop
         # Wall-clock deadline: real time takes the flight's length; lockstep as long as the link allows.
         budget_s = 30.0 + (self.duration * self.rate * 0.02 if self.options.lockstep else 1.5 * self.duration)
-        session.wait(lambda: loop.finished(session.clock()), budget_s, "the flight to end")
+        progress = self.options.progress or (lambda flight: None)  # called on every pump, throttled inside
+        session.wait(lambda: progress(self) or loop.finished(session.clock()), budget_s, "the flight to end")
         if loop.stop_reason:
             raise SessionError(f"flight stopped: {loop.stop_reason}")
 
@@ -538,6 +539,7 @@ class Flight:
             "model": params_dict(scn.model), "plant": params_dict(scn.plant), "outcome": self.outcome,
             "left_vehicle": self.left,
             "loop": loop.stats.as_dict() if loop is not None else None,
+            "t0_autopilot_s": loop.t0 if loop is not None else None,  # the log's t = 0 on the autopilot's clock
             "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
             "timesync_offset_ns": session.timesync.offset_ns,
             "flight_s": float(flown[-1, 0]) if len(flown) else 0.0,

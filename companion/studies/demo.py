@@ -6,16 +6,30 @@ on the reference) through the whole MAVLink path, in lockstep by default (fast
 and deterministic) or in real time, writes the flight directory and its
 report (figures and animation), and prints the key metrics next to the
 offline simulator's.  Its children are stopped on every exit path.
+
+Ctrl-C at the terminal reaches only this process: the SITL runs in a session
+of its own (slungload.io.processes), so it is still there to take the hold or
+land the flight's teardown asks for, and the zenoh router is hosted in this
+process, where SIGINT reaches only the flight's handler (zenoh's threads take
+no signals) and the router is closed after the teardown has published its
+last status.  An interrupted or failed flight still gets the report of what
+it flew.  Each demo has a run directory of its own (runs/demo-TIME-PID unless
+``--out`` is given), locked while it runs: a second demo on the same
+directory refuses to start.
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
+import os
 import subprocess
 import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
+
+from slungload.errors import ConfigError
 
 
 @contextmanager
@@ -30,38 +44,65 @@ def sitl_child(config: Path, port: int, realtime: bool, log_dir: Path, placement
         yield
 
 
-def host_router():
-    """A zenoh router on the default telemetry endpoint, in this process; None if one already listens there."""
+def host_router(endpoint: str):
+    """A zenoh router on `endpoint` (the scenario's telemetry endpoint), in this process; None if one already
+    listens there."""
     import zenoh
 
-    from slungload.io.telemetry import DEFAULT_ENDPOINT, zenoh_config
+    from slungload.io.telemetry import zenoh_config
 
     try:
-        session = zenoh.open(zenoh_config("router", listen=(DEFAULT_ENDPOINT,)))
+        session = zenoh.open(zenoh_config("router", listen=(endpoint,)))
     except zenoh.ZError:
-        print(f"companion demo: {DEFAULT_ENDPOINT} is taken (a router already runs?): publishing to it",
-              file=sys.stderr)
+        print(f"companion demo: {endpoint} is taken (a router already runs?): publishing to it", file=sys.stderr)
         return None
-    print(f"companion demo: zenoh router on {DEFAULT_ENDPOINT}; watch with `companion monitor`", file=sys.stderr)
+    print(f"companion demo: zenoh router on {endpoint}; watch with `companion monitor`", file=sys.stderr)
     return session
 
 
+def default_out() -> Path:
+    """runs/demo-TIME-PID: two demos started in the same second still get directories of their own."""
+    return Path("runs") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+
+
+@contextmanager
+def locked(out: Path):
+    """`out` created and locked for this demo (flock on the directory, released on exit, also when the
+    process dies); a `ConfigError` naming --out if another demo holds it."""
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ConfigError("--out", f"{out} is in use by another companion demo; pass another --out") from None
+        yield out
+    finally:
+        os.close(fd)
+
+
 def run(args) -> int:
+    out = Path(args.out) if args.out else default_out()
+    with locked(out):
+        return _run(args, out)
+
+
+def _run(args, out: Path) -> int:
     from dataclasses import replace
 
     from companion.config import load as load_scenario
     from companion.ground import report
     from companion.metrics import print_key_metrics
-    from companion.mission import Outcome, RunOptions, fly
+    from companion.mission import Outcome, RunOptions, fly, print_flight_end
+    from companion.progress import FlightProgress
     from companion.studies import simulate
     from slungload.io.config import write_resolved
     from slungload.io.ports import free_udp_port
     from slungload.io.processes import lockstep_placement
+    from slungload.io.telemetry import DEFAULT_ENDPOINT
 
-    config = write_resolved(args.config or "demo", args.overrides, Path(args.out) / "scenario.toml")  # both sides fly it
+    config = write_resolved(args.config or "demo", args.overrides, out / "scenario.toml")  # both sides fly it
     scn = load_scenario(str(config))  # fail on a bad config before starting anything
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "sitl").mkdir(exist_ok=True)
     port = free_udp_port()
     t0 = time.perf_counter()
@@ -69,22 +110,31 @@ def run(args) -> int:
     # same functions at once can corrupt it.
     simulate.run(scn, duration=0.01)
     placement = None if args.realtime else lockstep_placement()
+    tele = scn.settings["telemetry"]
+    progress = FlightProgress("demo", args.progress)
     options = RunOptions(connect=f"udpout:127.0.0.1:{port}", scenario=scn, duration=args.duration, log_dir=out,
                          lockstep=not args.realtime, pin_cpu=placement.control_cpu if placement else None,
                          busy_poll=placement.busy_poll if placement else False,
-                         telemetry=replace(scn.settings["telemetry"], enabled=False) if args.no_telemetry else None)
-    router = None if args.no_telemetry else host_router()
+                         telemetry=replace(tele, enabled=False) if args.no_telemetry else None, progress=progress)
+    router = None if args.no_telemetry else host_router(tele.connect[0] if tele.connect else DEFAULT_ENDPOINT)
     try:
         with sitl_child(config, port, args.realtime, out / "sitl", placement, telemetry=not args.no_telemetry):
-            flown = fly(options)
+            try:
+                flown = fly(options)
+            finally:
+                progress.close()
     finally:
         if router is not None:
             router.close()
+    t_flight = time.perf_counter() - t0
     if flown.outcome is not Outcome.COMPLETED:
-        print(f"companion demo: the flight failed (exit {flown.exit_code}); see {flown.paths.summary} and "
+        if (flown.metrics.get("samples") or 0) > 1:
+            report.render(out)  # what was flown: the figures say what went wrong
+        print_flight_end(flown)
+        what = "interrupted" if flown.outcome is Outcome.INTERRUPTED else "the flight failed"
+        print(f"companion demo: {what} (exit {flown.exit_code}); see {flown.paths.summary}, {out}/figures/ and "
               f"{out}/sitl.stderr.txt", file=sys.stderr)
         return flown.exit_code
-    t_flight = time.perf_counter() - t0
     report.render(out)
     offline = simulate.run(scn, duration=args.duration or scn.duration).summary
     s = flown.metrics
@@ -97,20 +147,22 @@ def run(args) -> int:
     if loop.get("latency_p50_s") is not None:
         print(f"loop: {loop['steps']} steps, receive-to-send latency p50 {1e3 * loop['latency_p50_s']:.3f} ms, "
               f"p90 {1e3 * loop['latency_p90_s']:.3f} ms, overruns {loop['overruns']}")
-    print(f"\ndemo took {time.perf_counter() - t0:.1f} s (flight {t_flight:.1f} s); figures in {out}/figures/, "
-          f"animation {out}/animation.gif, log {flown.paths.log}, MAVLink session {flown.paths.tlog}")
+    print(f"\ndemo took {time.perf_counter() - t0:.1f} s (flight {t_flight:.1f} s); run directory {out}: figures in "
+          f"{out}/figures/, animation {out}/animation.gif, log {flown.paths.log}, MAVLink session {flown.paths.tlog}")
     return 0
 
 
 def add_parser(sub) -> None:
+    from companion import progress
     from companion.argtypes import positive_seconds
     from slungload.io.config import add_set_argument
 
     d = sub.add_parser("demo", help="start the SITL, fly the paper scenario over MAVLink, write the report")
-    d.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    d.add_argument("--out", help="run directory (default runs/demo-TIME-PID); locked while the demo runs")
     d.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
     d.add_argument("--duration", type=positive_seconds, help="flight length [s] (default: the scenario's, 100 s)")
     d.add_argument("--no-telemetry", action="store_true", help="no zenoh router, no telemetry")
+    progress.add_argument(d)
     d.add_argument("--config", help=argparse.SUPPRESS)  # another scenario, for development
     add_set_argument(d)
     d.set_defaults(func=run)

@@ -22,7 +22,8 @@ from companion.config import Scenario
 from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SAT_TAU, OUT_SAT_U1, OUT_SIGMA, OUT_SIZE, WORK_SIZE
 from companion.controllers.lqr import lqr_kernel
 from companion.controllers.sliding import sliding_mode_kernel
-from companion.metrics import LOG_COLUMNS, summarize
+from companion.metrics import COL, LOG_COLUMNS, summarize
+from companion.progress import Progress
 
 N_COLS = len(LOG_COLUMNS)
 KERNEL_SLIDING, KERNEL_LQR = 0, 1
@@ -83,8 +84,8 @@ class SimResult:
     summary: dict
 
 
-def run(scn: Scenario, duration: float | None = None, progress=None) -> SimResult:
-    """Simulate the scenario; `progress(t, duration)` is called between chunks on long runs."""
+def run(scn: Scenario, duration: float | None = None, progress: Progress | None = None) -> SimResult:
+    """Simulate the scenario; `progress` (companion.progress) is updated between chunks."""
     duration = scn.duration if duration is None else duration
     ctrl = scn.build_controller()
     rate = scn.controller.rate_hz
@@ -111,7 +112,7 @@ def run(scn: Scenario, duration: float | None = None, progress=None) -> SimResul
         if reached < k_end:
             break
         if progress is not None:
-            progress(k / rate, duration, time.perf_counter() - t0)
+            progress.update(k / rate, steps=k, e_F=float(log[k - 1, COL["e_F"]]), e_z=float(log[k - 1, COL["e_z"]]))
     wall = time.perf_counter() - t0
     diverged_at = None if k >= n else k / rate
     log = log[:k]
@@ -133,19 +134,6 @@ def run(scn: Scenario, duration: float | None = None, progress=None) -> SimResul
     return SimResult(log=log, saturated=sat, diverged_at=diverged_at, wall_s=wall, summary=summary)
 
 
-def stderr_progress(every_s: float = 1.0):
-    """A progress callback that prints to stderr, at most once per `every_s` of wall time."""
-    last = [0.0]
-
-    def report(t: float, duration: float, wall: float) -> None:
-        if wall - last[0] >= every_s:
-            last[0] = wall
-            print(f"  simulated {t:7.1f} / {duration:.1f} s ({100 * t / duration:3.0f} %), {wall:.1f} s wall",
-                  file=sys.stderr, flush=True)
-
-    return report
-
-
 def cmd_simulate(args) -> int:
     """`companion simulate`: fly a scenario offline and write its run directory."""
     from pathlib import Path
@@ -161,7 +149,11 @@ def cmd_simulate(args) -> int:
     duration = args.duration if args.duration is not None else scn.duration
     print(f"simulating {scn.name}: controller {scn.controller.type} at {scn.controller.rate_hz:g} Hz, "
           f"plant at {scn.plant_rate_hz:g} Hz, {duration:g} s", file=sys.stderr)
-    result = run(scn, duration=duration, progress=stderr_progress())
+    progress = Progress("simulate", duration, args.progress)
+    try:
+        result = run(scn, duration=duration, progress=progress)
+    finally:
+        progress.close()
     summary = dict(result.summary, name=scn.name, model=params_dict(scn.model), plant=params_dict(scn.plant))
     write_log(out / "log.csv", result.log)
     write_summary(out / "summary.json", summary)
@@ -175,6 +167,7 @@ def cmd_simulate(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from companion import progress
     from companion.argtypes import positive_seconds
     from slungload.io.config import add_set_argument
 
@@ -185,4 +178,5 @@ def add_parser(sub) -> None:
     s.add_argument("--duration", type=positive_seconds, help="override simulation.duration [s]")
     s.add_argument("--controller", choices=("paper", "improved", "lqr"), help="override controller.type")
     s.add_argument("--no-plots", action="store_true", help="skip figures and animation")
+    progress.add_argument(s)
     s.set_defaults(func=cmd_simulate)

@@ -39,8 +39,13 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0) -> None:
 
 @contextmanager
 def running(cmd: list[str], **popen):
-    """`cmd` as a child process (Popen keyword arguments as given); yields the Popen, stopped on every exit path."""
-    proc = subprocess.Popen(cmd, **popen)
+    """`cmd` as a child process (Popen keyword arguments as given); yields the Popen, stopped on every exit path.
+
+    The child runs in a session (and process group) of its own: Ctrl-C at a terminal signals the foreground
+    group, the parent alone then, which still has its child to use while it winds down (the demo's flight
+    leaves the vehicle safe through the SITL) before it stops it here.
+    """
+    proc = subprocess.Popen(cmd, start_new_session=True, **popen)
     try:
         yield proc
     finally:
