@@ -3,7 +3,8 @@
 ``render(run_dir)`` reads ``run_dir/log.csv`` (the columns of
 `companion.metrics.LOG_COLUMNS`; flown runs add more, which are ignored) and
 ``summary.json`` when present, and writes ``figures/fig02_*.png`` ...
-``fig11_*.png`` and ``animation.gif``.  Given a telemetry recording instead
+``fig11_*.png`` and ``animation.gif``.  A flown run's disturbances (Fig. 11)
+come from the SITL's truth log beside it when there is one.  Given a telemetry recording instead
 of a directory, it renders the run directories converted from it.
 """
 
@@ -25,12 +26,17 @@ GIF_FRAMES = 120
 GIF_FPS = 12
 
 
+def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
+    """The header and the rows of a CSV of numbers (FileNotFoundError, ValueError as numpy raises them)."""
+    with open(path) as fh:
+        header = fh.readline().strip().split(",")
+        return header, np.loadtxt(fh, delimiter=",", ndmin=2)
+
+
 def read_log(path: Path) -> dict[str, np.ndarray]:
     """Columns of a log.csv by name."""
     try:
-        with open(path) as fh:
-            header = fh.readline().strip().split(",")
-            rows = np.loadtxt(fh, delimiter=",", ndmin=2)
+        header, rows = read_csv(path)
     except FileNotFoundError:
         raise CompanionError(f"no log at {path}") from None
     except ValueError as exc:
@@ -41,6 +47,60 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
     if rows.size == 0:
         raise CompanionError(f"{path} has no rows")
     return {name: rows[:, i] for i, name in enumerate(header)}
+
+
+DIST_COLUMNS = ("dist_fx", "dist_fz", "dist_tau")
+TRUTH = Path("sitl") / "truth.csv"  # where `companion demo` puts the SITL's log (sitl --log DIR)
+
+
+def disturbances(run_dir: Path, log: dict[str, np.ndarray], summary: dict) -> tuple | None:
+    """(t, {column: values}) of the disturbances on the plant, or None when the run has none on record.
+
+    An offline run logs them itself.  A flown run's log has none (the companion does not know them): they
+    come from the SITL's truth in `run_dir/sitl/truth.csv` when present, on the log's time axis through the
+    autopilot clock (truth ``t_boot`` = the summary's ``t0_autopilot_s`` + the log's ``t``), over the span
+    the log covers.
+    """
+    if all(np.isfinite(log[c]).any() for c in DIST_COLUMNS):
+        return log["t"], {c: log[c] for c in DIST_COLUMNS}
+    t0 = summary.get("t0_autopilot_s")
+    if t0 is None or not (run_dir / TRUTH).exists():
+        return None
+    try:
+        header, rows = read_csv(run_dir / TRUTH)
+    except ValueError:
+        return None  # a truth log cut short (the SITL killed mid-write): nothing to show from it
+    col = {name: i for i, name in enumerate(header)}
+    if rows.size == 0 or not {"t_boot", *DIST_COLUMNS} <= set(col):
+        return None
+    t = rows[:, col["t_boot"]] - t0
+    span = (t >= log["t"][0] - 1e-9) & (t <= log["t"][-1] + 1e-9)
+    if not span.any():
+        return None
+    return t[span], {c: rows[span, col[c]] for c in DIST_COLUMNS}
+
+
+def disturbance_figure(plt, t: np.ndarray, dist: tuple | None, plant: dict, name: str):
+    """Fig. 11: the disturbances (`disturbances`) over the log's time `t`, or "no disturbance data"."""
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6), dpi=100, sharex=True)
+    for ax, col, unit in zip(axes, DIST_COLUMNS, ("f_x [N]", "f_z [N]", "tau_d [N m]")):
+        if dist is None:
+            ax.text(0.5, 0.5, "no disturbance data", transform=ax.transAxes, ha="center", va="center")
+            ax.set_yticks([])
+            if t[-1] > t[0]:
+                ax.set_xlim(t[0], t[-1])
+        else:
+            plot_series(ax, dist[0], dist[1][col])
+        ax.set_ylabel(unit)
+        ax.grid(True, alpha=0.3)
+    if plant and dist is not None:
+        mt = plant["M"] + plant["m_c"]
+        k6 = flat_gains(PhysicalParams(**plant).as_array())[1]
+        axes[1].secondary_yaxis("right", functions=(lambda f: f / mt, lambda d: d * mt)).set_ylabel("d_z [m/s^2]")
+        axes[2].secondary_yaxis("right", functions=(lambda q: q * k6, lambda d: d / k6)).set_ylabel("d_x [m/s^6]")
+    axes[0].set_title(f"Fig. 11: external disturbances on the body ({name})", fontsize=10)
+    axes[-1].set_xlabel("t [s]")
+    return fig
 
 
 def plot_series(ax, t, y, label=None, **kw):
@@ -132,19 +192,8 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
             ax.legend(fontsize=8)
         save(fig, fname)
 
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6), dpi=100, sharex=True)
     plant = summary.get("plant") or {}
-    for ax, col, unit in zip(axes, ("dist_fx", "dist_fz", "dist_tau"), ("f_x [N]", "f_z [N]", "tau_d [N m]")):
-        plot_series(ax, t, log[col])
-        ax.set_ylabel(unit)
-        ax.grid(True, alpha=0.3)
-    if plant:
-        mt = plant["M"] + plant["m_c"]
-        k6 = flat_gains(PhysicalParams(**plant).as_array())[1]
-        axes[1].secondary_yaxis("right", functions=(lambda f: f / mt, lambda d: d * mt)).set_ylabel("d_z [m/s^2]")
-        axes[2].secondary_yaxis("right", functions=(lambda q: q * k6, lambda d: d / k6)).set_ylabel("d_x [m/s^6]")
-    axes[0].set_title(f"Fig. 11: external disturbances on the body ({name})", fontsize=10)
-    axes[-1].set_xlabel("t [s]")
+    fig = disturbance_figure(plt, t, disturbances(run_dir, log, summary), plant, name)
     save(fig, "fig11_disturbances.png")
 
     if animation:
