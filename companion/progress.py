@@ -105,12 +105,12 @@ class Progress:
 
     def close(self) -> None:
         """The last state as a line of its own, with the rates over the whole run (on a terminal it replaces
-        the live line, ended; plain style skips it when the last line showed the same); stderr restored."""
+        the live line, ended; plain style skips it when the last line showed the same time); stderr restored."""
         if self._stderr is not None and sys.stderr is self._stderr:
             sys.stderr = self.stream
         self._stderr = None
         if self.style != "off" and self.last is not None and self._start is not None and \
-                (self.style == "tty" or self.last != self._drawn):
+                (self.style == "tty" or self._drawn is None or self.last["t"] != self._drawn["t"]):
             self._draw(self._start, final=True)
         self.last = None
 

@@ -92,3 +92,69 @@ def test_controller_override_and_no_plots(tmp_path):
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "summary.json").read_text())["controller"] == "lqr"
     assert not (tmp_path / "figures").exists()
+
+
+def test_simulate_shows_its_progress_unless_quiet(tmp_path):
+    r = run("simulate", "--config", "paper", "--out", str(tmp_path), "--no-plots", "--duration", "2",
+            "--progress", "plain")
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("simulate: t")]
+    assert len(lines) >= 9 and "t    2.00 / 2 s (100 %)" in lines[-1] and "e_F" in lines[-1], r.stderr
+    assert "\r" not in r.stderr  # not a terminal: plain lines
+    r = run("simulate", "--config", "paper", "--out", str(tmp_path), "--no-plots", "--duration", "2", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "simulate: t" not in r.stderr
+
+
+def _flown_run(run_dir, truth_rows=None, t0=None):
+    """A flown run's directory as the companion writes it (no disturbances in its log), with the SITL's truth
+    beside it when `truth_rows` is given."""
+    from companion.flightlog import FLIGHT_COLUMNS
+    from companion.runlog import write_log
+    from sitl.log import TRUTH_COLUMNS
+
+    t = np.arange(0, 2.0, 0.01)
+    log = np.zeros((t.size, len(FLIGHT_COLUMNS)))
+    log[:, 0] = t
+    for c in ("dist_fx", "dist_fz", "dist_tau"):
+        log[:, FLIGHT_COLUMNS.index(c)] = np.nan
+    write_log(run_dir / "log.csv", log, FLIGHT_COLUMNS)
+    (run_dir / "summary.json").write_text(json.dumps({"name": "flown", "t0_autopilot_s": t0}))
+    if truth_rows is not None:
+        (run_dir / "sitl").mkdir()
+        write_log(run_dir / "sitl" / "truth.csv", truth_rows, TRUTH_COLUMNS)
+    return t
+
+
+def test_a_flown_runs_disturbances_come_from_the_sitl_truth_on_the_logs_clock(tmp_path):
+    from companion.ground.report import disturbances, read_log, render
+    from sitl.log import TRUTH_COLUMNS
+
+    # The SITL's world started 0.3 s before the log's t = 0, which was 1.5 s of the autopilot's clock.
+    tw = np.arange(0, 3.0, 0.01)
+    truth = np.zeros((tw.size, len(TRUTH_COLUMNS)))
+    truth[:, 0] = tw
+    truth[:, TRUTH_COLUMNS.index("t_boot")] = 1.2 + tw
+    truth[:, TRUTH_COLUMNS.index("dist_fz")] = np.where(tw >= 1.3, 0.5, 0.0)  # from log t = 1.0
+    t = _flown_run(tmp_path, truth, t0=1.5)
+    got = disturbances(tmp_path, read_log(tmp_path / "log.csv"), {"t0_autopilot_s": 1.5})
+    assert got is not None
+    td, d = got
+    np.testing.assert_allclose(td, t, atol=1e-9)  # the log's span, on its time axis
+    np.testing.assert_array_equal(d["dist_fz"], np.where(t >= 1.0 - 1e-9, 0.5, 0.0))
+    assert len(render(tmp_path, animation=False)) == 10
+
+
+def test_fig11_says_no_disturbance_data_without_a_truth(tmp_path):
+    from companion.ground.report import disturbance_figure, disturbances, pyplot, read_log
+
+    t = _flown_run(tmp_path, t0=1.5)
+    assert disturbances(tmp_path, read_log(tmp_path / "log.csv"), {"t0_autopilot_s": 1.5}) is None
+    fig = disturbance_figure(pyplot(), t, None, {}, "flown")
+    assert [x.get_text() for ax in fig.axes for x in ax.texts] == ["no disturbance data"] * 3
+    assert all(not ax.lines for ax in fig.axes)
+    # An offline run's log has them: plotted.
+    log = {"t": t, "dist_fx": 0 * t, "dist_fz": 0 * t + 1, "dist_tau": 0 * t}
+    got = disturbances(tmp_path, log, {})
+    fig = disturbance_figure(pyplot(), t, got, {}, "offline")
+    assert all(ax.lines and not ax.texts for ax in fig.axes)
