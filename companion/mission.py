@@ -141,9 +141,14 @@ def cmd_run(args) -> int:
 
 def print_flight_end(flown: FlightResult) -> None:
     """How the flight ended, its key metrics (as far as it flew) and where its run directory is (stdout)."""
+    import sys
+
     from companion.metrics import print_key_metrics
+    from companion.progress import missed_periods_warning
 
     s = flown.metrics
+    if (warning := missed_periods_warning(s)) is not None:
+        print(f"companion: {warning}", file=sys.stderr)
     ended = flown.outcome.name.lower() + (f": {flown.reason}" if flown.reason else "")
     print(f"\nflight {ended}; flown {s.get('flight_s', 0.0):.2f} s" +
           (f", vehicle {flown.left_vehicle}" if flown.left_vehicle else ""))

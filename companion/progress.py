@@ -17,6 +17,7 @@ import sys
 import time
 
 STYLES = ("auto", "tty", "plain", "off")
+MISSED_WARNING = 0.01  # the fraction of control periods missed beyond which a flight's end says so
 ERASE = "\r\x1b[K"  # carriage return, then erase to the end of the line
 
 
@@ -36,6 +37,17 @@ def resolve_style(style: str, stream) -> str:
         return style
     isatty = getattr(stream, "isatty", None)
     return "tty" if isatty is not None and isatty() else "plain"
+
+
+def missed_periods_warning(summary: dict) -> str | None:
+    """A warning when a flight missed more than `MISSED_WARNING` of its control periods (summary.json's
+    ``loop``: state sets that came more than 1.5 periods apart, in real time), else None."""
+    loop = summary.get("loop") or {}
+    steps, missed = loop.get("steps") or 0, loop.get("missed_periods") or 0
+    if steps and missed / steps > MISSED_WARNING:
+        return (f"warning: {100 * missed / steps:.1f} % of the control periods were missed ({missed} of {steps} "
+                f"steps came more than 1.5 periods after the one before): the loop did not keep its rate")
+    return None
 
 
 class _ErasingStream:

@@ -42,6 +42,9 @@ def test_truth_and_estimate_are_published_during_a_flight(tmp_path):
                 r = companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(cfg), "--log",
                               str(tmp_path), "--lockstep", "--duration", "3", *tele, timeout=120)
             assert r.returncode == 0, r.stderr
+            # `companion run` ends with how the flight ended, its key metrics and its run directory.
+            assert "flight completed; flown 3.00 s, vehicle switched to LOITER" in r.stdout, r.stdout
+            assert "e_F rms  before" in r.stdout and f"run directory: {tmp_path}" in r.stdout
             wait_until(lambda: any(s["topic"] == "status" and s.get("session") == "ok" for s in got), 10,
                        "the final status")
         finally:
@@ -147,7 +150,10 @@ def _lines(stream) -> queue.Queue:
     return q
 
 
-def test_ctrl_c_ends_the_demo_interrupted_with_the_vehicle_safe_and_a_partial_report(tmp_path):
+@pytest.mark.parametrize("sig, group", [(signal.SIGINT, True), (signal.SIGHUP, False)], ids=["ctrl-c", "hangup"])
+def test_ctrl_c_ends_the_demo_interrupted_with_the_vehicle_safe_and_a_partial_report(tmp_path, sig, group):
+    """Ctrl-C: SIGINT to the foreground process group; a closed terminal: SIGHUP to the demo (the SITL, in a
+    session of its own, gets neither)."""
     from companion.config import load
     from companion.ground.report import disturbances, read_log
 
@@ -173,8 +179,9 @@ def test_ctrl_c_ends_the_demo_interrupted_with_the_vehicle_safe_and_a_partial_re
             if not sitl_pids:
                 sitl_pids = _children(demo.pid)
         assert len(sitl_pids) == 1 and _alive(sitl_pids[0])
-        os.killpg(demo.pid, signal.SIGINT)
-        stdout, _ = demo.communicate(timeout=120)
+        (os.killpg if group else os.kill)(demo.pid, sig)
+        demo.wait(timeout=120)  # its stdout is a few lines, well within a pipe's buffer
+        stdout = demo.stdout.read()
         while (line := lines.get(timeout=10)) is not None:
             err.append(line)
         stderr = "".join(err)
@@ -189,7 +196,7 @@ def test_ctrl_c_ends_the_demo_interrupted_with_the_vehicle_safe_and_a_partial_re
     assert "interrupted" in stderr and "link lost" not in stderr, stderr
     assert not _alive(sitl_pids[0])  # stopped by the demo, after the flight's teardown
     s = json.loads((out / "summary.json").read_text())
-    assert s["outcome"]["result"] == "interrupted" and s["left_vehicle"] == "switched to LOITER", s["outcome"]
+    assert s["outcome"] == {"result": "interrupted", "reason": sig.name} and s["left_vehicle"] == "switched to LOITER"
     assert 2.9 < s["flight_s"] < 30
     status = json.loads((out / "sitl" / "status.json").read_text())  # the SITL at its exit: holding, airborne
     assert status["mode"] == "AUTO.LOITER" and status["armed"] and not status["crashed"] and not status["landed"]

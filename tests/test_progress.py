@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
-from companion.progress import ERASE, FlightProgress, Progress, add_argument
+from companion.progress import ERASE, FlightProgress, Progress, add_argument, missed_periods_warning
 
 
 class Clock:
@@ -137,3 +137,10 @@ def test_flight_progress_reads_the_loop_the_mode_and_the_last_logged_errors():
     loop.t, loop.stats.steps = 2.0, 1001  # the teardown went on streaming: the last line shows where it ended
     hook.close()
     assert "t    2.00 / 10 s ( 20 %)  LOITER" in out.getvalue().splitlines()[-1]
+
+
+def test_a_flight_that_missed_more_than_one_percent_of_its_periods_says_so():
+    assert missed_periods_warning({"loop": {"steps": 1000, "missed_periods": 10}}) is None  # 1 %: not more
+    warning = missed_periods_warning({"loop": {"steps": 1000, "missed_periods": 400}})
+    assert warning.startswith("warning: 40.0 % of the control periods were missed (400 of 1000")
+    assert missed_periods_warning({"loop": None}) is None and missed_periods_warning({}) is None

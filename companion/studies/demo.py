@@ -15,7 +15,8 @@ no signals) and the router is closed after the teardown has published its
 last status.  An interrupted or failed flight still gets the report of what
 it flew.  Each demo has a run directory of its own (runs/demo-TIME-PID unless
 ``--out`` is given), locked while it runs: a second demo on the same
-directory refuses to start.
+directory refuses to start.  SIGTERM and SIGHUP (a closed terminal) end it
+the same way.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import fcntl
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -81,10 +83,28 @@ def locked(out: Path):
         os.close(fd)
 
 
+def _interrupt(signum, frame):
+    from companion.mavlink.flight import Interrupted
+
+    raise Interrupted(signal.Signals(signum).name)
+
+
 def run(args) -> int:
+    from companion.mavlink.flight import EXIT_INTERRUPTED, Interrupted
+
     out = Path(args.out) if args.out else default_out()
-    with locked(out):
-        return _run(args, out)
+    # SIGTERM and a closed terminal (SIGHUP) end the demo as Ctrl-C does: neither reaches the SITL in its own
+    # session, so the demo must live to stop it (during the flight, the flight's own handlers take SIGTERM).
+    handlers = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        with locked(out):
+            return _run(args, out)
+    except Interrupted as exc:  # outside the flight (which ends interrupted on its own)
+        print(f"companion demo: interrupted ({exc})", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 def _run(args, out: Path) -> int:
@@ -94,7 +114,7 @@ def _run(args, out: Path) -> int:
     from companion.ground import report
     from companion.metrics import print_key_metrics
     from companion.mission import Outcome, RunOptions, fly, print_flight_end
-    from companion.progress import FlightProgress
+    from companion.progress import FlightProgress, missed_periods_warning
     from companion.studies import simulate
     from slungload.io.config import write_resolved
     from slungload.io.ports import free_udp_port
@@ -135,6 +155,8 @@ def _run(args, out: Path) -> int:
         print(f"companion demo: {what} (exit {flown.exit_code}); see {flown.paths.summary}, {out}/figures/ and "
               f"{out}/sitl.stderr.txt", file=sys.stderr)
         return flown.exit_code
+    if (warning := missed_periods_warning(flown.metrics)) is not None:
+        print(f"companion demo: {warning}", file=sys.stderr)
     report.render(out)
     offline = simulate.run(scn, duration=args.duration or scn.duration).summary
     s = flown.metrics
