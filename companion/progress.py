@@ -76,7 +76,7 @@ class Progress:
         self.total_s = total_s
         self.clock = clock
         self.every_s = tty_every_s if self.style == "tty" else plain_every_s
-        self.mark_s = plain_fraction * total_s if self.style == "plain" else math.inf
+        self.mark_s = plain_fraction * total_s if self.style == "plain" and total_s > 0 else math.inf
         self.shown = False  # the live line is on the terminal now
         self.last: dict | None = None  # the latest update's values
         self._start: tuple | None = None  # (wall, t, steps) at the first update
