@@ -9,10 +9,10 @@ offline simulator's.  Its children are stopped on every exit path.
 
 Ctrl-C at the terminal reaches only this process: the SITL runs in a session
 of its own (slungload.io.processes), so it is still there to take the hold or
-land the flight's teardown asks for, and the zenoh router is hosted in this
-process, where SIGINT reaches only the flight's handler (zenoh's threads take
-no signals) and the router is closed after the teardown has published its
-last status.  An interrupted or failed flight still gets the report of what
+land the flight's teardown asks for.  The zenoh router stays hosted in this
+process: Python runs signal handlers in the main thread whichever thread a
+signal lands on, so SIGINT reaches the flight's handler only, and the router
+is closed after the teardown has published the flight's last status.  An interrupted or failed flight still gets the report of what
 it flew.  Each demo has a run directory of its own (runs/demo-TIME-PID unless
 ``--out`` is given), locked while it runs: a second demo on the same
 directory refuses to start.  SIGTERM and SIGHUP (a closed terminal) end it
