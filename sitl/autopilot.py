@@ -1,8 +1,8 @@
 """The MAVLink face of the SITL: what PX4 or ArduPilot say and answer, over any number of links.
 
 `Autopilot` owns the `Vehicle` and one `Session` per link, and dispatches:
-each incoming message to its handler (`handle`: setpoints to the vehicle,
-commands to `sitl.commands`, parameters to `sitl.parameters`, stream requests
+each incoming message to its handler (`handle`: setpoints and the RC throttle override to
+the vehicle, commands to `sitl.commands`, parameters to `sitl.parameters`, stream requests
 to `sitl.streams`), each step to the vehicle, the sensor model
 (`sitl.sensors`) and the streams (`step`).  It does no waiting: the clocks are
 in `sitl.server`.  docs/mavlink.md describes the protocol, docs/sitl.md the
@@ -80,6 +80,7 @@ class Autopilot:
             "PARAM_SET": (COMPONENT, self.params.on_set),
             "REQUEST_DATA_STREAM": (COMPONENT, self.streams.request_data_stream),
             "MISSION_REQUEST_LIST": (COMPONENT, self._on_mission_list),
+            "RC_CHANNELS_OVERRIDE": (COMPONENT, self._on_rc_override),
             "TIMESYNC": (ANY, self._on_timesync),
             "HEARTBEAT": (ANY, _ignore), "SYSTEM_TIME": (ANY, _ignore), "PING": (ANY, _ignore),
         }
@@ -240,6 +241,10 @@ class Autopilot:
         if msg.tc1 == 0:
             # tc1: our clock [ns] (the autopilot's boot clock); ts1 echoed so the peer can match its request.
             sess.link.send(mavlink.MAVLink_timesync_message(self.t_us * 1000, msg.ts1))
+        return False
+
+    def _on_rc_override(self, sess, msg) -> bool:
+        self.vehicle.rc_override(msg.chan3_raw)  # the throttle stick, for the arming check
         return False
 
     def _on_mission_list(self, sess, msg) -> bool:

@@ -1,23 +1,90 @@
 """COMMAND_LONG / COMMAND_INT (and the SET_MODE message): each command checked, carried out and acked.
 
-A refusal is acked with the personality's result (PX4 TEMPORARILY_REJECTED,
-ArduPilot FAILED; DENIED for malformed parameters), counted in
-``bad_commands`` and reported in a STATUSTEXT.  A command this SITL does not
+Every parameter a command reads is range-checked before anything is done or
+acked (`ARGS`): out of range (NaN, inf, not an integer where one is meant,
+outside the values MAVLink defines) is acked DENIED, counted in
+``bad_commands`` and reported in a STATUSTEXT naming the parameter; a
+parameter the command does not read is ignored, as MAVLink says of unused
+ones.  A command that is in range but refused (a mode, arming) is acked
+with the personality's result (PX4 TEMPORARILY_REJECTED, ArduPilot FAILED),
+counted in ``bad_commands`` and reported.  A command this SITL does not
 implement is acked UNSUPPORTED and counted in ``unsupported_commands``.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Callable
 
 from sitl import sensors
-from sitl.streams import MSG_STREAM, Session, Streams, message_id
+from sitl.streams import MSG_STREAM, Session, Streams
 from slungload.io.dialect import mavlink
 
-# MAV_CMD_COMPONENT_ARM_DISARM param2 = 21196 forces arming or disarming past the checks (common.xml, PX4).  The SITL
-# takes it in both personalities; ArduPilot's own force-arm value, 2989, is not implemented.
+# MAV_CMD_COMPONENT_ARM_DISARM param2 = 21196 forces arming or disarming past the checks (common.xml, PX4);
+# ArduPilot also takes 2989.
 FORCE_MAGIC = 21196
+ARDUPILOT_FORCE_MAGIC = 2989
+MAX_MSG_ID = 2**24 - 1  # MAVLink 2 message ids are 24 bits
+MAX_INTERVAL_US = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is an int32
+
+
+@dataclass(frozen=True)
+class Arg:
+    """A command parameter the SITL reads: `index` 0 is param1 (COMMAND_INT: 4 and 5 are x and y, 6 is z)."""
+
+    index: int
+    name: str
+    lo: float = -math.inf
+    hi: float = math.inf
+    integer: bool = False
+    choices: tuple = ()  # if given, the only values allowed
+    unset_ok: bool = False  # NaN means "the default"
+
+    def problem(self, v: float) -> str:
+        """Why `v` is out of range, or ""."""
+        if math.isnan(v) and self.unset_ok:
+            return ""
+        if self.choices:
+            return "" if v in self.choices else f"{v:g} is not one of {', '.join(f'{c:g}' for c in self.choices)}"
+        if not math.isfinite(v):
+            return f"{v:g} is not finite"
+        if self.integer and v != math.floor(v):
+            return f"{v:g} is not an integer"
+        if not self.lo <= v <= self.hi:
+            return f"{v:g} outside [{self.lo:g}, {self.hi:g}]"
+        return ""
+
+
+def _message_id(index: int, hi: int = MAX_MSG_ID) -> Arg:
+    return Arg(index, "message id", 0, hi, integer=True)
+
+
+def command_args(px4: bool) -> dict:
+    """The parameters each implemented command reads, per personality."""
+    byte = dict(lo=0, hi=255, integer=True)
+    return {
+        mavlink.MAV_CMD_COMPONENT_ARM_DISARM: (
+            Arg(0, "arm", choices=(0.0, 1.0)),
+            Arg(1, "force", choices=(0.0, FORCE_MAGIC) if px4 else (0.0, FORCE_MAGIC, ARDUPILOT_FORCE_MAGIC))),
+        # PX4: base mode, main mode, sub mode; ArduPilot: base mode, mode number (param3 unused).
+        mavlink.MAV_CMD_DO_SET_MODE: (Arg(0, "base mode", **byte), Arg(1, "main mode", **byte),
+                                      Arg(2, "sub mode", **byte)) if px4 else
+                                     (Arg(0, "base mode", **byte), Arg(1, "mode", 0, 2**32 - 1, integer=True)),
+        mavlink.MAV_CMD_NAV_TAKEOFF: (Arg(6, "altitude", 0.0, 10_000.0, unset_ok=True),),
+        mavlink.MAV_CMD_NAV_LAND: (),
+        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: (),
+        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: (_message_id(0), Arg(1, "interval", -1, MAX_INTERVAL_US)),
+        # MESSAGE_INTERVAL.message_id is a uint16: a larger id could not even be answered.
+        mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: (_message_id(0, 0xFFFF),),
+        mavlink.MAV_CMD_REQUEST_MESSAGE: (_message_id(0),),
+        mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: (Arg(0, "version", choices=(1.0,)),),
+    }
+
+
+def command_name(cmd: int) -> str:
+    entry = mavlink.enums["MAV_CMD"].get(cmd)
+    return entry.name if entry is not None else f"command {cmd}"
 
 
 class Commands:
@@ -34,6 +101,7 @@ class Commands:
         self.say = say
         self.flush_events = flush_events
         self.heartbeat = heartbeat
+        self.args = command_args(self.px4)
         self._handlers = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._arm,
             mavlink.MAV_CMD_DO_SET_MODE: self._set_mode_command,
@@ -58,6 +126,14 @@ class Commands:
             self.counters["unsupported_commands"] += 1
             self._ack(sess, msg, cmd, mavlink.MAV_RESULT_UNSUPPORTED)
             return
+        for arg in self.args[cmd]:
+            why = arg.problem(p[arg.index])
+            if why:
+                self.counters["bad_commands"] += 1
+                self._ack(sess, msg, cmd, mavlink.MAV_RESULT_DENIED)
+                self.say(mavlink.MAV_SEVERITY_WARNING, f"{command_name(cmd)}: param{arg.index + 1} ({arg.name}) "
+                         f"{why}", key=f"cmd_range:{cmd}")
+                return
         handler(sess, msg, cmd, p)
 
     def on_set_mode(self, sess: Session, msg) -> None:
@@ -89,16 +165,12 @@ class Commands:
     # --- flight --------------------------------------------------------------------------------------------------
 
     def _arm(self, sess, msg, cmd, p) -> None:
-        force = abs(p[1] - FORCE_MAGIC) < 0.5
-        if not math.isfinite(p[0]):
-            return self._result(sess, msg, cmd, False, "arm: param1 not finite", mavlink.MAV_RESULT_DENIED)
+        force = p[1] != 0
         v = self.vehicle
-        ok, reason = v.arm(force) if p[0] > 0.5 else v.disarm(force)
+        ok, reason = v.arm(force) if p[0] == 1 else v.disarm(force)
         self._result(sess, msg, cmd, ok, reason)
 
     def _set_mode_command(self, sess, msg, cmd, p) -> None:
-        if not all(math.isfinite(x) for x in p[:3]):
-            return self._result(sess, msg, cmd, False, "set mode: parameters not finite", mavlink.MAV_RESULT_DENIED)
         if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return self._result(sess, msg, cmd, False, "set mode: only custom modes are supported",
                                 mavlink.MAV_RESULT_DENIED)
@@ -114,7 +186,7 @@ class Commands:
         self._result(sess, msg, cmd, ok, reason)
 
     def _takeoff(self, sess, msg, cmd, p) -> None:
-        alt = p[6] if math.isfinite(p[6]) and p[6] > 0 else None  # param7: altitude, up
+        alt = None if math.isnan(p[6]) else p[6]  # param7: altitude, up; NaN: the default
         ok, reason = self.vehicle.takeoff(alt)
         self._result(sess, msg, cmd, ok, reason)
 
@@ -129,7 +201,7 @@ class Commands:
     # --- messages ------------------------------------------------------------------------------------------------
 
     def _set_interval(self, sess, msg, cmd, p) -> None:
-        mid = message_id(p[0])
+        mid = int(p[0])
         key = self.streams.set_message_interval(sess, mid, p[1])
         if key is None:
             self.counters["bad_commands"] += 1
@@ -141,7 +213,7 @@ class Commands:
         self.streams.start(sess, key)
 
     def _get_interval(self, sess, msg, cmd, p) -> None:
-        mid = message_id(p[0])
+        mid = int(p[0])
         self._ack(sess, msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
         sess.link.send(mavlink.MAVLink_message_interval_message(mid, self.streams.message_interval(sess, mid)))
 
@@ -155,7 +227,7 @@ class Commands:
         return None
 
     def _request_message(self, sess, msg, cmd, p) -> None:
-        out = self._one_message(message_id(p[0]))
+        out = self._one_message(int(p[0]))
         if out is None:
             self.counters["bad_commands"] += 1
             self._ack(sess, msg, cmd, mavlink.MAV_RESULT_DENIED)

@@ -11,6 +11,14 @@ Each supported mode maps to one behaviour of `sitl.vehicle`:
     offboard  follow the companion's setpoints (PX4 OFFBOARD)
     guided    hold, takeoff on command, or follow attitude setpoints (ArduPilot GUIDED)
     manual    motors idle: armable on the ground only, there is no RC (ArduPilot STABILIZE)
+
+ArduPilot modes also say what ArduCopter checks before entering or arming in
+them: whether they need a position estimate (`needs_position`: refused
+before the estimator is ready) and how the pilot's throttle stick is read
+(`stick`: "manual", throttle stick = throttle, must be at its minimum to
+arm; "climb", stick = climb rate, must not be above mid-stick; None, not
+read, as in GUIDED when armed from a ground station).  PX4 modes check
+neither here.
 """
 
 from __future__ import annotations
@@ -43,6 +51,8 @@ class Mode:
     kind: str  # behaviour, see the module docstring
     flags: int  # base_mode flags besides CUSTOM_MODE_ENABLED and SAFETY_ARMED
     armable: bool
+    needs_position: bool = False
+    stick: str | None = None  # None | "manual" | "climb", see the module docstring
 
 
 @dataclass(frozen=True)
@@ -101,12 +111,12 @@ def _px4() -> Personality:
 def _ardupilot() -> Personality:
     guided = mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | MANUAL_FLAGS
     modes = (
-        Mode("STABILIZE", 0, "manual", MANUAL_FLAGS, True),
-        Mode("GUIDED", 4, "guided", guided, True),
-        Mode("LOITER", 5, "hold", MANUAL_FLAGS, True),
-        Mode("RTL", 6, "rtl", guided, False),
+        Mode("STABILIZE", 0, "manual", MANUAL_FLAGS, True, stick="manual"),
+        Mode("GUIDED", 4, "guided", guided, True, needs_position=True),
+        Mode("LOITER", 5, "hold", MANUAL_FLAGS, True, needs_position=True, stick="climb"),
+        Mode("RTL", 6, "rtl", guided, False, needs_position=True),
         Mode("LAND", 9, "land", guided, False),
-        Mode("BRAKE", 17, "hold", guided, True),
+        Mode("BRAKE", 17, "hold", guided, False, needs_position=True),
     )
     return Personality("ardupilot", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, modes, {v: k for k, v in AP_COPTER.items()},
                        boot_mode="STABILIZE", hold_mode="LOITER", engage_mode="GUIDED")

@@ -9,7 +9,6 @@ sends what is due: status first, the state set last, ending with PAYLOAD.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -103,10 +102,11 @@ class Streams:
     def set_message_interval(self, sess: Session, msg_id: int, us: float) -> str | None:
         """MAV_CMD_SET_MESSAGE_INTERVAL: the stream key whose interval was set, None if `msg_id` is no stream.
 
-        `us` 0 restores the default rate, < 0 stops the stream.  The caller acks, then calls `start`.
+        `us` (finite: the caller checked it) 0 restores the default rate, < 0 stops the stream.  The caller acks,
+        then calls `start`.
         """
         key = MSG_STREAM.get(msg_id)
-        if key is None or not math.isfinite(us):
+        if key is None:
             return None
         if us == 0:
             iv = interval_us(self.rates_hz[key])
@@ -147,7 +147,3 @@ class Streams:
         if out:
             sess.link.send_all(out)
 
-
-def message_id(raw: float) -> int:
-    """A message id from a command's float parameter (-1 if it is not finite)."""
-    return int(raw) if math.isfinite(raw) else -1

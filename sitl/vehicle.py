@@ -19,6 +19,13 @@ finite) disarms the vehicle and freezes the world.  A cable tension below
 ``limits.tension_min`` (slack: the taut-cable model no longer holds) is
 reported, not stopped.
 
+ArduPilot arming and mode checks follow ArduCopter (docs/sitl.md): a mode
+that needs a position is refused until the estimator is ready, some modes
+are not armable, and the throttle stick must be low to arm in a mode the
+pilot flies.  There is no RC: the stick reads low unless a ground station
+overrides channel 3 (RC_CHANNELS_OVERRIDE, for `RC_OVERRIDE_S`); the stick
+is read by the arming check only.
+
 Events (STATUSTEXT severity and text) are queued in `events` for the MAVLink
 side to send.
 """
@@ -42,6 +49,11 @@ from slungload.scenario import World
 STREAM_GAP_S = 0.5  # a setpoint stream is "present" while setpoints come faster than 2 Hz ...
 STREAM_MIN_S = 1.0  # ... and has been for more than 1 s (PX4's rule for entering OFFBOARD)
 DIST_CHUNK = 16384  # world ticks of disturbance table computed at a time
+# ArduCopter's throttle channel as the arming check reads it (defaults RC3_MIN 1100, RC3_MAX 1900, RC3_DZ 30,
+# THR_DZ 100): a throttle stick above RC3_MIN + RC3_DZ is "too high" in a manual-throttle mode, above the top of
+# the mid-stick deadband (climb rate > 0) in a climb-rate mode.  Overrides lapse after RC_OVERRIDE_TIME (3 s).
+STICK_TOO_HIGH_PWM = {"manual": 1100 + 30, "climb": 1100 + 800 * (500 + 100) // 1000}
+RC_OVERRIDE_S = 3.0
 
 
 class Vehicle:
@@ -100,6 +112,8 @@ class Vehicle:
         self.sp_last = -math.inf
         self.sp_stream_start = -math.inf
         self.sp_last_accepted = -math.inf
+        self.rc_throttle_pwm: int | None = None  # RC_CHANNELS_OVERRIDE channel 3 [us]; None: no RC input
+        self.rc_throttle_at = -math.inf
 
         if settings.start == "airborne":
             self.plant.state[:] = world.initial_state()
@@ -134,7 +148,8 @@ class Vehicle:
 
     @property
     def warmed_up(self) -> bool:
-        return self.t_boot >= self.settings.estimator_warmup_s - 1e-9
+        """The estimator has a position: after the warm-up, or at once for a vehicle that boots flying."""
+        return self.settings.start == "airborne" or self.t_boot >= self.settings.estimator_warmup_s - 1e-9
 
     def _held_inputs(self) -> tuple[float, float]:
         """What the sensors of a held airborne start see applied: the reference's inputs at t = 0 (flatness),
@@ -185,6 +200,8 @@ class Vehicle:
             return False, f"{mode.name} refused in flight: no RC input"
         if mode is self.mode and not internal:
             return True, ""
+        if mode.needs_position and not internal and not self.warmed_up:
+            return False, f"Mode change to {mode.name} failed: requires position"  # ArduCopter's words
         old = self.mode
         self.mode = mode
         if not internal:
@@ -220,12 +237,9 @@ class Vehicle:
         if self.crashed:
             return False, "Arming denied: vehicle crashed"
         if not force:
-            if not self.warmed_up:
-                return False, "Arming denied: estimator not ready"
-            if not self.mode.armable:
-                return False, f"Arming denied: {self.mode.name} is not armable"
-            if self.mode.kind == "offboard" and not self.stream_present():
-                return False, "Arming denied: no offboard setpoints"
+            refused = self._arducopter_arm_check() if self.pers.name == "ardupilot" else self._px4_arm_check()
+            if refused:
+                return False, refused
         self.armed = True
         self.took_off = not self.landed
         self.armed_at = self.t_boot
@@ -235,6 +249,41 @@ class Vehicle:
         self.pos.reset()
         self.event(mavlink.MAV_SEVERITY_INFO, "Armed" + (" (forced)" if force else ""))
         return True, ""
+
+    def _px4_arm_check(self) -> str:
+        if not self.warmed_up:
+            return "Arming denied: estimator not ready"
+        if not self.mode.armable:
+            return f"Arming denied: {self.mode.name} is not armable"
+        if self.mode.kind == "offboard" and not self.stream_present():
+            return "Arming denied: no offboard setpoints"
+        return ""
+
+    def _arducopter_arm_check(self) -> str:
+        """ArduCopter's arming checks, in its order and words ("" if it may arm)."""
+        mode = self.mode
+        if not mode.armable:
+            return f"Arm: {mode.name} mode not armable"
+        if not self.warmed_up:
+            return "Arm: Need Position Estimate" if mode.needs_position else "Arm: AHRS not healthy"
+        pwm = self.stick_throttle_pwm()
+        if mode.stick is not None and pwm is not None and pwm > STICK_TOO_HIGH_PWM[mode.stick]:
+            return "Arm: Throttle too high"
+        return ""
+
+    def rc_override(self, throttle_pwm: int) -> None:
+        """RC_CHANNELS_OVERRIDE channel 3: 0 releases it (back to no RC), UINT16_MAX leaves it as it is."""
+        if throttle_pwm == 0:
+            self.rc_throttle_pwm = None
+        elif throttle_pwm != 0xFFFF:
+            self.rc_throttle_pwm = int(throttle_pwm)
+            self.rc_throttle_at = self.t_boot
+
+    def stick_throttle_pwm(self) -> int | None:
+        """The throttle stick [us] a ground station holds, None with no RC input (read as low)."""
+        if self.rc_throttle_pwm is None or self.t_boot - self.rc_throttle_at > RC_OVERRIDE_S + 1e-9:
+            return None
+        return self.rc_throttle_pwm
 
     def disarm(self, force: bool, reason: str = "") -> tuple[bool, str]:
         if not self.armed:

@@ -208,10 +208,77 @@ def test_arming_prearm_warmup_force_and_disarm(px4):
     assert px4.wait_heartbeat(cond=lambda h: h.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED)
 
 
-def test_ardupilot_arming_refused_failed_until_ready(ap):
+def refused(c, ack, text):
+    """`ack` is ArduPilot's refusal (FAILED) and the STATUSTEXT that came with it starts with `text`."""
+    assert ack.result == m.MAV_RESULT_FAILED
+    said = c.wait("STATUSTEXT", lambda s: s.severity <= m.MAV_SEVERITY_WARNING)
+    assert said.text.startswith(text), said.text
+
+
+def arm(c, force=0):
+    return c.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1, force)
+
+
+def throttle_stick(c, pwm):
+    """A ground station's RC_CHANNELS_OVERRIDE of the throttle (channel 3) only."""
+    c.send(m.MAVLink_rc_channels_override_message(1, 1, 65535, 65535, pwm, 65535, 65535, 65535, 65535, 65535))
+
+
+def test_ardupilot_refuses_position_modes_and_arming_until_the_estimator_is_ready(ap):
     ap.clear()
-    assert ap.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == m.MAV_RESULT_FAILED
-    assert "not ready" in ap.wait("STATUSTEXT", lambda s: "Arming" in s.text).text
+    assert ap.wait_heartbeat().custom_mode == 0  # boots in STABILIZE, disarmed
+    for number in (4, 5):  # GUIDED, LOITER need a position
+        refused(ap, ap.set_mode_ardupilot(number), f"Mode change to {'GUIDED' if number == 4 else 'LOITER'} failed:"
+                " requires position")
+    refused(ap, arm(ap), "Arm: AHRS not healthy")  # STABILIZE: no position needed, but no estimate at all yet
+    assert ap.set_mode_ardupilot(9).result == m.MAV_RESULT_ACCEPTED  # LAND needs no position ...
+    refused(ap, arm(ap), "Arm: LAND mode not armable")  # ... and is never armable
+    every_step(ap)
+    advance(ap, 260)  # past the 0.5 s warm-up
+    assert ap.set_mode_ardupilot(4).result == m.MAV_RESULT_ACCEPTED
+    assert ap.wait_heartbeat(cond=lambda h: h.custom_mode == 4)
+
+
+def test_ardupilot_arming_modes_throttle_stick_and_takeoff(ap):
+    every_step(ap)
+    advance(ap, 260)
+    ap.clear()
+    for number, name in ((17, "BRAKE"), (6, "RTL"), (9, "LAND")):
+        assert ap.set_mode_ardupilot(number).result == m.MAV_RESULT_ACCEPTED
+        refused(ap, arm(ap), f"Arm: {name} mode not armable")
+    assert ap.set_mode_ardupilot(0).result == m.MAV_RESULT_ACCEPTED  # STABILIZE
+    throttle_stick(ap, 1500)  # mid-stick: too high for a manual throttle, not above LOITER's deadband
+    refused(ap, arm(ap), "Arm: Throttle too high")
+    assert ap.set_mode_ardupilot(5).result == m.MAV_RESULT_ACCEPTED  # LOITER
+    assert arm(ap).result == m.MAV_RESULT_ACCEPTED
+    refused(ap, ap.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0),
+            "Takeoff refused: not in GUIDED")
+    assert ap.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == m.MAV_RESULT_ACCEPTED
+    throttle_stick(ap, 1900)
+    assert ap.set_mode_ardupilot(5).result == m.MAV_RESULT_ACCEPTED
+    assert arm(ap).result == m.MAV_RESULT_FAILED  # full stick: a climb in LOITER (said once a second at most)
+    throttle_stick(ap, 0)  # released: no RC input reads as the stick at its minimum
+    assert ap.set_mode_ardupilot(0).result == m.MAV_RESULT_ACCEPTED
+    assert arm(ap).result == m.MAV_RESULT_ACCEPTED  # STABILIZE with the stick low
+    assert ap.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == m.MAV_RESULT_ACCEPTED
+    assert ap.set_mode_ardupilot(4).result == m.MAV_RESULT_ACCEPTED  # GUIDED
+    refused(ap, ap.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0),
+            "Takeoff refused: not armed")
+    throttle_stick(ap, 1900)
+    assert arm(ap).result == m.MAV_RESULT_ACCEPTED  # armed from a ground station in GUIDED: the stick is not read
+    assert ap.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 2.0).result == \
+        m.MAV_RESULT_ACCEPTED
+    st = advance(ap, 500)
+    assert st["LOCAL_POSITION_NED"].z < -0.5  # climbing
+
+
+def test_the_rc_override_lapses_after_three_seconds(ap):
+    every_step(ap)
+    advance(ap, 260)
+    throttle_stick(ap, 1900)
+    refused(ap, arm(ap), "Arm: Throttle too high")
+    advance(ap, 1510)  # RC_OVERRIDE_TIME: 3 s without a new override
+    assert arm(ap).result == m.MAV_RESULT_ACCEPTED
 
 
 def test_offboard_refused_without_a_stream_then_accepted(px4):
@@ -231,6 +298,8 @@ def test_offboard_refused_without_a_stream_then_accepted(px4):
 
 
 def test_ardupilot_modes_set_mode_message_and_legacy_ack(ap):
+    every_step(ap)
+    advance(ap, 260)  # the estimator ready: GUIDED needs a position
     assert ap.set_mode_ardupilot(4).result == m.MAV_RESULT_ACCEPTED  # GUIDED
     assert ap.wait_heartbeat(cond=lambda h: h.custom_mode == 4)
     ap.clear()
