@@ -19,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from sitl.autopilot import STATUSTEXT_CHUNK
 from slungload.io.dialect import mavlink
 from slungload.io.link import open_link
 
@@ -153,6 +154,16 @@ class Client:
                 seen = sorted({m.get_type() for m in self.inbox})
                 raise TimeoutError(f"no {'/'.join(types)} within {timeout} s; received {len(self.inbox)}: {seen}")
             self.pump(min(left, 0.05))
+
+    def wait_text(self, cond, timeout: float = 10.0) -> str:
+        """The first STATUSTEXT whose first chunk satisfies `cond(text)`, its chunks (MAVLink 2 `id`, `chunk_seq`;
+        a chunk shorter than the field ends it) joined."""
+        first = self.wait("STATUSTEXT", lambda s: s.chunk_seq == 0 and cond(s.text), timeout)
+        text = [first.text]
+        while first.id and len(text[-1]) == STATUSTEXT_CHUNK:
+            nxt = self.wait("STATUSTEXT", lambda s: s.id == first.id and s.chunk_seq == len(text), timeout)
+            text.append(nxt.text)
+        return "".join(text)
 
     def _check_alive(self) -> None:
         if self.proc is not None and not self.proc.alive():

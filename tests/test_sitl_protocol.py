@@ -281,6 +281,46 @@ def test_the_rc_override_lapses_after_three_seconds(ap):
     assert arm(ap).result == m.MAV_RESULT_ACCEPTED
 
 
+NAN, INF = math.nan, math.inf
+OUT_OF_RANGE = [  # (command, params): each out of the range the SITL reads it in
+    (m.MAV_CMD_COMPONENT_ARM_DISARM, (2,)), (m.MAV_CMD_COMPONENT_ARM_DISARM, (NAN,)),
+    (m.MAV_CMD_COMPONENT_ARM_DISARM, (1, 5)), (m.MAV_CMD_DO_SET_MODE, (1, 1.5)), (m.MAV_CMD_DO_SET_MODE, (INF, 4)),
+    (m.MAV_CMD_DO_SET_MODE, (1, 4, 300)), (m.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, INF)),
+    (m.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, -3)), (m.MAV_CMD_SET_MESSAGE_INTERVAL, (32, -2)),
+    (m.MAV_CMD_SET_MESSAGE_INTERVAL, (NAN, 1000)), (m.MAV_CMD_REQUEST_MESSAGE, (-1,)),
+    (m.MAV_CMD_REQUEST_MESSAGE, (2**24,)), (m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, (0,)),
+]
+
+
+def test_command_parameters_out_of_range_are_denied_before_anything_happens(px4):
+    px4.clear()
+    ack = px4.command(m.MAV_CMD_GET_MESSAGE_INTERVAL, 70000)  # MESSAGE_INTERVAL.message_id is a uint16
+    assert ack.result == m.MAV_RESULT_DENIED
+    said = px4.wait_text(lambda t: "GET_MESSAGE_INTERVAL" in t)
+    assert said == "MAV_CMD_GET_MESSAGE_INTERVAL: param1 (message id) 70000 outside [0, 65535]"
+    for cmd, params in OUT_OF_RANGE:
+        assert px4.command(cmd, *params).result == m.MAV_RESULT_DENIED, (cmd, params)
+    assert px4.command(m.MAV_CMD_REQUEST_MESSAGE, 2**24, use_int=True).result == m.MAV_RESULT_DENIED
+    assert int_param(px4, "SIM_CNT_BAD_CMD") == len(OUT_OF_RANGE) + 2
+    assert px4.command(m.MAV_CMD_GET_MESSAGE_INTERVAL, 32).result == m.MAV_RESULT_ACCEPTED
+    assert px4.wait("MESSAGE_INTERVAL").message_id == 32  # the only one: nothing was sent for the denied ones
+    assert not px4.all("MESSAGE_INTERVAL") and not px4.all("AUTOPILOT_VERSION")
+    assert px4.wait_heartbeat().custom_mode == (4 << 16) | (3 << 24) and int_param(px4, "SIM_CNT_INTERNAL") == 0
+
+
+def test_ardupilot_ignores_the_parameters_it_does_not_read(ap):
+    assert ap.command(m.MAV_CMD_DO_SET_MODE, 1, 9, NAN).result == m.MAV_RESULT_ACCEPTED  # LAND; param3 unused
+    assert ap.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 2989).result == m.MAV_RESULT_ACCEPTED  # its force value
+    assert ap.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196 + 1).result == m.MAV_RESULT_DENIED
+
+
+def int_param(c, name):
+    """An integer parameter as PX4 sends it (bytewise) or ArduPilot (cast to float)."""
+    v = c.param(name).param_value
+    return struct.unpack("<i", struct.pack("<f", v))[0] if c.wait_heartbeat().autopilot == m.MAV_AUTOPILOT_PX4 \
+        else int(v)
+
+
 def test_offboard_refused_without_a_stream_then_accepted(px4):
     px4.clear()
     assert px4.set_mode_px4(6).result == m.MAV_RESULT_TEMPORARILY_REJECTED
