@@ -6,7 +6,10 @@ asks for it with an endpoint of its own (`sitl_arguments`): a test must never
 publish on the default zenoh endpoint, where a user's ``companion monitor``
 would show it.  `Client` is a small pymavlink client
 on `slungload.io.link` that keeps every message it receives and whose every
-wait has a deadline that raises with what it did see.
+wait has a deadline that raises with what it did see.  `memory_link` is a
+`Link` on an in-memory datagram transport and `FakeWallClock` a wall clock
+that moves only when the SITL waits, for a real-time SITL run in the test's
+own process (tests/test_sitl_cli.py, tests/test_sitl_fuzz.py).
 """
 
 from __future__ import annotations
@@ -17,11 +20,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import deque
 from pathlib import Path
 
 from sitl.autopilot import STATUSTEXT_CHUNK
 from slungload.io.dialect import mavlink
-from slungload.io.link import open_link
+from slungload.io.endpoints import parse_mavlink_endpoint
+from slungload.io.link import Link, open_link
 
 ROOT = Path(__file__).resolve().parent.parent
 STATE_TYPES = frozenset(("LOCAL_POSITION_NED", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "DEBUG_VECT"))
@@ -82,6 +87,31 @@ class SitlProcess:
     def __exit__(self, *exc):
         self.stop()
         self._err.close()
+
+
+class MemoryTransport:
+    """pymavlink's UDP transport, in memory: `recv` returns the datagrams queued in `incoming`, one a call;
+    every `write` goes to `on_write(data)`."""
+
+    def __init__(self, source_system: int, source_component: int, on_write):
+        self.mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        self.incoming: deque = deque()
+        self.on_write = on_write
+
+    def recv(self) -> bytes:
+        return self.incoming.popleft() if self.incoming else b""
+
+    def write(self, data) -> None:
+        self.on_write(bytes(data))
+
+    def close(self) -> None:
+        pass
+
+
+def memory_link(source_system: int, source_component: int, on_write) -> tuple[Link, MemoryTransport]:
+    """A datagram `Link` (as ``udpin``) on a `MemoryTransport`; queue input in the transport's `incoming`."""
+    conn = MemoryTransport(source_system, source_component, on_write)
+    return Link(parse_mavlink_endpoint("udpin:127.0.0.1:0"), conn, None), conn
 
 
 class Client:
@@ -254,6 +284,32 @@ class Client:
             self.actuator(pitch, throttle)
             last = self.wait_state_set(timeout)
         return last
+
+
+class FakeWallClock:
+    """The wall clock of an in-process real-time SITL: it moves only when the SITL waits (by the time it asked
+    to wait) or when the test makes the SITL stall; `script(t, fds)` runs at each wait with the time since boot."""
+
+    def __init__(self, server, script, stalls=(), until=3.0):
+        self.t = 1000.0
+        self.boot = self.t
+        self.server = server
+        self.script = script
+        self.stalls = sorted(stalls)  # (time since boot at which the SITL stalls [s], for how long [s])
+        self.until = until
+        self.link_reads = []  # autopilot time [us] each time the SITL's loop came back to its links
+
+    def __call__(self) -> float:
+        return self.t
+
+    def wait(self, fds, timeout) -> None:
+        self.link_reads.append(self.server.ap.t_us)
+        self.t += max(0.0, timeout)
+        if self.stalls and self.t - self.boot >= self.stalls[0][0]:
+            self.t += self.stalls.pop(0)[1]  # the process was not scheduled: the wait returns late
+        self.script(self.t - self.boot, fds)
+        if self.t - self.boot >= self.until:
+            self.server.stop()
 
 
 def write_config(path, base: str = "paper", sitl: str = "", plant_rate_hz: float | None = None) -> str:

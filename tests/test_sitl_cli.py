@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from sitl.harness import ROOT, Client, SitlProcess, sitl_arguments, start, write_config
+from sitl.harness import ROOT, Client, FakeWallClock, SitlProcess, sitl_arguments, start, write_config
 from slungload.io.ports import free_tcp_port, free_udp_port
 from sitl.log import TRUTH_COLUMNS
 from tests.procs import stop
@@ -222,32 +222,6 @@ def test_sigterm_exits_zero_and_sigint_too(tmp_path):
         finally:
             p.stop()
             c.close()
-
-
-class FakeWallClock:
-    """The wall clock of an in-process real-time SITL: it moves only when the SITL waits (by the time it asked
-    to wait) or when the test makes the SITL stall; `script(t)` runs at each wait with the time since boot."""
-
-    def __init__(self, server, script, stalls=(), until=3.0):
-        self.t = 1000.0
-        self.boot = self.t
-        self.server = server
-        self.script = script
-        self.stalls = sorted(stalls)  # (time since boot at which the SITL stalls [s], for how long [s])
-        self.until = until
-        self.link_reads = []  # autopilot time [us] each time the SITL's loop came back to its links
-
-    def __call__(self) -> float:
-        return self.t
-
-    def wait(self, fds, timeout) -> None:
-        self.link_reads.append(self.server.ap.t_us)
-        self.t += max(0.0, timeout)
-        if self.stalls and self.t - self.boot >= self.stalls[0][0]:
-            self.t += self.stalls.pop(0)[1]  # the process was not scheduled: the wait returns late
-        self.script(self.t - self.boot, fds)
-        if self.t - self.boot >= self.until:
-            self.server.stop()
 
 
 def realtime_server(tmp_path, sitl, endpoint, script, **kw):
