@@ -1,7 +1,7 @@
 """COMMAND_LONG / COMMAND_INT (and the SET_MODE message): each command checked, carried out and acked.
 
 Every parameter a command reads is range-checked before anything is done or
-acked (`ARGS`): out of range (NaN, inf, not an integer where one is meant,
+acked (`command_args`): out of range (NaN, inf, not an integer where one is meant,
 outside the values MAVLink defines) is acked DENIED, counted in
 ``bad_commands`` and reported in a STATUSTEXT naming the parameter; a
 parameter the command does not read is ignored, as MAVLink says of unused
