@@ -312,16 +312,21 @@ class FakeWallClock:
             self.server.stop()
 
 
-def write_config(path, base: str = "paper", sitl: str = "", plant_rate_hz: float | None = None) -> str:
-    """A shipped scenario with its [sitl] section replaced by `sitl` (TOML text of [sitl] and its subtables)."""
-    text = (ROOT / "configs" / f"{base}.toml").read_text()
-    cut = text.find("\n[sitl]")
-    if cut >= 0:
-        text = text[:cut + 1]
-    if plant_rate_hz is not None:
-        text = text.replace("rate_hz = 2000.0            # RK4", f"rate_hz = {plant_rate_hz!r}            # RK4", 1)
+def write_config(path, base: str = "paper", sitl: str = "", overrides=None) -> str:
+    """The shipped scenario `base` (resolved) with its [sitl] section replaced by `sitl` (TOML text of [sitl] and
+    its subtables) and `overrides` (dotted keys, `slungload.io.config.apply_overrides`) applied, written to
+    `path` unvalidated (tests of the SITL's own config errors write bad values through it)."""
+    import tomllib
+
+    import tomli_w
+
+    from slungload.io.config import apply_overrides, read_document
+
+    doc = read_document(base)
+    doc.pop("sitl", None)
+    doc.update(tomllib.loads(sitl))
     path = Path(path)
-    path.write_text(text + "\n" + sitl.strip() + "\n")
+    path.write_text(tomli_w.dumps(apply_overrides(doc, overrides)))
     return str(path)
 
 

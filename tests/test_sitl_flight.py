@@ -324,9 +324,7 @@ def test_held_state_set_maps_every_state_through_the_frames(tmp_path):
 
     s = [0.5, 0.2, 2.0, -0.1, 0.05, 0.3, 0.1, -0.2]  # paper frame: nose down, payload trailing toward -x
     cfg = tmp_path / "s.toml"
-    write_config(cfg, sitl=airborne())
-    text = cfg.read_text().replace('mode = "on_reference"', f'mode = "state"\nstate = {s}', 1)
-    cfg.write_text(text)
+    write_config(cfg, sitl=airborne(), overrides={"initial.mode": "state", "initial.state": s})
     c = Client("udpin:127.0.0.1:0")
     with SitlProcess(["--config", str(cfg), "--mavlink", f"udpout:127.0.0.1:{c.port}"]) as p:
         c.proc = p
