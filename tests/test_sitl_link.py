@@ -11,7 +11,8 @@ import pytest
 
 from slungload.io import waiter as waiter_module
 from slungload.io.endpoints import EndpointError, check_zenoh_endpoint, is_loopback, parse_mavlink_endpoint
-from slungload.io.link import LinkError, mavlink, open_link
+from slungload.io.dialect import mavlink
+from slungload.io.link import LinkError, open_link
 from slungload.io.tlog import TlogWriter
 from slungload.io.waiter import InputWaiter
 from slungload.io.dialect import mavutil

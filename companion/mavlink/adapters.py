@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 
 from slungload import frames
-from slungload.io.link import mavlink
+from slungload.io.dialect import mavlink
 from slungload.contract import ACTUATOR_GROUP, CH_PITCH, CH_THROTTLE, Normalization
 
 # SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK).
