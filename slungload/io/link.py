@@ -34,7 +34,7 @@ from slungload.io.endpoints import (
 )
 from slungload.io.tlog import TlogWriter, wall_usec
 
-__all__ = ["mavlink", "LinkError", "LinkStats", "Link", "open_link"]
+__all__ = ["LinkError", "LinkStats", "Link", "open_link"]
 
 STREAM_CHUNK = 4096  # bytes read per call from a byte stream (TCP, serial)
 
