@@ -45,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from slungload.jit import slow_path_notice
+
+    if (notice := slow_path_notice()) is not None:
+        print(f"sitl: {notice}", file=sys.stderr)
     try:
         return _run(args)
     except CompanionError as exc:
