@@ -162,3 +162,13 @@ def test_swing_observer_is_what_rejects_body_forces():
     on = simulate.run(load("wind")).summary
     off = simulate.run(load("wind", controller__improved__flat__observer=0.0)).summary
     assert on["e_F_rms_after_m"] < 0.5 * off["e_F_rms_after_m"]
+
+
+def test_lqr_without_scipy_names_the_extra(monkeypatch):
+    import sys
+
+    from slungload.errors import MissingExtraError
+
+    monkeypatch.setitem(sys.modules, "scipy.linalg", None)  # `from scipy.linalg import ...` now raises
+    with pytest.raises(MissingExtraError, match=r"slungload\[lqr\]"):
+        load("lqr").build_controller()

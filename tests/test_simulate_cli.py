@@ -158,3 +158,23 @@ def test_fig11_says_no_disturbance_data_without_a_truth(tmp_path):
     got = disturbances(tmp_path, log, {})
     fig = disturbance_figure(pyplot(), t, got, {}, "offline")
     assert all(ax.lines and not ax.texts for ax in fig.axes)
+
+
+def test_the_plain_python_path_is_announced_once(tmp_path):
+    import os
+
+    r = run("simulate", "--config", "paper", "--out", str(tmp_path), "--duration", "0.05", "--no-plots",
+            env=dict(os.environ, SLUNGLOAD_JIT="0"))
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.count("run as plain Python") == 1 and "SLUNGLOAD_JIT=0" in r.stderr
+    fast = run("simulate", "--config", "paper", "--out", str(tmp_path), "--duration", "0.05", "--no-plots")
+    assert fast.returncode == 0 and "plain Python" not in fast.stderr
+
+
+def test_figures_without_matplotlib_name_the_extra(monkeypatch):
+    from companion.ground import report
+    from slungload.errors import MissingExtraError
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
+    with pytest.raises(MissingExtraError, match=r"slungload\[plots\]"):
+        report.pyplot()
