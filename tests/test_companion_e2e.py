@@ -102,7 +102,8 @@ def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp
     # Through the autopilot's inner loops the flat output still tracks to the millimetre.
     assert s["e_F_rms_before_m"] < 5e-3, s["e_F_rms_before_m"]
     assert s["e_z_rms_before_m"] < 5e-3
-    assert s["outcome"] == {"result": "ok"} and "LOITER" in s["left_vehicle"]
+    hold = {"px4": "LOITER", "ardupilot": "BRAKE"}[personality]  # modes that hold altitude without RC
+    assert s["outcome"] == {"result": "ok"} and hold in s["left_vehicle"]
 
 
 def test_ardupilot_without_thrust_option_is_refused(tmp_path):

@@ -44,13 +44,15 @@ from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, OUT_TAU
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
 from companion.mavlink.adapters import ADAPTERS, InnerLoopModel, SetpointAdapter, SetpointError
-from companion.mavlink.session import MODES, LinkLost, Refused, Session, SessionError, Timeout
+from companion.mavlink.session import ACK_NAMES, MODES, LinkLost, Refused, Session, SessionError, Timeout
+from companion.mavlink.state import SOURCES
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
 
 NAN = math.nan
 EXIT_INTERRUPTED = 130  # Ctrl-C or SIGTERM (128 + SIGINT, as shells report it)
+STREAM_GAP_S = 0.5  # setpoints further apart are no stream (PX4 wants more than 2 Hz before OFFBOARD)
 
 # Streams a companion does not need at the control rate; turned off so neither side spends time on them.
 UNUSED_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU)
@@ -174,15 +176,21 @@ class FlightLoop:
 
 
 class Neutral:
-    """A harmless setpoint per state set: hover thrust, no torque (pre-roll, and the lockstep clock between phases)."""
+    """A harmless setpoint per state set: hover thrust, no torque (pre-roll, and the lockstep clock between phases).
 
-    def __init__(self, session: Session, adapter: SetpointAdapter, hover_thrust: float):
+    It times its stream as the autopilot sees it: on the autopilot clock in lockstep (each setpoint is a period);
+    in real time on the wall clock (the session's), since a backlog of state sets carries seconds of autopilot
+    time but is answered within milliseconds, and counting again after a gap of more than `STREAM_GAP_S`.
+    """
+
+    def __init__(self, session: Session, adapter: SetpointAdapter, hover_thrust: float, lockstep: bool):
         self.session = session
         self.adapter = adapter
         self.hover_thrust = hover_thrust
+        self.lockstep = lockstep
         self.sent = 0
-        self.first_t: float | None = None
-        self.last_t: float | None = None
+        self.first: float | None = None  # when the stream started and when its last setpoint left
+        self.last: float | None = None
 
     def __call__(self, t_ap, t_rx, state):
         if not math.isfinite(float(state.sum())):
@@ -193,11 +201,17 @@ class Neutral:
             return
         self.session.send(msg)
         self.sent += 1
-        self.first_t = t_ap if self.first_t is None else self.first_t
-        self.last_t = t_ap
+        now = t_ap if self.lockstep else self.session.clock()
+        if self.first is None or (not self.lockstep and now - self.last > STREAM_GAP_S):
+            self.first = now
+        self.last = now
+
+    def restart(self) -> None:
+        """Count the stream from the next setpoint on."""
+        self.first = None
 
     def streamed_for(self) -> float:
-        return 0.0 if self.first_t is None else self.last_t - self.first_t
+        return 0.0 if self.first is None else self.last - self.first
 
 
 def normalization(session: Session, hover_thrust: float, tau_max: float, hover_throttle: float) -> tuple:
@@ -212,18 +226,47 @@ def normalization(session: Session, hover_thrust: float, tau_max: float, hover_t
     return Normalization.from_hover(hover_thrust, value, tau_max), f"autopilot parameter {name} = {value:.3f}"
 
 
+def state_missing(session: Session) -> str:
+    """What a complete state still lacks, and what did arrive, as of now."""
+    a, counts = session.assembler, session.counts
+    names = {src: name for src, (name, _, _) in zip(SOURCES, STATE_STREAMS)}
+    missing = [f"{src} ({names[src]}{' named PAYLOAD' if src == 'payload' else ''})" for src in SOURCES
+               if src not in a.samples]
+    arrived = [f"{name} x{counts[name]}" for name in (*names.values(), "ATTITUDE_QUATERNION") if counts[name]]
+    refused = [f"{n} {kind}" for kind, n in a.rejected.items() if n]
+    return (f"a complete state: missing {', '.join(missing)}; received {', '.join(arrived) or 'no state message'}"
+            + (f"; samples refused: {', '.join(refused)}" if refused else ""))
+
+
 def wait_state(session: Session, timeout: float) -> None:
-    session.wait(lambda: session.assembler.complete(), timeout,
-                 "a complete state (LOCAL_POSITION_NED, ATTITUDE, DEBUG_VECT PAYLOAD); missing: "
-                 + ", ".join(s for s in ("position", "attitude", "payload") if s not in session.assembler.samples))
+    session.wait_naming(session.assembler.complete, timeout, lambda: state_missing(session))
 
 
 def stream_for(session: Session, neutral: Neutral, seconds: float, lockstep: bool) -> None:
-    """Stream neutral setpoints for `seconds` of autopilot time (the offboard signal PX4 wants before OFFBOARD)."""
+    """Stream neutral setpoints for `seconds` (the offboard signal PX4 wants before OFFBOARD), timed as the
+    autopilot sees the stream: its clock in lockstep, the wall clock in real time."""
     session.on_state = neutral
-    neutral.first_t = None
+    neutral.restart()
     budget = seconds * (50.0 if lockstep else 3.0) + 5.0  # wall-clock deadline, generous for a slow lockstep link
     session.wait(lambda: neutral.streamed_for() >= seconds, budget, f"{seconds:g} s of setpoint streaming")
+
+
+def standing(session: Session, ground_altitude: float) -> str | None:
+    """Why an armed vehicle is taken to stand on the ground (None: flying).
+
+    ArduCopter reports MAV_STATE_STANDBY while armed and landed; for any autopilot, an altitude
+    (LOCAL_POSITION_NED, up from its origin) below `ground_altitude`.
+    """
+    hb = session.heartbeat
+    if session.autopilot == "ardupilot" and hb is not None and hb.system_status == mavlink.MAV_STATE_STANDBY:
+        return "ArduPilot reports STANDBY: landed"
+    pos = session.assembler.samples.get("position")
+    if pos is None:
+        return "no position"
+    z = frames.z_from_down(pos.values[2])
+    if z < ground_altitude:
+        return f"altitude {z:.2f} m, below {ground_altitude:.2f} m (mission.ground_altitude_m)"
+    return None
 
 
 def leave_safe(session: Session, action: str, modes: dict, keep_streaming) -> str:
@@ -314,6 +357,8 @@ class Flight:
         self.adapter: SetpointAdapter | None = None
         self.loop: FlightLoop | None = None
         self.neutral: Neutral | None = None
+        self.norm: Normalization | None = None
+        self.ground_altitude = self.mission.ground_altitude_m or scn.model.l + 0.5
         self.engaged = False
         self.left: str | None = None
         self.exit_code = 1
@@ -430,72 +475,148 @@ class Flight:
                                        "SET_ATTITUDE_TARGET thrust is thrust, not a climb rate")
         self.adapter = ADAPTERS[self.setpoint](session.mav, session.target_system, session.target_component, norm,
                                                inner)
+        self.norm = norm
         request_streams(session, self.state_rate)
-        wait_state(session, 5.0)
+        wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
         # leave the state stale in real time.
         self.controller.compute(0.0, scn.initial_state(), scn.reference.sample(0.0))
         self.controller.reset()
-        self.neutral = Neutral(session, self.adapter, scn.model.hover_thrust)
+        self.neutral = Neutral(session, self.adapter, scn.model.hover_thrust, self.options.lockstep)
         if self.options.lockstep:
             session.on_state = self.neutral  # keep the SITL's clock running while we wait for anything
 
     def on_ground(self) -> bool:
-        """Whether the mission starts on the ground (`mission.start`, `auto`: disarmed); raise if it cannot start."""
-        start = self.mission.start
+        """Whether the mission starts on the ground; raise if it cannot start.
+
+        `mission.start = "auto"`: on the ground when disarmed, or armed but standing (`standing`).  Without
+        `--arm` the companion never engages a vehicle on the ground: armed, OFFBOARD/GUIDED would lift it off
+        under the controller, so that is refused (`Refused`, exit 4) with the vehicle left as it was.
+        """
+        session, start = self.session, self.mission.start
+        why = standing(session, self.ground_altitude) if session.armed else "disarmed"
         if start == "auto":
-            start = "airborne" if self.session.armed else "ground"
+            start = "ground" if why else "airborne"
         if start == "ground":
-            if not self.options.arm:
-                raise SessionError("the vehicle is on the ground: pass --arm to arm and take off")
-            return True
-        if not self.session.armed:
+            if self.options.arm:
+                return True
+            if session.armed:
+                raise Refused(f"the vehicle is armed and standing on the ground ({why}): {self.modes['offboard']} "
+                              f"now would lift it off; pass --arm to take off first (left {session.mode}, armed)")
+            raise SessionError("the vehicle is on the ground: pass --arm to arm and take off")
+        if not session.armed:
             raise SessionError("mission.start = airborne but the vehicle is not armed")
+        if why:
+            raise Refused(f"mission.start = airborne but the vehicle stands on the ground ({why}); left "
+                          f"{session.mode}, armed")
         return False
 
     def arm(self) -> None:
-        """Arm, retrying while the autopilot gets ready (up to `mavlink.arm_timeout_s`)."""
+        """Arm, retrying while the autopilot gets ready (up to `mavlink.arm_timeout_s`).
+
+        ArduCopter boots in STABILIZE, where arming wants the RC throttle stick low and the takeoff command
+        fails: first GUIDED, asked for every `mode_retry_s` for up to `ready_timeout_s`, since ArduCopter grants
+        it only once its EKF has a position (LOCAL_POSITION_NED flows from then on, and the state wait has it).
+        """
+        session, ms = self.session, self.ms
         self._phase("takeoff")
-        say(f"arming (up to {self.session.settings.arm_timeout_s:g} s while the autopilot gets ready)")
-        self.session.arm()
+        if session.autopilot == "ardupilot":
+            guided = self.modes["offboard"]
+            say(f"asking for {guided} before arming (up to {ms.ready_timeout_s:g} s while the EKF gets a position)")
+            session.request_mode(guided, ms.ready_timeout_s, ms.mode_retry_s)
+        say(f"arming (up to {ms.arm_timeout_s:g} s while the autopilot gets ready)")
+        session.arm()
 
     def take_off(self) -> None:
-        """Climb with the autopilot's takeoff to the reference's starting altitude, then hold `hold_before_s`."""
+        """Climb with the autopilot's takeoff to the reference's starting altitude, then hold `hold_before_s`.
+
+        A failed takeoff (refused, not at the altitude in time, interrupted) never leaves the vehicle armed on
+        the ground: standing, it is disarmed; off the ground, it is left in `mission.on_error`.
+        """
         session, mission = self.session, self.mission
         altitude = float(self.scn.reference.sample(0.0)[REF_Z])  # paper z, up
+        if self.options.lockstep and session.autopilot == "ardupilot":
+            # GUIDED would fly the neutral attitude target instead of its takeoff: keep the SITL's clock running
+            # with a setpoint ArduPilot never flies.
+            session.on_state = Neutral(session, ADAPTERS["actuator"](session.mav, session.target_system,
+                                                                     session.target_component, self.norm),
+                                       self.scn.model.hover_thrust, lockstep=True)
         say(f"taking off to {altitude:.2f} m")
-        result = session.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude)
-        if result != mavlink.MAV_RESULT_ACCEPTED:
-            raise Refused(f"takeoff refused ({result}): {session.latest_reason(session.clock() - 2)}")
 
         def at_altitude():
             pos = session.assembler.samples.get("position")  # LOCAL_POSITION_NED (x, vx, z, vz)
             return pos is not None and abs(frames.z_from_down(pos.values[2]) - altitude) < 0.1 \
                 and abs(pos.values[3]) < 0.1
 
-        session.wait(at_altitude, mission.takeoff_timeout_s, f"the vehicle at {altitude:.2f} m")
+        try:
+            sent = session.clock()
+            result = session.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude)
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                raise Refused(f"takeoff refused ({ACK_NAMES.get(result, result)}) in {session.mode}: "
+                              f"{session.reason_since(sent)}")
+            session.wait(at_altitude, mission.takeoff_timeout_s, f"the vehicle at {altitude:.2f} m")
+        except BaseException:
+            self._abort_takeoff()
+            raise
+        finally:
+            session.on_state = self.neutral if self.options.lockstep else None
         session.set_mode(self.modes["hold"])
         end = session.clock() + mission.hold_before_s
         session.wait(lambda: session.clock() >= end, mission.hold_before_s + 5, "the hold before engaging")
 
+    def _abort_takeoff(self) -> None:
+        session = self.session
+        try:
+            if not session.armed:
+                return
+            if standing(session, self.ground_altitude):
+                result = session.disarm()
+                say("takeoff failed on the ground: " + ("disarmed" if result == mavlink.MAV_RESULT_ACCEPTED else
+                                                        f"disarm refused ({ACK_NAMES.get(result, result)})"))
+            else:
+                say("takeoff failed in the air: " + leave_safe(session, self.mission.on_error, self.modes,
+                                                               session.on_state))
+        except CompanionError as exc:
+            say(f"takeoff failed, and the vehicle could not be made safe: {exc}")
+
+    def _new_loop(self) -> FlightLoop:
+        """A fresh control loop, log and controller state: t = 0 at the first state after the mode request."""
+        self.controller.reset()
+        self.log = FlightLog(FLIGHT_COLUMNS)
+        reference = GridReference(self.scn.reference, self.rate, self.duration + 5.0)
+        # Telemetry off: the loop builds no samples at all for it.
+        loop = FlightLoop(self.session, self.controller, reference, self.adapter, self.scn.model.as_array(),
+                          self.options.lockstep, self.log,
+                          telemetry=self.tele if self.telemetry_config.enabled else None)
+        loop.duration = self.duration
+        return loop
+
     def engage(self) -> None:
-        """Stream setpoints for `mission.preroll_s`, then OFFBOARD/GUIDED with the control loop on every state set."""
-        session, lockstep = self.session, self.options.lockstep
+        """Stream setpoints for `mission.preroll_s`, then OFFBOARD/GUIDED with the control loop on every state set.
+
+        Never on a vehicle standing on the ground.  A refused request (e.g. PX4 not yet seeing the stream) is
+        asked again after `mavlink.mode_retry_s` more of streaming, `mavlink.mode_attempts` times in all.
+        """
+        session, lockstep, ms = self.session, self.options.lockstep, self.ms
         offboard = self.modes["offboard"]
+        why = standing(session, self.ground_altitude)
+        if why:
+            raise Refused(f"not engaging {offboard}: the vehicle stands on the ground ({why})")
         say(f"streaming setpoints for {self.mission.preroll_s:g} s before {offboard}")
         self._phase("preroll")
         stream_for(session, self.neutral, self.mission.preroll_s, lockstep)
-        reference = GridReference(self.scn.reference, self.rate, self.duration + 5.0)
-        # Telemetry off: the loop builds no samples at all for it.
-        self.loop = FlightLoop(session, self.controller, reference, self.adapter, self.scn.model.as_array(), lockstep,
-                               self.log, telemetry=self.tele if self.telemetry_config.enabled else None)
-        self.loop.duration = self.duration
-        session.on_state = self.loop  # from the mode request on, every state set is the controller's
-        try:
-            session.set_mode(offboard)
-        except Refused:
-            session.on_state = self.neutral
-            raise
+        for attempt in range(1, ms.mode_attempts + 1):
+            self.loop = self._new_loop()
+            session.on_state = self.loop  # from the mode request on, every state set is the controller's
+            try:
+                session.set_mode(offboard)
+                break
+            except Refused as exc:
+                if attempt == ms.mode_attempts:
+                    session.on_state = self.neutral
+                    raise Refused(f"{exc} (asked {attempt} times)") from None
+                say(f"{exc}; streaming {ms.mode_retry_s:g} s more, then asking again ({attempt}/{ms.mode_attempts})")
+                stream_for(session, self.neutral, ms.mode_retry_s, lockstep)
         self.engaged = True
         self._phase("flying", offboard)
         say(f"{offboard}: flying {self.scn.name} with {self.controller.name} at {self.rate:g} Hz "

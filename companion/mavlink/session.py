@@ -34,8 +34,10 @@ HEARTBEAT_ASK_S = 0.1  # while connecting: how often to ask for the autopilot's 
 
 AUTOPILOTS = {mavlink.MAV_AUTOPILOT_PX4: "px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}
 # The modes a mission uses, by autopilot: (hold, offboard, land).
+# Hold holds altitude without RC: PX4 AUTO.LOITER; ArduCopter BRAKE (its LOITER follows the RC throttle stick,
+# which without a pilot sits low: the vehicle descends).
 MODES = {"px4": {"hold": "LOITER", "offboard": "OFFBOARD", "land": "LAND"},
-         "ardupilot": {"hold": "LOITER", "offboard": "GUIDED", "land": "LAND"}}
+         "ardupilot": {"hold": "BRAKE", "offboard": "GUIDED", "land": "LAND"}}
 ACK_NAMES = {v: k.replace("MAV_RESULT_", "") for k, v in vars(mavlink).items()
              if k.startswith("MAV_RESULT_") and isinstance(v, int) and k != "MAV_RESULT_ENUM_END"}
 
@@ -201,6 +203,21 @@ class Session:
     def mode(self) -> str:
         return mavutil.mode_string_v10(self.heartbeat) if self.heartbeat is not None else "?"
 
+    def wait_naming(self, predicate, timeout: float, describe):
+        """`wait`, naming what did not happen as `describe()` says at the deadline, not when the wait began."""
+        try:
+            return self.wait(predicate, timeout, "")
+        except Timeout:
+            raise Timeout(f"timed out after {timeout:g} s waiting for {describe()}") from None
+
+    def reason_since(self, since: float, grace: float = 0.3) -> str:
+        """The autopilot's STATUSTEXTs since `since` (a command's send time), waiting up to `grace` s for one:
+        an autopilot may send its reason just after the COMMAND_ACK."""
+        end = self.clock() + grace
+        while self.clock() < end and not any(when >= since for when, _, _ in self.statustext):
+            self.pump(0.01)
+        return self.latest_reason(since)
+
     def latest_reason(self, since: float) -> str:
         texts = [t for (when, sev, t) in self.statustext if when >= since]
         return "; ".join(texts[-3:]) if texts else "no reason given"
@@ -258,9 +275,24 @@ class Session:
         base, main, sub = self.mode_command(name)
         result = self.command(mavlink.MAV_CMD_DO_SET_MODE, base, main, sub)
         if result != mavlink.MAV_RESULT_ACCEPTED:
-            raise Refused(f"mode {name} refused ({ACK_NAMES.get(result, result)}): {self.latest_reason(t0)}")
+            raise Refused(f"mode {name} refused ({ACK_NAMES.get(result, result)}): {self.reason_since(t0)}")
         if confirm:
             self.wait(lambda: self.mode == name, timeout, f"mode {name} in the heartbeat")
+
+    def request_mode(self, name: str, timeout: float, every: float) -> int:
+        """Ask for mode `name` until it is accepted, again every `every` s while refused (an estimator getting
+        ready), for up to `timeout` s; return the number of requests.  Raise the last refusal, with how long."""
+        t0 = self.clock()
+        attempts = 0
+        while True:
+            attempts += 1
+            try:
+                self.set_mode(name)
+                return attempts
+            except Refused as exc:
+                if self.clock() + every > t0 + timeout:
+                    raise Refused(f"{exc} (asked {attempts} times over {self.clock() - t0:.1f} s)") from None
+            self._sleep(every)
 
     def arm(self, timeout: float | None = None, force: bool = False) -> None:
         """Arm, retrying while the autopilot refuses (estimator warm-up); raise Refused with its reasons."""

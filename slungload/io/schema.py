@@ -338,6 +338,13 @@ class MavlinkSettings(Table):
     arm_timeout_s: float = num(60.0, "s", "keep retrying to arm this long (an estimator may take tens of seconds)",
                                gt=0)
     command_timeout_s: float = num(1.5, "s", "wait this long for a COMMAND_ACK before retrying", gt=0)
+    state_timeout_s: float = num(30.0, "s", "wait this long for a complete state once the streams are asked for "
+                                 "(an estimator without a position sends no LOCAL_POSITION_NED)", gt=0)
+    ready_timeout_s: float = num(60.0, "s", "ArduPilot: keep asking for GUIDED before arming this long (refused "
+                                 "until its EKF has a position)", gt=0)
+    mode_retry_s: float = num(1.0, "s", "ask again for a refused mode after this long", gt=0)
+    mode_attempts: int = num(3, doc="ask for OFFBOARD/GUIDED at most this many times, streaming on between "
+                             "refusals", ge=1, le=100)
     state_rate_hz: float = num(0.0, "Hz", "rate to request the state streams at; 0 = the controller rate", ge=0)
     hover_throttle: float = num(0.0, "", "normalized hover thrust; 0 = read it from the autopilot "
                                 "(MPC_THR_HOVER/MOT_THST_HOVER)", ge=0, le=0.99)
@@ -352,9 +359,11 @@ class MissionSettings(Table):
 
     start: Literal["auto", "ground", "airborne"] = num(
         "auto", doc="auto | ground | airborne: take off first, or engage from the autopilot's hold")
-    preroll_s: float = num(1.5, "s", "stream setpoints this long (autopilot time) before asking for "
-                           "OFFBOARD/GUIDED", ge=1.05)
+    preroll_s: float = num(1.5, "s", "stream setpoints this long (wall clock; autopilot time in lockstep) before "
+                           "asking for OFFBOARD/GUIDED", ge=1.05)
     hold_before_s: float = num(2.0, "s", "after a takeoff, hold this long before engaging", ge=0)
+    ground_altitude_m: float = num(0.0, "m", "an armed vehicle below this altitude (LOCAL_POSITION_NED, up) stands "
+                                   "on the ground: never engaged without --arm; 0 = the cable length + 0.5 m", ge=0)
     takeoff_timeout_s: float = num(60.0, "s", "the takeoff must reach its altitude within this", gt=0)
     on_complete: Literal["hold", "land"] = num("land", doc="hold | land, when the flight is over")
     on_error: Literal["hold", "land"] = num("hold", doc="hold | land, when the flight fails")
