@@ -357,7 +357,7 @@ class Flight:
         self.adapter: SetpointAdapter | None = None
         self.loop: FlightLoop | None = None
         self.neutral: Neutral | None = None
-        self.norm: Normalization | None = None
+        self.idle: Neutral | None = None  # the lockstep clock while on the ground: setpoints no mode there flies
         self.ground_altitude = self.mission.ground_altitude_m or scn.model.l + 0.5
         self.engaged = False
         self.left: str | None = None
@@ -475,7 +475,6 @@ class Flight:
                                        "SET_ATTITUDE_TARGET thrust is thrust, not a climb rate")
         self.adapter = ADAPTERS[self.setpoint](session.mav, session.target_system, session.target_component, norm,
                                                inner)
-        self.norm = norm
         request_streams(session, self.state_rate)
         wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
@@ -483,6 +482,13 @@ class Flight:
         self.controller.compute(0.0, scn.initial_state(), scn.reference.sample(0.0))
         self.controller.reset()
         self.neutral = Neutral(session, self.adapter, scn.model.hover_thrust, self.options.lockstep)
+        self.idle = self.neutral
+        if session.autopilot == "ardupilot":
+            # GUIDED flies any attitude target, also on the ground and instead of its takeoff: there the lockstep
+            # clock runs on a setpoint ArduPilot never flies.
+            self.idle = Neutral(session, ADAPTERS["actuator"](session.mav, session.target_system,
+                                                              session.target_component, norm),
+                                scn.model.hover_thrust, self.options.lockstep)
         if self.options.lockstep:
             session.on_state = self.neutral  # keep the SITL's clock running while we wait for anything
 
@@ -520,6 +526,8 @@ class Flight:
         """
         session, ms = self.session, self.ms
         self._phase("takeoff")
+        if self.options.lockstep:
+            session.on_state = self.idle  # until the takeoff is over
         if session.autopilot == "ardupilot":
             guided = self.modes["offboard"]
             say(f"asking for {guided} before arming (up to {ms.ready_timeout_s:g} s while the EKF gets a position)")
@@ -535,12 +543,6 @@ class Flight:
         """
         session, mission = self.session, self.mission
         altitude = float(self.scn.reference.sample(0.0)[REF_Z])  # paper z, up
-        if self.options.lockstep and session.autopilot == "ardupilot":
-            # GUIDED would fly the neutral attitude target instead of its takeoff: keep the SITL's clock running
-            # with a setpoint ArduPilot never flies.
-            session.on_state = Neutral(session, ADAPTERS["actuator"](session.mav, session.target_system,
-                                                                     session.target_component, self.norm),
-                                       self.scn.model.hover_thrust, lockstep=True)
         say(f"taking off to {altitude:.2f} m")
 
         def at_altitude():
