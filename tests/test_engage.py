@@ -301,8 +301,9 @@ def test_a_takeoff_that_never_arrives_is_disarmed_on_the_ground(tmp_path):
     fake.target_z = GROUND_Z
     fake._command = lambda msg, orig=fake._command: (mavlink.MAV_RESULT_ACCEPTED
                                                      if msg.command == mavlink.MAV_CMD_NAV_TAKEOFF else orig(msg))
-    with pytest.raises(Timeout):
+    with pytest.raises(Timeout) as err:
         flight.take_off()
+    assert "(now altitude 0.30 m, climbing 0.00 m/s, LOITER, armed)" in str(err.value)  # as of the deadline
     assert not fake.armed
 
 
@@ -404,8 +405,10 @@ def test_the_sitl_armed_on_the_ground_is_refused_and_left_as_it_was(tmp_path, pe
 
 
 def test_the_sitl_as_ardupilot_takes_off_in_guided_holds_in_brake_and_flies(tmp_path):
+    # link_lost_s 10: the SITL's first step in the air loads its compiled plant, which on a loaded machine
+    # stalls the lockstep clock for seconds (a SITL matter, not what this test is about).
     sets = ["--set", "sitl.personality=ardupilot", "--set", "sitl.hold.guid_options=8", "--set",
-            "mission.on_complete=hold"]
+            "mission.on_complete=hold", "--set", "mavlink.link_lost_s=10"]
     port = free_udp_port()
     with sitl("transport", f"udpin:127.0.0.1:{port}", extra=sets):
         r = companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", "transport", "--lockstep",

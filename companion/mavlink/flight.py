@@ -269,6 +269,14 @@ def standing(session: Session, ground_altitude: float) -> str | None:
     return None
 
 
+def vehicle_now(session: Session) -> str:
+    """Where the vehicle is and what it does, as of now (for a wait that ran out)."""
+    pos = session.assembler.samples.get("position")
+    at = f"altitude {frames.z_from_down(pos.values[2]):.2f} m, climbing {-pos.values[3]:.2f} m/s" if pos else \
+        "no position"
+    return f"{at}, {session.mode}, {'armed' if session.armed else 'disarmed'}"
+
+
 def leave_safe(session: Session, action: str, modes: dict, keep_streaming) -> str:
     """Switch to hold or land while the control loop keeps streaming; return what happened."""
     target = modes["land" if action == "land" else "hold"]
@@ -556,7 +564,8 @@ class Flight:
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 raise Refused(f"takeoff refused ({ACK_NAMES.get(result, result)}) in {session.mode}: "
                               f"{session.reason_since(sent)}")
-            session.wait(at_altitude, mission.takeoff_timeout_s, f"the vehicle at {altitude:.2f} m")
+            session.wait_naming(at_altitude, mission.takeoff_timeout_s,
+                                lambda: f"the vehicle at {altitude:.2f} m (now {vehicle_now(session)})")
         except BaseException:
             self._abort_takeoff()
             raise
@@ -642,7 +651,8 @@ class Flight:
         self._phase(self.left)
         say(self.left)
         if self.mission.on_complete == "land":
-            session.wait(lambda: not session.armed, self.mission.land_timeout_s, "landing and disarm")
+            session.wait_naming(lambda: not session.armed, self.mission.land_timeout_s,
+                                lambda: f"landing and disarm (now {vehicle_now(session)})")
             say("landed and disarmed")
 
     # --- the run directory -------------------------------------------------------------------------------------

@@ -33,9 +33,9 @@ EXIT_TIMEOUT = 5
 HEARTBEAT_ASK_S = 0.1  # while connecting: how often to ask for the autopilot's heartbeat
 
 AUTOPILOTS = {mavlink.MAV_AUTOPILOT_PX4: "px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}
-# The modes a mission uses, by autopilot: (hold, offboard, land).
-# Hold holds altitude without RC: PX4 AUTO.LOITER; ArduCopter BRAKE (its LOITER follows the RC throttle stick,
-# which without a pilot sits low: the vehicle descends).
+# The modes a mission uses, by autopilot: (hold, offboard, land).  Hold holds altitude without RC: PX4
+# AUTO.LOITER; ArduCopter BRAKE (its LOITER follows the RC throttle stick, which without a pilot sits low: the
+# vehicle descends).
 MODES = {"px4": {"hold": "LOITER", "offboard": "OFFBOARD", "land": "LAND"},
          "ardupilot": {"hold": "BRAKE", "offboard": "GUIDED", "land": "LAND"}}
 ACK_NAMES = {v: k.replace("MAV_RESULT_", "") for k, v in vars(mavlink).items()
