@@ -78,6 +78,13 @@ class Vehicle:
         self._out = np.zeros(2)
         self._acc = np.zeros(8)
         self._sense = np.zeros(3)
+        # Load (or compile) the inner-loop kernel now, on a scratch state: a vehicle that starts on the ground
+        # first calls it at lift-off, and a first call that compiles stalls the SITL for seconds, mid-flight,
+        # long enough for a companion to call the link lost.
+        inner = settings.inner
+        advance(self.plant.state.copy(), DIRECT, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, self._p, self.plant.dt, 0,
+                self.norm.u1_max, self.norm.tau_max, self.params.I_theta, inner.attitude_bandwidth,
+                inner.rate_bandwidth, inner.max_rate, self._work, self._out)
 
         self.boot_ticks = 0
         self.world_ticks = 0
