@@ -22,15 +22,17 @@ from slungload.scenario import World
 from companion.controllers import (
     Channel, Controller, LqrController, LqrSettings, SlidingModeController, SlidingModeSettings, paper_settings,
 )
+from companion.controllers.cascade import CascadeController, CascadeSettings
 from companion.controllers.gains import surface_coefficients
 
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    type: str  # paper | improved | lqr
+    type: str  # paper | improved | lqr | cascade
     rate_hz: float
     sliding: SlidingModeSettings | None = None
     lqr: LqrSettings | None = None
+    cascade: CascadeSettings | None = None
 
 
 @dataclass
@@ -46,6 +48,8 @@ class Scenario(World):
         c = self.controller
         if c.type == "lqr":
             return LqrController(c.lqr, self.model, c.rate_hz, self.limits.u1_max, self.limits.tau_max)
+        if c.type == "cascade":
+            return CascadeController(c.cascade, self.model, c.rate_hz, self.limits.u1_max, self.limits.tau_max)
         return SlidingModeController(c.sliding, self.model, c.rate_hz, self.limits.u1_max, self.limits.tau_max,
                                      name=c.type)
 
@@ -70,13 +74,17 @@ def _design(ctype: str, table) -> dict:
     if ctype == "improved":
         return {"sliding": SlidingModeSettings(altitude=_channel(table.altitude, 1, f"{key}.altitude"),
                                                flat=_channel(table.flat, 5, f"{key}.flat"))}
+    if ctype == "cascade":
+        return {"cascade": CascadeSettings(
+            flat=tuple(_surface(table, "gains", "poles", 5, key)),
+            altitude=tuple(_surface(table, "altitude_gains", "altitude_poles", 3, key)), tilt_max=table.tilt_max)}
     return {"lqr": LqrSettings(q=tuple(table.q), r=tuple(table.r))}
 
 
 def controller_spec(c) -> ControllerSpec:
     """Design the controller of a validated [controller] (and check the tables of the other types)."""
     spec = {}
-    for ctype in ("paper", "improved", "lqr"):
+    for ctype in ("paper", "improved", "lqr", "cascade"):
         table = getattr(c, ctype)
         if table is not None:
             designed = _design(ctype, table)

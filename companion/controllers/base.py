@@ -24,7 +24,8 @@ from slungload.params import PhysicalParams
 
 # Layout of a kernel's output array.
 OUT_U1, OUT_TAU, OUT_S, OUT_SIGMA, OUT_EF, OUT_EZ, OUT_SAT_U1, OUT_SAT_TAU = range(8)
-OUT_SIZE = 8
+OUT_THETA_SP, OUT_Q_SP = 8, 9  # attitude-level controllers (cascade): pitch setpoint [rad], rate feedforward [rad/s]
+OUT_SIZE = 10
 MEM_SIZE = 12
 WORK_SIZE = 16
 

@@ -14,27 +14,38 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slungload import autopilot_loops
+from slungload.autopilot_loops import link_receive, link_send, px4_step
+from slungload.errors import ConfigError
 from slungload.plant import clamp_inputs, rk4_steps
 from slungload.jit import backend, njit
 from slungload.references import REF_F, REF_Z
 
 from companion.config import Scenario
-from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SAT_TAU, OUT_SAT_U1, OUT_SIGMA, OUT_SIZE, WORK_SIZE
+from companion.controllers.base import (
+    OUT_EF, OUT_EZ, OUT_Q_SP, OUT_S, OUT_SAT_TAU, OUT_SAT_U1, OUT_SIGMA, OUT_SIZE, OUT_THETA_SP, OUT_U1, WORK_SIZE,
+)
+from companion.controllers.cascade import cascade_kernel
 from companion.controllers.lqr import lqr_kernel
 from companion.controllers.sliding import sliding_mode_kernel
 from companion.metrics import LOG_COLUMNS, summarize
 
 N_COLS = len(LOG_COLUMNS)
-KERNEL_SLIDING, KERNEL_LQR = 0, 1
+KERNEL_SLIDING, KERNEL_LQR, KERNEL_CASCADE = 0, 1, 2
+INNER_NONE, INNER_PX4 = 0, 1
+INNER_LOOPS = {"none": INNER_NONE, "px4": INNER_PX4}
 
 
 @njit
 def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_end, dt_ctrl, n_sub, dt_plant,
-                u1_max, tau_max, log, sat):
+                u1_max, tau_max, log, sat, inner, ap_gains, ap_mem, link, link_at, arrival, held):
     """Run controller steps k_begin..k_end-1; return the index reached (< k_end if the state diverged).
 
     The kernel is chosen by id rather than passed as a function: numba's disk cache does not keep
-    functions that take other compiled functions as arguments reliably.
+    functions that take other compiled functions as arguments reliably.  With `inner` = INNER_PX4 the
+    controller's attitude setpoint goes through the link (`arrival[k]`: the plant step command k arrives at;
+    `link_at` = head, count of the queue) to the autopilot's loops (`ap_gains`, `ap_mem`), which make the
+    torque at each plant step from the newest command arrived (`held`).
     """
     work = np.zeros(WORK_SIZE)
     out = np.zeros(OUT_SIZE)
@@ -46,12 +57,17 @@ def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_e
         t = k * dt_ctrl
         if kernel_id == KERNEL_LQR:
             lqr_kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
+        elif kernel_id == KERNEL_CASCADE:
+            cascade_kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
         else:
             sliding_mode_kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
-        u1, tau = clamp_inputs(out[0], out[1], u1_max, tau_max)
         fx = dist[k, 0]
         fz = dist[k, 1]
         tq = dist[k, 2]
+        if inner == INNER_PX4:
+            u1, tau = 0.0, 0.0  # logged below as the motors' mean over the period
+        else:
+            u1, tau = clamp_inputs(out[0], out[1], u1_max, tau_max)
         row = log[k]
         row[0] = t
         for i in range(8):
@@ -70,8 +86,44 @@ def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_e
         row[20] = out[OUT_SIGMA]
         sat[k, 0] = out[OUT_SAT_U1]
         sat[k, 1] = out[OUT_SAT_TAU]
-        rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, n_sub, rk)
+        if inner != INNER_PX4:
+            rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, n_sub, rk)
+            continue
+        link_at[0], link_at[1] = link_send(link, link_at[0], link_at[1], arrival[k], out[OUT_THETA_SP],
+                                           out[OUT_Q_SP], out[OUT_U1])
+        if k == 0:
+            held[0], held[1], held[2] = out[OUT_THETA_SP], out[OUT_Q_SP], out[OUT_U1]  # hovering on it
+        for j in range(n_sub):
+            link_at[0], link_at[1] = link_receive(link, link_at[0], link_at[1], k * n_sub + j, held)
+            u1_m, tau_m = px4_step(s, held[0], held[1], held[2], ap_gains, ap_mem, dt_plant)
+            u1, tau = clamp_inputs(u1_m, tau_m, u1_max, tau_max)
+            rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, 1, rk)
+            row[9] += u1 / n_sub
+            row[10] += tau / n_sub
     return k_end
+
+
+def inner_loop(scn: Scenario, kernel_id: int, n: int, n_sub: int) -> tuple:
+    """The `closed_loop` arguments of [simulation] inner_loop: the autopilot's loops and the link to them."""
+    sim = scn.config.simulation
+    attitude_level = kernel_id == KERNEL_CASCADE
+    if attitude_level and sim.inner_loop == "none":
+        raise ConfigError("simulation.inner_loop", f"controller {scn.controller.type} outputs an attitude setpoint: "
+                                                   "it flies through an autopilot's loops (inner_loop = \"px4\")")
+    if not attitude_level and sim.inner_loop != "none":
+        raise ConfigError("simulation.inner_loop", f"controller {scn.controller.type} outputs a torque: it flies "
+                                                   "with inner_loop = \"none\"")
+    plant_hz = scn.plant_rate_hz
+    delay = int(round(sim.delay_s * plant_hz))
+    jitter = int(round(sim.jitter_s * plant_hz))
+    x = sim.px4
+    gains = autopilot_loops.scaled(autopilot_loops.px4_gains(
+        scn.plant.I_theta, x.mc_pitch_p, x.mc_pitchrate_p, x.mc_pitchrate_i, x.mc_pitchrate_d, x.mc_pitchrate_max,
+        x.mc_pr_int_lim, x.authority, x.motor_tc), x.bandwidth_scale)
+    capacity = (delay + jitter) // n_sub + 2
+    return (INNER_LOOPS[sim.inner_loop], gains, np.zeros(autopilot_loops.AM_SIZE),
+            np.zeros((capacity, autopilot_loops.LINK_WIDTH)), np.zeros(2, dtype=np.int64),
+            autopilot_loops.arrivals(n, n_sub, delay, jitter, sim.jitter_seed), np.zeros(3))
 
 
 @dataclass
@@ -98,9 +150,10 @@ def run(scn: Scenario, duration: float | None = None, progress=None) -> SimResul
     sat = np.zeros((n, 2))
     p_plant = scn.plant.as_array()
     chunk = max(1, n // 20)
-    kernel_id = KERNEL_LQR if ctrl.kernel is lqr_kernel else KERNEL_SLIDING
+    kernel_id = {lqr_kernel: KERNEL_LQR, cascade_kernel: KERNEL_CASCADE}.get(ctrl.kernel, KERNEL_SLIDING)
     args = (kernel_id, ctrl.cp, ctrl.p, ctrl.mem, p_plant, s, refs, dist)
-    tail = (1.0 / rate, n_sub, 1.0 / scn.plant_rate_hz, scn.plant_limits.u1_max, scn.plant_limits.tau_max, log, sat)
+    tail = (1.0 / rate, n_sub, 1.0 / scn.plant_rate_hz, scn.plant_limits.u1_max, scn.plant_limits.tau_max, log, sat,
+            *inner_loop(scn, kernel_id, n, n_sub))
     closed_loop(*args, 0, 0, *tail)  # zero steps: JIT compile or cache load happens here, outside the timing
     t0 = time.perf_counter()
     k = 0
@@ -183,6 +236,6 @@ def add_parser(sub) -> None:
     add_set_argument(s)
     s.add_argument("--out", required=True, help="output directory")
     s.add_argument("--duration", type=positive_seconds, help="override simulation.duration [s]")
-    s.add_argument("--controller", choices=("paper", "improved", "lqr"), help="override controller.type")
+    s.add_argument("--controller", choices=("paper", "improved", "lqr", "cascade"), help="override controller.type")
     s.add_argument("--no-plots", action="store_true", help="skip figures and animation")
     s.set_defaults(func=cmd_simulate)

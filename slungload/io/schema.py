@@ -189,10 +189,38 @@ class Gust(_Source):
 DisturbanceSource = Annotated[Union[Uniform, Constant, Gust], Field(discriminator="kind")]
 
 
+class Px4Loops(Table):
+    """[simulation.px4]: the PX4 inner loops the offline run flies an attitude-level controller through."""
+
+    mc_pitch_p: float = num(6.5, "1/s", "attitude P gain (PX4 MC_PITCH_P)", gt=0, le=100.0)
+    mc_pitchrate_p: float = num(0.15, "1/(rad/s)", "rate P gain, normalized torque (PX4 MC_PITCHRATE_P)", gt=0,
+                                le=10.0)
+    mc_pitchrate_i: float = num(0.2, "1/rad", "rate I gain (PX4 MC_PITCHRATE_I)", ge=0, le=100.0)
+    mc_pitchrate_d: float = num(0.003, "s/rad", "rate D gain on the measured rate (PX4 MC_PITCHRATE_D)", ge=0,
+                                le=1.0)
+    mc_pitchrate_max: float = num(math.radians(220.0), "rad/s", "pitch-rate limit (PX4 MC_PITCHRATE_MAX)", gt=0,
+                                  le=50.0)
+    mc_pr_int_lim: float = num(0.3, "", "rate integrator limit, normalized torque (PX4 MC_PR_INT_LIM)", ge=0,
+                               le=1.0)
+    authority: float = num(200.0, "rad/s^2", "pitch acceleration of a full-scale rate-loop output", gt=0,
+                           le=10000.0)
+    motor_tc: float = num(0.02, "s", "first-order motor (thrust and torque) time constant", ge=0, le=1.0)
+    bandwidth_scale: float = num(1.0, "", "the inner loops' bandwidth times this (attitude P and rate loop "
+                                 "gain): the autopilot as it really is, against the design", gt=0, le=10.0)
+
+
 class Simulation(Table):
     """[simulation]: the offline run."""
 
     duration: float = num(100.0, "s", "length of an offline run (--duration overrides)", gt=0)
+    inner_loop: Literal["none", "px4"] = num("none", doc="none: the controller's torque acts on the plant | "
+                                             "px4: an attitude-level controller flies through PX4's inner loops")
+    delay_s: float = num(0.0, "s", "transport delay of the commands to the autopilot (px4), rounded to plant "
+                         "steps", ge=0, le=0.5)
+    jitter_s: float = num(0.0, "s", "extra delay, uniform in [0, jitter_s] per command, order kept", ge=0,
+                          le=0.5)
+    jitter_seed: int = num(0, doc="random seed of the jitter", ge=0)
+    px4: Px4Loops = num(default_factory=Px4Loops, doc="the PX4 inner loops")
 
 
 # -------------------------------------------------------------------------------------------- the controller
@@ -305,14 +333,35 @@ class Lqr(Table):
     r: list[float] = num(unit="1/N^2, 1/(N m)^2", doc="input weights on [u1, tau]", min_length=2, max_length=2)
 
 
+class Cascade(Table):
+    """[controller.cascade]: attitude setpoint with rate feedforward and thrust, the outer loop of an autopilot."""
+
+    gains: list[float] | None = num(None, "1/s^k", "flat chain [c0, ..., c4]: s^5 + c0 s^4 + ... + c4 with an "
+                                    "ideal attitude loop (or poles)")
+    poles: list[Any] | None = num(None, "1/s", "the 5 poles of the flat chain (with its integral) (or gains)")
+    altitude_gains: list[float] | None = num(None, "1/s^k", "altitude PID [k0, k1, k2]: s^3 + k0 s^2 + k1 s + "
+                                             "k2 (or altitude_poles)")
+    altitude_poles: list[Any] | None = num(None, "1/s", "the 3 poles of the altitude PID (or altitude_gains)")
+    tilt_max: float = num(0.6, "rad", "limit of the pitch setpoint", gt=0, le=1.4)
+
+    _poles = field_validator("poles", "altitude_poles")(_check_poles)
+
+    @model_validator(mode="after")
+    def _surfaces(self):
+        _check_surface(self, "gains", "poles", 5)
+        _check_surface(self, "altitude_gains", "altitude_poles", 3)
+        return self
+
+
 class Controller(Table):
     """[controller]: which law flies, and at what rate; the tables of every type are validated."""
 
-    type: Literal["paper", "improved", "lqr"] = num(doc="paper | improved | lqr")
+    type: Literal["paper", "improved", "lqr", "cascade"] = num(doc="paper | improved | lqr | cascade")
     rate_hz: float = num(unit="Hz", doc="control rate; must divide plant.rate_hz", gt=0)
     paper: PaperLaw | None = num(None, doc="the paper's laws")
     improved: Improved | None = num(None, doc="this project's sliding-mode design")
     lqr: Lqr | None = num(None, doc="the LQR baseline")
+    cascade: Cascade | None = num(None, doc="the outer loop of an autopilot's attitude loop")
 
     @model_validator(mode="after")
     def _table_of_type(self):
