@@ -29,6 +29,7 @@ from slungload.plant import clamp_inputs, rk4_steps
 from slungload.references import REF_F, REF_SIZE, REF_Z
 
 from companion.controllers import cascade, lqr, sliding
+from companion.studies.simulate import px4_gains
 from companion.controllers.base import MEM_INIT, MEM_T_PREV, OUT_Q_SP, OUT_SIZE, OUT_TAU, OUT_THETA_SP, OUT_U1, \
     WORK_SIZE
 
@@ -105,10 +106,7 @@ class Loop:
         self.d = int(delay_steps)
         self.p_plant = scn.plant.as_array()
         self.u1_max, self.tau_max = scn.plant_limits.u1_max, scn.plant_limits.tau_max
-        x = scn.config.simulation.px4
-        self.gains = ap.scaled(ap.px4_gains(scn.plant.I_theta, x.mc_pitch_p, x.mc_pitchrate_p, x.mc_pitchrate_i,
-                                            x.mc_pitchrate_d, x.mc_pitchrate_max, x.mc_pr_int_lim, x.authority,
-                                            x.motor_tc), bandwidth_scale)
+        self.gains = px4_gains(scn, bandwidth_scale)
         self.nc = 3 if self.attitude else 2  # (theta_sp, q_ff, u1) or (u1, tau)
         self.m = -(-self.d // self.n_sub) + 1  # commands that can be in effect or in flight
         r0 = scn.reference.sample(0.0)

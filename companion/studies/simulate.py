@@ -103,6 +103,14 @@ def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_e
     return k_end
 
 
+def px4_gains(scn: Scenario, bandwidth_scale: float) -> np.ndarray:
+    """The gains array of the [simulation.px4] loops on the scenario's plant, bandwidth times `bandwidth_scale`."""
+    x = scn.config.simulation.px4
+    return autopilot_loops.scaled(autopilot_loops.px4_gains(
+        scn.plant.I_theta, x.mc_pitch_p, x.mc_pitchrate_p, x.mc_pitchrate_i, x.mc_pitchrate_d, x.mc_pitchrate_max,
+        x.mc_pr_int_lim, x.authority, x.motor_tc), bandwidth_scale)
+
+
 def inner_loop(scn: Scenario, kernel_id: int, n: int, n_sub: int) -> tuple:
     """The `closed_loop` arguments of [simulation] inner_loop: the autopilot's loops and the link to them."""
     sim = scn.config.simulation
@@ -116,10 +124,7 @@ def inner_loop(scn: Scenario, kernel_id: int, n: int, n_sub: int) -> tuple:
     plant_hz = scn.plant_rate_hz
     delay = int(round(sim.delay_s * plant_hz))
     jitter = int(round(sim.jitter_s * plant_hz))
-    x = sim.px4
-    gains = autopilot_loops.scaled(autopilot_loops.px4_gains(
-        scn.plant.I_theta, x.mc_pitch_p, x.mc_pitchrate_p, x.mc_pitchrate_i, x.mc_pitchrate_d, x.mc_pitchrate_max,
-        x.mc_pr_int_lim, x.authority, x.motor_tc), x.bandwidth_scale)
+    gains = px4_gains(scn, sim.px4.bandwidth_scale)
     capacity = (delay + jitter) // n_sub + 2
     return (INNER_LOOPS[sim.inner_loop], gains, np.zeros(autopilot_loops.AM_SIZE),
             np.zeros((capacity, autopilot_loops.LINK_WIDTH)), np.zeros(2, dtype=np.int64),
