@@ -18,7 +18,7 @@ from slungload.io.config import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED = {"paper", "improved", "lqr", "demo", "transport", "wind", "mismatch"}
+SHIPPED = {"paper", "improved", "lqr", "demo", "transport", "wind", "mismatch", "cascade"}
 
 
 def paper():
@@ -349,4 +349,5 @@ def test_results_groups_configs_by_their_resolved_documents():
     groups = {}
     for name in sorted(SHIPPED):
         groups.setdefault(_scenario_key(ROOT / "configs" / f"{name}.toml"), []).append(name)
-    assert sorted(groups.values()) == [["demo"], ["improved", "lqr", "paper"], ["mismatch"], ["transport"], ["wind"]]
+    assert sorted(groups.values()) == [["cascade"], ["demo"], ["improved", "lqr", "paper"], ["mismatch"],
+                                       ["transport"], ["wind"]]

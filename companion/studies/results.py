@@ -59,6 +59,8 @@ def generate(out: Path = DOCS / "results.md") -> Path:
     fig_dir.mkdir(parents=True, exist_ok=True)
     groups: dict[str, list[Path]] = {}
     for path in sorted(CONFIGS.glob("*.toml")):
+        if read_document(path)["controller"]["type"] not in CONTROLLERS:
+            continue  # an attitude-level law flies through an autopilot's loops: docs/control-design.md
         groups.setdefault(_scenario_key(path), []).append(path)
     table = {}
     sections = []
