@@ -28,7 +28,7 @@ COMMANDS = {
     "router": ("companion.ground.router", "host a zenoh router for the telemetry"),
     "bench": ("companion.studies.bench", "benchmarks and target checks (docs/performance.md)"),
     "results": ("companion.studies.results", "regenerate docs/results.md: paper vs improved vs lqr"),
-    "analyze": ("companion.studies.analyze", "stability margins, delay and inner-loop bandwidth a controller tolerates"),
+    "analyze": ("companion.studies.analyze", "margins, and the delay and inner-loop bandwidth a controller tolerates"),
 }
 
 

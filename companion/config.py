@@ -20,9 +20,9 @@ from slungload.io import config as scenario_files
 from slungload.scenario import World
 
 from companion.controllers import (
-    Channel, Controller, LqrController, LqrSettings, SlidingModeController, SlidingModeSettings, paper_settings,
+    CascadeController, CascadeSettings, Channel, Controller, LqrController, LqrSettings, SlidingModeController,
+    SlidingModeSettings, paper_settings,
 )
-from companion.controllers.cascade import CascadeController, CascadeSettings
 from companion.controllers.gains import surface_coefficients
 
 
