@@ -161,3 +161,13 @@ def test_cascade_table_is_validated():
         config.load(CASCADE, overrides={"controller.cascade.poles": [-2.0, -2.0, 2.0, -2.0, -2.0]})
     with pytest.raises(ConfigError, match="controller.cascade.altitude_poles"):
         config.load(CASCADE, overrides={"controller.cascade.altitude_poles": [-3.0, -3.0]})
+
+
+def test_analyze_command_prints_the_margins_and_refuses_a_switching_law_in_one_line():
+    run = [sys.executable, "-m", "companion.cli", "analyze", "--config"]
+    ok = subprocess.run(run + ["lqr"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert ok.returncode == 0, ok.stderr
+    assert "loop broken at the plant torque" in ok.stdout and "largest command delay it tolerates: 9.0 ms" in ok.stdout
+    bad = subprocess.run(run + ["paper"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert bad.stderr.strip().count("\n") == 0 and "controller.paper" in bad.stderr
