@@ -311,3 +311,10 @@ def test_the_run_and_demo_parsers_load_without_the_flight_runtime():
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+def test_the_cascade_is_refused_over_mavlink_until_an_adapter_flies_it(tmp_path):
+    r = companion("run", "--connect", "udpout:127.0.0.1:9", "--config", "cascade", "--log", str(tmp_path / "r"),
+                  timeout=60)
+    assert r.returncode == 2 and "controller.type" in r.stderr and "offline" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "r").exists()

@@ -344,6 +344,11 @@ class Flight:
         self.duration = options.duration or self.mission.duration_s or scn.duration
         if options.busy_poll and not options.lockstep:
             raise ConfigError("--busy-poll", "applies to --lockstep only (in real time the loop waits for the period)")
+        if scn.controller.type == "cascade":
+            # Its outputs are a pitch setpoint and a rate feedforward, which no setpoint adapter sends yet.
+            raise ConfigError("controller.type", "cascade flies only offline so far (companion simulate, "
+                                                 "companion analyze): the MAVLink setpoint adapters send torque-"
+                                                 "level laws (paper, improved, lqr)")
         self.endpoint = parse_mavlink_endpoint(options.connect)
         self.controller = scn.build_controller()
         self.rate = self.controller.rate_hz
