@@ -211,10 +211,11 @@ def test_a_companion_killed_mid_flight_leaves_the_sitl_in_its_failsafe(tmp_path)
     with flying_in_real_time(tmp_path) as (station, comp):
         time.sleep(1.0)
         comp.send_signal(signal.SIGKILL)  # no goodbye: the setpoints just stop
-        killed = time.monotonic()
-        held = wait_mode(station, "LOITER", 10)
-        assert held - killed >= 0.8  # COM_OF_LOSS_T = 1 s of silence first
-        wait_mode(station, "LAND", 20)  # then PX4 lands
+        # The SITL holds after COM_OF_LOSS_T of silence, then lands. When, in autopilot time, is pinned
+        # deterministically in lockstep (tests/test_sitl_flight.py::test_px4_offboard_loss_holds_then_lands);
+        # measured here on the wall clock it would depend on the machine's load.
+        wait_mode(station, "LOITER", 10)
+        wait_mode(station, "LAND", 20)
 
 
 def test_sigterm_leaves_the_vehicle_safe(tmp_path):
