@@ -8,9 +8,11 @@ maps its arguments onto `RunOptions`.
 This module imports only the standard library at load time (`companion run --help` starts at once); `fly`
 imports the flight runtime (numpy, pymavlink, the controllers).
 
-Exit codes (`Outcome`; docs/mavlink.md): 0 flown and left safe; 1 error; 2 bad arguments or config (also a
-link budget that does not fit); 3 autopilot link lost; 4 the autopilot refused (arming, mode); 5 a wait
-timed out; 130 interrupted (Ctrl-C or SIGTERM; the vehicle is left safe first).
+Exit codes (`Outcome`; docs/mavlink.md): 0 flown and left as configured; 1 error; 2 bad arguments or config
+(also a link budget that does not fit); 3 autopilot link lost; 4 the autopilot refused (arming, mode); 5 a
+wait timed out; 6-12 the flight watchdog's verdicts (crashed, the autopilot's failsafe, taken over, setpoints
+ignored, implausible state, clock anomaly, degraded loop or link); 130 interrupted (Ctrl-C or SIGTERM; the
+vehicle is left safe first).
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ class Outcome(enum.Enum):
     """How a flight ended; the value is the exit code of `companion run`.
 
     The codes are the `exit_code`s of the `CompanionError`s that end a flight (tests/test_companion_e2e.py
-    checks that each has its outcome) and of an interruption (companion.mavlink.flight.EXIT_INTERRUPTED).
+    checks that each has its outcome; 6-12 are the verdicts of companion.mavlink.watchdog) and of an
+    interruption (companion.mavlink.flight.EXIT_INTERRUPTED).  summary.json carries the name and the code.
     """
 
     COMPLETED = 0  # flown and left as `mission.on_complete` says
@@ -40,6 +43,13 @@ class Outcome(enum.Enum):
     LINK_LOST = 3  # nothing received for `link_lost_s`
     REFUSED = 4  # the autopilot refused (arming, a mode)
     TIMEOUT = 5  # a wait ran out (no heartbeat, no ACK, takeoff, landing)
+    CRASHED = 6  # the autopilot says so (STATUSTEXT, EMERGENCY), disarmed in flight, tilt or ground impact
+    FAILSAFE = 7  # the autopilot went into its own failsafe (left to it: no mode request)
+    TAKEN_OVER = 8  # someone else changed the mode: streaming stopped at once, no mode request
+    SETPOINTS_IGNORED = 9  # the autopilot does not fly what it is sent (refusals, the vehicle's response)
+    IMPLAUSIBLE_STATE = 10  # outside the [watchdog] envelope (angles, rates, speed, position, jumps, quaternion)
+    CLOCK_ANOMALY = 11  # the autopilot clock went backwards, wrapped, jumped ahead or stalled
+    DEGRADED = 12  # missed periods, latency or message loss beyond [watchdog] bounds, after a warning
     INTERRUPTED = 130  # Ctrl-C or SIGTERM, after asking for `mission.on_error`
 
     @property
@@ -100,7 +110,7 @@ def fly(options: RunOptions) -> FlightResult:
     """
     from companion.mavlink.flight import Flight
 
-    flight = Flight(options)
+    flight = Flight(options, Outcome)
     with flight.opened():  # every exit: hold or land an engaged vehicle, close streams and link, write the logs
         flight.connect()
         flight.wait_ready()

@@ -15,7 +15,9 @@ The control loop is `FlightLoop.__call__`, run by `Session.pump` on each new
 complete state set: the same code in lockstep (one step per state set the SITL
 sends after each setpoint) and in real time (one step per state set the
 autopilot streams).  Its hot path appends to an in-memory log and a telemetry
-queue; nothing else.
+queue and hands the state, the command and its timing to the flight watchdog
+(companion.mavlink.watchdog), whose verdict ends the flight with its outcome;
+nothing else.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
 from companion.mavlink.adapters import ADAPTERS, InnerLoopModel, SetpointAdapter, SetpointError
 from companion.mavlink.session import MODES, LinkLost, Refused, Session, SessionError, Timeout
+from companion.mavlink.watchdog import Crashed, Verdict, Watchdog
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
@@ -71,7 +74,7 @@ class LoopStats:
     skipped_nonfinite: int = 0
     refused_setpoints: int = 0
     overruns: int = 0  # receive-to-send latency above one period
-    missed: int = 0  # state sets arriving more than 1.5 periods apart (real time)
+    missed: int = 0  # control periods without a state set (real time)
     latencies: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
@@ -97,6 +100,7 @@ class FlightLoop:
         self.lockstep = lockstep
         self.log = log
         self.telemetry = telemetry
+        self.watchdog: Watchdog = session.watchdog
         self.clock = clock
         self.period = 1.0 / controller.rate_hz
         self.t0: float | None = None
@@ -131,7 +135,8 @@ class FlightLoop:
             self.t0 = t_ap
             self.wall_start = self.clock()
         t = t_ap - self.t0
-        if self.stop_reason is not None:
+        wd = self.watchdog
+        if self.stop_reason is not None or wd.tripped:
             return  # stopped: no more commands from this loop
         if not self.lockstep and self.session.assembler.stale_sources(self.clock()):
             self.stats.skipped_stale += 1
@@ -141,9 +146,14 @@ class FlightLoop:
             self.stats.skipped_nonfinite += 1
             self.stop_reason = "non-finite state"
             return
+        wd.on_state(t_ap, state)
+        if wd.tripped:
+            self.stop_reason = str(wd.verdict)
+            return
         ref = self.reference.sample(t)
         out = self.controller.compute(t, state, ref)
         u1, tau = float(out[OUT_U1]), float(out[OUT_TAU])
+        wd.on_command(t_ap, float(state[5]), tau)
         flatness.state_from_flag(ref[REF_F:REF_F + 6], ref[REF_Z], ref[REF_Z + 1], self.p, self._xref)
         try:
             msg = self.adapter.build(int(round(t_ap * 1000)), u1, tau, state, thetad_ff=float(self._xref[5]))
@@ -161,8 +171,9 @@ class FlightLoop:
         st.latencies.append(latency)
         if latency > self.period:
             st.overruns += 1
-        if not self.lockstep and period > 1.5 * self.period:
-            st.missed += 1
+        missed = int(round(period / self.period)) - 1 if not self.lockstep and period > 1.5 * self.period else 0
+        st.missed += missed
+        wd.on_step(t_rx, latency, missed)
         self.t = t
         if self.wall_end is None and t >= self.duration - 0.5 * self.period:
             self.wall_end = t_sent
@@ -284,8 +295,9 @@ class Flight:
     summary in `summary`.
     """
 
-    def __init__(self, options):
+    def __init__(self, options, outcomes):
         self.options = options
+        self.outcomes = outcomes  # companion.mission.Outcome: exit code -> outcome name
         scn = self.scn = options.scenario
         self.ms = scn.settings["mavlink"]
         self.mission = scn.settings["mission"]
@@ -316,6 +328,7 @@ class Flight:
         self.neutral: Neutral | None = None
         self.engaged = False
         self.left: str | None = None
+        self.error: CompanionError | None = None  # what ended the flight, if anything did
         self.exit_code = 1
         self.outcome = {"result": "error"}
         self.summary: dict = {}
@@ -339,7 +352,9 @@ class Flight:
         # consumers at the configured rate without the publishing thread taking the loop's time (every step is
         # in the flight log anyway).
         self.tele = TelemetryPublisher(self.telemetry_config, pace=self.telemetry_config.resolved_pace(o.lockstep))
-        self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll)
+        watchdog = Watchdog(self.scn.config.watchdog, self.scn.model.as_array(), o.lockstep, warn=self._warn,
+                            link_counts=lambda: (link.stats.seq_lost, link.stats.rx_messages))
+        self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll, watchdog=watchdog)
         unpinned = None
         if o.pin_cpu is not None:
             try:
@@ -361,6 +376,7 @@ class Flight:
             say(f"interrupted ({exc})")
             self.exit_code = EXIT_INTERRUPTED
         except CompanionError as exc:
+            self.error = exc
             self.outcome = {"result": "error", "reason": str(exc)}
             say(f"error: {exc}")
             self.exit_code = exc.exit_code
@@ -378,6 +394,15 @@ class Flight:
             say(f"wrote {self.out}")
 
     def _leave_on_error(self) -> None:
+        session, err = self.session, self.error
+        if isinstance(err, Verdict) and (err.leave_to_autopilot or (isinstance(err, Crashed) and not session.armed)):
+            # Taken over, the autopilot's own failsafe, or a crash that disarmed it: no setpoint, no mode request.
+            session.on_state = None
+            session.watchdog.disengage()
+            self.left = f"left to the {'pilot' if err.leave_to_autopilot else 'autopilot'} in {session.mode} " \
+                        f"({'armed' if session.armed else 'disarmed'}), no mode requested"
+            say(self.left)
+            return
         try:
             self.left = leave_safe(self.session, self.mission.on_error, self.modes, self.loop)
         except LinkLost as exc:
@@ -389,6 +414,10 @@ class Flight:
         except CompanionError as exc:
             self.left = f"could not leave offboard: {exc}"
         say(self.left)
+
+    def _warn(self, text: str) -> None:
+        say(f"warning: {text}")
+        self.tele.event(f"companion: warning: {text}", "warning")
 
     def _on_event(self, text: str, severity: int) -> None:
         say(f"autopilot: {text}")
@@ -504,6 +533,7 @@ class Flight:
     def fly_scenario(self) -> None:
         """Until the scenario's duration is flown; raise if the loop stopped first (stale state, a bad setpoint)."""
         session, loop = self.session, self.loop
+        session.watchdog.engage(self.modes["offboard"])  # the mode request was accepted (engage)
         # Wall-clock deadline: real time takes the flight's length; lockstep as long as the link allows.
         budget_s = 30.0 + (self.duration * self.rate * 0.02 if self.options.lockstep else 1.5 * self.duration)
         session.wait(lambda: loop.finished(session.clock()), budget_s, "the flight to end")
@@ -511,9 +541,12 @@ class Flight:
             raise SessionError(f"flight stopped: {loop.stop_reason}")
 
     def leave(self) -> None:
-        """`mission.on_complete`: hold, or land and wait for the disarm."""
+        """`mission.on_complete`: hold, or land and wait for the disarm; raise if the autopilot refuses."""
         session = self.session
-        self.left = leave_safe(session, self.mission.on_complete, self.modes, self.loop)
+        session.watchdog.disengage()  # our own mode change, and a landing, are no takeover or crash
+        target = self.modes["land" if self.mission.on_complete == "land" else "hold"]
+        session.set_mode(target)
+        self.left = f"switched to {target}"
         self.engaged = False
         session.on_state = self.neutral if self.options.lockstep else None
         self._phase(self.left)
@@ -535,8 +568,9 @@ class Flight:
         summary.update({
             "name": scn.name, "config": scn.path, "controller": scn.controller.type,
             "controller_rate_hz": scn.controller.rate_hz, "setpoint": self.setpoint, "autopilot": session.autopilot,
-            "model": params_dict(scn.model), "plant": params_dict(scn.plant), "outcome": self.outcome,
-            "left_vehicle": self.left,
+            "model": params_dict(scn.model), "plant": params_dict(scn.plant),
+            "outcome": {**self.outcome, "name": self.outcomes(self.exit_code).name, "exit_code": self.exit_code},
+            "left_vehicle": self.left, "watchdog": session.watchdog.as_dict(),
             "loop": loop.stats.as_dict() if loop is not None else None,
             "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
             "timesync_offset_ns": session.timesync.offset_ns,

@@ -2,9 +2,11 @@
 
 One reader dispatches every message (``recv_match(type=...)`` would throw the
 others away): `pump()` reads what has arrived and hands each message to the
-state assembler, the ACK and parameter tables, the STATUSTEXT log, the
-TIMESYNC estimator.  Every wait has a deadline that raises a `SessionError`
-saying what did not happen, and the link-lost check runs inside every pump.
+state assembler, the ACK and parameter tables, the STATUSTEXT log (texts
+reassembled from their MAVLink 2 chunks), the TIMESYNC estimator and the flight
+watchdog (companion.mavlink.watchdog).  Every wait has a deadline that raises a
+`SessionError` saying what did not happen, and the link-lost check and the
+watchdog's verdict run inside every pump.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ EXIT_REFUSED = 4
 EXIT_TIMEOUT = 5
 
 HEARTBEAT_ASK_S = 0.1  # while connecting: how often to ask for the autopilot's heartbeat
+STATUSTEXT_CHUNK = 50  # characters of STATUSTEXT.text: a longer text comes in chunks sharing an `id`
+STATUSTEXT_FLUSH_S = 1.0  # a chunked text whose last chunk never came is shown as it is after this long
 
 AUTOPILOTS = {mavlink.MAV_AUTOPILOT_PX4: "px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}
 # The modes a mission uses, by autopilot: (hold, offboard, land).
@@ -64,7 +68,7 @@ class Ack:
 
 class Session:
     def __init__(self, link, settings: MavlinkSettings, clock=time.monotonic, on_event=None,
-                 busy_poll: bool = False):
+                 busy_poll: bool = False, watchdog=None):
         self.link = link
         # Lockstep with the SITL on another CPU: spin briefly for its next state set instead of sleeping.
         self.waiter = InputWaiter(busy_poll)
@@ -79,7 +83,9 @@ class Session:
         self.last_rx = None
         self.acks: dict[int, Ack] = {}
         self.params: dict[str, float] = {}
-        self.statustext: deque = deque(maxlen=64)
+        self.statustext: deque = deque(maxlen=64)  # (receive time, severity, whole text)
+        self._chunks: dict[int, tuple] = {}  # STATUSTEXT id -> (first receive time, severity, {chunk_seq: text})
+        self.watchdog = watchdog  # a companion.mavlink.watchdog.Watchdog, fed by the reader; None: nothing judged
         self.timesync = TimeSync()
         self.counts: Counter = Counter()
         self._next_heartbeat = -math.inf
@@ -115,6 +121,7 @@ class Session:
 
     def _dispatch(self, m, now: float) -> None:
         mtype = m.get_type()
+        wd = self.watchdog
         if mtype == "BAD_DATA":
             self.counts["bad_data"] += 1
             return
@@ -132,12 +139,15 @@ class Session:
             if m.get_srcComponent() == self.target_component:
                 self.heartbeat = m
                 self.autopilot = AUTOPILOTS.get(m.autopilot, "generic")
+                if wd is not None:
+                    wd.on_heartbeat(self.mode, self.armed, m.system_status)
         elif mtype == "COMMAND_ACK":
             self.acks[m.command] = Ack(m.result, now)
         elif mtype == "STATUSTEXT":
-            text = m.text.rstrip("\x00") if isinstance(m.text, str) else m.text.decode("ascii", "replace")
-            self.statustext.append((now, m.severity, text))
-            self.on_event(text, m.severity)
+            self._on_statustext(m, now)
+        elif mtype == "EXTENDED_SYS_STATE":
+            if wd is not None:
+                wd.on_landed_state(m.landed_state)
         elif mtype == "PARAM_VALUE":
             pid = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id.decode().rstrip("\x00")
             self.params[pid] = float(m.param_value)
@@ -145,7 +155,37 @@ class Session:
             if not self.timesync.on_reply(m, time.monotonic_ns()) and m.tc1 == 0:
                 self.send(self.mav.timesync_encode(time.monotonic_ns(), m.ts1))
         else:
-            self.assembler.on_message(m, now)
+            if wd is not None and mtype == "ATTITUDE_QUATERNION":
+                wd.on_quaternion((m.q1, m.q2, m.q3, m.q4))
+            src = self.assembler.on_message(m, now)
+            if wd is not None and src is not None:
+                wd.on_sample(src, self.assembler.samples[src].t_ap, now)
+
+    def _on_statustext(self, m, now: float) -> None:
+        """A whole text: at once if it is one chunk (id 0); else when its last chunk (shorter than 50
+        characters) has come, or after STATUSTEXT_FLUSH_S with what came."""
+        text = m.text.rstrip("\x00") if isinstance(m.text, str) else m.text.decode("utf-8", "replace")
+        chunk_id = getattr(m, "id", 0)
+        if not chunk_id:
+            self._statustext(now, m.severity, text)
+            return
+        t0, severity, parts = self._chunks.setdefault(chunk_id, (now, m.severity, {}))
+        parts[m.chunk_seq] = text
+        if len(text) < STATUSTEXT_CHUNK:
+            del self._chunks[chunk_id]
+            self._statustext(now, severity, "".join(parts[k] for k in sorted(parts)))
+
+    def _flush_chunks(self, now: float) -> None:
+        for chunk_id, (t0, severity, parts) in list(self._chunks.items()):
+            if now - t0 > STATUSTEXT_FLUSH_S:
+                del self._chunks[chunk_id]
+                self._statustext(now, severity, "".join(parts[k] for k in sorted(parts)))
+
+    def _statustext(self, now: float, severity: int, text: str) -> None:
+        self.statustext.append((now, severity, text))
+        self.on_event(text, severity)
+        if self.watchdog is not None:
+            self.watchdog.on_statustext(severity, text)
 
     def _housekeeping(self, now: float) -> None:
         if now >= self._next_heartbeat:
@@ -155,9 +195,13 @@ class Session:
         if self.heartbeat is not None and now >= self._next_timesync:
             self._next_timesync = now + 1.0
             self.send(self.timesync.request(self.mav, time.monotonic_ns()))
+        if self._chunks:
+            self._flush_chunks(now)
         if self.last_rx is not None and now - self.last_rx > self.settings.link_lost_s:
             raise LinkLost(f"autopilot link lost: nothing received for {now - self.last_rx:.1f} s "
                            f"(link_lost_s = {self.settings.link_lost_s:g})")
+        if self.watchdog is not None:
+            self.watchdog.check()
 
     def wait(self, predicate, timeout: float, what: str, error=Timeout):
         """Pump until `predicate()` is true; raise `error` naming `what` after `timeout` s."""

@@ -362,6 +362,45 @@ class MissionSettings(Table):
     duration_s: float = num(0.0, "s", "flight length; 0 = the scenario's simulation.duration", ge=0)
 
 
+class WatchdogSettings(Table):
+    """[watchdog]: what the companion accepts from the autopilot before it ends a flight (docs/mavlink.md)."""
+
+    tilt_max_rad: float = num(1.0, "rad", "|theta| beyond this: out of the flight envelope, crashed", gt=0,
+                              le=math.pi / 2)
+    touchdown_speed_max: float = num(1.5, "m/s", "descending faster than this at the ground: crashed", gt=0)
+    rate_max: float = num(20.0, "rad/s", "|thetad| or |alphad| beyond this: implausible state", gt=0)
+    speed_max: float = num(20.0, "m/s", "vehicle speed beyond this: implausible state", gt=0)
+    position_max: float = num(100.0, "m", "|x| or |z| beyond this (the local frame's origin): implausible state",
+                              gt=0)
+    position_jump_max: float = num(0.5, "m", "position change between samples beyond what the velocity explains: "
+                                   "implausible state", gt=0)
+    angle_jump_max: float = num(0.5, "rad", "pitch or cable-angle change between samples beyond what the rate "
+                                "explains: implausible state", gt=0)
+    quaternion_norm_tolerance: float = num(0.1, "", "an ATTITUDE_QUATERNION whose norm is off 1 by more: "
+                                           "implausible state", gt=0, le=1.0)
+    clock_jump_max_s: float = num(1.0, "s", "autopilot time running ahead of the receive time by more between "
+                                  "samples (lockstep: ahead at all): clock anomaly", gt=0)
+    clock_stall_max_s: float = num(0.5, "s", "real time: samples arriving without the autopilot time advancing "
+                                   "for longer: clock anomaly", gt=0)
+    response_window_s: float = num(2.0, "s", "autopilot time over which the pitch response is compared with the "
+                                   "commanded torque", gt=0, le=60.0)
+    response_gain_min: float = num(0.5, "", "the measured pitch response per commanded one below this (with "
+                                   "confidence): setpoints ignored", gt=0, le=1.0)
+    response_excitation_min: float = num(0.01, "rad/s^2", "rms commanded pitch acceleration needed to judge the "
+                                         "response", gt=0)
+    degraded_window_s: float = num(1.0, "s", "real time: the loop and link are judged over windows this long",
+                                   gt=0)
+    missed_warn_fraction: float = num(0.01, "", "warn once when more than this share of control periods are "
+                                      "missed", ge=0, le=1.0)
+    missed_max_fraction: float = num(0.25, "", "a window missing more of its periods is degraded", gt=0, le=1.0)
+    latency_p99_max_s: float = num(0.05, "s", "a window whose receive-to-send latency p99 is above this is "
+                                   "degraded", gt=0)
+    loss_max_fraction: float = num(0.2, "", "a window losing more of the autopilot's messages (sequence gaps) is "
+                                   "degraded", gt=0, le=1.0)
+    degraded_windows: int = num(2, doc="this many degraded windows in a row (after a warning at the first) end "
+                                "the flight with mission.on_error", ge=1, le=1000)
+
+
 _TD = _telemetry.TelemetryConfig
 
 
@@ -537,6 +576,7 @@ class ScenarioConfig(Table):
     controller: Controller = num(doc="the controller")
     mission: MissionSettings = num(default_factory=MissionSettings, doc="the companion's mission")
     mavlink: MavlinkSettings = num(default_factory=MavlinkSettings, doc="the companion's MAVLink link")
+    watchdog: WatchdogSettings = num(default_factory=WatchdogSettings, doc="the companion's flight watchdog")
     telemetry: Telemetry = num(default_factory=Telemetry, doc="zenoh telemetry")
     sitl: SitlSettings = num(default_factory=SitlSettings, doc="the SITL")
 
