@@ -66,7 +66,7 @@ def test_lockstep_flight_matches_the_offline_simulator(tmp_path, name, placement
     r = fly(CONFIGS / f"{name}.toml", tmp_path, "--duration", str(duration), placement=placement)
     assert r.returncode == 0, r.stderr
     flown = summary(tmp_path)
-    assert flown["outcome"] == {"result": "ok"}
+    assert flown["outcome"] == {"result": "ok", "name": "COMPLETED", "exit_code": 0}
     offline = simulate.run(load_scenario(str(CONFIGS / f"{name}.toml")), duration=duration).summary
     if name == "improved":
         for key in ("e_F_rms_before_m", "e_F_rms_after_m", "e_z_rms_m", "alpha_max_abs_rad", "u1_min_N", "u1_max_N"):
@@ -102,7 +102,7 @@ def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp
     # Through the autopilot's inner loops the flat output still tracks to the millimetre.
     assert s["e_F_rms_before_m"] < 5e-3, s["e_F_rms_before_m"]
     assert s["e_z_rms_before_m"] < 5e-3
-    assert s["outcome"] == {"result": "ok"} and "LOITER" in s["left_vehicle"]
+    assert s["outcome"]["name"] == "COMPLETED" and "LOITER" in s["left_vehicle"]
 
 
 def test_ardupilot_without_thrust_option_is_refused(tmp_path):

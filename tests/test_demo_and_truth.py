@@ -69,7 +69,7 @@ def test_demo_flies_reports_and_stops_its_children(tmp_path):
     r = companion("demo", "--out", str(out), "--duration", "4", timeout=300)
     assert r.returncode == 0, r.stderr
     s = json.loads((out / "summary.json").read_text())
-    assert s["outcome"] == {"result": "ok"} and s["autopilot"] == "px4" and s["flight_s"] >= 3.99
+    assert s["outcome"]["name"] == "COMPLETED" and s["autopilot"] == "px4" and s["flight_s"] >= 3.99
     assert s["e_F_rms_before_m"] < 1e-3
     assert len(list((out / "figures").glob("fig*.png"))) == 10
     assert (out / "animation.gif").stat().st_size > 10_000
