@@ -429,28 +429,32 @@ def test_e2e_a_ground_station_taking_over_stops_the_companion(tmp_path):
     assert set(after) <= {"HEARTBEAT", "TIMESYNC"}, set(after)
 
 
-def test_e2e_a_crash_is_reported(tmp_path):
-    # A torque beyond the controller's tau_max that tips the vehicle over 1 s into the flight.
+def fly_demo(run_dir, overrides: list[str], *args: str):
+    """A lockstep flight of the demo against the SITL, both with the same `--set` overrides; (result, summary)."""
     port = free_udp_port()
     cfg = ROOT / "configs" / "demo.toml"
-    tip = ["--set", "disturbance=[{channel = 'tau', kind = 'constant', value = 3.0, start = 1.0}]"]
-    with sitl(cfg, f"udpin:127.0.0.1:{port}", extra=tip):
-        r = companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(cfg), "--log",
-                      str(tmp_path), "--lockstep", "--duration", "10", "--no-telemetry", *tip, timeout=120)
+    sets = [a for o in overrides for a in ("--set", o)]
+    with sitl(cfg, f"udpin:127.0.0.1:{port}", extra=sets):
+        r = companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(cfg), "--log", str(run_dir),
+                      "--lockstep", "--no-telemetry", *sets, *args, timeout=120)
+    assert "Traceback" not in r.stderr, r.stderr
+    return r, summary(run_dir)
+
+
+@pytest.mark.parametrize("tilt_max,words", [
+    (1.0, "beyond tilt_max_rad = 1"),  # the companion's envelope sees it first
+    (1.5, "the autopilot says: Crash: tilt"),  # the SITL's crash (at 1.2 rad) first
+])
+def test_e2e_a_crash_is_reported(tmp_path, tilt_max, words):
+    # A torque beyond the controller's tau_max that tips the vehicle over 1 s into the flight.
+    r, s = fly_demo(tmp_path, ["disturbance=[{channel = 'tau', kind = 'constant', value = 3.0, start = 1.0}]",
+                               f"watchdog.tilt_max_rad={tilt_max}"], "--duration", "10")
     assert r.returncode == Outcome.CRASHED.exit_code, r.stderr
-    s = summary(tmp_path)
-    assert s["outcome"]["name"] == "CRASHED" and "Traceback" not in r.stderr
+    assert s["outcome"]["name"] == "CRASHED" and words in s["outcome"]["reason"], s["outcome"]
 
 
 def test_e2e_actuator_setpoints_against_ardupilot_are_ignored(tmp_path):
-    port = free_udp_port()
-    cfg = ROOT / "configs" / "demo.toml"
-    ap = ["--set", "sitl.personality=ardupilot"]
-    with sitl(cfg, f"udpin:127.0.0.1:{port}", extra=ap):
-        r = companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", str(cfg), "--log",
-                      str(tmp_path), "--lockstep", "--duration", "12", "--setpoint", "actuator", "--no-telemetry",
-                      *ap, timeout=120)
+    r, s = fly_demo(tmp_path, ["sitl.personality=ardupilot"], "--duration", "12", "--setpoint", "actuator")
     assert r.returncode == Outcome.SETPOINTS_IGNORED.exit_code, r.stderr
-    s = summary(tmp_path)
     assert s["outcome"]["name"] == "SETPOINTS_IGNORED" and "not supported by ArduPilot" in s["outcome"]["reason"]
     assert s["left_vehicle"] == "switched to LOITER"  # mission.on_error
