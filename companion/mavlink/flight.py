@@ -74,7 +74,7 @@ class LoopStats:
     skipped_nonfinite: int = 0
     refused_setpoints: int = 0
     overruns: int = 0  # receive-to-send latency above one period
-    missed: int = 0  # control periods without a state set (real time)
+    missed: int = 0  # state sets arriving more than 1.5 periods apart (real time)
     latencies: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
@@ -172,8 +172,8 @@ class FlightLoop:
         if latency > self.period:
             st.overruns += 1
         missed = int(round(period / self.period)) - 1 if not self.lockstep and period > 1.5 * self.period else 0
-        st.missed += missed
-        wd.on_step(t_rx, latency, missed)
+        st.missed += missed > 0
+        wd.on_step(t_rx, latency, missed)  # the periods without a state set
         self.t = t
         if self.wall_end is None and t >= self.duration - 0.5 * self.period:
             self.wall_end = t_sent
