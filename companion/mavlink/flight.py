@@ -47,7 +47,7 @@ from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
 from companion.mavlink.adapters import ADAPTERS, InnerLoopModel, SetpointAdapter, SetpointError
 from companion.mavlink.session import MODES, LinkLost, Refused, Session, SessionError, Timeout
-from companion.mavlink.watchdog import Crashed, Verdict, Watchdog
+from companion.mavlink.watchdog import Crashed, TakenOver, Verdict, Watchdog
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
@@ -339,8 +339,9 @@ class Flight:
         """The link, the telemetry publisher and the session, open for the verbs.
 
         On every exit (the verbs done, Ctrl-C or SIGTERM, a `CompanionError`, a bug) it leaves an engaged
-        vehicle in `mission.on_error` while the loop keeps streaming, closes the link and the telemetry and
-        writes the run directory.  Interruptions and `CompanionError`s end here (reported in `exit_code`
+        vehicle in `mission.on_error` while the loop keeps streaming (unless the watchdog found it taken
+        over, in the autopilot's failsafe or crashed and disarmed: then it sends nothing more), closes the
+        link and the telemetry and writes the run directory.  Interruptions and `CompanionError`s end here (reported in `exit_code`
         and `outcome`); anything else propagates after the teardown.
         """
         o = self.options
@@ -399,7 +400,7 @@ class Flight:
             # Taken over, the autopilot's own failsafe, or a crash that disarmed it: no setpoint, no mode request.
             session.on_state = None
             session.watchdog.disengage()
-            self.left = f"left to the {'pilot' if err.leave_to_autopilot else 'autopilot'} in {session.mode} " \
+            self.left = f"left to the {'pilot' if isinstance(err, TakenOver) else 'autopilot'} in {session.mode} " \
                         f"({'armed' if session.armed else 'disarmed'}), no mode requested"
             say(self.left)
             return
