@@ -91,7 +91,7 @@ class FakeLink:
         return None
 
 
-class Flight:
+class Rig:
     """The real Session and FlightLoop (lockstep, actuator setpoints) against a plant stepped per setpoint.
 
     `flies`: the plant takes the setpoints (else it holds still, as ArduPilot's GUIDED hold with
@@ -147,7 +147,7 @@ class Flight:
 
 @pytest.fixture(scope="module")
 def clean_flight():
-    f = Flight()
+    f = Rig()
     assert f.fly(8.0) is None  # flown for 8 s, nothing judged
     return f
 
@@ -171,7 +171,7 @@ def test_a_clean_flight_is_not_judged(clean_flight):
     (parsed(AP.extended_sys_state_encode(0, mavlink.MAV_LANDED_STATE_ON_GROUND)), Crashed),
 ])
 def test_what_the_autopilot_says_ends_the_flight(msg, cls):
-    f = Flight()
+    f = Rig()
     f.link.inbox.append(msg)
     k0 = len(f.link.sent)
     assert f.fly(1.0) == 0 and type(f.raised) is cls
@@ -211,7 +211,7 @@ def test_setpoints_ignored_after_a_mode_change_is_a_takeover():
 
 def test_setpoints_ignored_from_the_vehicle_response():
     # No refusal at all: the vehicle holds still whatever is commanded.
-    f = Flight(flies=False)
+    f = Rig(flies=False)
     k = f.fly(6.0)
     assert k is not None and type(f.raised) is SetpointsIgnored, f.wd.verdict
     assert "pitch responds" in str(f.raised)
@@ -243,7 +243,7 @@ def fault_at(step, change):
     (lambda s: s.__setitem__(1, 40.0), "speed"),
 ])
 def test_implausible_states_stop_the_loop_at_once(change, words):
-    f = Flight()
+    f = Rig()
     k0 = len(f.link.sent)
     k = f.fly(2.0, fault_at(250, change))
     assert k == 250 and type(f.raised) is ImplausibleState and words in str(f.raised), f.raised
@@ -252,7 +252,7 @@ def test_implausible_states_stop_the_loop_at_once(change, words):
 
 
 def test_a_non_unit_quaternion_is_implausible():
-    f = Flight()
+    f = Rig()
 
     def fault(k, state, t_ms):
         msgs = state_set(state, t_ms)
@@ -295,13 +295,23 @@ def wrapping(step):
     (wrapping(200), "wrapped"),
 ])
 def test_clock_anomalies(fault, words):
-    f = Flight()
+    f = Rig()
     f.t_ms = 10_000
     k0 = len(f.link.sent)
     k = f.fly(2.0, fault)
     assert k == 200 and type(f.raised) is ClockAnomaly and words in str(f.raised), f.raised
     assert f.setpoints_after(k0) == 200
     assert Outcome.CLOCK_ANOMALY.exit_code == 11
+
+
+def test_a_clock_ahead_of_the_receive_time_in_real_time():
+    wd, _ = watchdog(lockstep=False)
+    for i in range(100):  # a stall here: 2 s of samples lost, then the buffered ones read late, at once
+        t_rx = i * 0.01 if i < 50 else 2.5 + i * 1e-4
+        wd.on_sample("attitude", i * 0.01 + (2.0 if i >= 60 else 0.0), t_rx)
+    assert not wd.tripped
+    wd.on_sample("attitude", 1001.0, 2.6)  # 1000 s ahead
+    assert "jumped 997.920 s ahead" in str(verdict(wd))  # of the best offset seen (the samples that came at once)
 
 
 def test_a_clock_that_stalls_in_real_time():
@@ -320,7 +330,7 @@ def test_a_clock_that_stalls_in_real_time():
 def test_missed_periods_warn_then_degrade():
     # Real time at 500 Hz with 40 % of the periods missed: a warning for the share missed and the first bad
     # window, the verdict at the second.
-    f = Flight(lockstep=False)
+    f = Rig(lockstep=False)
     f.session.assembler.max_age_s = 1e9
     k = f.fly(4.0, period_s=lambda k: 0.002 * (2 if k % 3 else 1))  # 2 of every 5 periods missed
     assert k is not None and type(f.raised) is Degraded, f.wd.verdict
@@ -331,7 +341,7 @@ def test_missed_periods_warn_then_degrade():
 
 @pytest.mark.parametrize("every,warned", [(50, True), (200, False)])  # 2 % and 0.5 % of the periods missed
 def test_more_than_one_percent_missed_is_a_warning_only(every, warned):
-    f = Flight(lockstep=False)
+    f = Rig(lockstep=False)
     f.session.assembler.max_age_s = 1e9
     assert f.fly(4.0, period_s=lambda k: 0.002 * (2 if k % every == 0 else 1)) is None
     assert len(f.warnings) == int(warned)

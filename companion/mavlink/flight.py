@@ -384,6 +384,7 @@ class Flight:
         finally:
             signal.signal(signal.SIGTERM, old_term)
             signal.signal(signal.SIGINT, old_int)
+            self.session.watchdog.close()  # leaving safe is not interrupted by what it finds meanwhile
             if self.engaged:
                 self._leave_on_error()
             link.close()

@@ -113,8 +113,12 @@ class Watchdog:
         if self.verdict is None:
             self.verdict = verdict
 
+    def close(self) -> None:
+        """The flight is ending (its teardown pumps too): a verdict from now on is kept, never raised."""
+        self._raised = True
+
     def check(self) -> None:
-        """Raise the verdict, once (the teardown that follows pumps too)."""
+        """Raise the verdict, once."""
         if self.verdict is not None and not self._raised:
             self._raised = True
             raise self.verdict
@@ -168,25 +172,28 @@ class Watchdog:
         """A state sample's autopilot time [s] and local receive time [s]: the autopilot clock's checks."""
         last = self._clock.get(source)
         if last is None:
-            self._clock[source] = [t_ap, t_rx, t_rx]
+            self._clock[source] = [t_ap, t_ap - t_rx, t_rx]
             return
-        t_last, rx_last, rx_advanced = last
+        t_last, offset_max, rx_advanced = last
         dt = t_ap - t_last
+        # Real time: the autopilot time minus the receive time is largest for the samples that came at once; a
+        # sample that came late (a stall here, datagrams lost meanwhile) has it smaller, never larger.
+        ahead = dt if self.lockstep else t_ap - t_rx - offset_max
         s = self.s
         if dt < -UINT32_MS_HALF_S:
             self.trip(ClockAnomaly(f"the autopilot clock wrapped ({source}: {t_last:.3f} s -> {t_ap:.3f} s; "
                                    "time_boot_ms is a uint32 of milliseconds)"))
         elif dt < -BACKWARDS_TOLERANCE_S:
             self.trip(ClockAnomaly(f"the autopilot clock went backwards by {-dt:.3f} s ({source})"))
-        elif dt - (0.0 if self.lockstep else t_rx - rx_last) > s.clock_jump_max_s:
-            self.trip(ClockAnomaly(f"the autopilot clock jumped {dt:.3f} s ahead in {t_rx - rx_last:.3f} s "
-                                   f"({source}; clock_jump_max_s = {s.clock_jump_max_s:g})"))
+        elif ahead > s.clock_jump_max_s:
+            self.trip(ClockAnomaly(f"the autopilot clock jumped {ahead:.3f} s ahead ({source}; "
+                                   f"clock_jump_max_s = {s.clock_jump_max_s:g})"))
         if dt > BACKWARDS_TOLERANCE_S:
             rx_advanced = t_rx
         elif not self.lockstep and t_rx - rx_advanced > s.clock_stall_max_s:
             self.trip(ClockAnomaly(f"the autopilot clock stalled: {source} samples for {t_rx - rx_advanced:.3f} s "
                                    f"at {t_ap:.3f} s (clock_stall_max_s = {s.clock_stall_max_s:g})"))
-        self._clock[source] = [t_ap, t_rx, rx_advanced]
+        self._clock[source] = [t_ap, max(offset_max, t_ap - t_rx), rx_advanced]
 
     def on_quaternion(self, q) -> None:
         norm = math.sqrt(sum(float(v) ** 2 for v in q))
