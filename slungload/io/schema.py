@@ -378,8 +378,8 @@ class WatchdogSettings(Table):
                                 "explains: implausible state", gt=0)
     quaternion_norm_tolerance: float = num(0.1, "", "an ATTITUDE_QUATERNION whose norm is off 1 by more: "
                                            "implausible state", gt=0, le=1.0)
-    clock_jump_max_s: float = num(1.0, "s", "autopilot time running ahead of the receive time by more between "
-                                  "samples (lockstep: ahead at all): clock anomaly", gt=0)
+    clock_jump_max_s: float = num(1.0, "s", "autopilot time running ahead by more (real time: of the receive "
+                                  "time; lockstep: from one sample to the next): clock anomaly", gt=0)
     clock_stall_max_s: float = num(0.5, "s", "real time: samples arriving without the autopilot time advancing "
                                    "for longer: clock anomaly", gt=0)
     response_window_s: float = num(2.0, "s", "autopilot time over which the pitch response is compared with the "
