@@ -375,6 +375,22 @@ def test_statustext_chunks_are_shown_whole_once():
     assert session.latest_reason(-1) == f"{text}; Mode OFFBOARD"
 
 
+def test_a_chunked_statustext_without_its_last_chunk_is_shown_after_a_second():
+    link, events, now = FakeLink(), [], [0.0]
+    session = Session(link, MavlinkSettings(link_lost_s=1e9), clock=lambda: now[0],
+                      on_event=lambda text, sev: events.append(text))
+    text = "x" * 100  # two full chunks: nothing says the second was the last
+    link.inbox = [parsed(AP.statustext_encode(mavlink.MAV_SEVERITY_INFO, text[i:i + 50].encode(), 9, i // 50))
+                  for i in (0, 50)]
+    session.pump()
+    assert events == []
+    now[0] = 1.01
+    session.pump()
+    assert events == [text]
+    session.pump()
+    assert events == [text]  # once
+
+
 # --- end to end: lockstep flights against the SITL ---------------------------------------------------------------
 
 def summary(run_dir):

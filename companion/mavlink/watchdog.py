@@ -94,9 +94,8 @@ class Watchdog:
         self.verdict: Verdict | None = None
         self._raised = False
         self.engaged_mode: str | None = None
-        self.landed_state = mavlink.MAV_LANDED_STATE_UNDEFINED
         self._ignored: str | None = None  # evidence of ignored setpoints, awaiting a heartbeat in the engaged mode
-        self._clock: dict = {}  # source -> [t_ap, t_rx when t_ap last advanced]
+        self._clock: dict = {}  # source -> [last t_ap, the largest t_ap - t_rx, t_rx when t_ap last advanced]
         self._prev: tuple | None = None  # (t_ap, state) of the last state judged
         self._response = _Response(settings.response_window_s)
         self._loop = _LoopWindow()
@@ -152,7 +151,6 @@ class Watchdog:
             self.trip(SetpointsIgnored(f"the autopilot does not fly our setpoints in {mode}: {self._ignored}"))
 
     def on_landed_state(self, landed_state: int) -> None:
-        self.landed_state = landed_state
         if self.engaged_mode is not None and landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND:
             self.trip(Crashed("on the ground in flight (EXTENDED_SYS_STATE landed_state ON_GROUND)"))
 
