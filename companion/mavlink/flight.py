@@ -15,7 +15,9 @@ The control loop is `FlightLoop.__call__`, run by `Session.pump` on each new
 complete state set: the same code in lockstep (one step per state set the SITL
 sends after each setpoint) and in real time (one step per state set the
 autopilot streams).  Its hot path appends to an in-memory log and a telemetry
-queue; nothing else.
+queue and hands the state, the command and its timing to the flight watchdog
+(companion.mavlink.watchdog), whose verdict ends the flight with its outcome;
+nothing else.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from companion.mavlink import budget
 from companion.mavlink.adapters import ADAPTERS, InnerLoopModel, SetpointAdapter, SetpointError
 from companion.mavlink.session import ACK_NAMES, MODES, LinkLost, Refused, Session, SessionError, Timeout
 from companion.mavlink.state import SOURCES
+from companion.mavlink.watchdog import Crashed, TakenOver, Verdict, Watchdog
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
@@ -99,6 +102,7 @@ class FlightLoop:
         self.lockstep = lockstep
         self.log = log
         self.telemetry = telemetry
+        self.watchdog: Watchdog = session.watchdog
         self.clock = clock
         self.period = 1.0 / controller.rate_hz
         self.t0: float | None = None
@@ -133,7 +137,8 @@ class FlightLoop:
             self.t0 = t_ap
             self.wall_start = self.clock()
         t = t_ap - self.t0
-        if self.stop_reason is not None:
+        wd = self.watchdog
+        if self.stop_reason is not None or wd.tripped:
             return  # stopped: no more commands from this loop
         if not self.lockstep and self.session.assembler.stale_sources(self.clock()):
             self.stats.skipped_stale += 1
@@ -143,9 +148,14 @@ class FlightLoop:
             self.stats.skipped_nonfinite += 1
             self.stop_reason = "non-finite state"
             return
+        wd.on_state(t_ap, state)
+        if wd.tripped:
+            self.stop_reason = str(wd.verdict)
+            return
         ref = self.reference.sample(t)
         out = self.controller.compute(t, state, ref)
         u1, tau = float(out[OUT_U1]), float(out[OUT_TAU])
+        wd.on_command(t_ap, float(state[5]), tau)
         flatness.state_from_flag(ref[REF_F:REF_F + 6], ref[REF_Z], ref[REF_Z + 1], self.p, self._xref)
         try:
             msg = self.adapter.build(int(round(t_ap * 1000)), u1, tau, state, thetad_ff=float(self._xref[5]))
@@ -163,8 +173,9 @@ class FlightLoop:
         st.latencies.append(latency)
         if latency > self.period:
             st.overruns += 1
-        if not self.lockstep and period > 1.5 * self.period:
-            st.missed += 1
+        missed = int(round(period / self.period)) - 1 if not self.lockstep and period > 1.5 * self.period else 0
+        st.missed += missed > 0
+        wd.on_step(t_rx, latency, missed)  # the periods without a state set
         self.t = t
         if self.wall_end is None and t >= self.duration - 0.5 * self.period:
             self.wall_end = t_sent
@@ -335,8 +346,9 @@ class Flight:
     summary in `summary`.
     """
 
-    def __init__(self, options):
+    def __init__(self, options, outcomes):
         self.options = options
+        self.outcomes = outcomes  # companion.mission.Outcome: exit code -> outcome name
         scn = self.scn = options.scenario
         self.ms = scn.settings["mavlink"]
         self.mission = scn.settings["mission"]
@@ -374,6 +386,7 @@ class Flight:
         self.ground_altitude = self.mission.ground_altitude_m or scn.model.l + 0.5
         self.engaged = False
         self.left: str | None = None
+        self.error: CompanionError | None = None  # what ended the flight, if anything did
         self.exit_code = 1
         self.outcome = {"result": "error"}
         self.summary: dict = {}
@@ -384,8 +397,9 @@ class Flight:
         """The link, the telemetry publisher and the session, open for the verbs.
 
         On every exit (the verbs done, Ctrl-C or SIGTERM, a `CompanionError`, a bug) it leaves an engaged
-        vehicle in `mission.on_error` while the loop keeps streaming, closes the link and the telemetry and
-        writes the run directory.  Interruptions and `CompanionError`s end here (reported in `exit_code`
+        vehicle in `mission.on_error` while the loop keeps streaming (unless the watchdog found it taken
+        over, in the autopilot's failsafe or crashed and disarmed: then it sends nothing more), closes the
+        link and the telemetry and writes the run directory.  Interruptions and `CompanionError`s end here (reported in `exit_code`
         and `outcome`); anything else propagates after the teardown.
         """
         o = self.options
@@ -397,7 +411,9 @@ class Flight:
         # consumers at the configured rate without the publishing thread taking the loop's time (every step is
         # in the flight log anyway).
         self.tele = TelemetryPublisher(self.telemetry_config, pace=self.telemetry_config.resolved_pace(o.lockstep))
-        self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll)
+        watchdog = Watchdog(self.scn.config.watchdog, self.scn.model.as_array(), o.lockstep, warn=self._warn,
+                            link_counts=lambda: (link.stats.seq_lost, link.stats.rx_messages))
+        self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll, watchdog=watchdog)
         self.tele.follow_status(lambda s=self.session: {"mode": s.mode, "armed": s.armed} if s.heartbeat else {})
         unpinned = None
         if o.pin_cpu is not None:
@@ -420,12 +436,14 @@ class Flight:
             say(f"interrupted ({exc})")
             self.exit_code = EXIT_INTERRUPTED
         except CompanionError as exc:
+            self.error = exc
             self.outcome = {"result": "error", "reason": str(exc)}
             say(f"error: {exc}")
             self.exit_code = exc.exit_code
         finally:
             signal.signal(signal.SIGTERM, old_term)
             signal.signal(signal.SIGINT, old_int)
+            self.session.watchdog.close()  # leaving safe is not interrupted by what it finds meanwhile
             if self.engaged:
                 self._leave_on_error()
             link.close()
@@ -437,6 +455,15 @@ class Flight:
             say(f"wrote {self.out}")
 
     def _leave_on_error(self) -> None:
+        session, err = self.session, self.error
+        if isinstance(err, Verdict) and (err.leave_to_autopilot or (isinstance(err, Crashed) and not session.armed)):
+            # Taken over, the autopilot's own failsafe, or a crash that disarmed it: no setpoint, no mode request.
+            session.on_state = None
+            session.watchdog.disengage()
+            self.left = f"left to the {'pilot' if isinstance(err, TakenOver) else 'autopilot'} in {session.mode} " \
+                        f"({'armed' if session.armed else 'disarmed'}), no mode requested"
+            say(self.left)
+            return
         try:
             self.left = leave_safe(self.session, self.mission.on_error, self.modes, self.loop)
         except LinkLost as exc:
@@ -448,6 +475,10 @@ class Flight:
         except CompanionError as exc:
             self.left = f"could not leave offboard: {exc}"
         say(self.left)
+
+    def _warn(self, text: str) -> None:
+        say(f"warning: {text}")
+        self.tele.event(f"companion: warning: {text}", "warning")
 
     def _on_event(self, text: str, severity: int) -> None:
         say(f"autopilot: {text}")
@@ -642,6 +673,7 @@ class Flight:
     def fly_scenario(self) -> None:
         """Until the scenario's duration is flown; raise if the loop stopped first (stale state, a bad setpoint)."""
         session, loop = self.session, self.loop
+        session.watchdog.engage(self.modes["offboard"])  # the mode request was accepted (engage)
         # Wall-clock deadline: real time takes the flight's length; lockstep as long as the link allows.
         budget_s = 30.0 + (self.duration * self.rate * 0.02 if self.options.lockstep else 1.5 * self.duration)
         progress = self.options.progress or (lambda flight: None)  # called on every pump, throttled inside
@@ -650,9 +682,12 @@ class Flight:
             raise SessionError(f"flight stopped: {loop.stop_reason}")
 
     def leave(self) -> None:
-        """`mission.on_complete`: hold, or land and wait for the disarm."""
+        """`mission.on_complete`: hold, or land and wait for the disarm; raise if the autopilot refuses."""
         session = self.session
-        self.left = leave_safe(session, self.mission.on_complete, self.modes, self.loop)
+        session.watchdog.disengage()  # our own mode change, and a landing, are no takeover or crash
+        target = self.modes["land" if self.mission.on_complete == "land" else "hold"]
+        session.set_mode(target)
+        self.left = f"switched to {target}"
         self.engaged = False
         session.on_state = self.neutral if self.options.lockstep else None
         self._phase(self.left)
@@ -675,8 +710,9 @@ class Flight:
         summary.update({
             "name": scn.name, "config": scn.path, "controller": scn.controller.type,
             "controller_rate_hz": scn.controller.rate_hz, "setpoint": self.setpoint, "autopilot": session.autopilot,
-            "model": params_dict(scn.model), "plant": params_dict(scn.plant), "outcome": self.outcome,
-            "left_vehicle": self.left,
+            "model": params_dict(scn.model), "plant": params_dict(scn.plant),
+            "outcome": {**self.outcome, "name": self.outcomes(self.exit_code).name, "exit_code": self.exit_code},
+            "left_vehicle": self.left, "watchdog": session.watchdog.as_dict(),
             "loop": loop.stats.as_dict() if loop is not None else None,
             "t0_autopilot_s": loop.t0 if loop is not None else None,  # the log's t = 0 on the autopilot's clock
             "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
