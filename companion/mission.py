@@ -154,11 +154,11 @@ def print_flight_end(flown: FlightResult) -> None:
     import sys
 
     from companion.metrics import print_key_metrics
-    from companion.progress import missed_periods_warning
+    from companion.progress import flight_warnings
 
     s = flown.metrics
-    if (warning := missed_periods_warning(s)) is not None:
-        print(f"companion: {warning}", file=sys.stderr)
+    for warning in flight_warnings(s):
+        print(f"companion: warning during the flight: {warning}", file=sys.stderr)
     ended = flown.outcome.name.lower() + (f": {flown.reason}" if flown.reason else "")
     print(f"\nflight {ended}; flown {s.get('flight_s', 0.0):.2f} s" +
           (f", vehicle {flown.left_vehicle}" if flown.left_vehicle else ""))

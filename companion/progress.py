@@ -17,7 +17,6 @@ import sys
 import time
 
 STYLES = ("auto", "tty", "plain", "off")
-MISSED_WARNING = 0.01  # the fraction of control periods missed beyond which a flight's end says so
 ERASE = "\r\x1b[K"  # carriage return, then erase to the end of the line
 
 
@@ -39,15 +38,10 @@ def resolve_style(style: str, stream) -> str:
     return "tty" if isatty is not None and isatty() else "plain"
 
 
-def missed_periods_warning(summary: dict) -> str | None:
-    """A warning when a flight missed more than `MISSED_WARNING` of its control periods (summary.json's
-    ``loop``: state sets that came more than 1.5 periods apart, in real time), else None."""
-    loop = summary.get("loop") or {}
-    steps, missed = loop.get("steps") or 0, loop.get("missed_periods") or 0
-    if steps and missed / steps > MISSED_WARNING:
-        return (f"warning: {100 * missed / steps:.1f} % of the control periods were missed ({missed} of {steps} "
-                f"steps came more than 1.5 periods after the one before): the loop did not keep its rate")
-    return None
+def flight_warnings(summary: dict) -> list[str]:
+    """The warnings the flight watchdog gave during a flight (summary.json's ``watchdog``), to repeat at its end:
+    missed periods beyond ``watchdog.missed_warn_fraction``, a degraded window, ...; the live ones scroll away."""
+    return list((summary.get("watchdog") or {}).get("warnings") or ())
 
 
 class _ErasingStream:

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
-from companion.progress import ERASE, FlightProgress, Progress, add_argument, missed_periods_warning
+from companion.progress import ERASE, FlightProgress, Progress, add_argument, flight_warnings
 
 
 class Clock:
@@ -139,8 +139,8 @@ def test_flight_progress_reads_the_loop_the_mode_and_the_last_logged_errors():
     assert "t    2.00 / 10 s ( 20 %)  LOITER" in out.getvalue().splitlines()[-1]
 
 
-def test_a_flight_that_missed_more_than_one_percent_of_its_periods_says_so():
-    assert missed_periods_warning({"loop": {"steps": 1000, "missed_periods": 10}}) is None  # 1 %: not more
-    warning = missed_periods_warning({"loop": {"steps": 1000, "missed_periods": 400}})
-    assert warning.startswith("warning: 40.0 % of the control periods were missed (400 of 1000")
-    assert missed_periods_warning({"loop": None}) is None and missed_periods_warning({}) is None
+def test_the_watchdogs_warnings_are_repeated_at_the_end_of_a_flight():
+    # The 1 % rule itself is the watchdog's (tests/test_watchdog.py); the end of a flight repeats what it said.
+    said = ["12.0 % of the control periods missed so far (120 of 1000; missed_warn_fraction = 0.01)"]
+    assert flight_warnings({"watchdog": {"verdict": None, "warnings": said}}) == said
+    assert flight_warnings({"watchdog": None}) == [] and flight_warnings({}) == []

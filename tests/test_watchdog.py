@@ -483,4 +483,4 @@ def test_e2e_actuator_setpoints_against_ardupilot_are_ignored(tmp_path):
     r, s = fly_demo(tmp_path, ["sitl.personality=ardupilot"], "--duration", "12", "--setpoint", "actuator")
     assert r.returncode == Outcome.SETPOINTS_IGNORED.exit_code, r.stderr
     assert s["outcome"]["name"] == "SETPOINTS_IGNORED" and "not supported by ArduPilot" in s["outcome"]["reason"]
-    assert s["left_vehicle"] == "switched to LOITER"  # mission.on_error
+    assert s["left_vehicle"] == "switched to BRAKE"  # mission.on_error: ArduPilot holds in BRAKE

@@ -478,7 +478,7 @@ class Flight:
 
     def _warn(self, text: str) -> None:
         say(f"warning: {text}")
-        self.tele.event(f"companion: warning: {text}", "warning")
+        self.tele.event(f"warning: {text}", "warning")
 
     def _on_event(self, text: str, severity: int) -> None:
         say(f"autopilot: {text}")

@@ -114,7 +114,7 @@ def _run(args, out: Path) -> int:
     from companion.ground import report
     from companion.metrics import print_key_metrics
     from companion.mission import Outcome, RunOptions, fly, print_flight_end
-    from companion.progress import FlightProgress, missed_periods_warning
+    from companion.progress import FlightProgress, flight_warnings
     from companion.studies import simulate
     from slungload.io.config import write_resolved
     from slungload.io.ports import free_udp_port
@@ -155,8 +155,8 @@ def _run(args, out: Path) -> int:
         print(f"companion demo: {what} (exit {flown.exit_code}); see {flown.paths.summary}, {out}/figures/ and "
               f"{out}/sitl.stderr.txt", file=sys.stderr)
         return flown.exit_code
-    if (warning := missed_periods_warning(flown.metrics)) is not None:
-        print(f"companion demo: {warning}", file=sys.stderr)
+    for warning in flight_warnings(flown.metrics):
+        print(f"companion demo: warning during the flight: {warning}", file=sys.stderr)
     report.render(out)
     offline = simulate.run(scn, duration=args.duration or scn.duration).summary
     s = flown.metrics
