@@ -201,6 +201,20 @@ def test_a_refusal_is_setpoints_ignored_once_a_heartbeat_shows_our_mode():
     assert isinstance(verdict(wd), SetpointsIgnored) and Outcome.SETPOINTS_IGNORED.exit_code == 9
 
 
+def test_a_refusal_of_another_stream_is_not_about_our_setpoints():
+    # On the ground in lockstep the companion keeps the clock running with actuator setpoints that ArduPilot
+    # refuses; the flight itself streams SET_ATTITUDE_TARGET.
+    wd = Watchdog(WatchdogSettings(), P, True, setpoint_message="SET_ATTITUDE_TARGET")
+    wd.on_statustext(mavlink.MAV_SEVERITY_NOTICE, "SET_ACTUATOR_CONTROL_TARGET is not supported by ArduPilot")
+    wd.engage("GUIDED")
+    wd.on_heartbeat("GUIDED", True, mavlink.MAV_STATE_ACTIVE)
+    wd.check()
+    assert not wd.tripped
+    wd.on_statustext(mavlink.MAV_SEVERITY_NOTICE, "SET_ATTITUDE_TARGET is not supported in GUIDED")
+    wd.on_heartbeat("GUIDED", True, mavlink.MAV_STATE_ACTIVE)
+    assert isinstance(verdict(wd), SetpointsIgnored)
+
+
 def test_setpoints_ignored_after_a_mode_change_is_a_takeover():
     wd, _ = watchdog()
     wd.engage("OFFBOARD")

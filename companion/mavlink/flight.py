@@ -49,6 +49,7 @@ from companion.mavlink.adapters import ADAPTERS, InnerLoopModel, SetpointAdapter
 from companion.mavlink.session import ACK_NAMES, MODES, LinkLost, Refused, Session, SessionError, Timeout
 from companion.mavlink.state import SOURCES
 from companion.mavlink.watchdog import Crashed, TakenOver, Verdict, Watchdog
+from companion.outcome import Outcome
 from companion.metrics import summarize
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
@@ -346,9 +347,8 @@ class Flight:
     summary in `summary`.
     """
 
-    def __init__(self, options, outcomes):
+    def __init__(self, options):
         self.options = options
-        self.outcomes = outcomes  # companion.mission.Outcome: exit code -> outcome name
         scn = self.scn = options.scenario
         self.ms = scn.settings["mavlink"]
         self.mission = scn.settings["mission"]
@@ -412,7 +412,8 @@ class Flight:
         # in the flight log anyway).
         self.tele = TelemetryPublisher(self.telemetry_config, pace=self.telemetry_config.resolved_pace(o.lockstep))
         watchdog = Watchdog(self.scn.config.watchdog, self.scn.model.as_array(), o.lockstep, warn=self._warn,
-                            link_counts=lambda: (link.stats.seq_lost, link.stats.rx_messages))
+                            link_counts=lambda: (link.stats.seq_lost, link.stats.rx_messages),
+                            setpoint_message=SETPOINT_MESSAGE[self.setpoint])
         self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll, watchdog=watchdog)
         self.tele.follow_status(lambda s=self.session: {"mode": s.mode, "armed": s.armed} if s.heartbeat else {})
         unpinned = None
@@ -711,7 +712,7 @@ class Flight:
             "name": scn.name, "config": scn.path, "controller": scn.controller.type,
             "controller_rate_hz": scn.controller.rate_hz, "setpoint": self.setpoint, "autopilot": session.autopilot,
             "model": params_dict(scn.model), "plant": params_dict(scn.plant),
-            "outcome": {**self.outcome, "name": self.outcomes(self.exit_code).name, "exit_code": self.exit_code},
+            "outcome": {**self.outcome, "name": Outcome(self.exit_code).name, "exit_code": self.exit_code},
             "left_vehicle": self.left, "watchdog": session.watchdog.as_dict(),
             "loop": loop.stats.as_dict() if loop is not None else None,
             "t0_autopilot_s": loop.t0 if loop is not None else None,  # the log's t = 0 on the autopilot's clock

@@ -39,7 +39,8 @@ UINT32_MS_HALF_S = 2 ** 31 * 1e-3  # a time_boot_ms that drops by more than half
 BACKWARDS_TOLERANCE_S = 0.5e-3  # the resolution of time_boot_ms
 RESPONSE_BLOCKS = 20  # the response window is judged in this many blocks (a few ms of delay or chatter average out)
 RESPONSE_CONFIDENCE = 4.0  # standard errors by which the fitted response gain must be below the bound
-SETPOINT_WORDS = ("setpoint", "set_actuator_control_target", "set_attitude_target", "actuator group")
+SETPOINT_MESSAGES = ("set_actuator_control_target", "set_attitude_target")
+SETPOINT_WORDS = ("setpoint", "actuator group") + SETPOINT_MESSAGES
 
 
 class Verdict(SessionError):
@@ -84,8 +85,12 @@ class Watchdog:
     controller's model parameters (`PhysicalParams.as_array()`); `warn(text)` reports a warning;
     `link_counts()` returns the link's (messages lost, messages received) so far."""
 
-    def __init__(self, settings, model_p, lockstep: bool, warn=lambda text: None, link_counts=lambda: (0, 0)):
+    def __init__(self, settings, model_p, lockstep: bool, warn=lambda text: None, link_counts=lambda: (0, 0),
+                 setpoint_message: str | None = None):
         self.s = settings
+        # The message the flight streams: a refusal naming another one is about another stream (on the ground
+        # in lockstep the companion keeps the clock running with setpoints that no mode there flies).
+        self.setpoint_message = setpoint_message.lower() if setpoint_message else None
         self.I_theta = float(model_p[P_I])
         self.l = float(model_p[P_L])
         self.lockstep = lockstep
@@ -160,10 +165,15 @@ class Watchdog:
             self.trip(Crashed(f"the autopilot says: {text}"))
         elif "failsafe" in low and severity <= mavlink.MAV_SEVERITY_WARNING:
             self.trip(AutopilotFailsafe(f"the autopilot says: {text}"))
-        elif any(w in low for w in SETPOINT_WORDS) and (self.engaged_mode is not None or "not supported" in low):
+        elif any(w in low for w in SETPOINT_WORDS) and (self.engaged_mode is not None or "not supported" in low) \
+                and not self._about_another_stream(low):
             # Before engaging, setpoints are ignored in the hold mode as they should be; "not supported" is
             # final in any mode.
             self._ignored = self._ignored or f"it says: {text}"
+
+    def _about_another_stream(self, low: str) -> bool:
+        named = [m for m in SETPOINT_MESSAGES if m in low]
+        return bool(named) and self.setpoint_message is not None and self.setpoint_message not in named
 
     # --- the state -----------------------------------------------------------------------------------------------
     def on_sample(self, source: str, t_ap: float, t_rx: float) -> None:
