@@ -199,7 +199,8 @@ def test_ctrl_c_ends_the_demo_interrupted_with_the_vehicle_safe_and_a_partial_re
     assert "interrupted" in stderr and "link lost" not in stderr, stderr
     assert not _alive(sitl_pids[0])  # stopped by the demo, after the flight's teardown
     s = json.loads((out / "summary.json").read_text())
-    assert s["outcome"] == {"result": "interrupted", "reason": sig.name} and s["left_vehicle"] == "switched to LOITER"
+    assert s["outcome"] == {"result": "interrupted", "reason": sig.name, "name": "INTERRUPTED", "exit_code": 130}
+    assert s["left_vehicle"] == "switched to LOITER"
     assert 2.9 < s["flight_s"] < 30
     status = json.loads((out / "sitl" / "status.json").read_text())  # the SITL at its exit: holding, airborne
     assert status["mode"] == "AUTO.LOITER" and status["armed"] and not status["crashed"] and not status["landed"]
@@ -237,7 +238,7 @@ def test_two_demos_at_once_write_and_report_their_own_run_directories(tmp_path):
         line, = [ln for ln in stdout.splitlines() if "run directory" in ln]
         run_dir = tmp_path / line.split("run directory ")[1].split(":")[0]
         assert run_dir.name.endswith(f"-{p.pid}")
-        assert json.loads((run_dir / "summary.json").read_text())["outcome"] == {"result": "ok"}
+        assert json.loads((run_dir / "summary.json").read_text())["outcome"]["name"] == "COMPLETED"
         printed.append(run_dir)
     assert sorted(printed) == dirs
 
