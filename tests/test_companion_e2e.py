@@ -191,11 +191,11 @@ def wait_mode(conn, wanted: str, timeout: float) -> float:
 
 
 @contextmanager
-def flying_in_real_time(run_dir: Path):
+def flying_in_real_time(run_dir: Path, sitl_extra=()):
     """A real-time SITL with a ground station on its second port, and a companion flying in OFFBOARD."""
     cfg = CONFIGS / "demo.toml"
     p1, p2 = free_udp_port(), free_udp_port()
-    with sitl(cfg, f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}", clock="realtime"):
+    with sitl(cfg, f"udpin:127.0.0.1:{p1}", f"udpin:127.0.0.1:{p2}", clock="realtime", extra=sitl_extra):
         station = gcs(p2)
         comp = companion("run", "--connect", f"udpout:127.0.0.1:{p1}", "--config", str(cfg), "--log",
                          str(run_dir), "--duration", "60", background=True)
@@ -208,7 +208,8 @@ def flying_in_real_time(run_dir: Path):
 
 
 def test_a_companion_killed_mid_flight_leaves_the_sitl_in_its_failsafe(tmp_path):
-    with flying_in_real_time(tmp_path) as (station, comp):
+    # The hold lasts 1 s instead of PX4's COM_FAIL_ACT_T = 5 s: what is checked is the order, hold then land.
+    with flying_in_real_time(tmp_path, ["--set", "sitl.failsafe.hold_before_land_s=1"]) as (station, comp):
         time.sleep(1.0)
         comp.send_signal(signal.SIGKILL)  # no goodbye: the setpoints just stop
         # The SITL holds after COM_OF_LOSS_T of silence, then lands. When, in autopilot time, is pinned
