@@ -19,12 +19,12 @@ numpy only.
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 
 import numpy as np
 
 from slungload import autopilot_loops as ap
+from slungload.errors import ConfigError
 from slungload.plant import clamp_inputs, rk4_steps
 from slungload.references import REF_F, REF_SIZE, REF_Z
 
@@ -285,9 +285,9 @@ def cmd_analyze(args) -> int:
 
     scn = config.load(args.config, args.controller, args.overrides)
     if not linearizable(scn):
-        print(f"companion: error: controller.{scn.controller.type} switches with sign() or super-twisting: it has "
-              f"no linearization; analyze a linear or boundary-layer law ({', '.join(LINEARIZABLE)})", file=sys.stderr)
-        return 2
+        raise ConfigError("controller.type", f"{scn.controller.type} switches with sign() or super-twisting: it has "
+                                             f"no linearization; analyze a linear or boundary-layer law "
+                                             f"({', '.join(LINEARIZABLE)})")
     print_analysis(analyze(scn))
     return 0
 
