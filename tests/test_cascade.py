@@ -170,4 +170,4 @@ def test_analyze_command_prints_the_margins_and_refuses_a_switching_law_in_one_l
     assert "loop broken at the plant torque" in ok.stdout and "largest command delay it tolerates: 9.0 ms" in ok.stdout
     bad = subprocess.run(run + ["paper"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
-    assert bad.stderr.strip().count("\n") == 0 and "controller.paper" in bad.stderr
+    assert bad.stderr.strip().count("\n") == 0 and "controller.type: paper" in bad.stderr
