@@ -8,6 +8,7 @@ fails the takeoff outside GUIDED, and descends in LOITER (the RC throttle stick 
 OFFBOARD only after 1 s of setpoint stream on the wall clock.
 """
 
+import json
 import math
 import os
 import re
@@ -419,3 +420,20 @@ def test_the_sitl_as_ardupilot_takes_off_in_guided_holds_in_brake_and_flies(tmp_
                                     "autopilot: Mode BRAKE", "GUIDED: flying", "switched to BRAKE")]
     assert order == sorted(order), err
     assert "Takeoff refused" not in err
+
+
+def test_a_verdict_found_in_the_last_messages_is_the_outcome_not_flown(tmp_path, monkeypatch):
+    # The verbs all returned, but the watchdog judged something in what it read last (a crash report while the
+    # hold was confirmed): the flight ends as that verdict, never as flown (exit 0).
+    from companion.mavlink import flight as flight_module
+    from companion.mavlink.watchdog import Crashed
+
+    fake = FakeAutopilot(kind="px4")
+    monkeypatch.setattr(flight_module, "open_link", lambda *a, **k: fake)
+    flight = Flight(RunOptions(connect="udpout:127.0.0.1:9", autopilot="px4", log_dir=tmp_path,
+                               scenario=load_scenario("transport", overrides={"telemetry.enabled": False})))
+    with flight.opened():
+        flight.session.watchdog.trip(Crashed("the autopilot says: Crash: tilt"))
+    assert flight.exit_code == Outcome.CRASHED.exit_code and "Crash: tilt" in flight.outcome["reason"]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outcome"]["name"] == "CRASHED"

@@ -430,6 +430,9 @@ class Flight:
         old_int = signal.signal(signal.SIGINT, _on_signal)
         try:
             yield self
+            # A verdict found in the last messages read (a crash report while the hold or land was confirmed)
+            # ends the flight as that, not as flown.
+            self.session.watchdog.check()
             self.outcome = {"result": "ok"}
             self.exit_code = 0
         except Interrupted as exc:
