@@ -61,7 +61,8 @@ class Autopilot:
         self.unix_at_boot_us = int(time.time() * 1e6)
         self.sensors = Sensors(s.noise, self.vehicle.rate_hz)
         self.state_msgs = StateMessages(self.vehicle.params.g)
-        self.streams = Streams(self.sessions, s.streams, s.streams_at_boot, self.stream_message, lambda: self.t_us)
+        self.streams = Streams(self.sessions, s.streams, s.streams_at_boot, self.stream_message, lambda: self.t_us,
+                               tick=self._tick_message if lockstep else None)
         self.params = Parameters(
             build_table(s, self.vehicle, self.px4, self.sysid, self.compid, self.counters, self.link_total,
                         self.streams.set_default_rate),
@@ -115,6 +116,9 @@ class Autopilot:
             return msg
         if key == "sys_status":
             return sensors.sys_status(self.vehicle, self.link_total, self.counters["wrong_target"])
+        return sensors.system_time(self.unix_at_boot_us, self.t_us)
+
+    def _tick_message(self):
         return sensors.system_time(self.unix_at_boot_us, self.t_us)
 
     def send_due(self) -> None:

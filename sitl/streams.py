@@ -5,6 +5,11 @@ per telemetry port.  `Streams` holds the rates at boot (``[sitl.streams]``,
 sent at boot only if ``streams_at_boot``), answers SET_MESSAGE_INTERVAL,
 GET_MESSAGE_INTERVAL and ArduPilot's REQUEST_DATA_STREAM, and after each step
 sends what is due: status first, the state set last, ending with PAYLOAD.
+
+In lockstep every step ends with SYSTEM_TIME on every link, due or not (`tick`): it is the lockstep clock,
+the message a companion answers with its one setpoint of that period.  The streams may then come at any
+rates and with any delay, and a period that delivers no state message still ends.  The system_time stream
+is that message in lockstep, so it is not also sent as a stream.
 """
 
 from __future__ import annotations
@@ -58,8 +63,9 @@ class Streams:
     """
 
     def __init__(self, sessions: list[Session], rates_hz: dict, at_boot: bool, message: Callable,
-                 now_us: Callable[[], int]):
+                 now_us: Callable[[], int], tick: Callable | None = None):
         self.sessions = sessions
+        self.tick = tick  # lockstep: the message that ends every step (SYSTEM_TIME); None in real time
         self.rates_hz = rates_hz  # [sitl.streams], the rate a stream returns to on "default" (interval 0)
         self.message = message
         self.now_us = now_us
@@ -79,6 +85,7 @@ class Streams:
     def send_due(self) -> None:
         """After a step: every stream due in autopilot time, status first, the state set last (PAYLOAD ends it)."""
         t = self.now_us()
+        tick = self.tick() if self.tick is not None else None
         for sess in self.sessions:
             due = []
             iv = sess.interval_us
@@ -86,9 +93,13 @@ class Streams:
             for k in STREAM_ORDER:
                 i = iv[k]
                 if i and t >= nd[k]:
-                    due.append(self.message(k))
                     n = nd[k] + i
                     nd[k] = n if n > t else t + i
+                    if tick is not None and k == "system_time":
+                        continue  # the tick below is this stream's message
+                    due.append(self.message(k))
+            if tick is not None:
+                due.append(tick)
             if due:
                 sess.link.send_all(due)
 
@@ -96,6 +107,8 @@ class Streams:
         """The current state set of every streamed state message (the lockstep keep-alive), whether due or not."""
         for sess in self.sessions:
             msgs = [state_msgs[k] for k in STATE_STREAMS if sess.interval_us[k]]
+            if self.tick is not None:
+                msgs.append(self.tick())
             if msgs:
                 sess.link.send_all(msgs)
 
