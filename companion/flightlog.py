@@ -4,7 +4,10 @@ The loop only appends floats into preallocated chunks (no file I/O, no
 logging calls, no allocation but one chunk every `CHUNK` rows); everything is
 written to disk when the run ends, on every exit path.  Columns are the
 offline simulator's (companion.metrics.LOG_COLUMNS) plus the receive-to-send
-latency and the loop period.
+latency, the loop period, the age of each state source at the step (autopilot time: the step's event
+minus the sample's timestamp), how far the predictor carried the state (0 without one), and an
+attitude-level controller's pitch setpoint and rate feedforward [rad, rad/s] (its `tau` is NaN: the
+torque is the autopilot's; both NaN for a torque-level one).
 """
 
 from __future__ import annotations
@@ -13,7 +16,8 @@ import numpy as np
 
 from companion.metrics import LOG_COLUMNS
 
-FLIGHT_COLUMNS = LOG_COLUMNS + ("latency_s", "loop_period_s")
+FLIGHT_COLUMNS = LOG_COLUMNS + ("latency_s", "loop_period_s", "age_position_s", "age_attitude_s",
+                                "age_payload_s", "horizon_s", "theta_sp", "q_sp")
 CHUNK = 8192
 
 

@@ -75,8 +75,9 @@ def print_key_metrics(s: dict) -> None:
     print(f"  e_z rms  before {mm('e_z_rms_before_m')} mm   after {mm('e_z_rms_after_m')} mm")
     if s.get("alpha_max_abs_rad") is not None:
         print(f"  max |alpha| {s['alpha_max_abs_rad']:.4f} rad   max |theta| {s['theta_max_abs_rad']:.4f} rad")
+        tau = "n/a (attitude setpoints)" if s.get("tau_max_abs_Nm") is None else f"{s['tau_max_abs_Nm']:.4f} N m"
         print(f"  u1 in [{s['u1_min_N']:.2f}, {s['u1_max_N']:.2f}] N, total variation "
-              f"{s['u1_total_variation_N_per_s']:.1f} N/s;  max |tau| {s['tau_max_abs_Nm']:.4f} N m")
+              f"{s['u1_total_variation_N_per_s']:.1f} N/s;  max |tau| {tau}")
     if s.get("real_time_factor"):
         backend = f" ({s['backend']})" if s.get("backend") else ""
         print(f"  wall {s['wall_time_s']:.3f} s, {s['real_time_factor']:.0f}x real time{backend}")

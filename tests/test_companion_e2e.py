@@ -90,13 +90,15 @@ def test_lockstep_flight_matches_the_offline_simulator(tmp_path, name, placement
 
 
 ARDUPILOT = '\n[sitl.hold]\nguid_options = 8\n'
+# No autopilot reports its rate loop's bandwidth: the companion is told it (the SITL's rate loop).
+RATE_LOOP = '\n[mavlink]\nrate_loop_bandwidth = 40.0\n'
 
 
 @pytest.mark.parametrize("setpoint,personality", [("actuator", "px4"), ("rates", "px4"), ("attitude", "px4"),
                                                   ("rates", "ardupilot"), ("attitude", "ardupilot")])
 def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp_path, setpoint, personality):
     cfg = config_with(tmp_path, "demo", f'[sitl]\npersonality = "{personality}"\n'
-                      + (ARDUPILOT if personality == "ardupilot" else ""))
+                      + (ARDUPILOT if personality == "ardupilot" else "") + RATE_LOOP)
     r = fly(cfg, tmp_path / "run", "--setpoint", setpoint, "--duration", "12")
     assert r.returncode == 0, r.stderr
     s = summary(tmp_path / "run")
@@ -109,7 +111,7 @@ def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp
 
 
 def test_ardupilot_without_thrust_option_is_refused(tmp_path):
-    cfg = config_with(tmp_path, "demo", '[sitl]\npersonality = "ardupilot"\n')
+    cfg = config_with(tmp_path, "demo", '[sitl]\npersonality = "ardupilot"\n' + RATE_LOOP)
     r = fly(cfg, tmp_path / "run", "--setpoint", "rates", "--duration", "2")
     assert r.returncode == 1
     assert "GUID_OPTIONS" in r.stderr and "Traceback" not in r.stderr
@@ -315,8 +317,20 @@ def test_the_run_and_demo_parsers_load_without_the_flight_runtime():
     assert r.stdout.strip() == "[]"
 
 
-def test_the_cascade_is_refused_over_mavlink_until_an_adapter_flies_it(tmp_path):
-    r = companion("run", "--connect", "udpout:127.0.0.1:9", "--config", "cascade", "--log", str(tmp_path / "r"),
-                  timeout=60)
-    assert r.returncode == 2 and "controller.type" in r.stderr and "offline" in r.stderr
+def test_the_cascade_is_refused_with_actuator_setpoints(tmp_path):
+    r = companion("run", "--connect", "udpout:127.0.0.1:9", "--config", "cascade", "--setpoint", "actuator",
+                  "--log", str(tmp_path / "r"), timeout=60)
+    assert r.returncode == 2 and "mavlink.setpoint" in r.stderr and "attitude" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("setpoint", ["attitude", "rates"])
+def test_the_cascade_flies_through_the_autopilots_loops(tmp_path, setpoint):
+    r = fly(CONFIGS / "cascade.toml", tmp_path, "--setpoint", setpoint, "--duration", "8")
+    assert r.returncode == 0, r.stderr
+    s = summary(tmp_path)
+    assert s["controller"] == "cascade" and s["outcome"]["name"] == "COMPLETED"
+    assert s["e_F_rms_before_m"] < 1e-3, s["e_F_rms_before_m"]
+    assert s["tau_max_abs_Nm"] is None  # the torque is the autopilot's
+    log = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)
+    assert np.all(np.abs(log["theta_sp"]) < 0.1) and np.all(np.isfinite(log["q_sp"]))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.controllers.base import OUT_Q_SP, OUT_SIZE, OUT_THETA_SP, OUT_U1
 from companion.flightlog import CHUNK, FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
 from companion.mavlink.adapters import (
@@ -39,23 +40,42 @@ def state_messages(state, t_ms):
     ]
 
 
-def test_assembler_builds_the_paper_state_from_a_set():
+def test_assembler_fuses_sources_that_come_at_their_own_times():
+    # Real time: a step on each new attitude sample; position (50 Hz) and payload sampled earlier are carried to
+    # the newest sample's time along their own rates, and their ages reported.
     a = StateAssembler(max_age_s=0.05)
-    for i, msg in enumerate(state_messages(STATE, 1234)):
-        assert not a.has_new_set()
-        a.on_message(roundtrip(msg), t_rx=10.0 + i * 1e-4)
-    assert a.has_new_set()
-    t_ap, t_rx, s = a.take()
-    assert t_ap == pytest.approx(1.234) and t_rx == pytest.approx(10.0002)
-    np.testing.assert_allclose(s, STATE, rtol=1e-6)  # float32 on the wire
-    assert not a.has_new_set()  # used once
-    # A set whose sources disagree in time is not a set.
-    msgs = state_messages(STATE, 1236)
-    for msg in msgs[:2]:
-        a.on_message(roundtrip(msg), 11.0)
-    assert not a.has_new_set()
-    a.on_message(roundtrip(msgs[2]), 11.0)
-    assert a.has_new_set()
+    pos, att, pay = state_messages(STATE, 1000)
+    a.on_message(roundtrip(pos), t_rx=10.0)
+    a.on_message(roundtrip(MAV.debug_vect_encode(b"PAYLOAD", 1_002_000, pay.x, pay.y, math.nan)), t_rx=10.002)
+    assert not a.has_new_step()  # no attitude yet
+    a.on_message(roundtrip(MAV.attitude_encode(1004, 0.0, att.pitch, 0.0, 0.0, att.pitchspeed, 0.0)), t_rx=10.004)
+    assert a.has_new_step()
+    t, t_rx, s, ages = a.take()
+    assert (t, t_rx) == (pytest.approx(1.004), 10.004)
+    assert ages == pytest.approx((1.004, 0.004, 0.0, 0.002))
+    expect = STATE.copy()
+    expect[0] += STATE[1] * 0.004  # x + xd age
+    expect[2] += STATE[3] * 0.004
+    expect[6] += STATE[7] * 0.002  # alpha + alphad age
+    np.testing.assert_allclose(s, expect, rtol=1e-6)  # float32 on the wire
+    assert not a.has_new_step()  # used once
+    a.on_message(roundtrip(pos), 10.005)  # a position sample alone calls for no step
+    assert not a.has_new_step()
+
+
+def test_assembler_steps_on_the_lockstep_clock_and_answers_every_tick():
+    a = StateAssembler(lockstep=True)
+    tick = MAV.system_time_encode(0, 1234)
+    a.on_message(roundtrip(tick), 1.0)
+    assert a.has_new_step()
+    assert a.take()[2] is None  # incomplete, but the tick is to be answered
+    for msg in state_messages(STATE, 1230):  # delayed by 4 ms
+        a.on_message(roundtrip(msg), 1.1)
+    assert not a.has_new_step()  # samples are no tick
+    a.on_message(roundtrip(MAV.system_time_encode(0, 1236)), 1.2)
+    t, _, s, ages = a.take()
+    assert t == pytest.approx(1.236) and ages == pytest.approx((1.230, 0.006, 0.006, 0.006))
+    np.testing.assert_allclose(s, STATE, rtol=1e-6)  # all sampled at once: nothing to carry
 
 
 def test_assembler_tracks_staleness_and_refuses_nonfinite():
@@ -80,7 +100,7 @@ def test_assembler_takes_the_attitude_quaternion():
 
 
 def test_actuator_adapter_normalizes_with_the_frd_sign():
-    msg = roundtrip(ActuatorAdapter(MAV, 1, 1, NORM).build(1500, 6.86, 0.25, STATE))
+    msg = roundtrip(ActuatorAdapter(MAV, 1, 1, NORM).build_torque(1500, 6.86, 0.25, STATE))
     assert msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and msg.group_mlx == 0
     assert msg.controls[CH_THROTTLE] == pytest.approx(0.343)
     assert msg.controls[CH_PITCH] == pytest.approx(-0.25)  # nose-down paper torque: negative FRD pitch moment
@@ -90,7 +110,7 @@ def test_actuator_adapter_normalizes_with_the_frd_sign():
 def test_rates_adapter_inverts_the_rate_loop():
     ad = RatesAdapter(MAV, 1, 1, NORM, INNER)
     tau = 0.04
-    msg = roundtrip(ad.build(1500, 7.0, tau, STATE))
+    msg = roundtrip(ad.build_torque(1500, 7.0, tau, STATE))
     assert msg.type_mask == IGNORE_ATTITUDE
     thd_cmd = frames.thetad_from_body_rate(msg.body_pitch_rate)
     # The modelled autopilot produces tau = I w_r (q_cmd - q): exactly the controller's torque.
@@ -103,7 +123,7 @@ def test_rates_adapter_inverts_the_rate_loop():
 def test_attitude_adapter_inverts_the_cascade():
     ad = AttitudeAdapter(MAV, 1, 1, NORM, INNER)
     tau, ff = 0.02, 0.1
-    msg = roundtrip(ad.build(1500, 7.0, tau, STATE, thetad_ff=ff))
+    msg = roundtrip(ad.build_torque(1500, 7.0, tau, STATE, thetad_ff=ff))
     theta_cmd = frames.theta_from_pitch(frames.pitch_from_quaternion(msg.q))
     # cascade: q_cmd = w_a (theta_cmd - theta) + q_ff ; tau = I w_r (q_cmd - q)   (paper frame)
     qcmd = INNER.attitude_bandwidth * (theta_cmd - STATE[4]) + ff
@@ -116,7 +136,25 @@ def test_adapters_refuse_bad_setpoints(u1, tau):
     for ad in (ActuatorAdapter(MAV, 1, 1, NORM), RatesAdapter(MAV, 1, 1, NORM, INNER),
                AttitudeAdapter(MAV, 1, 1, NORM, INNER)):
         with pytest.raises(SetpointError):
-            ad.build(0, u1, tau, STATE)
+            ad.build_torque(0, u1, tau, STATE)
+
+
+def test_attitude_level_commands_are_sent_as_they_are():
+    out = np.zeros(OUT_SIZE)
+    out[OUT_U1], out[OUT_THETA_SP], out[OUT_Q_SP] = 7.0, 0.1, -0.2
+    att = roundtrip(AttitudeAdapter(MAV, 1, 1, NORM, INNER, attitude_level=True).build(1500, out, STATE))
+    assert frames.theta_from_pitch(frames.pitch_from_quaternion(att.q)) == pytest.approx(0.1, rel=1e-6)
+    assert frames.thetad_from_body_rate(att.body_pitch_rate) == pytest.approx(-0.2, rel=1e-6)
+    assert att.thrust == pytest.approx(0.35)
+    # rates: the companion closes the attitude loop the autopilot would have, with the autopilot's gain.
+    rate = roundtrip(RatesAdapter(MAV, 1, 1, NORM, INNER, attitude_level=True).build(1500, out, STATE))
+    expect = INNER.attitude_bandwidth * (0.1 - STATE[4]) - 0.2
+    assert frames.thetad_from_body_rate(rate.body_pitch_rate) == pytest.approx(expect, rel=1e-6)
+    with pytest.raises(ValueError, match="carries torque"):
+        ActuatorAdapter(MAV, 1, 1, NORM, attitude_level=True)
+    out[OUT_THETA_SP] = 2.0  # beyond any tilt a multicopter flies
+    with pytest.raises(SetpointError, match="pitch"):
+        AttitudeAdapter(MAV, 1, 1, NORM, INNER, attitude_level=True).build(1500, out, STATE)
 
 
 def test_link_budget():

@@ -2,8 +2,12 @@
 
 One adapter per interface (docs/mavlink.md lists which autopilot versions take which):
 
+A controller's output is either torque-level (``OUT_U1``, ``OUT_TAU``: paper, improved, lqr) or
+attitude-level (``OUT_U1``, ``OUT_THETA_SP``, ``OUT_Q_SP``: the cascade, which real autopilots' loops
+carry, docs/control-design.md).  An adapter is built for one of the two (`attitude_level`):
+
 * ``actuator`` -- SET_ACTUATOR_CONTROL_TARGET group 0, normalized pitch moment and thrust
-  (the SITL; PX4 up to v1.13 in OFFBOARD).
+  (the SITL; PX4 up to v1.13 in OFFBOARD).  Torque-level only.
 * ``rates``    -- SET_ATTITUDE_TARGET with body rates + thrust (PX4 of any version in OFFBOARD;
   ArduPilot GUIDED with GUID_OPTIONS bit 3, thrust as thrust).  The autopilot turns a rate
   command into torque with its rate loop ``tau = I_theta w_r (q_cmd - q)``; inverting that
@@ -13,6 +17,10 @@ One adapter per interface (docs/mavlink.md lists which autopilot versions take w
   autopilot's cascade ``q_cmd = w_a (theta_cmd - theta) + q_ff``, the rate feedforward is the
   flat reference's pitch rate and the attitude is chosen so the cascade asks for the
   controller's torque.
+
+Attitude-level commands are sent as they are, nothing inverted: ``attitude`` sends the pitch setpoint with
+its rate feedforward; ``rates`` closes the attitude loop the autopilot would have closed, ``q_cmd = w_a
+(theta_sp - theta) + q_ff`` with the autopilot's own attitude gain ``w_a``.
 
 Every adapter refuses to build a setpoint from non-finite or out-of-range values
 (`SetpointError`): the loop then sends nothing rather than something wrong
@@ -27,6 +35,8 @@ from dataclasses import dataclass
 from slungload import frames
 from slungload.io.dialect import mavlink
 from slungload.contract import ACTUATOR_GROUP, CH_PITCH, CH_THROTTLE, Normalization
+
+from companion.controllers.base import OUT_Q_SP, OUT_TAU, OUT_THETA_SP, OUT_U1
 
 # SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK).
 IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE = 1, 2, 4
@@ -58,17 +68,32 @@ def _check(name: str, value: float, lo: float, hi: float) -> float:
 
 class SetpointAdapter:
     name = "adapter"
+    carries_attitude = True  # can send attitude-level commands
 
     def __init__(self, mav, target_system: int, target_component: int, norm: Normalization,
-                 inner: InnerLoopModel | None = None):
+                 inner: InnerLoopModel | None = None, attitude_level: bool = False):
         self.mav = mav  # a pymavlink MAVLink instance (encoder)
         self.target_system = target_system
         self.target_component = target_component
         self.norm = norm
         self.inner = inner
+        self.attitude_level = attitude_level
+        if attitude_level and not self.carries_attitude:
+            raise ValueError(f"the {self.name} setpoint carries torque, not an attitude")
 
-    def build(self, t_boot_ms: int, u1: float, tau: float, state, thetad_ff: float = 0.0):
-        """The setpoint message for thrust `u1` [N] and torque `tau` [N m] at `state` (paper frame)."""
+    def build(self, t_boot_ms: int, out, state, thetad_ff: float = 0.0):
+        """The setpoint message for the controller output `out` (OUT_* layout) at `state` (paper frame)."""
+        if self.attitude_level:
+            return self.build_attitude(t_boot_ms, float(out[OUT_U1]), float(out[OUT_THETA_SP]),
+                                       float(out[OUT_Q_SP]), state)
+        return self.build_torque(t_boot_ms, float(out[OUT_U1]), float(out[OUT_TAU]), state, thetad_ff)
+
+    def build_torque(self, t_boot_ms: int, u1: float, tau: float, state, thetad_ff: float = 0.0):
+        """Thrust `u1` [N] and torque `tau` [N m]; `thetad_ff` the reference's pitch rate [rad/s]."""
+        raise NotImplementedError
+
+    def build_attitude(self, t_boot_ms: int, u1: float, theta_sp: float, q_ff: float, state):
+        """Thrust `u1` [N], pitch setpoint `theta_sp` [rad] and its rate feedforward `q_ff` [rad/s]."""
         raise NotImplementedError
 
     def _throttle(self, u1: float) -> float:
@@ -78,8 +103,9 @@ class SetpointAdapter:
 
 class ActuatorAdapter(SetpointAdapter):
     name = "actuator"
+    carries_attitude = False
 
-    def build(self, t_boot_ms, u1, tau, state, thetad_ff=0.0):
+    def build_torque(self, t_boot_ms, u1, tau, state, thetad_ff=0.0):
         _check("torque tau", tau, -self.norm.tau_max * (1 + 1e-9), self.norm.tau_max * (1 + 1e-9))
         controls = [0.0] * 8
         controls[CH_PITCH] = _check("pitch control", self.norm.pitch_control(tau), -1.0, 1.0)
@@ -96,13 +122,20 @@ class RatesAdapter(SetpointAdapter):
         """Paper-frame pitch-rate command that makes the modelled rate loop produce `tau`."""
         return thetad + tau / (self.inner.I_theta * self.inner.rate_bandwidth)
 
-    def build(self, t_boot_ms, u1, tau, state, thetad_ff=0.0):
+    def build_torque(self, t_boot_ms, u1, tau, state, thetad_ff=0.0):
         _check("torque tau", tau, -1e3, 1e3)
-        thd_cmd = _check("pitch rate command", self.pitch_rate_command(tau, float(state[5])), -MAX_RATE, MAX_RATE)
-        q = frames.body_rate_from_thetad(thd_cmd)
-        mask = IGNORE_ATTITUDE
-        return self.mav.set_attitude_target_encode(int(t_boot_ms), self.target_system, self.target_component, mask,
-                                                   [1.0, 0.0, 0.0, 0.0], 0.0, q, 0.0, self._throttle(u1))
+        return self._rate(t_boot_ms, u1, self.pitch_rate_command(tau, float(state[5])))
+
+    def build_attitude(self, t_boot_ms, u1, theta_sp, q_ff, state):
+        _check("pitch setpoint", theta_sp, -MAX_TILT, MAX_TILT)
+        _check("rate feedforward", q_ff, -MAX_RATE, MAX_RATE)
+        return self._rate(t_boot_ms, u1, self.inner.attitude_bandwidth * (theta_sp - float(state[4])) + q_ff)
+
+    def _rate(self, t_boot_ms, u1, thd_cmd):
+        q = frames.body_rate_from_thetad(_check("pitch rate command", thd_cmd, -MAX_RATE, MAX_RATE))
+        return self.mav.set_attitude_target_encode(int(t_boot_ms), self.target_system, self.target_component,
+                                                   IGNORE_ATTITUDE, [1.0, 0.0, 0.0, 0.0], 0.0, q, 0.0,
+                                                   self._throttle(u1))
 
 
 class AttitudeAdapter(SetpointAdapter):
@@ -113,14 +146,17 @@ class AttitudeAdapter(SetpointAdapter):
         q_needed = thetad + tau / (self.inner.I_theta * self.inner.rate_bandwidth)
         return theta + (q_needed - thetad_ff) / self.inner.attitude_bandwidth
 
-    def build(self, t_boot_ms, u1, tau, state, thetad_ff=0.0):
+    def build_torque(self, t_boot_ms, u1, tau, state, thetad_ff=0.0):
         _check("torque tau", tau, -1e3, 1e3)
-        _check("rate feedforward", thetad_ff, -MAX_RATE, MAX_RATE)
-        th_cmd = _check("pitch command", self.attitude_command(tau, float(state[4]), float(state[5]), thetad_ff),
-                        -MAX_TILT, MAX_TILT)
-        q = frames.quaternion_from_pitch(frames.pitch_from_theta(th_cmd))
+        th_cmd = self.attitude_command(tau, float(state[4]), float(state[5]), thetad_ff)
+        return self.build_attitude(t_boot_ms, u1, th_cmd, thetad_ff, state)
+
+    def build_attitude(self, t_boot_ms, u1, theta_sp, q_ff, state):
+        _check("rate feedforward", q_ff, -MAX_RATE, MAX_RATE)
+        q = frames.quaternion_from_pitch(frames.pitch_from_theta(_check("pitch command", theta_sp, -MAX_TILT,
+                                                                        MAX_TILT)))
         return self.mav.set_attitude_target_encode(int(t_boot_ms), self.target_system, self.target_component, 0,
-                                                   list(q), 0.0, frames.body_rate_from_thetad(thetad_ff), 0.0,
+                                                   list(q), 0.0, frames.body_rate_from_thetad(q_ff), 0.0,
                                                    self._throttle(u1))
 
 

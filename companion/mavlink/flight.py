@@ -42,15 +42,20 @@ from slungload.io.link import open_link
 from slungload.io.tlog import TlogWriter
 from slungload.references import REF_F, REF_Z, GridReference
 
-from companion.controllers.base import OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, OUT_TAU, OUT_U1, Controller, command_from
+from companion.controllers.base import (
+    OUT_EF, OUT_EZ, OUT_Q_SP, OUT_S, OUT_SIGMA, OUT_SIZE, OUT_TAU, OUT_THETA_SP, OUT_U1, Controller, command_from,
+)
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
-from companion.mavlink.adapters import ADAPTERS, InnerLoopModel, SetpointAdapter, SetpointError
+from companion.estimation.predictor import Predictor
+from companion.mavlink.adapters import (
+    ADAPTERS, IGNORE_ATTITUDE, IGNORE_THROTTLE, InnerLoopModel, SetpointAdapter, SetpointError,
+)
 from companion.mavlink.session import ACK_NAMES, MODES, LinkLost, Refused, Session, SessionError, Timeout
 from companion.mavlink.state import SOURCES
 from companion.mavlink.watchdog import Crashed, TakenOver, Verdict, Watchdog
 from companion.outcome import Outcome
-from companion.metrics import summarize
+from companion.metrics import LOG_COLUMNS, summarize
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
 
@@ -67,7 +72,6 @@ SETPOINT_MESSAGE = {"actuator": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATT
                     "attitude": "SET_ATTITUDE_TARGET"}
 # Attitude-loop gain parameters [1/s]: for a P attitude loop this is its bandwidth.
 ATTITUDE_GAIN_PARAM = {"px4": "MC_PITCH_P", "ardupilot": "ATC_ANG_PIT_P"}
-RATE_BANDWIDTH_PARAM = "SIM_RATE_BW"  # the SITL's rate-loop bandwidth (real autopilots: set mavlink.rate_loop_bandwidth)
 
 
 @dataclass
@@ -79,11 +83,16 @@ class LoopStats:
     overruns: int = 0  # receive-to-send latency above one period
     missed: int = 0  # state sets arriving more than 1.5 periods apart (real time)
     latencies: list = field(default_factory=list)
+    ages: list = field(default_factory=list)  # the oldest source's age at each step [s, autopilot time]
+    horizons: list = field(default_factory=list)  # how far the predictor carried the state [s]
 
     def as_dict(self) -> dict:
         lat = np.array(self.latencies) if self.latencies else np.array([np.nan])
         pct = lambda q: float(np.percentile(lat, q)) if self.latencies else None  # noqa: E731
-        return {"steps": self.steps, "skipped_stale": self.skipped_stale, "skipped_nonfinite": self.skipped_nonfinite,
+        pct_of = lambda v, q: float(np.percentile(v, q)) if v else None  # noqa: E731
+        return {"state_age_p50_s": pct_of(self.ages, 50), "state_age_p90_s": pct_of(self.ages, 90),
+                "state_age_max_s": max(self.ages) if self.ages else None,
+                "prediction_horizon_p50_s": pct_of(self.horizons, 50),"steps": self.steps, "skipped_stale": self.skipped_stale, "skipped_nonfinite": self.skipped_nonfinite,
                 "refused_setpoints": self.refused_setpoints, "overruns": self.overruns, "missed_periods": self.missed,
                 "overrun_fraction": self.overruns / self.steps if self.steps else None,
                 "latency_p50_s": pct(50), "latency_p90_s": pct(90), "latency_p99_s": pct(99),
@@ -94,8 +103,10 @@ class FlightLoop:
     """The control step: state -> controller -> setpoint, logged; t = 0 at the first state after engagement."""
 
     def __init__(self, session: Session, controller: Controller, reference, adapter: SetpointAdapter,
-                 model_p: np.ndarray, lockstep: bool, log: FlightLog, telemetry=None, clock=time.monotonic):
+                 model_p: np.ndarray, lockstep: bool, log: FlightLog, telemetry=None, clock=time.monotonic,
+                 predictor: Predictor | None = None):
         self.session = session
+        self.predictor = predictor
         self.controller = controller
         self.reference = reference
         self.adapter = adapter
@@ -133,7 +144,7 @@ class FlightLoop:
                 return True
         return self.t >= self.duration - 0.5 * self.period
 
-    def __call__(self, t_ap: float, t_rx: float, state: np.ndarray) -> None:
+    def __call__(self, t_ap: float, t_rx: float, state: np.ndarray | None, ages: tuple = ()) -> None:
         if self.t0 is None:
             self.t0 = t_ap
             self.wall_start = self.clock()
@@ -145,26 +156,39 @@ class FlightLoop:
             self.stats.skipped_stale += 1
             self.stop_reason = "stale state"
             return
-        if not math.isfinite(float(state.sum())):  # a nan or inf anywhere makes the sum non-finite
+        if state is None or not math.isfinite(float(state.sum())):  # a nan or inf makes the sum non-finite
             self.stats.skipped_nonfinite += 1
-            self.stop_reason = "non-finite state"
+            self.stop_reason = "non-finite state" if state is not None else "incomplete state"
             return
         wd.on_state(t_ap, state)
         if wd.tripped:
             self.stop_reason = str(wd.verdict)
             return
-        ref = self.reference.sample(t)
-        out = self.controller.compute(t, state, ref)
-        u1, tau = float(out[OUT_U1]), float(out[OUT_TAU])
-        wd.on_command(t_ap, float(state[5]), tau)
+        t_f = ages[0] if ages else t_ap
+        pred = self.predictor
+        if pred is not None:
+            # The setpoint computed now acts `delay` from now: the state and the reference then.
+            t_act = t_ap + pred.delay_s
+            state = pred.predict(state, t_f, t_act)
+            t_ctrl = t_act - self.t0
+        else:
+            t_act, t_ctrl = t_f, t
+        ref = self.reference.sample(t_ctrl)
+        out = self.controller.compute(t_ctrl, state, ref)
+        attitude_level = self.adapter.attitude_level
+        u1, tau = float(out[OUT_U1]), NAN if attitude_level else float(out[OUT_TAU])
+        if not attitude_level:
+            wd.on_command(t_ap, float(state[5]), tau)  # the response check judges torque-level commands
         flatness.state_from_flag(ref[REF_F:REF_F + 6], ref[REF_Z], ref[REF_Z + 1], self.p, self._xref)
         try:
-            msg = self.adapter.build(int(round(t_ap * 1000)), u1, tau, state, thetad_ff=float(self._xref[5]))
+            msg = self.adapter.build(int(round(t_ap * 1000)), out, state, thetad_ff=float(self._xref[5]))
         except SetpointError as exc:
             self.stats.refused_setpoints += 1
             self.stop_reason = f"setpoint refused: {exc}"
             return
         self.session.send(msg)
+        if pred is not None:
+            pred.record(t_ap, u1, tau, float(out[OUT_THETA_SP]), float(out[OUT_Q_SP]))
         t_sent = self.clock()
         latency = t_sent - t_rx
         period = t_rx - self.last_rx if self.last_rx is not None else NAN
@@ -172,6 +196,9 @@ class FlightLoop:
         st = self.stats
         st.steps += 1
         st.latencies.append(latency)
+        if ages:
+            st.ages.append(max(ages[1:]))
+        st.horizons.append(t_act - t_f)
         if latency > self.period:
             st.overruns += 1
         missed = int(round(period / self.period)) - 1 if not self.lockstep and period > 1.5 * self.period else 0
@@ -182,13 +209,18 @@ class FlightLoop:
             self.wall_end = t_sent
         e_F = float(out[OUT_EF])
         self.log.append((t, *state.tolist(), u1, tau, NAN, NAN, NAN, ref[REF_F] + e_F, ref[REF_F], ref[REF_Z],
-                         e_F, float(out[OUT_EZ]), float(out[OUT_S]), float(out[OUT_SIGMA]), latency, period))
+                         e_F, float(out[OUT_EZ]), float(out[OUT_S]), float(out[OUT_SIGMA]), latency, period,
+                         *(ages[1:] if ages else (NAN, NAN, NAN)), t_act - t_f,
+                         *((float(out[OUT_THETA_SP]), float(out[OUT_Q_SP])) if attitude_level else (NAN, NAN))))
         if self.telemetry is not None:
             self.telemetry.publish_step(t, state, ref, command_from(out), LoopTiming(period, latency, st.overruns))
 
 
+LEVEL = np.zeros(8)  # the state a neutral setpoint assumes before any is known
+
+
 class Neutral:
-    """A harmless setpoint per state set: hover thrust, no torque (pre-roll, and the lockstep clock between phases).
+    """A harmless setpoint per state set: hover thrust, no torque or level (pre-roll, the lockstep clock).
 
     It times its stream as the autopilot sees it: on the autopilot clock in lockstep (each setpoint is a period);
     in real time on the wall clock (the session's), since a backlog of state sets carries seconds of autopilot
@@ -198,17 +230,20 @@ class Neutral:
     def __init__(self, session: Session, adapter: SetpointAdapter, hover_thrust: float, lockstep: bool):
         self.session = session
         self.adapter = adapter
-        self.hover_thrust = hover_thrust
+        self._out = np.zeros(OUT_SIZE)  # hover thrust; no torque, or level with no rate
+        self._out[OUT_U1] = hover_thrust
         self.lockstep = lockstep
         self.sent = 0
         self.first: float | None = None  # when the stream started and when its last setpoint left
         self.last: float | None = None
 
-    def __call__(self, t_ap, t_rx, state):
+    def __call__(self, t_ap, t_rx, state, ages=()):
+        if state is None:
+            state = LEVEL  # lockstep before the state is complete: every tick is answered
         if not math.isfinite(float(state.sum())):
             return
         try:
-            msg = self.adapter.build(int(round(t_ap * 1000)), self.hover_thrust, 0.0, state)
+            msg = self.adapter.build(int(round(t_ap * 1000)), self._out, state)
         except SetpointError:
             return
         self.session.send(msg)
@@ -300,19 +335,28 @@ def leave_safe(session: Session, action: str, modes: dict, keep_streaming) -> st
         return f"could not switch to {target}: {exc}"
 
 
-def inner_loop_model(session: Session, scn, ms) -> InnerLoopModel:
+def inner_loop_model(session: Session, scn, ms, need_rate: bool) -> InnerLoopModel:
+    """The autopilot's loops as the companion models them: the attitude gain from the config or the autopilot's
+    parameter; the rate-loop bandwidth, which no autopilot reports, from the config (when `need_rate`)."""
     att = ms.attitude_loop_bandwidth or session.read_param(ATTITUDE_GAIN_PARAM.get(session.autopilot, "")) or 0.0
-    rate = ms.rate_loop_bandwidth or session.read_param(RATE_BANDWIDTH_PARAM) or 0.0
-    if not (att > 0 and rate > 0):
-        raise SessionError("the rates/attitude setpoints need the autopilot's loop bandwidths: set "
-                           "mavlink.attitude_loop_bandwidth and mavlink.rate_loop_bandwidth [rad/s]")
+    rate = ms.rate_loop_bandwidth
+    if not att > 0:
+        raise SessionError(f"the attitude loop's gain is unknown: set mavlink.attitude_loop_bandwidth [rad/s] (the "
+                           f"autopilot's {ATTITUDE_GAIN_PARAM.get(session.autopilot, 'attitude P gain')} was not "
+                           "readable)")
+    if need_rate and not rate > 0:
+        raise SessionError("torque-level laws through rates/attitude setpoints (and the predictor) model the "
+                           "autopilot's rate loop: set mavlink.rate_loop_bandwidth [rad/s], measured on the vehicle "
+                           "(no autopilot reports one)")
     return InnerLoopModel(I_theta=scn.model.I_theta, rate_bandwidth=rate, attitude_bandwidth=att)
 
 
-def request_streams(session: Session, rate_hz: float) -> None:
+def request_streams(session: Session, rates_hz: dict) -> None:
+    """The state streams at their rates (`rates_hz`: message name -> Hz), the unused ones off."""
     for msg_id in UNUSED_STREAMS:
         session.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)  # a refusal changes nothing
     for name, msg_id, legacy in STATE_STREAMS:
+        rate_hz = rates_hz[name]
         if session.request_message_interval(msg_id, rate_hz):
             continue
         if legacy is None:
@@ -356,11 +400,10 @@ class Flight:
         self.duration = options.duration or self.mission.duration_s or scn.duration
         if options.busy_poll and not options.lockstep:
             raise ConfigError("--busy-poll", "applies to --lockstep only (in real time the loop waits for the period)")
-        if scn.controller.type == "cascade":
-            # Its outputs are a pitch setpoint and a rate feedforward, which no setpoint adapter sends yet.
-            raise ConfigError("controller.type", "cascade flies only offline so far (companion simulate, "
-                                                 "companion analyze): the MAVLink setpoint adapters send torque-"
-                                                 "level laws (paper, improved, lqr)")
+        self.attitude_level = scn.controller.type == "cascade"
+        if self.attitude_level and self.setpoint == "actuator":
+            raise ConfigError("mavlink.setpoint", "the cascade outputs an attitude, which SET_ACTUATOR_CONTROL_TARGET "
+                                                  "cannot carry: use rates or attitude (or --setpoint)")
         self.endpoint = parse_mavlink_endpoint(options.connect)
         self.controller = scn.build_controller()
         self.rate = self.controller.rate_hz
@@ -414,7 +457,12 @@ class Flight:
         watchdog = Watchdog(self.scn.config.watchdog, self.scn.model.as_array(), o.lockstep, warn=self._warn,
                             link_counts=lambda: (link.stats.seq_lost, link.stats.rx_messages),
                             setpoint_message=SETPOINT_MESSAGE[self.setpoint])
-        self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll, watchdog=watchdog)
+        self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll, watchdog=watchdog,
+                               lockstep=o.lockstep)
+        if o.lockstep:
+            # The SITL steps once per setpoint and ends each step with its clock: every tick is answered, from
+            # before the connection on (with delays injected, even its replies wait for its clock to run).
+            self.session.on_state = self._tick
         self.tele.follow_status(lambda s=self.session: {"mode": s.mode, "armed": s.armed} if s.heartbeat else {})
         unpinned = None
         if o.pin_cpu is not None:
@@ -457,6 +505,22 @@ class Flight:
             self.tele.close()
             self.summary = self._write()
             say(f"wrote {self.out}")
+
+    def _tick(self, t_ap, t_rx, state, ages=()) -> None:
+        """Lockstep, until the mission has its own setpoints: one that changes nothing wherever it is flown.
+
+        To ArduPilot an actuator setpoint, which it never flies; to PX4 (or before the heartbeat says which)
+        zero body rates with the thrust field ignored, which only OFFBOARD flies, keeping its thrust.
+        """
+        session = self.session
+        ts, tc = session.target_system, session.target_component
+        if session.autopilot == "ardupilot":
+            msg = session.mav.set_actuator_control_target_encode(int(round(t_ap * 1e6)), 0, ts, tc, [0.0] * 8)
+        else:
+            msg = session.mav.set_attitude_target_encode(int(round(t_ap * 1e3)), ts, tc,
+                                                         IGNORE_ATTITUDE | IGNORE_THROTTLE, [1.0, 0.0, 0.0, 0.0],
+                                                         0.0, 0.0, 0.0, 0.0)
+        session.send(msg)
 
     def _leave_on_error(self) -> None:
         session, err = self.session, self.error
@@ -514,17 +578,26 @@ class Flight:
         say(f"thrust normalization from {source}: u1_max = {norm.u1_max:.2f} N, hover throttle "
             f"{norm.hover_throttle(scn.model.hover_thrust):.3f}; torque max {norm.tau_max:g} N m")
         inner = None
+        predicting = ms.predictor.enabled
+        if self.setpoint != "actuator" or predicting:
+            # Torque-level laws are turned into rates through the modelled rate loop; the predictor carries an
+            # attitude command through it.  The cascade sent as attitude or rates needs at most the attitude gain.
+            need_rate = (self.setpoint != "actuator" and not self.attitude_level) or \
+                (predicting and self.attitude_level)
+            inner = inner_loop_model(session, scn, ms, need_rate)
+            say(f"autopilot loops: attitude {inner.attitude_bandwidth:g} rad/s" +
+                (f", rate {inner.rate_bandwidth:g} rad/s" if need_rate else ""))
         if self.setpoint != "actuator":
-            inner = inner_loop_model(session, scn, ms)
-            say(f"autopilot loops: attitude {inner.attitude_bandwidth:g} rad/s, rate {inner.rate_bandwidth:g} rad/s")
             if session.autopilot == "ardupilot":
                 opts = session.read_param("GUID_OPTIONS")
                 if opts is None or not int(opts) & GUID_OPTIONS_THRUST:
                     raise SessionError(f"ArduPilot GUID_OPTIONS = {opts}: set bit 3 ({GUID_OPTIONS_THRUST}) so "
                                        "SET_ATTITUDE_TARGET thrust is thrust, not a climb rate")
+        self.inner = inner
+        self.norm = norm
         self.adapter = ADAPTERS[self.setpoint](session.mav, session.target_system, session.target_component, norm,
-                                               inner)
-        request_streams(session, self.state_rate)
+                                               inner, attitude_level=self.attitude_level)
+        request_streams(session, self.stream_rates())
         wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
         # leave the state stale in real time.
@@ -540,6 +613,29 @@ class Flight:
                                 scn.model.hover_thrust, self.options.lockstep)
         if self.options.lockstep:
             session.on_state = self.neutral  # keep the SITL's clock running while we wait for anything
+
+    def stream_rates(self) -> dict:
+        """The rate [Hz] to ask for each state stream: position and payload may be slower than the attitude."""
+        ms, r = self.ms, self.state_rate
+        return {"LOCAL_POSITION_NED": ms.position_rate_hz or r, "ATTITUDE": r, "DEBUG_VECT": ms.payload_rate_hz or r}
+
+    def _predictor(self) -> Predictor | None:
+        """The predictor of this flight, its setpoint delay fixed now: configured, or half the TIMESYNC round trip."""
+        pc = self.ms.predictor
+        if not pc.enabled:
+            return None
+        delay, source = pc.setpoint_delay_s, "config mavlink.predictor.setpoint_delay_s"
+        if delay is None:
+            rtt = self.session.timesync.round_trip_ns
+            if rtt is None:
+                raise SessionError("the predictor needs the setpoint delay: no TIMESYNC reply came to measure it; "
+                                   "set mavlink.predictor.setpoint_delay_s")
+            delay, source = 0.5 * rtt * 1e-9, f"half the TIMESYNC round trip of {rtt * 1e-6:.1f} ms"
+        inner = self.inner
+        say(f"predictor: setpoint delay {1e3 * delay:.1f} ms ({source})")
+        return Predictor(self.scn.model.as_array(), "attitude" if self.attitude_level else "torque", delay,
+                         self.norm.u1_max, self.norm.tau_max, dt_max=pc.dt_max,
+                         w_a=inner.attitude_bandwidth if inner else 0.0, w_r=inner.rate_bandwidth if inner else 0.0)
 
     def on_ground(self) -> bool:
         """Whether the mission starts on the ground; raise if it cannot start.
@@ -639,7 +735,8 @@ class Flight:
         # Telemetry off: the loop builds no samples at all for it.
         loop = FlightLoop(self.session, self.controller, reference, self.adapter, self.scn.model.as_array(),
                           self.options.lockstep, self.log,
-                          telemetry=self.tele if self.telemetry_config.enabled else None)
+                          telemetry=self.tele if self.telemetry_config.enabled else None,
+                          predictor=self._predictor())
         loop.duration = self.duration
         return loop
 
@@ -710,7 +807,7 @@ class Flight:
         write_log(self.out / "log.csv", arr, FLIGHT_COLUMNS)
         # Metrics over the mission (the log goes on while the mode change after it is pending).
         flown = arr[arr[:, 0] <= self.duration + 1e-9] if len(arr) else arr
-        summary = summarize(flown[:, : len(FLIGHT_COLUMNS) - 2], scn.disturbance_start) if len(flown) > 1 else {}
+        summary = summarize(flown[:, : len(LOG_COLUMNS)], scn.disturbance_start) if len(flown) > 1 else {}
         summary.update({
             "name": scn.name, "config": scn.path, "controller": scn.controller.type,
             "controller_rate_hz": scn.controller.rate_hz, "setpoint": self.setpoint, "autopilot": session.autopilot,

@@ -70,14 +70,15 @@ class Ack:
 
 class Session:
     def __init__(self, link, settings: MavlinkSettings, clock=time.monotonic, on_event=None,
-                 busy_poll: bool = False, watchdog=None):
+                 busy_poll: bool = False, watchdog=None, lockstep: bool = False):
         self.link = link
         # Lockstep with the SITL on another CPU: spin briefly for its next state set instead of sleeping.
         self.waiter = InputWaiter(busy_poll)
         self.settings = settings
         self.clock = clock
         self.on_event = on_event or (lambda text, severity: None)
-        self.assembler = StateAssembler(max_age_s=settings.stale_after_s)
+        self.lockstep = lockstep
+        self.assembler = StateAssembler(max_age_s=settings.stale_after_s, lockstep=lockstep)
         self.target_system = settings.target_system
         self.target_component = settings.target_component
         self.heartbeat = None
@@ -92,8 +93,10 @@ class Session:
         self.counts: Counter = Counter()
         self._next_heartbeat = -math.inf
         self._next_timesync = -math.inf
-        # Called with (t_autopilot, t_received, state) for each new complete state set: the mission swaps it
-        # (idle keep-alive in lockstep, pre-roll stream, the control loop).
+        # Called with (t_autopilot, t_received, state, ages) at each step (`StateAssembler.take`): in real time
+        # for each new attitude sample of a complete state, in lockstep for each tick of the SITL's clock (state
+        # None while incomplete: every tick is answered).  The mission swaps it (idle keep-alive in lockstep,
+        # pre-roll stream, the control loop).
         self.on_state = None
 
     # --- the reader -------------------------------------------------------------------------------------------
@@ -115,11 +118,33 @@ class Session:
         now = self.clock()
         for m in msgs:
             self._dispatch(m, now)
-        if self.on_state is not None and self.assembler.has_new_set():
-            t_ap, t_rx, state = self.assembler.take()
-            self.on_state(t_ap, t_rx, state)
+        if self.on_state is not None and self.assembler.has_new_step():
+            t_ap, t_rx, state, ages = self.assembler.take()
+            if state is not None or self.lockstep:
+                self.on_state(t_ap, t_rx, state, ages)
         self._housekeeping(now)
         return len(msgs)
+
+    def now_ns(self) -> int:
+        """Our clock for TIMESYNC [ns]: the monotonic clock; in lockstep the SITL's tick (the clock both share)."""
+        if self.lockstep:
+            tick = self.assembler.tick
+            return 0 if tick is None else int(round(tick.t_ap * 1e9))
+        return time.monotonic_ns()
+
+    def autopilot_now(self) -> float:
+        """The autopilot's clock now [s]: the lockstep tick, or our clock plus the TIMESYNC offset (real time).
+
+        Before the first TIMESYNC reply, the newest attitude sample's time plus the time since it arrived.
+        """
+        if self.lockstep:
+            tick = self.assembler.tick
+            return 0.0 if tick is None else tick.t_ap
+        off = self.timesync.offset_ns
+        if off is not None:
+            return (time.monotonic_ns() + off) * 1e-9
+        att = self.assembler.samples.get("attitude")
+        return math.nan if att is None else att.t_ap + (self.clock() - att.t_rx)
 
     def _dispatch(self, m, now: float) -> None:
         mtype = m.get_type()
@@ -154,8 +179,8 @@ class Session:
             pid = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id.decode().rstrip("\x00")
             self.params[pid] = float(m.param_value)
         elif mtype == "TIMESYNC":
-            if not self.timesync.on_reply(m, time.monotonic_ns()) and m.tc1 == 0:
-                self.send(self.mav.timesync_encode(time.monotonic_ns(), m.ts1))
+            if not self.timesync.on_reply(m, self.now_ns()) and m.tc1 == 0:
+                self.send(self.mav.timesync_encode(self.now_ns(), m.ts1))
         else:
             if wd is not None and mtype == "ATTITUDE_QUATERNION":
                 wd.on_quaternion((m.q1, m.q2, m.q3, m.q4))
@@ -194,9 +219,10 @@ class Session:
             self._next_heartbeat = now + 1.0
             self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                                 0, 0, mavlink.MAV_STATE_ACTIVE))
-        if self.heartbeat is not None and now >= self._next_timesync:
+        clock_known = not self.lockstep or self.assembler.tick is not None  # lockstep: the tick is our clock
+        if self.heartbeat is not None and now >= self._next_timesync and clock_known:
             self._next_timesync = now + 1.0
-            self.send(self.timesync.request(self.mav, time.monotonic_ns()))
+            self.send(self.timesync.request(self.mav, self.now_ns()))
         if self._chunks:
             self._flush_chunks(now)
         if self.last_rx is not None and now - self.last_rx > self.settings.link_lost_s:

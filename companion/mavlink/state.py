@@ -1,4 +1,4 @@
-"""Assemble the paper-frame state from MAVLink messages, tracking staleness per source.
+"""Fuse the paper-frame state from MAVLink messages that come at their own rates, and say when to step.
 
 Sources (the SITL's documented contract, docs/mavlink.md):
 
@@ -6,13 +6,17 @@ Sources (the SITL's documented contract, docs/mavlink.md):
 * attitude:  ATTITUDE (pitch, pitchspeed) or ATTITUDE_QUATERNION (q, pitchspeed)
 * payload:   DEBUG_VECT named "PAYLOAD" (cable angle, rate)
 
-Each source remembers its autopilot timestamp [s] and the local receive time
-(monotonic clock). A state is *complete* when every source has a finite
-sample; it is *new* when the newest sample of each source carries the same
-autopilot time and that time has not been used before (in lockstep the SITL
-sends one such set per step); it is *fresh* when no source is older than the
-allowed age (real time). The loop never commands on a stale, incomplete or
-non-finite state.
+Each source keeps its newest sample with its autopilot timestamp [s] and the local receive time (monotonic).
+Real autopilots stream them at different rates and phases (PX4: position from the EKF at 30-100 Hz, attitude
+up to 250 Hz), so nothing here waits for samples that share a timestamp: the state is *fused* from the
+newest sample of each source, each carried to the newest sample's time along its own rates
+(``x + vx age``, ``theta + thetad age``, ``alpha + alphad age``), and every step reports the age of each.
+
+When to step (`has_new_step`): in lockstep on each new SYSTEM_TIME, the SITL's clock that ends every one of
+its steps (its one setpoint per period is the answer); in real time on each new attitude sample, the fastest
+stream.  A state is *complete* when every source has a finite sample; *fresh* when no source is older than
+the allowed age (receive time, real time).  The loop never commands on a stale, incomplete or non-finite
+state.
 """
 
 from __future__ import annotations
@@ -37,15 +41,17 @@ class Sample:
 
 @dataclass
 class StateAssembler:
-    """Feed it every message (`on_message`); when `has_new_set`, `take` the state."""
+    """Feed it every message (`on_message`); when `has_new_step`, `take` the fused state."""
 
     max_age_s: float = 0.2  # a source older than this (receive time) is stale in real time
+    lockstep: bool = False  # step on the SITL's SYSTEM_TIME clock (lockstep) or on each new attitude sample
     samples: dict = field(default_factory=dict)
     rejected: dict = field(default_factory=lambda: {"nonfinite": 0, "quaternion": 0})
+    tick: Sample | None = None  # lockstep: the newest SYSTEM_TIME (its time is the autopilot's now)
     _used_t: float = -math.inf
 
     def on_message(self, msg, t_rx: float) -> str | None:
-        """Take a message if it is a state source; return the source name it updated."""
+        """Take a message if it is a state source (or the lockstep clock); return the source name it updated."""
         mtype = msg.get_type()
         if mtype == "LOCAL_POSITION_NED":
             vals = (msg.x, msg.vx, msg.z, msg.vz)
@@ -64,6 +70,9 @@ class StateAssembler:
         elif mtype == "DEBUG_VECT" and _name(msg.name) == PAYLOAD_NAME:
             vals = (msg.x, msg.y)
             src, t_ap = "payload", msg.time_usec * 1e-6
+        elif mtype == "SYSTEM_TIME":
+            self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
+            return None
         else:
             return None
         if not all(math.isfinite(v) for v in vals):
@@ -79,30 +88,46 @@ class StateAssembler:
         """Sources missing or older than `max_age_s` at local time `now`."""
         return [s for s in SOURCES if s not in self.samples or now - self.samples[s].t_rx > self.max_age_s]
 
-    def set_time(self) -> float | None:
-        """The autopilot time shared by the newest sample of every source, or None if they differ.
+    def step_time(self) -> float | None:
+        """The autopilot time [s] of the event that calls for a step: the lockstep tick, or the newest attitude."""
+        ev = self.tick if self.lockstep else self.samples.get("attitude")
+        return None if ev is None else ev.t_ap
 
-        Times are compared at 1 ms, the resolution of time_boot_ms.
-        """
-        if not self.complete():
-            return None
-        ts = [self.samples[s].t_ap for s in SOURCES]
-        return ts[0] if max(ts) - min(ts) < 0.5e-3 else None
-
-    def has_new_set(self) -> bool:
-        t = self.set_time()
+    def has_new_step(self) -> bool:
+        """A step is due: its event is newer than the last one used (at 1 ms, the resolution of time_boot_ms)."""
+        t = self.step_time()
         return t is not None and t > self._used_t + 0.5e-3
 
-    def take(self) -> tuple[float, float, np.ndarray]:
-        """(autopilot time, newest receive time, paper-frame state) of the current samples; marks the set used."""
-        pos = self.samples["position"].values
-        att = self.samples["attitude"].values
-        pay = self.samples["payload"].values
-        t_ap = max(self.samples[s].t_ap for s in SOURCES)
-        t_rx = max(self.samples[s].t_rx for s in SOURCES)
-        self._used_t = t_ap
-        state = frames.state_from_mavlink(pos[0], pos[1], pos[2], pos[3], att[0], att[1], pay[0], pay[1])
-        return t_ap, t_rx, state
+    def take(self) -> tuple[float, float, np.ndarray | None, tuple]:
+        """(event time, its receive time, fused state or None if incomplete, ages); marks the event used.
+
+        The state is at the newest sample's time ``t_f``; `ages` are (t_f, age of position, attitude,
+        payload at the event time) [s].
+        """
+        ev = self.tick if self.lockstep else self.samples["attitude"]
+        self._used_t = ev.t_ap
+        if not self.complete():
+            return ev.t_ap, ev.t_rx, None, ()
+        pos = self.samples["position"]
+        att = self.samples["attitude"]
+        pay = self.samples["payload"]
+        t_f = max(pos.t_ap, att.t_ap, pay.t_ap)
+        # Each source carried to t_f along its own rate; exact (no arithmetic) for a sample taken at t_f.
+        x, vx, zd, vz = pos.values
+        dp = t_f - pos.t_ap
+        if dp:
+            x, zd = x + vx * dp, zd + vz * dp
+        pitch, pitch_rate = att.values
+        da = t_f - att.t_ap
+        if da:
+            pitch = pitch + pitch_rate * da
+        ang, rate = pay.values
+        dl = t_f - pay.t_ap
+        if dl:
+            ang = ang + rate * dl
+        state = frames.state_from_mavlink(x, vx, zd, vz, pitch, pitch_rate, ang, rate)
+        ages = (t_f, ev.t_ap - pos.t_ap, ev.t_ap - att.t_ap, ev.t_ap - pay.t_ap)
+        return ev.t_ap, ev.t_rx, state, ages
 
 
 def _name(raw) -> str:

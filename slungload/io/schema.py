@@ -372,6 +372,16 @@ class Controller(Table):
 
 # ------------------------------------------------------------------------------------ the companion's sections
 
+class Predictor(Table):
+    """[mavlink.predictor]: carry the delayed state to the moment the setpoint acts (docs/control-design.md)."""
+
+    enabled: bool = num(False, doc="predict the state at now + setpoint delay with the model and the commands in "
+                        "flight; off: act on the newest samples as they are")
+    setpoint_delay_s: float | None = num(None, "s", "one-way delay of a setpoint to the autopilot; default: half "
+                                         "the shortest TIMESYNC round trip measured before engaging", ge=0, le=0.5)
+    dt_max: float = num(0.001, "s", "longest integration step of the prediction", gt=0, le=0.02)
+
+
 class MavlinkSettings(Table):
     """[mavlink]: the companion's MAVLink identity and timeouts (docs/mavlink.md)."""
 
@@ -395,12 +405,17 @@ class MavlinkSettings(Table):
     mode_attempts: int = num(3, doc="ask for OFFBOARD/GUIDED at most this many times, streaming on between "
                              "refusals", ge=1, le=100)
     state_rate_hz: float = num(0.0, "Hz", "rate to request the state streams at; 0 = the controller rate", ge=0)
+    position_rate_hz: float = num(0.0, "Hz", "rate to request LOCAL_POSITION_NED at; 0 = state_rate_hz (real "
+                                  "estimators publish position at 30-100 Hz)", ge=0)
+    payload_rate_hz: float = num(0.0, "Hz", "rate to request the PAYLOAD DEBUG_VECT at; 0 = state_rate_hz", ge=0)
     hover_throttle: float = num(0.0, "", "normalized hover thrust; 0 = read it from the autopilot "
                                 "(MPC_THR_HOVER/MOT_THST_HOVER)", ge=0, le=0.99)
-    rate_loop_bandwidth: float = num(0.0, "rad/s", "the autopilot's pitch-rate loop; 0 = read it from the "
-                                     "autopilot", ge=0)
-    attitude_loop_bandwidth: float = num(0.0, "rad/s", "the autopilot's attitude loop; 0 = read it from the "
-                                         "autopilot", ge=0)
+    rate_loop_bandwidth: float = num(0.0, "rad/s", "the autopilot's pitch-rate loop as the companion models it "
+                                     "(torque-level laws through rates/attitude setpoints, the predictor); no "
+                                     "autopilot reports one: measure it on the vehicle", ge=0)
+    attitude_loop_bandwidth: float = num(0.0, "rad/s", "the autopilot's attitude loop; 0 = read its P gain "
+                                         "(PX4 MC_PITCH_P, ArduPilot ATC_ANG_PIT_P)", ge=0)
+    predictor: Predictor = num(default_factory=Predictor, doc="the delay predictor")
 
 
 class MissionSettings(Table):

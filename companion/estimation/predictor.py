@@ -1,0 +1,96 @@
+"""Carry the fused state to the moment the next setpoint will act: the model, with the commands still in flight.
+
+A setpoint sent at autopilot time t acts from ``t + d`` (d: the link's one-way delay to the autopilot), and
+the state it is computed from was sampled earlier still (the samples' ages).  Acting on that old state
+puts the whole delay inside the loop; the predictor takes it out as far as the model is right:
+
+    state(t_f)  --model, inputs of the commands in flight-->  state(t_act),   t_act = now + d
+
+The input acting at an instant t is the newest command sent at or before ``t - d`` (before the first
+command, the first).  A torque-level command (paper, improved, lqr through the actuator adapter) is its
+torque (through the rates and attitude adapters too: they ask the autopilot for it); an attitude command
+(the cascade, sent as an attitude or as the rate its attitude loop asks) goes through the nominal model of
+the autopilot's loops, ``tau = I w_r (w_a (theta_sp - theta) + q_ff - thetad)``.  Thrust is the
+command's.  Disturbances are unknown and taken as zero.  The integration is
+`slungload.plant`'s RK4 (the same model the controller is designed on, with the controller's parameters),
+in equal steps of at most `dt_max`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from slungload.jit import njit
+from slungload.params import P_I
+from slungload.plant import clamp_inputs, rk4_steps
+
+KIND_TORQUE, KIND_ATTITUDE = 0, 1
+KINDS = {"torque": KIND_TORQUE, "attitude": KIND_ATTITUDE}
+# A command in the history: when it was sent (autopilot time), thrust, torque, pitch setpoint, rate feedforward.
+H_T, H_U1, H_TAU, H_THETA, H_Q = range(5)
+H_WIDTH = 5
+
+
+@njit
+def propagate(s, t0, t1, hist, n, delay, kind, w_a, w_r, inertia, u1_max, tau_max, p, dt_max, work):
+    """Advance `s` in place from `t0` to `t1` under the commands `hist[:n]` (oldest first) sent `delay` earlier."""
+    h = t1 - t0
+    if h <= 0.0 or n == 0:
+        return
+    steps = int(math.ceil(h / dt_max - 1e-9))
+    dt = h / steps
+    j = 0
+    for k in range(steps):
+        t = t0 + k * dt - delay  # the send time of the command acting now
+        while j + 1 < n and hist[j + 1, H_T] <= t + 1e-9:
+            j += 1
+        u1 = hist[j, H_U1]
+        if kind == KIND_TORQUE:
+            tau = hist[j, H_TAU]
+        else:
+            tau = inertia * w_r * (w_a * (hist[j, H_THETA] - s[4]) + hist[j, H_Q] - s[5])
+        u1, tau = clamp_inputs(u1, tau, u1_max, tau_max)
+        rk4_steps(s, u1, tau, 0.0, 0.0, 0.0, p, dt, 1, work)
+
+
+class Predictor:
+    """The commands sent (`record`) and the propagation of a state over the delay (`predict`).
+
+    `delay_s` is the one-way setpoint delay assumed; `w_a`, `w_r` [rad/s] the nominal attitude and rate loop
+    bandwidths (the attitude kind only).
+    """
+
+    def __init__(self, model_p: np.ndarray, kind: str, delay_s: float, u1_max: float, tau_max: float, *,
+                 w_a: float = 0.0, w_r: float = 0.0, dt_max: float = 1e-3, capacity: int = 128):
+        self.p = np.ascontiguousarray(model_p, dtype=np.float64)
+        self.kind = KINDS[kind]
+        self.delay_s = float(delay_s)
+        self.u1_max, self.tau_max = float(u1_max), float(tau_max)
+        self.w_a, self.w_r = float(w_a), float(w_r)
+        self.dt_max = float(dt_max)
+        self.hist = np.zeros((capacity, H_WIDTH))
+        self.n = 0
+        self._s = np.zeros(8)
+        self._work = np.zeros((5, 8))
+
+    def reset(self) -> None:
+        self.n = 0
+
+    def record(self, t_sent: float, u1: float, tau: float, theta_sp: float, q_sp: float) -> None:
+        """A command sent at autopilot time `t_sent` [s] (the values its kind does not use are ignored)."""
+        h = self.hist
+        if self.n == h.shape[0]:
+            h[:-1] = h[1:]  # the oldest has long acted: a horizon is far shorter than the history
+            self.n -= 1
+        h[self.n] = (t_sent, u1, tau, theta_sp, q_sp)
+        self.n += 1
+
+    def predict(self, state: np.ndarray, t_from: float, t_to: float) -> np.ndarray:
+        """The state at `t_to` from `state` at `t_from` (a new array, reused by the next call)."""
+        s = self._s
+        s[:] = state
+        propagate(s, t_from, t_to, self.hist, self.n, self.delay_s, self.kind, self.w_a, self.w_r, self.p[P_I],
+                  self.u1_max, self.tau_max, self.p, self.dt_max, self._work)
+        return s

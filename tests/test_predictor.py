@@ -1,0 +1,61 @@
+"""The delay predictor against the delayed truth: the plant flown by commands that act `d` after they are sent."""
+
+import numpy as np
+import pytest
+
+from companion.config import load
+from companion.estimation.predictor import Predictor
+from slungload.plant import Plant
+
+SCN = load("paper")
+P = SCN.model
+LIM = SCN.limits
+T, D = 0.004, 0.010  # command period (250 Hz), one-way delay [s]
+
+
+def commands(n, seed=0):
+    """(u1, tau, theta_sp, q_ff) per period: around hover, varying every period."""
+    rng = np.random.default_rng(seed)
+    u1 = P.hover_thrust * (1 + 0.05 * rng.standard_normal(n))
+    return np.column_stack([u1, 0.02 * rng.standard_normal(n), 0.05 * rng.standard_normal(n),
+                            0.1 * rng.standard_normal(n)])
+
+
+def fly_delayed(cmds, seconds, torque_of):
+    """The truth at every 1 ms: command k acts from k T + D on (before the first arrives, the first)."""
+    plant = Plant(P, 1000.0, LIM.u1_max, LIM.tau_max, SCN.initial_state())
+    out = [plant.state.copy()]
+    for i in range(int(round(seconds * 1000))):
+        t = i * 1e-3
+        k = max(0, int(np.floor((t - D) / T + 1e-9)))
+        u1, tau = cmds[k, 0], torque_of(cmds[k], plant.state)
+        plant.step(u1, tau, n=1)
+        out.append(plant.state.copy())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("kind", ["torque", "attitude"])
+def test_prediction_from_an_old_sample_matches_the_delayed_truth(kind):
+    w_a, w_r = 6.5, 30.0
+    if kind == "torque":
+        torque_of = lambda c, s: c[1]  # noqa: E731
+    else:  # the nominal autopilot loops the predictor models
+        torque_of = lambda c, s: P.I_theta * w_r * (w_a * (c[2] - s[4]) + c[3] - s[5])  # noqa: E731
+    cmds = commands(100)
+    truth = fly_delayed(cmds, 0.3, torque_of)
+    pred = Predictor(P.as_array(), kind, D, LIM.u1_max, LIM.tau_max, w_a=w_a, w_r=w_r)
+    now_k = 60  # the companion's step at t = 0.24 s, acting at 0.25 s
+    for k in range(now_k):  # the commands sent so far
+        pred.record(k * T, *cmds[k])
+    t_f = 0.233  # the newest sample is 7 ms old
+    got = pred.predict(truth[233], t_f, now_k * T + D)
+    np.testing.assert_allclose(got, truth[250], rtol=0, atol=1e-9)
+    # Acting on the sample as it is would be off by far more: the prediction is what takes the delay out.
+    assert np.abs(truth[233] - truth[250]).max() > 1e-3
+
+
+def test_no_horizon_is_the_state_itself():
+    pred = Predictor(P.as_array(), "torque", 0.0, LIM.u1_max, LIM.tau_max)
+    s = SCN.initial_state()
+    pred.record(0.0, P.hover_thrust, 0.0, 0.0, 0.0)
+    assert np.array_equal(pred.predict(s, 1.0, 1.0), s)
