@@ -334,3 +334,18 @@ def test_the_cascade_flies_through_the_autopilots_loops(tmp_path, setpoint):
     assert s["tau_max_abs_Nm"] is None  # the torque is the autopilot's
     log = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)
     assert np.all(np.abs(log["theta_sp"]) < 0.1) and np.all(np.isfinite(log["q_sp"]))
+
+
+def test_position_at_50_hz_and_attitude_at_250_hz_fly(tmp_path):
+    # As PX4 streams them: the EKF's position slower than the attitude; no state set shares a timestamp.
+    rates = ["--set", "controller.rate_hz=250", "--set", "sitl.lockstep_rate_hz=250"]
+    r = fly(CONFIGS / "cascade.toml", tmp_path, "--setpoint", "attitude", "--duration", "8", *rates,
+            "--set", "mavlink.position_rate_hz=50", sitl_extra=rates)
+    assert r.returncode == 0, r.stderr
+    s = summary(tmp_path)
+    assert s["loop"]["steps"] == pytest.approx(8 * 250, abs=2)  # a step per attitude sample, not per position
+    log = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)
+    assert np.nanmax(log["age_position_s"]) == pytest.approx(0.016, abs=1e-6)  # up to 4 periods old
+    assert np.nanmax(log["age_attitude_s"]) == 0.0
+    assert s["e_F_rms_before_m"] < 1e-3, s["e_F_rms_before_m"]
+
