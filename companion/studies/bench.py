@@ -94,10 +94,24 @@ for _name in ("lockstep", "realtime", "demo"):
     TARGETS[_name] = _flight(_name)
 
 
+def bench_link(args) -> int:
+    """The controllers through a real autopilot's link and loops (companion/studies/bench_link.py)."""
+    from companion.studies.bench_link import bench_link as run
+
+    return run(args)
+
+
+TARGETS["link"] = bench_link
+
+
 def add_parser(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks and target checks (see docs/performance.md)")
     b.add_argument("target", nargs="?", default="core", choices=sorted(TARGETS))
     b.add_argument("--repeat", type=int, default=5, help="timed repetitions")
+    b.add_argument("--config", help="link: the scenario (default px4)")
+    b.add_argument("--duration", type=float, default=100.0, help="link: flight length [s] (default 100)")
+    b.add_argument("--controllers", nargs="*", default=["paper", "lqr"],
+                   help="link: also fly these through the same link (default paper lqr)")
     b.set_defaults(func=lambda args: TARGETS[args.target](args))
 
 

@@ -1,0 +1,153 @@
+"""`companion bench link`: the controllers through a real autopilot's link and loops, measured on the truth.
+
+Each case flies `--config` (default configs/px4.toml: the demo scenario through a PX4-like link, 250 Hz
+state, delay and jitter, noise, thrust curve, motor lag, the cascade through rates setpoints with the
+predictor) in lockstep against `sitl --log`, with the case's overrides on both sides, and judges the
+flight on the SITL's truth (truth.csv), not on what the companion believed:
+
+* e_F: the payload's true horizontal position ``x - l sin(alpha)`` against the reference the companion
+  flew, ``F_d(t_boot - t0)`` (t0: the autopilot time of the companion's t = 0, from its summary);
+* thrust: the companion's commanded u1 (log.csv), its total variation [N/s] and range [x hover]: "never
+  bang-bang".
+
+The cases are issue 10's targets: 10 ms one-way delay + 5 ms jitter (e_F rms <= 5 mm); 30 ms (flies); the
+autopilot's inner-loop bandwidth 50 % off either way (e_F rms <= 1 cm); thrust total variation <= 25 N/s
+and within [0.5, 2] x hover; and the actuator adapter at 5 ms; for the cascade and for paper and lqr
+through the same link.  Lockstep makes every number reproducible: the same command gives the same table.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import subprocess
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import load as load_scenario
+from companion.mission import Outcome, RunOptions, fly
+from companion.paths import ROOT
+from slungload.io.ports import free_udp_port
+from slungload.io.processes import running, sitl_command
+from slungload.references import REF_F
+
+E_F_RMS_MAX = 5e-3  # at 10 ms + 5 ms jitter [m]
+E_F_RMS_OFF_BANDWIDTH = 1e-2  # with the inner loops 50 % off [m]
+TV_MAX = 25.0  # thrust total variation [N/s]
+THRUST_RANGE = (0.5, 2.0)  # x hover
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    overrides: dict = field(default_factory=dict)  # config keys, on both sides
+    setpoint: str | None = None  # None: the config's
+    e_F_max: float | None = None  # the target, None: "flies"
+
+
+def cases(bandwidth_key: str) -> list[Case]:
+    link = {"sitl.link.up_delay_s": 0.010, "sitl.link.up_jitter_s": 0.005, "sitl.link.down_delay_s": 0.010,
+            "sitl.link.down_jitter_s": 0.005}
+    return [
+        Case("10 ms + 5 ms jitter", link, e_F_max=E_F_RMS_MAX),
+        Case("30 ms", {"sitl.link.up_delay_s": 0.030, "sitl.link.up_jitter_s": 0.0, "sitl.link.down_delay_s": 0.030,
+                       "sitl.link.down_jitter_s": 0.0}),
+        Case("inner loops x0.5", {**link, bandwidth_key: 0.5}, e_F_max=E_F_RMS_OFF_BANDWIDTH),
+        Case("inner loops x1.5", {**link, bandwidth_key: 1.5}, e_F_max=E_F_RMS_OFF_BANDWIDTH),
+    ]
+
+
+def truth_metrics(run: Path, summary: dict, scn) -> dict:
+    """e_F on the SITL's truth, and the commanded thrust's variation and range."""
+    truth = np.genfromtxt(run / "sitl" / "truth.csv", delimiter=",", names=True)
+    log = np.genfromtxt(run / "log.csv", delimiter=",", names=True)
+    t0 = summary["t0_autopilot_s"]
+    tr = truth["t_boot"] - t0
+    keep = (tr >= 0) & (tr <= summary["flight_s"])
+    l = scn.plant.l
+    F = truth["x"][keep] - l * np.sin(truth["alpha"][keep])
+    F_d = np.array([scn.reference.sample(t)[REF_F] for t in tr[keep]])
+    e = F - F_d
+    u1, t = log["u1"], log["t"]
+    hover = scn.plant.hover_thrust
+    return {"e_F_rms_m": float(np.sqrt(np.mean(e * e))), "e_F_max_m": float(np.max(np.abs(e))),
+            "tv_N_per_s": float(np.sum(np.abs(np.diff(u1))) / (t[-1] - t[0])),
+            "u1_lo": float(u1.min() / hover), "u1_hi": float(u1.max() / hover)}
+
+
+def fly_case(config: str, case: Case, controller: str | None, duration: float, out: Path) -> dict:
+    """One lockstep flight of `case`; its truth metrics, or the outcome that ended it."""
+    over = dict(case.overrides)
+    if controller is not None:
+        over["controller.type"] = controller
+    scn = load_scenario(config, overrides=over)
+    port = free_udp_port()
+    sets = [a for k, v in over.items() for a in ("--set", f"{k}={v}")]
+    cmd = sitl_command(config, f"udpin:127.0.0.1:{port}", clock="lockstep", log_dir=out / "sitl",
+                       extra=["--no-telemetry", *sets])
+    options = RunOptions(connect=f"udpout:127.0.0.1:{port}", scenario=scn, duration=duration, log_dir=out,
+                         lockstep=True, setpoint=case.setpoint, telemetry=replace(scn.settings["telemetry"],
+                                                                                  enabled=False))
+    said = io.StringIO()
+    with running(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), \
+            contextlib.redirect_stderr(said):
+        result = fly(options)
+    if result.outcome is not Outcome.COMPLETED:
+        last = [ln for ln in said.getvalue().splitlines() if ln.strip()][-3:]
+        return {"outcome": result.outcome.name, "why": " / ".join(last)}
+    return {"outcome": "COMPLETED", **truth_metrics(out, result.metrics, scn)}
+
+
+def verdict(case: Case, m: dict) -> tuple[bool, str]:
+    if m["outcome"] != "COMPLETED":
+        return False, m["outcome"]
+    misses = []
+    if case.e_F_max is not None and m["e_F_rms_m"] > case.e_F_max:
+        misses.append(f"e_F > {1e3 * case.e_F_max:g} mm")
+    if m["tv_N_per_s"] > TV_MAX:
+        misses.append(f"TV > {TV_MAX:g} N/s")
+    if not (THRUST_RANGE[0] <= m["u1_lo"] and m["u1_hi"] <= THRUST_RANGE[1]):
+        misses.append("thrust out of [0.5, 2] x hover")
+    return not misses, ", ".join(misses) or "ok"
+
+
+def bench_link(args) -> int:
+    config = args.config or "px4"
+    base = load_scenario(config)
+    key = BANDWIDTH_KEY[base.config.sitl.personality]
+    controllers = [None, *args.controllers]  # None: the config's own (the cascade)
+    runs = [(c, case) for c in controllers for case in cases(key)]
+    runs.append(("improved", Case("actuator, 5 ms", {"sitl.link.up_delay_s": 0.005, "sitl.link.down_delay_s": 0.005,
+                                                     "sitl.link.up_jitter_s": 0.0, "sitl.link.down_jitter_s": 0.0},
+                                  setpoint="actuator")))
+    print(f"# companion bench link --config {config} --duration {args.duration:g}"
+          + (f" --controllers {' '.join(args.controllers)}" if args.controllers else ""))
+    print("| controller | setpoint | case | outcome | e_F rms [mm] | e_F max [mm] | thrust TV [N/s] | "
+          "thrust [x hover] | target |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    ok_all = True
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (ctrl, case) in enumerate(runs):
+            m = fly_case(config, case, ctrl, args.duration, Path(tmp) / f"run{i}")
+            ok, why = verdict(case, m)
+            # The targets are the config's controller's (and the actuator case's); paper and lqr are measured
+            # against the same numbers, not judged.
+            if ctrl is None or case.setpoint == "actuator":
+                ok_all &= ok
+            name = ctrl or base.controller.type
+            sp = case.setpoint or base.settings["mavlink"].setpoint
+            if m["outcome"] == "COMPLETED":
+                row = (f"{1e3 * m['e_F_rms_m']:.2f} | {1e3 * m['e_F_max_m']:.2f} | {m['tv_N_per_s']:.2f} | "
+                       f"[{m['u1_lo']:.2f}, {m['u1_hi']:.2f}]")
+            else:
+                row = f"- | - | - | - ({m['why'][:120]})"
+            print(f"| {name} | {sp} | {case.name} | {m['outcome']} | {row} | {why} |", flush=True)
+    return 0 if ok_all else 1
+
+
+# The sitl key that scales the personality's inner-loop bandwidth (the autopilot as it really is, against the
+# design the companion assumes).
+BANDWIDTH_KEY = {"px4": "sitl.px4.bandwidth_scale", "ardupilot": "sitl.ardupilot.bandwidth_scale"}
