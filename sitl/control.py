@@ -1,57 +1,30 @@
-"""The autopilot stand-in's own flight control: inner attitude/rate loop and a cascaded position controller.
+"""The autopilot stand-in's own flight control: its inner loops' gains, and a cascaded position controller.
 
 Paper frame throughout (x forward, z up, theta nose-down positive).  The
-inner loop is a numba-optional kernel run at the plant rate: a P attitude
-loop of bandwidth ``w_att`` feeding a P rate loop of bandwidth ``w_rate``
-(``tau = I w_rate (q_des - q)``, a first-order rate response), which is how
-the SITL tracks SET_ATTITUDE_TARGET and flies its own hold, takeoff and land.
-The position controller (once per lockstep period, in Python) turns a
-position or climb-rate goal into a pitch and a thrust for that loop.  It
-does not know the payload: like PX4 or ArduPilot it treats the vehicle plus
-load as one mass, and the slow outer loop leaves the swing to damp itself.
+inner loops are `slungload.autopilot_loops` (the same kernel the offline
+simulator flies), with the personality's gains from ``[sitl.px4]`` or
+``[sitl.ardupilot]`` and the motors of ``[sitl.motors]``: `loop_gains`
+builds them.  The position controller (once per lockstep period, in Python)
+turns a position or climb-rate goal into a pitch and a thrust for those
+loops.  It does not know the payload: like PX4 or ArduPilot it treats the
+vehicle plus load as one mass, and the slow outer loop leaves the swing to
+damp itself.
 """
 
 from __future__ import annotations
 
 import math
 
-from slungload.plant import clamp_inputs, rk4_steps
-from slungload.jit import njit
+import numpy as np
 
-# What the inner loop is asked to do over one period.
-DIRECT, RATE, ATTITUDE = 0, 1, 2
+from slungload.autopilot_loops import with_thrust_curve
 
 
-@njit
-def advance(s, mode, a, b, u1_cmd, fx, fz, tq, p, dt, n, u1_max, tau_max, inertia, w_att, w_rate, rate_max,
-            work, out):
-    """Integrate `n` plant steps under one command; out = (u1 applied, mean tau applied).
-
-    DIRECT: u1 = `u1_cmd`, tau = `a`, held.  RATE: pitch rate `a` [rad/s].
-    ATTITUDE: pitch `a` [rad] with rate feedforward `b` [rad/s].
-    """
-    if mode == DIRECT:
-        u1, tau = clamp_inputs(u1_cmd, a, u1_max, tau_max)
-        rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work)
-        out[0] = u1
-        out[1] = tau
-        return
-    acc = 0.0
-    u1 = 0.0
-    for _ in range(n):
-        if mode == ATTITUDE:
-            q_des = w_att * (a - s[4]) + b
-        else:
-            q_des = a
-        if q_des > rate_max:
-            q_des = rate_max
-        elif q_des < -rate_max:
-            q_des = -rate_max
-        u1, tau = clamp_inputs(u1_cmd, inertia * w_rate * (q_des - s[5]), u1_max, tau_max)
-        rk4_steps(s, u1, tau, fx, fz, tq, p, dt, 1, work)
-        acc += tau
-    out[0] = u1
-    out[1] = acc / n
+def loop_gains(settings, inertia: float, u1_max: float, tau_max: float) -> np.ndarray:
+    """The `slungload.autopilot_loops` gains of the personality's loops and motors, as `settings` has them now."""
+    loops = settings.px4 if settings.personality == "px4" else settings.ardupilot
+    m = settings.motors
+    return with_thrust_curve(loops.gains(inertia, m.time_constant), u1_max, tau_max, m.thrust_expo, m.compensation)
 
 
 class PositionController:
@@ -61,12 +34,11 @@ class PositionController:
     integral on altitude, and the autopilot's hover thrust as feedforward.
     """
 
-    def __init__(self, hover_thrust: float, g: float, hold, inner):
+    def __init__(self, hover_thrust: float, g: float, hold):
         self.hover_thrust = hover_thrust
         self.g = g
         self.mass = hover_thrust / g
         self.hold = hold
-        self.inner = inner
         self.iz = 0.0
 
     def reset(self) -> None:
@@ -92,7 +64,7 @@ class PositionController:
             self.iz = max(-3.0, min(3.0, self.iz))
         az = max(-0.6 * self.g, min(self.g, az))
         ax = max(-self.g, min(self.g, ax))
-        tilt = self.inner.max_tilt
+        tilt = self.hold.max_tilt
         theta = max(-tilt, min(tilt, math.atan2(ax, self.g + az)))
         u1 = self.mass * (self.g + az) / math.cos(theta)
         return theta, u1

@@ -8,8 +8,9 @@ PARAM_SET.
 PX4 sends integer parameters bytewise (the int32's bits in the float field,
 MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE); ArduPilot casts them to float
 (MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT).  Parameters keep their autopilot's
-units (PX4 MC_PITCHRATE_MAX in deg/s, ArduPilot LAND_SPEED in cm/s); the
-SITL's own ``SIM_*`` parameters are SI.  The table is in docs/mavlink.md.
+units (PX4 MC_PITCHRATE_MAX in deg/s, ArduPilot LAND_SPEED in cm/s) and
+ranges; the SITL's own ``SIM_*`` parameters are SI.  There is no bandwidth
+parameter: the inner loops are set by their real gains, as on the autopilots.  The table is in docs/mavlink.md.
 """
 
 from __future__ import annotations
@@ -112,18 +113,25 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
     default stream rate.
     """
     s, v = settings, vehicle
-    f, inner, hold, noise, lim = s.failsafe, s.inner, s.hold, s.noise, s.limits
+    f, hold, noise, lim, mot = s.failsafe, s.hold, s.noise, s.limits, s.motors
 
     def p(name, ptype, obj, a, lo, hi, scale=1.0):
         return Param(name, ptype, lambda: getattr(obj, a) * scale, lambda x: setattr(obj, a, x / scale), lo, hi)
 
+    def loop(name, ptype, obj, a, lo, hi, scale=1.0):
+        """A parameter of the inner loops or motors: the vehicle takes its new value at once."""
+        def put(x):
+            setattr(obj, a, x / scale)
+            v.refresh_loops()
+        return Param(name, ptype, lambda: getattr(obj, a) * scale, put, lo, hi)
+
     def ro(name, ptype, getter, why="read-only"):
         return Param(name, ptype, getter, None, why_readonly=why)
 
+    px, ac = s.px4, s.ardupilot
     hover = "read-only (hover thrust/u1_max)"
     deg = 180.0 / math.pi
     out = [
-        p("SIM_RATE_BW", REAL32, inner, "rate_bandwidth", 1.0, 1000.0),
         ro("SIM_LS_RATE", REAL32, lambda: v.rate_hz),
         ro("SIM_WARMUP_S", REAL32, lambda: s.estimator_warmup_s),
         ro("SIM_START", INT32, lambda: 1.0 if s.start == "airborne" else 0.0),
@@ -135,7 +143,11 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
         p("SIM_NOISE_ACC", REAL32, noise, "accel", 0.0, 100.0),
         p("SIM_NOISE_PANG", REAL32, noise, "payload_angle", 0.0, 100.0),
         p("SIM_NOISE_PRATE", REAL32, noise, "payload_rate", 0.0, 100.0),
-        p("SIM_DELAY_S", REAL32, noise, "delay_s", 0.0, 1.0),
+        p("SIM_DELAY_POS", REAL32, noise, "position_delay_s", 0.0, 1.0),
+        p("SIM_DELAY_ATT", REAL32, noise, "attitude_delay_s", 0.0, 1.0),
+        p("SIM_DELAY_PAY", REAL32, noise, "payload_delay_s", 0.0, 1.0),
+        loop("SIM_MOT_TC", REAL32, mot, "time_constant", 0.0, 1.0),
+        loop("SIM_THR_CURVE", REAL32, mot, "thrust_expo", 0.0, 1.0),
         p("SIM_TILT_MAX", REAL32, lim, "tilt_max", 0.1, math.pi),
         p("SIM_TD_SPD_MAX", REAL32, lim, "touchdown_speed_max", 0.1, 100.0),
         p("SIM_TENSION_MIN", REAL32, lim, "tension_min", -1000.0, 1000.0),
@@ -169,9 +181,14 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             p("MPC_LAND_SPEED", REAL32, hold, "land_speed", 0.1, 5.0),
             p("MPC_TKO_SPEED", REAL32, hold, "takeoff_speed", 0.1, 10.0),
             p("MIS_TAKEOFF_ALT", REAL32, hold, "takeoff_altitude", 0.5, 100.0),
-            p("MC_PITCH_P", REAL32, inner, "attitude_bandwidth", 0.5, 100.0),
-            p("MC_PITCHRATE_MAX", REAL32, inner, "max_rate", 1.0, 2000.0, deg),
-            p("MPC_TILTMAX_AIR", REAL32, inner, "max_tilt", 1.0, 80.0, deg),
+            loop("MC_PITCH_P", REAL32, px, "mc_pitch_p", 0.1, 12.0),
+            loop("MC_PITCHRATE_P", REAL32, px, "mc_pitchrate_p", 0.01, 0.6),
+            loop("MC_PITCHRATE_I", REAL32, px, "mc_pitchrate_i", 0.0, 100.0),
+            loop("MC_PITCHRATE_D", REAL32, px, "mc_pitchrate_d", 0.0, 1.0),
+            loop("MC_PITCHRATE_MAX", REAL32, px, "mc_pitchrate_max", 1.0, 1800.0, deg),
+            loop("MC_PR_INT_LIM", REAL32, px, "mc_pr_int_lim", 0.0, 1.0),
+            loop("THR_MDL_FAC", REAL32, mot, "compensation", 0.0, 1.0),
+            p("MPC_TILTMAX_AIR", REAL32, hold, "max_tilt", 1.0, 80.0, deg),
         ]
     else:
         out += [
@@ -184,9 +201,18 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             p("WPNAV_SPEED_UP", REAL32, hold, "climb_speed_up", 10.0, 2000.0, 100.0),
             p("WPNAV_SPEED_DN", REAL32, hold, "climb_speed_down", 10.0, 2000.0, 100.0),
             p("DISARM_DELAY", INT8, f, "disarm_after_land_s", 0.0, 127.0),
-            p("ATC_ANG_PIT_P", REAL32, inner, "attitude_bandwidth", 0.5, 100.0),
-            p("ATC_RATE_P_MAX", REAL32, inner, "max_rate", 1.0, 2000.0, deg),
-            p("ANGLE_MAX", INT16, inner, "max_tilt", 1000.0, 8000.0, deg * 100.0),
+            loop("ATC_ANG_PIT_P", REAL32, ac, "atc_ang_pit_p", 3.0, 12.0),
+            loop("ATC_RAT_PIT_P", REAL32, ac, "atc_rat_pit_p", 0.01, 0.5),
+            loop("ATC_RAT_PIT_I", REAL32, ac, "atc_rat_pit_i", 0.0, 2.0),
+            loop("ATC_RAT_PIT_D", REAL32, ac, "atc_rat_pit_d", 0.0, 0.05),
+            loop("ATC_RAT_PIT_IMAX", REAL32, ac, "atc_rat_pit_imax", 0.0, 1.0),
+            loop("ATC_RAT_PIT_FLTT", REAL32, ac, "atc_rat_pit_fltt", 0.0, 100.0),
+            loop("ATC_RAT_PIT_FLTE", REAL32, ac, "atc_rat_pit_flte", 0.0, 100.0),
+            loop("ATC_RAT_PIT_FLTD", REAL32, ac, "atc_rat_pit_fltd", 0.0, 100.0),
+            loop("ATC_RATE_P_MAX", REAL32, ac, "atc_rate_p_max", 0.0, 1080.0, deg),
+            loop("ATC_ACCEL_P_MAX", REAL32, ac, "atc_accel_p_max", 0.0, 180000.0, deg * 100.0),
+            loop("MOT_THST_EXPO", REAL32, mot, "compensation", 0.0, 1.0),
+            p("ANGLE_MAX", INT16, hold, "max_tilt", 1000.0, 8000.0, deg * 100.0),
             p("PILOT_TKOFF_ALT", REAL32, hold, "takeoff_altitude", 50.0, 10000.0, 100.0),
         ]
     return ParamTable(out, bytewise=px4)

@@ -1,7 +1,8 @@
 """The SITL's sensor model: from the vehicle's true state to what each MAVLink message reports.  No I/O.
 
 `Sensors` samples the paper-frame state after each step into a `Measurement`
-(noise from ``[sitl.noise]``, then the measurement delay ``noise.delay_s``);
+(noise from ``[sitl.noise]``, then each source's latency: position, attitude,
+payload);
 `StateMessages` writes a measurement into the five state-set messages, every
 sign flip through `slungload.frames`.  The status messages (HEARTBEAT,
 SYS_STATUS, SYSTEM_TIME, AUTOPILOT_VERSION) are built by the functions at the
@@ -50,9 +51,16 @@ SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR
 
 @dataclass(slots=True)
 class Measurement:
-    """One sample of the sensors: the paper-frame state, accelerations and cable tension at `t_us`."""
+    """One sample of the sensors: the paper-frame state, accelerations and cable tension, each source at its time.
 
-    t_us: int  # autopilot boot time [us]
+    Three sources, each with its own latency (``[sitl.noise]`` ``*_delay_s``) and the boot time [us] it was
+    sampled at: position (x, xd, z, zd), attitude (theta, thetad and the IMU's xdd, zdd), payload (alpha,
+    alphad, tension).
+    """
+
+    t_pos_us: int  # autopilot boot time [us] of the position sample
+    t_att_us: int  # ... of the attitude sample
+    t_pay_us: int  # ... of the payload sample
     x: float  # [m] forward
     xd: float  # [m/s]
     z: float  # [m] up
@@ -71,18 +79,20 @@ class Measurement:
 
 
 class Sensors:
-    """Noise and delay between the true state and the measurement; `noise` is read at every sample (PARAM_SET)."""
+    """Noise and per-source latency between the true state and the measurement; `noise` is read at every sample
+    (PARAM_SET)."""
 
     def __init__(self, noise, rate_hz: float):
         self.noise = noise
         self.rate_hz = rate_hz
         self._rng = np.random.default_rng(noise.seed)
-        self._delayed: deque[Measurement] = deque()
+        self._history: deque[Measurement] = deque()
 
     def sample(self, t_us: int, state, xdd: float, zdd: float, tension: float) -> Measurement:
-        """The measurement the streams report now: the true values at `t_us`, plus noise, `delay_s` ago."""
+        """The measurement the streams report now: the true values at `t_us` plus noise, each source as it was
+        its latency ago (whole periods; before that much history, the oldest sample)."""
         x, xd, z, zd, th, thd, al, ald = state.tolist()
-        m = Measurement(t_us, x, xd, z, zd, th, thd, al, ald, xdd, zdd, tension)
+        m = Measurement(t_us, t_us, t_us, x, xd, z, zd, th, thd, al, ald, xdd, zdd, tension)
         n = self.noise
         if n.position or n.velocity or n.attitude or n.rate or n.accel or n.payload_angle or n.payload_rate:
             e = self._rng.standard_normal(10)
@@ -96,13 +106,18 @@ class Sensors:
             m.alphad += n.payload_rate * e[7]
             m.xdd += n.accel * e[8]
             m.zdd += n.accel * e[9]
-        delay = int(round(n.delay_s * self.rate_hz))
-        if delay == 0 and not self._delayed:
+        d_pos, d_att, d_pay = (int(round(d * self.rate_hz)) for d in
+                               (n.position_delay_s, n.attitude_delay_s, n.payload_delay_s))
+        h = self._history
+        if d_pos == d_att == d_pay == 0 and not h:
             return m
-        self._delayed.append(m)
-        while len(self._delayed) > delay + 1:
-            self._delayed.popleft()
-        return self._delayed[0]
+        h.append(m)
+        while len(h) > max(d_pos, d_att, d_pay) + 1:
+            h.popleft()
+        last = len(h) - 1
+        p, a, y = h[max(0, last - d_pos)], h[max(0, last - d_att)], h[max(0, last - d_pay)]
+        return Measurement(p.t_pos_us, a.t_att_us, y.t_pay_us, p.x, p.xd, p.z, p.zd, a.theta, a.thetad, y.alpha,
+                           y.alphad, a.xdd, a.zdd, y.tension)
 
 
 class StateMessages:
@@ -124,30 +139,31 @@ class StateMessages:
                           "payload": self.payload}
 
     def fill(self, meas: Measurement) -> None:
+        """Refill the messages; each time field is its source's sample time (PX4: the estimator's timestamp)."""
         ned = frames.mavlink_from_state(meas.state())
-        t_us = meas.t_us
-        t_ms = t_us // 1000
+        t_att_us = meas.t_att_us
+        t_att_ms = t_att_us // 1000
         pitch = ned["pitch"]
         q = ned["pitch_rate"]
         m = self.local_position_ned
-        m.time_boot_ms = t_ms
+        m.time_boot_ms = meas.t_pos_us // 1000
         m.x, m.y, m.z, m.vx, m.vy, m.vz = ned["x"], 0.0, ned["z"], ned["vx"], 0.0, ned["vz"]
         m = self.attitude
-        m.time_boot_ms = t_ms
+        m.time_boot_ms = t_att_ms
         m.pitch, m.pitchspeed = pitch, q
         m = self.attitude_quaternion
-        m.time_boot_ms = t_ms
+        m.time_boot_ms = t_att_ms
         m.q1, m.q2, m.q3, m.q4 = frames.quaternion_from_pitch(pitch)
         m.pitchspeed = q
         m = self.highres_imu
-        m.time_usec = t_us
+        m.time_usec = t_att_us
         m.xacc, m.yacc, m.zacc = frames.specific_force_frd(meas.xdd, meas.zdd, meas.theta, self.g)
         m.ygyro = q
         m.xmag, m.zmag = frames.ned_to_frd(MAG_NED[0], MAG_NED[2], pitch)
         m.pressure_alt = meas.z  # altitude is up, as the paper's z
         m.abs_pressure = SEA_LEVEL_HPA * (1.0 - 2.25577e-5 * meas.z) ** 5.25588  # standard atmosphere
         m = self.payload
-        m.time_usec = t_us
+        m.time_usec = meas.t_pay_us
         m.x = ned["payload_angle"]
         m.y = ned["payload_rate"]
         m.z = meas.tension

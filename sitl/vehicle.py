@@ -37,8 +37,9 @@ import math
 import numpy as np
 
 from slungload.io.schema import SitlSettings, check_rate
-from sitl.control import ATTITUDE, DIRECT, RATE, PositionController, advance
+from sitl.control import PositionController, loop_gains
 from sitl.personality import PERSONALITIES, Mode
+from slungload.autopilot_loops import AM_SIZE, ATTITUDE, DIRECT, RATE, advance, motors
 from slungload.plant import Plant, accel_and_tension, cable_tension
 from slungload import flatness, frames
 from slungload.contract import Normalization
@@ -72,19 +73,20 @@ class Vehicle:
         self.norm = Normalization(u1_max=lim.u1_max, tau_max=lim.tau_max)
         self.hover_thrust = self.params.hover_thrust
         self.hover_throttle = self.hover_thrust / lim.u1_max
-        self.pos = PositionController(self.hover_thrust, self.params.g, settings.hold, settings.inner)
+        self.pos = PositionController(self.hover_thrust, self.params.g, settings.hold)
         self._p = self.params.as_array()
         self._work = np.zeros((5, 8))
         self._out = np.zeros(2)
         self._acc = np.zeros(8)
         self._sense = np.zeros(3)
+        self._loops = np.zeros(AM_SIZE)  # the inner loops' and motors' memory (rest: on the ground)
+        self.refresh_loops()
         # Load (or compile) the inner-loop kernel now, on a scratch state: a vehicle that starts on the ground
         # first calls it at lift-off, and a first call that compiles stalls the SITL for seconds, mid-flight,
         # long enough for a companion to call the link lost.
-        inner = settings.inner
         advance(self.plant.state.copy(), DIRECT, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, self._p, self.plant.dt, 0,
-                self.norm.u1_max, self.norm.tau_max, self.params.I_theta, inner.attitude_bandwidth,
-                inner.rate_bandwidth, inner.max_rate, self._work, self._out)
+                self.norm.u1_max, self.norm.tau_max, self.gains, np.zeros(AM_SIZE), self._work, self._out)
+        motors(0.0, 0.0, self.gains)
 
         self.boot_ticks = 0
         self.world_ticks = 0
@@ -114,7 +116,7 @@ class Vehicle:
 
         # Setpoints: the last valid one (whatever the mode), and when valid ones came.
         self.cmd_kind = None  # None | DIRECT | RATE | ATTITUDE
-        self.cmd = (0.0, 0.0, 0.0)  # (a, b, u1) as `control.advance` takes them
+        self.cmd = (0.0, 0.0, 0.0)  # (a, b, u1) as `autopilot_loops.advance` takes them
         self.cmd_climb: float | None = None  # ArduPilot thrust-as-climb-rate [m/s], else None
         self.sp_last = -math.inf
         self.sp_stream_start = -math.inf
@@ -140,6 +142,16 @@ class Vehicle:
         self._capture_hold()
 
     # --- clocks and state ----------------------------------------------------------------------------------------
+
+    def refresh_loops(self) -> None:
+        """Take the inner loops' and motors' settings as they are now (after a PARAM_SET)."""
+        self.gains = loop_gains(self.settings, self.params.I_theta, self.norm.u1_max, self.norm.tau_max)
+
+    def rate_limit(self) -> float:
+        """The personality's pitch-rate limit [rad/s] (inf: none, ArduCopter's ATC_RATE_P_MAX = 0)."""
+        s = self.settings
+        limit = s.px4.mc_pitchrate_max if self.pers.name == "px4" else s.ardupilot.atc_rate_p_max
+        return limit if limit > 0.0 else math.inf
 
     @property
     def t_boot(self) -> float:
@@ -369,7 +381,7 @@ class Vehicle:
                 return self._reject("attitude setpoint: quaternion has no direction")
         rate = 0.0
         if use_rate:
-            if not math.isfinite(pitch_rate) or abs(pitch_rate) > self.settings.inner.max_rate:
+            if not math.isfinite(pitch_rate) or abs(pitch_rate) > self.rate_limit():
                 return self._reject(f"attitude setpoint: pitch rate {pitch_rate:g} rad/s out of range")
             rate = frames.thetad_from_body_rate(pitch_rate)
         if use_thrust:
@@ -512,18 +524,18 @@ class Vehicle:
         fx, fz, tq = self.dist = self._disturbance()
         s = self.plant.state
         if self.landed:
-            if self.armed and u1 + fz > self.params.total_mass * self.params.g:
+            thrust = motors(max(0.0, min(u1, self.norm.u1_max)), 0.0, self.gains)[0] if self.armed else 0.0
+            if self.armed and thrust + fz > self.params.total_mass * self.params.g:
                 self.landed = False
                 self.landed_at = None
                 self.took_off = True
                 self.event(mavlink.MAV_SEVERITY_INFO, "Lift-off")
             else:
-                self.applied = (max(0.0, min(u1, self.norm.u1_max)) if self.armed else 0.0, 0.0)
+                self.applied = (thrust, 0.0)
+                self._loops[:] = 0.0  # at rest: the loops and motors start afresh at lift-off
         if not self.landed:
-            inner = self.settings.inner
             advance(s, mode, a, b, u1, fx, fz, tq, self._p, self.plant.dt, self.n_sub, self.norm.u1_max,
-                    self.norm.tau_max, self.params.I_theta, inner.attitude_bandwidth, inner.rate_bandwidth,
-                    inner.max_rate, self._work, self._out)
+                    self.norm.tau_max, self.gains, self._loops, self._work, self._out)
             self.applied = (float(self._out[0]), float(self._out[1]))
             self._check_flight()
         self.world_ticks += 1

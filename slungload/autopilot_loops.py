@@ -1,25 +1,40 @@
-"""A real autopilot's inner loops and the link in front of them, as pure math for the offline simulator.
+"""A real autopilot's inner loops, its motors and the link in front of it, as pure math for both simulators.
 
-PX4's multicopter pitch cascade (mc_att_control, mc_rate_control), run at the plant rate::
+One kernel (`inner_step`, `advance`) is the autopilot of the offline simulator and of the SITL; the gains
+array says which autopilot it is.  Paper frame, pitch only; every loop runs at the plant rate.
 
-    q_sp  = MC_PITCH_P (theta_sp - theta) + q_ff                  clipped to MC_PITCHRATE_MAX
-    u     = P (q_sp - q) + i - D q'                               PX4's normalized torque, clipped to [-1, 1]
-    i'    = I (q_sp - q)                                          clipped to MC_PR_INT_LIM
-    tau   = motor lag of (authority I_theta u),  u1 = motor lag of u1_sp    (first order, time constant T_m)
+The attitude loop, both autopilots (PX4 mc_att_control; ArduCopter AC_AttitudeControl, its sqrt controller)::
 
-``authority`` [rad/s^2] is the pitch acceleration of a full-scale output: PX4's rate gains are normalized
-torques, and their defaults suit vehicles of roughly 200 rad/s^2 per unit (250-450 mm quadrotors). The
-vehicle of the paper has a large inertia; the autopilot model keeps PX4's gains and uses this authority, so
-the rate loop crosses over near P authority = 30 rad/s, as PX4's defaults give on the vehicles they suit.
-The torque the plant receives is clipped to its own limit as always.
+    q_sp  = sqrt_controller(theta_sp - theta; P, A) + q_ff       clipped to the rate limit (none if 0)
+    sqrt_controller(e; P, A) = P e  if A = 0 or |e| <= A / P^2,  else  sign(e) sqrt(2 A (|e| - A / (2 P^2)))
 
-The commands (theta_sp, q_ff, u1_sp) reach the autopilot through a FIFO link (`link_send`,
-`link_receive`): each carries the plant step at which it arrives; the autopilot holds the newest arrived
-one. A pure transport delay is an arrival of `send step + d`; jitter is a varying d kept in order, as on a
-serial link.
+P is MC_PITCH_P / ATC_ANG_PIT_P, A is ArduCopter's ATC_ACCEL_P_MAX (PX4: 0, a plain P).  A RATE request
+skips it (q_sp = the requested rate).  The rate loop, u PX4's or ArduCopter's normalized torque in [-1, 1]:
 
-`px4_advance` has the signature style of `sitl.control.advance` (same plant, same RK4) so the SITL can
-fly its inner loop with this module.
+* PX4 (mc_rate_control): ``u = P e + i - D q'`` with e = q_sp - q, D on the measured rate (no setpoint
+  kick), ``i' = I e`` only while u is not saturated, i clipped to MC_PR_INT_LIM.
+* ArduCopter (AC_PID::update_all): the target low-passed at FLTT, the error at FLTE, the error's derivative
+  at FLTD (each ``y += dt / (dt + 1/(2 pi f)) (x - y)``, 0 Hz: no filter); ``u = P e + i + D e'``;
+  ``i += I e dt`` unless the last output saturated and e would grow i, i clipped to IMAX.
+
+The motors: ``tau_sp = authority I_theta u``.  ``authority`` [rad/s^2] is the pitch acceleration of a
+full-scale output: the autopilots' rate gains are normalized torques whose defaults suit vehicles of roughly
+200 rad/s^2 per unit (250-450 mm quadrotors); the vehicle of the paper has a large inertia, so the model keeps
+the real gains and scales their output.  The demand (u1_sp, tau_sp) goes through the mixer of a front and a
+back motor pair (thrust fractions ``w = u1_sp/u1_max +- tau_sp/(2 tau_max)``, clipped to [0, 1]), the
+autopilot's thrust-curve compensation (PX4 THR_MDL_FAC, ArduPilot MOT_THST_EXPO: c solves
+``(1 - e_c) c + e_c c^2 = w``) and the real motors' curve (``thrust = (1 - e) c + e c^2``); with e = e_c the
+thrust is linear in the demand.  With both 0 the mixer is skipped (the demand is the thrust).  Then a
+first-order lag of time constant T_m on the delivered thrust and torque (exact for inputs held over a step).
+The plant clips what it receives to its own limits as always.
+
+DIRECT (an actuator setpoint: thrust and torque) skips the loops but not the motors: with no curve and no lag
+it is the plain held input, bit for bit.
+
+The commands (theta_sp, q_ff, u1_sp) reach the autopilot of the offline simulator through a FIFO link
+(`link_send`, `link_receive`): each carries the plant step at which it arrives; the autopilot holds the newest
+arrived one.  A pure transport delay is an arrival of `send step + d`; jitter is a varying d kept in order, as
+on a serial link.
 """
 
 from __future__ import annotations
@@ -31,12 +46,18 @@ import numpy as np
 from slungload.jit import njit
 from slungload.plant import clamp_inputs, rk4_steps
 
-# Gains array of the inner loops.
-AP_ATT_P, AP_RATE_P, AP_RATE_I, AP_RATE_D, AP_RATE_MAX, AP_INT_LIM, AP_TORQUE, AP_MOTOR_TC = range(8)
-AP_SIZE = 8
-# Memory of the inner loops.
-AM_INIT, AM_INT, AM_Q_PREV, AM_TAU, AM_U1 = range(5)
-AM_SIZE = 5
+# What the autopilot is asked to do: thrust and torque as given, a pitch rate, or a pitch.
+DIRECT, RATE, ATTITUDE = 0, 1, 2
+# Which autopilot's rate loop.
+PX4, ARDUCOPTER = 0, 1
+# Gains array: the loops, then the motors.
+(AP_ATT_P, AP_RATE_P, AP_RATE_I, AP_RATE_D, AP_RATE_MAX, AP_INT_LIM, AP_TORQUE, AP_MOTOR_TC, AP_PERSONALITY,
+ AP_FLTT, AP_FLTE, AP_FLTD, AP_ACCEL_MAX, AP_CURVE, AP_CURVE_COMP, AP_U1_MAX, AP_TAU_MAX) = range(17)
+AP_SIZE = 17
+# Memory: initialized, rate integrator, last rate (PX4 D), motor torque and thrust, controller to reset
+# (after DIRECT), ArduCopter's filtered target, error and derivative, its last output saturated.
+AM_INIT, AM_INT, AM_Q_PREV, AM_TAU, AM_U1, AM_RESET, AM_TARGET, AM_ERR, AM_DERIV, AM_LIMIT = range(10)
+AM_SIZE = 10
 # A command on the link: arrival step, then (theta_sp, q_ff, u1_sp).
 LINK_ARRIVAL, LINK_THETA, LINK_Q, LINK_U1 = range(4)
 LINK_WIDTH = 4
@@ -45,15 +66,44 @@ LINK_WIDTH = 4
 def px4_gains(inertia: float, att_p: float = 6.5, rate_p: float = 0.15, rate_i: float = 0.2,
               rate_d: float = 0.003, rate_max: float = math.radians(220.0), int_lim: float = 0.3,
               authority: float = 200.0, motor_tc: float = 0.02) -> np.ndarray:
-    """The gains array; defaults are PX4's (MC_PITCH_P, MC_PITCHRATE_P/I/D/MAX, MC_PR_INT_LIM).
+    """PX4's loops; defaults are PX4's (MC_PITCH_P, MC_PITCHRATE_P/I/D/MAX, MC_PR_INT_LIM).
 
-    `authority` [rad/s^2]: pitch acceleration per unit normalized output; `motor_tc` [s]: motor lag.
+    `authority` [rad/s^2]: pitch acceleration per unit normalized output; `motor_tc` [s]: motor lag.  No thrust
+    curve (`with_thrust_curve` adds one).
     """
     g = np.zeros(AP_SIZE)
+    g[AP_PERSONALITY] = PX4
     g[AP_ATT_P], g[AP_RATE_P], g[AP_RATE_I], g[AP_RATE_D] = att_p, rate_p, rate_i, rate_d
     g[AP_RATE_MAX], g[AP_INT_LIM] = rate_max, int_lim
     g[AP_TORQUE] = authority * inertia
     g[AP_MOTOR_TC] = motor_tc
+    return g
+
+
+def arducopter_gains(inertia: float, ang_p: float = 4.5, rate_p: float = 0.135, rate_i: float = 0.135,
+                     rate_d: float = 0.0036, imax: float = 0.5, fltt: float = 20.0, flte: float = 0.0,
+                     fltd: float = 20.0, rate_max: float = 0.0, accel_max: float = math.radians(1100.0),
+                     authority: float = 200.0, motor_tc: float = 0.0) -> np.ndarray:
+    """ArduCopter's loops; defaults are ArduCopter 4.x's (AC_AttitudeControl_Multi.h, AC_AttitudeControl.h).
+
+    ATC_ANG_PIT_P, ATC_RAT_PIT_P/I/D/IMAX, ATC_RAT_PIT_FLTT/FLTE/FLTD [Hz], ATC_RATE_P_MAX [rad/s] (0: no
+    limit), ATC_ACCEL_P_MAX [rad/s^2] (110000 cdeg/s^2; 0: a plain P).
+    """
+    g = np.zeros(AP_SIZE)
+    g[AP_PERSONALITY] = ARDUCOPTER
+    g[AP_ATT_P], g[AP_RATE_P], g[AP_RATE_I], g[AP_RATE_D] = ang_p, rate_p, rate_i, rate_d
+    g[AP_RATE_MAX], g[AP_INT_LIM] = rate_max, imax
+    g[AP_FLTT], g[AP_FLTE], g[AP_FLTD], g[AP_ACCEL_MAX] = fltt, flte, fltd, accel_max
+    g[AP_TORQUE] = authority * inertia
+    g[AP_MOTOR_TC] = motor_tc
+    return g
+
+
+def with_thrust_curve(gains: np.ndarray, u1_max: float, tau_max: float, curve: float,
+                      compensation: float) -> np.ndarray:
+    """`gains` with the motors' thrust curve `curve` (e) and the autopilot's `compensation` (e_c) of it."""
+    g = np.array(gains, dtype=np.float64)
+    g[AP_CURVE], g[AP_CURVE_COMP], g[AP_U1_MAX], g[AP_TAU_MAX] = curve, compensation, u1_max, tau_max
     return g
 
 
@@ -66,21 +116,76 @@ def scaled(gains: np.ndarray, factor: float) -> np.ndarray:
 
 
 @njit
-def px4_step(s, theta_sp, q_ff, u1_sp, gains, mem, dt):
-    """(u1, tau) the motors deliver over the next plant step of `dt`, from the state `s` and the setpoint."""
-    if mem[AM_INIT] == 0.0:
-        mem[AM_INIT] = 1.0
-        mem[AM_Q_PREV] = s[5]
-        mem[AM_U1] = u1_sp  # spun up: the motors start at the first thrust asked
-    q_sp = gains[AP_ATT_P] * (theta_sp - s[4]) + q_ff
+def _alpha(dt, hz):
+    """ArduPilot's low-pass coefficient (calc_lowpass_alpha_dt); 0 Hz: no filter."""
+    if hz <= 0.0:
+        return 1.0
+    return dt / (dt + 1.0 / (2.0 * math.pi * hz))
+
+
+@njit
+def _motor_thrust(w, curve, comp):
+    """Thrust fraction of a motor pair asked for fraction `w`: compensated by `comp`, made by `curve`."""
+    if w < 0.0:
+        w = 0.0
+    elif w > 1.0:
+        w = 1.0
+    c = w if comp == 0.0 else (-(1.0 - comp) + math.sqrt((1.0 - comp) ** 2 + 4.0 * comp * w)) / (2.0 * comp)
+    return (1.0 - curve) * c + curve * c * c
+
+
+@njit
+def motors(u1_sp, tau_sp, gains):
+    """(u1, tau) the motors deliver for a demand, before their lag (the mixer and the thrust curve)."""
+    curve = gains[AP_CURVE]
+    comp = gains[AP_CURVE_COMP]
+    if curve == 0.0 and comp == 0.0:
+        return u1_sp, tau_sp
+    u1_max = gains[AP_U1_MAX]
+    tau_max = gains[AP_TAU_MAX]
+    t = u1_sp / u1_max
+    r = 0.5 * tau_sp / tau_max
+    front = _motor_thrust(t + r, curve, comp)
+    back = _motor_thrust(t - r, curve, comp)
+    return 0.5 * u1_max * (front + back), tau_max * (front - back)
+
+
+@njit
+def _lag(u1_d, tau_d, gains, mem, dt):
+    tc = gains[AP_MOTOR_TC]
+    k = 1.0 - math.exp(-dt / tc) if tc > 0.0 else 1.0  # exact first-order step for inputs held over dt
+    mem[AM_TAU] += k * (tau_d - mem[AM_TAU])
+    mem[AM_U1] += k * (u1_d - mem[AM_U1])
+    return mem[AM_U1], mem[AM_TAU]
+
+
+@njit
+def _rate_setpoint(s, mode, a, b, gains):
+    if mode == ATTITUDE:
+        e = a - s[4]
+        kp = gains[AP_ATT_P]
+        acc = gains[AP_ACCEL_MAX]
+        lin = acc / (kp * kp) if acc > 0.0 else 0.0
+        if acc > 0.0 and abs(e) > lin:
+            q_sp = math.copysign(math.sqrt(2.0 * acc * (abs(e) - 0.5 * lin)), e) + b
+        else:
+            q_sp = kp * e + b
+    else:
+        q_sp = a
     rate_max = gains[AP_RATE_MAX]
-    if q_sp > rate_max:
-        q_sp = rate_max
-    elif q_sp < -rate_max:
-        q_sp = -rate_max
-    e = q_sp - s[5]
-    q_dot = (s[5] - mem[AM_Q_PREV]) / dt  # D on the measured rate, as PX4 (no setpoint kick)
-    mem[AM_Q_PREV] = s[5]
+    if rate_max > 0.0:
+        if q_sp > rate_max:
+            q_sp = rate_max
+        elif q_sp < -rate_max:
+            q_sp = -rate_max
+    return q_sp
+
+
+@njit
+def _px4_rate(q_sp, q, gains, mem, dt):
+    e = q_sp - q
+    q_dot = (q - mem[AM_Q_PREV]) / dt  # D on the measured rate, as PX4 (no setpoint kick)
+    mem[AM_Q_PREV] = q
     u = gains[AP_RATE_P] * e + mem[AM_INT] - gains[AP_RATE_D] * q_dot
     if u > 1.0:
         u = 1.0
@@ -93,20 +198,93 @@ def px4_step(s, theta_sp, q_ff, u1_sp, gains, mem, dt):
             mem[AM_INT] = lim
         elif mem[AM_INT] < -lim:
             mem[AM_INT] = -lim
-    tc = gains[AP_MOTOR_TC]
-    k = 1.0 - math.exp(-dt / tc) if tc > 0.0 else 1.0  # exact first-order step for inputs held over dt
-    mem[AM_TAU] += k * (gains[AP_TORQUE] * u - mem[AM_TAU])
-    mem[AM_U1] += k * (u1_sp - mem[AM_U1])
-    return mem[AM_U1], mem[AM_TAU]
+    return u
 
 
 @njit
-def px4_advance(s, theta_sp, q_ff, u1_sp, fx, fz, tq, p, dt, n, u1_max, tau_max, gains, mem, work, out):
-    """Integrate `n` plant steps under one attitude setpoint; out = (u1 applied, mean tau applied)."""
+def _arducopter_rate(q_sp, q, gains, mem, dt, reset):
+    if reset:  # AC_PID's filter reset: the filters start on the values they receive
+        mem[AM_TARGET] = q_sp
+        mem[AM_ERR] = q_sp - q
+        mem[AM_DERIV] = 0.0
+    else:
+        mem[AM_TARGET] += _alpha(dt, gains[AP_FLTT]) * (q_sp - mem[AM_TARGET])
+        err_last = mem[AM_ERR]
+        mem[AM_ERR] += _alpha(dt, gains[AP_FLTE]) * (mem[AM_TARGET] - q - mem[AM_ERR])
+        mem[AM_DERIV] += _alpha(dt, gains[AP_FLTD]) * ((mem[AM_ERR] - err_last) / dt - mem[AM_DERIV])
+    e = mem[AM_ERR]
+    i = mem[AM_INT]
+    # update_i: while the motors saturate, the integrator may shrink but not grow
+    if mem[AM_LIMIT] == 0.0 or (i > 0.0 and e < 0.0) or (i < 0.0 and e > 0.0):
+        i += gains[AP_RATE_I] * e * dt
+        imax = gains[AP_INT_LIM]
+        if i > imax:
+            i = imax
+        elif i < -imax:
+            i = -imax
+        mem[AM_INT] = i
+    u = gains[AP_RATE_P] * e + i + gains[AP_RATE_D] * mem[AM_DERIV]
+    mem[AM_LIMIT] = 1.0 if abs(u) >= 1.0 else 0.0
+    if u > 1.0:
+        u = 1.0
+    elif u < -1.0:
+        u = -1.0
+    return u
+
+
+@njit
+def inner_step(s, mode, a, b, u1_sp, gains, mem, dt):
+    """(u1, tau) the motors deliver over the next plant step of `dt` for a RATE or ATTITUDE request.
+
+    ATTITUDE: pitch `a` [rad] with rate feedforward `b` [rad/s]; RATE: pitch rate `a` [rad/s]; thrust `u1_sp`.
+    """
+    first = mem[AM_INIT] == 0.0
+    reset = first or mem[AM_RESET] != 0.0
+    if reset:
+        mem[AM_RESET] = 0.0
+        mem[AM_Q_PREV] = s[5]
+        if not first:  # back from DIRECT: the loops start again from rest
+            mem[AM_INT] = 0.0
+            mem[AM_LIMIT] = 0.0
+    q_sp = _rate_setpoint(s, mode, a, b, gains)
+    if gains[AP_PERSONALITY] == ARDUCOPTER:
+        u = _arducopter_rate(q_sp, s[5], gains, mem, dt, reset)
+    else:
+        u = _px4_rate(q_sp, s[5], gains, mem, dt)
+    u1_d, tau_d = motors(u1_sp, gains[AP_TORQUE] * u, gains)
+    if first:
+        mem[AM_INIT] = 1.0
+        mem[AM_U1] = u1_d  # spun up: the motors start at the first thrust asked
+    return _lag(u1_d, tau_d, gains, mem, dt)
+
+
+@njit
+def advance(s, mode, a, b, u1_cmd, fx, fz, tq, p, dt, n, u1_max, tau_max, gains, mem, work, out):
+    """Integrate `n` plant steps under one request; out = (u1 applied, mean tau applied).
+
+    DIRECT: thrust `u1_cmd`, torque `a`, through the motors only; RATE, ATTITUDE: as `inner_step`.
+    """
+    u1_d, tau_d = 0.0, 0.0
+    if mode == DIRECT:
+        mem[AM_RESET] = 1.0
+        u1, tau = clamp_inputs(u1_cmd, a, u1_max, tau_max)
+        if gains[AP_MOTOR_TC] == 0.0 and gains[AP_CURVE] == 0.0 and gains[AP_CURVE_COMP] == 0.0:
+            rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work)
+            out[0] = u1
+            out[1] = tau
+            return
+        u1_d, tau_d = motors(u1, tau, gains)
+        if mem[AM_INIT] == 0.0:
+            mem[AM_INIT] = 1.0
+            mem[AM_U1] = u1_d
+            mem[AM_TAU] = tau_d
     acc = 0.0
     u1 = 0.0
     for _ in range(n):
-        u1_m, tau_m = px4_step(s, theta_sp, q_ff, u1_sp, gains, mem, dt)
+        if mode == DIRECT:
+            u1_m, tau_m = _lag(u1_d, tau_d, gains, mem, dt)
+        else:
+            u1_m, tau_m = inner_step(s, mode, a, b, u1_cmd, gains, mem, dt)
         u1, tau = clamp_inputs(u1_m, tau_m, u1_max, tau_max)
         rk4_steps(s, u1, tau, fx, fz, tq, p, dt, 1, work)
         acc += tau

@@ -93,7 +93,8 @@ def test_parameters_list_read_set(px4):
         got[v.param_index] = v
     assert sorted(got) == list(range(n))
     names = {v.param_id for v in got.values()}
-    assert {"COM_OF_LOSS_T", "MPC_THR_HOVER", "MC_PITCH_P", "SIM_RATE_BW", "SIM_CNT_CRC"} <= names
+    assert {"COM_OF_LOSS_T", "MPC_THR_HOVER", "MC_PITCH_P", "MC_PITCHRATE_P", "THR_MDL_FAC", "SIM_CNT_CRC"} <= names
+    assert not any("BW" in name for name in names)  # a real autopilot has no bandwidth parameter
     # Hover throttle = plant hover thrust / u1_max (Table I: 0.7 * 9.8 / 20).
     assert param_value(px4, "MPC_THR_HOVER") == pytest.approx(0.343, rel=1e-6)
     # By index.
@@ -411,10 +412,12 @@ def test_state_messages_report_the_measurement_in_ned_and_frd():
 
     state = (1.5, 0.4, 2.0, -0.3, 0.1, -0.2, 0.05, 0.3)  # paper frame: 2 m up, sinking, nose down, payload behind
     msgs = StateMessages(g=9.81)
-    msgs.fill(Measurement(1_234_567, *state, xdd=9.81 * math.tan(0.1), zdd=0.0, tension=4.2))
+    msgs.fill(Measurement(1_000_000, 1_234_567, 1_100_000, *state, xdd=9.81 * math.tan(0.1), zdd=0.0, tension=4.2))
     lp, att, attq, imu, pv = (msgs.by_stream[k] for k in ("local_position_ned", "attitude", "attitude_quaternion",
                                                            "highres_imu", "payload"))
-    assert (lp.time_boot_ms, imu.time_usec, pv.time_usec) == (1234, 1_234_567, 1_234_567)
+    # Each message carries its source's sample time.
+    assert (lp.time_boot_ms, att.time_boot_ms, attq.time_boot_ms, imu.time_usec, pv.time_usec) == \
+        (1000, 1234, 1234, 1_234_567, 1_100_000)
     assert (lp.z, lp.vz, att.pitch, pv.x) == (-2.0, 0.3, -0.1, -0.05)  # by hand: z down, nose down = pitch < 0
     back = frames.state_from_mavlink(lp.x, lp.vx, lp.z, lp.vz, att.pitch, att.pitchspeed, pv.x, pv.y)
     np.testing.assert_array_equal(back, state)
@@ -436,9 +439,15 @@ def test_sensors_add_seeded_noise_and_delay_whole_periods():
         return [s.sample(k * 2000, np.full(8, float(k)), 10.0 * k, 0.0, 1.0) for k in range(n)]
 
     clean = run(Noise())
-    assert [m.t_us for m in clean] == [k * 2000 for k in range(6)] and clean[3].state() == (3.0,) * 8
-    late = run(Noise(delay_s=0.004))  # two periods at 500 Hz; the first samples repeat the oldest one
-    assert [m.t_us for m in late] == [0, 0, 0, 2000, 4000, 6000] and late[5].state() == clean[3].state()
+    assert [m.t_att_us for m in clean] == [k * 2000 for k in range(6)] and clean[3].state() == (3.0,) * 8
+    assert [m.t_pos_us for m in clean] == [m.t_pay_us for m in clean] == [m.t_att_us for m in clean]
+    # Each source its own latency, in whole periods at 500 Hz; the first samples repeat the oldest one.
+    late = run(Noise(position_delay_s=0.004, attitude_delay_s=0.002, payload_delay_s=0.006))
+    assert [m.t_pos_us for m in late] == [0, 0, 0, 2000, 4000, 6000]
+    assert [m.t_att_us for m in late] == [0, 0, 2000, 4000, 6000, 8000]
+    assert [m.t_pay_us for m in late] == [0, 0, 0, 0, 2000, 4000]
+    assert (late[5].x, late[5].zd) == (3.0, 3.0) and (late[5].theta, late[5].thetad, late[5].xdd) == (4.0, 4.0, 40.0)
+    assert (late[5].alpha, late[5].alphad) == (2.0, 2.0)
     noisy, again = run(Noise(seed=3, position=0.1)), run(Noise(seed=3, position=0.1))
     assert [m.x for m in noisy] == [m.x for m in again] != [m.x for m in clean]  # seeded
     assert [(m.xd, m.theta, m.xdd) for m in noisy] == [(m.xd, m.theta, m.xdd) for m in clean]  # position only

@@ -149,8 +149,8 @@ class Loop:
         for j in range(self.n_sub):
             c = H[-(-(self.d - j) // self.n_sub) if self.d > j else 0]  # the newest command arrived by step j
             if self.attitude:
-                u1, tau = clamp_inputs(*ap.px4_step(s, c[0], c[1], c[2], self.gains, apm, self.dt), self.u1_max,
-                                       self.tau_max)
+                u1_m, tau_m = ap.inner_step(s, ap.ATTITUDE, c[0], c[1], c[2], self.gains, apm, self.dt)
+                u1, tau = clamp_inputs(u1_m, tau_m, self.u1_max, self.tau_max)
             else:
                 u1, tau = clamp_inputs(c[0], c[1], self.u1_max, self.tau_max)
             y += (tau if channel == TAU else u1) / self.n_sub

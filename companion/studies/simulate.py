@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from slungload import autopilot_loops
-from slungload.autopilot_loops import link_receive, link_send, px4_step
+from slungload.autopilot_loops import ATTITUDE, inner_step, link_receive, link_send
 from slungload.errors import ConfigError
 from slungload.plant import clamp_inputs, rk4_steps
 from slungload.jit import backend, njit
@@ -96,7 +96,7 @@ def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_e
             held[0], held[1], held[2] = out[OUT_THETA_SP], out[OUT_Q_SP], out[OUT_U1]  # hovering on it
         for j in range(n_sub):
             link_at[0], link_at[1] = link_receive(link, link_at[0], link_at[1], k * n_sub + j, held)
-            u1_m, tau_m = px4_step(s, held[0], held[1], held[2], ap_gains, ap_mem, dt_plant)
+            u1_m, tau_m = inner_step(s, ATTITUDE, held[0], held[1], held[2], ap_gains, ap_mem, dt_plant)
             u1, tau = clamp_inputs(u1_m, tau_m, u1_max, tau_max)
             rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, 1, rk)
             row[9] += u1 / n_sub
@@ -107,9 +107,7 @@ def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_e
 def px4_gains(scn: Scenario, bandwidth_scale: float) -> np.ndarray:
     """The gains array of the [simulation.px4] loops on the scenario's plant, bandwidth times `bandwidth_scale`."""
     x = scn.config.simulation.px4
-    return autopilot_loops.scaled(autopilot_loops.px4_gains(
-        scn.plant.I_theta, x.mc_pitch_p, x.mc_pitchrate_p, x.mc_pitchrate_i, x.mc_pitchrate_d, x.mc_pitchrate_max,
-        x.mc_pr_int_lim, x.authority, x.motor_tc), bandwidth_scale)
+    return autopilot_loops.scaled(x.gains(scn.plant.I_theta, x.motor_tc), bandwidth_scale)
 
 
 def inner_loop(scn: Scenario, kernel_id: int, n: int, n_sub: int) -> tuple:

@@ -20,8 +20,10 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, ClassVar, Literal, Union
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from slungload import autopilot_loops
 from slungload.io.telemetry import config as _telemetry
 from slungload.contract import SETPOINTS
 from slungload.errors import ConfigError
@@ -189,8 +191,8 @@ class Gust(_Source):
 DisturbanceSource = Annotated[Union[Uniform, Constant, Gust], Field(discriminator="kind")]
 
 
-class Px4Loops(Table):
-    """[simulation.px4]: the PX4 inner loops the offline run flies an attitude-level controller through."""
+class Px4Inner(Table):
+    """[sitl.px4]: PX4's pitch loops (mc_att_control, mc_rate_control) with PX4's defaults."""
 
     mc_pitch_p: float = num(6.5, "1/s", "attitude P gain (PX4 MC_PITCH_P)", gt=0, le=100.0)
     mc_pitchrate_p: float = num(0.15, "1/(rad/s)", "rate P gain, normalized torque (PX4 MC_PITCHRATE_P)", gt=0,
@@ -204,9 +206,50 @@ class Px4Loops(Table):
                                le=1.0)
     authority: float = num(200.0, "rad/s^2", "pitch acceleration of a full-scale rate-loop output", gt=0,
                            le=10000.0)
+
+    def gains(self, inertia: float, motor_tc: float) -> np.ndarray:
+        """The `slungload.autopilot_loops` gains array on a vehicle of pitch inertia `inertia` [kg m^2]."""
+        return autopilot_loops.px4_gains(inertia, self.mc_pitch_p, self.mc_pitchrate_p, self.mc_pitchrate_i,
+                                         self.mc_pitchrate_d, self.mc_pitchrate_max, self.mc_pr_int_lim,
+                                         self.authority, motor_tc)
+
+
+class Px4Loops(Px4Inner):
+    """[simulation.px4]: the PX4 inner loops the offline run flies an attitude-level controller through."""
+
     motor_tc: float = num(0.02, "s", "first-order motor (thrust and torque) time constant", ge=0, le=1.0)
     bandwidth_scale: float = num(1.0, "", "the inner loops' bandwidth times this (attitude P and rate loop "
                                  "gain): the autopilot as it really is, against the design", gt=0, le=10.0)
+
+
+class ArduCopterInner(Table):
+    """[sitl.ardupilot]: ArduCopter's pitch loops (AC_AttitudeControl_Multi, AC_PID) with ArduCopter's defaults."""
+
+    atc_ang_pit_p: float = num(4.5, "1/s", "attitude P gain of the sqrt controller (ATC_ANG_PIT_P)", gt=0,
+                               le=100.0)
+    atc_rat_pit_p: float = num(0.135, "1/(rad/s)", "rate P gain, normalized torque (ATC_RAT_PIT_P)", gt=0,
+                               le=10.0)
+    atc_rat_pit_i: float = num(0.135, "1/rad", "rate I gain (ATC_RAT_PIT_I)", ge=0, le=100.0)
+    atc_rat_pit_d: float = num(0.0036, "s/rad", "rate D gain on the filtered error (ATC_RAT_PIT_D)", ge=0, le=1.0)
+    atc_rat_pit_imax: float = num(0.5, "", "rate integrator limit, normalized torque (ATC_RAT_PIT_IMAX)", ge=0,
+                                  le=1.0)
+    atc_rat_pit_fltt: float = num(20.0, "Hz", "rate target low-pass, 0 = none (ATC_RAT_PIT_FLTT)", ge=0,
+                                  le=1000.0)
+    atc_rat_pit_flte: float = num(0.0, "Hz", "rate error low-pass, 0 = none (ATC_RAT_PIT_FLTE)", ge=0, le=1000.0)
+    atc_rat_pit_fltd: float = num(20.0, "Hz", "derivative low-pass, 0 = none (ATC_RAT_PIT_FLTD)", ge=0,
+                                  le=1000.0)
+    atc_rate_p_max: float = num(0.0, "rad/s", "pitch-rate limit, 0 = none (ATC_RATE_P_MAX)", ge=0, le=50.0)
+    atc_accel_p_max: float = num(math.radians(1100.0), "rad/s^2", "acceleration of the sqrt controller, 0 = a "
+                                 "plain P (ATC_ACCEL_P_MAX 110000 cdeg/s^2)", ge=0, le=1000.0)
+    authority: float = num(200.0, "rad/s^2", "pitch acceleration of a full-scale rate-loop output", gt=0,
+                           le=10000.0)
+
+    def gains(self, inertia: float, motor_tc: float) -> np.ndarray:
+        """The `slungload.autopilot_loops` gains array on a vehicle of pitch inertia `inertia` [kg m^2]."""
+        return autopilot_loops.arducopter_gains(
+            inertia, self.atc_ang_pit_p, self.atc_rat_pit_p, self.atc_rat_pit_i, self.atc_rat_pit_d,
+            self.atc_rat_pit_imax, self.atc_rat_pit_fltt, self.atc_rat_pit_flte, self.atc_rat_pit_fltd,
+            self.atc_rate_p_max, self.atc_accel_p_max, self.authority, motor_tc)
 
 
 class Simulation(Table):
@@ -540,15 +583,22 @@ class Failsafe(Table):
                                     ge=0, le=600.0)
 
 
-class Inner(Table):
-    """[sitl.inner]: the autopilot's attitude and rate loops."""
+class Motors(Table):
+    """[sitl.motors]: the motors behind the autopilot's loops (every thrust path, the actuator setpoint's too)."""
 
-    attitude_bandwidth: float = num(6.5, "rad/s", "attitude loop (PX4 MC_PITCH_P, ArduPilot ATC_ANG_PIT_P)", gt=0,
-                                    le=100.0)
-    rate_bandwidth: float = num(40.0, "rad/s", "rate loop", gt=0, le=1000.0)
-    max_rate: float = num(math.radians(220.0), "rad/s", "pitch-rate limit (PX4 MC_PITCHRATE_MAX)", gt=0, le=50.0)
-    max_tilt: float = num(math.radians(35.0), "rad", "tilt limit of the internal position controller", gt=0,
-                          le=1.4)
+    time_constant: float = num(0.0, "s", "first-order lag of the delivered thrust and torque, 0 = none", ge=0,
+                               le=1.0)
+    thrust_expo: float = num(0.0, "", "the real motors' curve: thrust = (1 - e) c + e c^2, c the normalized motor "
+                             "command", ge=0, le=1.0)
+    compensation: float | None = num(None, "", "the curve the autopilot assumes and inverts (PX4 THR_MDL_FAC, "
+                                     "ArduPilot MOT_THST_EXPO); default thrust_expo: thrust linear in the command",
+                                     ge=0, le=1.0)
+
+    @model_validator(mode="after")
+    def _matched(self):
+        if self.compensation is None:
+            self.compensation = self.thrust_expo
+        return self
 
 
 class HoldSettings(Table):
@@ -564,10 +614,12 @@ class HoldSettings(Table):
     climb_speed_down: float = num(1.5, "m/s", "ArduPilot WPNAV_SPEED_DN: descent rate at thrust 0", gt=0, le=20.0)
     guid_options: int = num(0, doc="ArduPilot GUID_OPTIONS (bit 3 = 8: SET_ATTITUDE_TARGET thrust is thrust)",
                             ge=0, le=2**31 - 1)
+    max_tilt: float = num(math.radians(35.0), "rad", "tilt limit of the internal position controller (PX4 "
+                          "MPC_TILTMAX_AIR, ArduPilot ANGLE_MAX)", gt=0, le=1.4)
 
 
 class Noise(Table):
-    """[sitl.noise]: standard deviations of white noise added to what is sent, and the measurement latency."""
+    """[sitl.noise]: standard deviations of white noise added to what is sent, and each source's latency."""
 
     seed: int = num(0, doc="random seed", ge=0)
     position: float = num(0.0, "m", "position noise", ge=0, le=100.0)
@@ -577,8 +629,13 @@ class Noise(Table):
     accel: float = num(0.0, "m/s^2", "acceleration noise", ge=0, le=100.0)
     payload_angle: float = num(0.0, "rad", "cable angle noise", ge=0, le=100.0)
     payload_rate: float = num(0.0, "rad/s", "cable rate noise", ge=0, le=100.0)
-    delay_s: float = num(0.0, "s", "measurement latency (sent samples are this old; time fields carry the sample "
-                         "time)", ge=0, le=1.0)
+    position_delay_s: float = num(0.0, "s", "estimator latency of position and velocity (LOCAL_POSITION_NED, the "
+                                  "barometer of HIGHRES_IMU); its time field is the sample time", ge=0, le=1.0)
+    attitude_delay_s: float = num(0.0, "s", "estimator latency of attitude, rate and acceleration (ATTITUDE, "
+                                  "ATTITUDE_QUATERNION, HIGHRES_IMU); time fields are the sample time", ge=0,
+                                  le=1.0)
+    payload_delay_s: float = num(0.0, "s", "latency of the cable angle and rate (DEBUG_VECT PAYLOAD); its time "
+                                 "field is the sample time", ge=0, le=1.0)
 
 
 class CrashLimits(Table):
@@ -605,7 +662,10 @@ class SitlSettings(Table):
                                        "ardupilot no")
     streams: Streams = num(default_factory=Streams, doc="stream rates")
     failsafe: Failsafe = num(default_factory=Failsafe, doc="failsafes")
-    inner: Inner = num(default_factory=Inner, doc="inner loops")
+    px4: Px4Inner = num(default_factory=Px4Inner, doc="PX4's inner loops (personality px4)")
+    ardupilot: ArduCopterInner = num(default_factory=ArduCopterInner, doc="ArduCopter's inner loops (personality "
+                                     "ardupilot)")
+    motors: Motors = num(default_factory=Motors, doc="motor lag and thrust curve")
     hold: HoldSettings = num(default_factory=HoldSettings, doc="position hold, takeoff, landing")
     noise: Noise = num(default_factory=Noise, doc="sensor noise")
     limits: CrashLimits = num(default_factory=CrashLimits, doc="crash limits")
