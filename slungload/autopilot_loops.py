@@ -21,7 +21,8 @@ The motors: ``tau_sp = authority I_theta u``.  ``authority`` [rad/s^2] is the pi
 full-scale output: the autopilots' rate gains are normalized torques whose defaults suit vehicles of roughly
 200 rad/s^2 per unit (250-450 mm quadrotors); the vehicle of the paper has a large inertia, so the model keeps
 the real gains and scales their output.  The demand (u1_sp, tau_sp) goes through the mixer of a front and a
-back motor pair (thrust fractions ``w = u1_sp/u1_max +- tau_sp/(2 tau_max)``, clipped to [0, 1]), the
+back motor pair (thrust fractions ``w = u1_sp/u1_max +- tau_sp/(2 tau_max)``, not clipped: the plant's
+independent thrust and torque limits stand for the motors' saturation, and the curve is taken odd in w), the
 autopilot's thrust-curve compensation (PX4 THR_MDL_FAC, ArduPilot MOT_THST_EXPO: c solves
 ``(1 - e_c) c + e_c c^2 = w``) and the real motors' curve (``thrust = (1 - e) c + e c^2``); with e = e_c the
 thrust is linear in the demand.  With both 0 the mixer is skipped (the demand is the thrust).  Then a
@@ -125,13 +126,11 @@ def _alpha(dt, hz):
 
 @njit
 def _motor_thrust(w, curve, comp):
-    """Thrust fraction of a motor pair asked for fraction `w`: compensated by `comp`, made by `curve`."""
-    if w < 0.0:
-        w = 0.0
-    elif w > 1.0:
-        w = 1.0
-    c = w if comp == 0.0 else (-(1.0 - comp) + math.sqrt((1.0 - comp) ** 2 + 4.0 * comp * w)) / (2.0 * comp)
-    return (1.0 - curve) * c + curve * c * c
+    """Thrust fraction of a motor pair asked for fraction `w`: compensated by `comp`, made by `curve` (both odd
+    in w: the plant's own limits stand for the motors' saturation)."""
+    x = abs(w)
+    c = x if comp == 0.0 else (-(1.0 - comp) + math.sqrt((1.0 - comp) ** 2 + 4.0 * comp * x)) / (2.0 * comp)
+    return math.copysign((1.0 - curve) * c + curve * c * c, w)
 
 
 @njit
