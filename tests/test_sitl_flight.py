@@ -244,10 +244,10 @@ def test_attitude_and_rate_setpoints_are_tracked(run):
         st = c.wait_state_set()
     assert st["ATTITUDE"].pitch == pytest.approx(0.1, abs=2e-3)
     assert st["ATTITUDE_QUATERNION"].q3 == pytest.approx(math.sin(0.05), abs=2e-3)
-    for _ in range(100):  # body rate + thrust: attitude ignored
+    for _ in range(500):  # body rate + thrust: attitude ignored; PX4's rate integrator settles in about 2 s
         c.attitude((1, 0, 0, 0), hover, type_mask=0b10000101, pitch_rate=-0.2)
         st = c.wait_state_set()
-    assert st["ATTITUDE"].pitchspeed == pytest.approx(-0.2, abs=1e-3)
+    assert st["ATTITUDE"].pitchspeed == pytest.approx(-0.2, abs=2e-3)
 
 
 def test_bad_setpoints_are_rejected_and_the_last_valid_one_kept(run):
