@@ -90,15 +90,17 @@ def test_lockstep_flight_matches_the_offline_simulator(tmp_path, name, placement
 
 
 ARDUPILOT = '\n[sitl.hold]\nguid_options = 8\n'
-# No autopilot reports its rate loop's bandwidth: the companion is told it (the SITL's rate loop).
-RATE_LOOP = '\n[mavlink]\nrate_loop_bandwidth = 40.0\n'
+# No autopilot reports its rate loop's bandwidth: the companion is told it.  The SITL's rate loops with their
+# defaults: P authority / (1 + D authority), PX4 0.15 * 200 / (1 + 0.003 * 200), ArduCopter 0.135 * 200 /
+# (1 + 0.0036 * 200) [rad/s].
+RATE_LOOP = {"px4": '\n[mavlink]\nrate_loop_bandwidth = 18.75\n', "ardupilot": '\n[mavlink]\nrate_loop_bandwidth = 15.7\n'}
 
 
 @pytest.mark.parametrize("setpoint,personality", [("actuator", "px4"), ("rates", "px4"), ("attitude", "px4"),
                                                   ("rates", "ardupilot"), ("attitude", "ardupilot")])
 def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp_path, setpoint, personality):
     cfg = config_with(tmp_path, "demo", f'[sitl]\npersonality = "{personality}"\n'
-                      + (ARDUPILOT if personality == "ardupilot" else "") + RATE_LOOP)
+                      + (ARDUPILOT if personality == "ardupilot" else "") + RATE_LOOP[personality])
     r = fly(cfg, tmp_path / "run", "--setpoint", setpoint, "--duration", "12")
     assert r.returncode == 0, r.stderr
     s = summary(tmp_path / "run")
@@ -111,7 +113,7 @@ def test_each_setpoint_adapter_flies_against_the_personality_that_accepts_it(tmp
 
 
 def test_ardupilot_without_thrust_option_is_refused(tmp_path):
-    cfg = config_with(tmp_path, "demo", '[sitl]\npersonality = "ardupilot"\n' + RATE_LOOP)
+    cfg = config_with(tmp_path, "demo", '[sitl]\npersonality = "ardupilot"\n' + RATE_LOOP["ardupilot"])
     r = fly(cfg, tmp_path / "run", "--setpoint", "rates", "--duration", "2")
     assert r.returncode == 1
     assert "GUID_OPTIONS" in r.stderr and "Traceback" not in r.stderr

@@ -407,7 +407,7 @@ def test_the_sitl_armed_on_the_ground_is_refused_and_left_as_it_was(tmp_path, pe
 
 def test_the_sitl_as_ardupilot_takes_off_in_guided_holds_in_brake_and_flies(tmp_path):
     sets = ["--set", "sitl.personality=ardupilot", "--set", "sitl.hold.guid_options=8", "--set",
-            "mission.on_complete=hold", "--set", "mavlink.rate_loop_bandwidth=40"]
+            "mission.on_complete=hold", "--set", "mavlink.rate_loop_bandwidth=15.7"]  # ArduCopter's rate loop (test_companion_e2e)
     port = free_udp_port()
     with sitl("transport", f"udpin:127.0.0.1:{port}", extra=sets):
         r = companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", "transport", "--lockstep",
