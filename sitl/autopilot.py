@@ -7,6 +7,10 @@ to `sitl.streams`), each step to the vehicle, the sensor model
 (`sitl.sensors`) and the streams (`step`).  It does no waiting: the clocks are
 in `sitl.server`.  docs/mavlink.md describes the protocol, docs/sitl.md the
 modules.
+
+With ``[sitl.link]`` delays a link's messages pass through `sitl.linkdelay.DelayLine`s in autopilot time:
+what arrives is held (`hold`) and handled when due, at the start of the first step at or after it; what is
+sent is held by the session's `sitl.streams.DelayedLink`.  With no delay on a direction nothing is held.
 """
 
 from __future__ import annotations
@@ -17,9 +21,10 @@ import traceback
 
 from sitl import sensors
 from sitl.commands import Commands
+from sitl.linkdelay import DelayLine
 from sitl.parameters import Parameters, build_table
 from sitl.sensors import Sensors, StateMessages
-from sitl.streams import Session, Streams
+from sitl.streams import DelayedLink, Session, Streams
 from sitl.vehicle import Vehicle
 from slungload.contract import ACTUATOR_GROUP
 from slungload.io.dialect import mavlink, telemetry_severity
@@ -30,6 +35,8 @@ STATUSTEXT_CHUNK = 50  # bytes of text per STATUSTEXT
 
 # Whom a message must be addressed to: None (anyone), the system, or the system and component.
 ANY, SYSTEM, COMPONENT = None, "system", "component"
+# The messages that tick the lockstep clock (when addressed to us), valid or not.
+SETPOINTS = frozenset(("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET"))
 
 
 class Autopilot:
@@ -51,7 +58,9 @@ class Autopilot:
         self.event_log = event_log
         self.truth_pub = truth_pub  # slungload.io.telemetry.TruthPublisher: the true state for monitors
         self.monotonic = monotonic
-        self.sessions = [Session(link) for link in links]
+        self.sessions = [self._session(i, link, s.link) for i, link in enumerate(links)]
+        self._uplink_held = any(sess.up is not None for sess in self.sessions)
+        self._downlink_held = any(sess.held is not None for sess in self.sessions)
         r = self.vehicle.rate_hz
         self._rate_int = int(r) if float(r).is_integer() and 1_000_000 % int(r) == 0 else 0
         self.counters = {"wrong_target": 0, "unsupported_commands": 0, "ignored_messages": 0, "bad_params": 0,
@@ -62,7 +71,9 @@ class Autopilot:
         self.sensors = Sensors(s.noise, self.vehicle.rate_hz)
         self.state_msgs = StateMessages(self.vehicle.params.g)
         self.streams = Streams(self.sessions, s.streams, s.streams_at_boot, self.stream_message, lambda: self.t_us,
-                               tick=self._tick_message if lockstep else None)
+                               tick=self._tick_message if lockstep else None, phase_s=s.stream_phase,
+                               max_rate_hz=s.max_stream_rate_hz if self.px4 else 0.0,
+                               loop_rate_hz=0.0 if self.px4 else s.loop_rate_hz)
         self.params = Parameters(
             build_table(s, self.vehicle, self.px4, self.sysid, self.compid, self.counters, self.link_total,
                         self.streams.set_default_rate),
@@ -87,6 +98,16 @@ class Autopilot:
         }
         self.steps = 0
         self.measure()
+
+    def _session(self, i: int, link: Link, lk) -> Session:
+        """The session of the i-th link, with a delay line on each direction `lk` ([sitl.link]) delays."""
+        sess = Session(link)
+        if lk.up_delay_s or lk.up_jitter_s:
+            sess.up = DelayLine(lk.up_delay_s, lk.up_jitter_s, f"{lk.seed}/{i}/up")
+        if lk.down_delay_s or lk.down_jitter_s:
+            sess.held = sess.link = DelayedLink(link, DelayLine(lk.down_delay_s, lk.down_jitter_s,
+                                                                f"{lk.seed}/{i}/down"), lambda: self.t_us)
+        return sess
 
     def link_total(self, name: str) -> int:
         return sum(getattr(sess.link.stats, name) for sess in self.sessions)
@@ -127,8 +148,20 @@ class Autopilot:
         self.streams.send_due()
 
     def send_state_set(self) -> None:
-        """The current state set of every streamed state message (the lockstep keep-alive), whether due or not."""
+        """The lockstep keep-alive: everything the link delays still hold (autopilot time stands still while no
+        setpoint comes, so nothing would ever fall due), then the current state set of every streamed state
+        message, whether due or not."""
+        if self._uplink_held:
+            for sess in self.sessions:
+                if sess.up is not None:
+                    for m in sess.up.pop_all():
+                        self.handle(sess, m)
         self.streams.send_state_set(self.state_msgs.by_stream)
+
+    def release(self) -> None:
+        """Real time, between steps: what the downlink delays have made due."""
+        if self._downlink_held:
+            self.streams.release()
 
     def send_heartbeat(self) -> None:
         hb = self.heartbeat()
@@ -165,7 +198,10 @@ class Autopilot:
     # --- stepping ------------------------------------------------------------------------------------------------
 
     def step(self) -> None:
-        """One lockstep period: physics (if the world runs), truth log, sensors, due streams."""
+        """One lockstep period: what the uplink delays have made due, physics (if the world runs), truth log,
+        sensors, due streams."""
+        if self._uplink_held:
+            self.deliver_due()
         v = self.vehicle
         log = self.truth_log
         pub = self.truth_pub
@@ -188,6 +224,22 @@ class Autopilot:
                 pub.publish(t0, s0, v.dist)
 
     # --- messages in ---------------------------------------------------------------------------------------------
+
+    def hold(self, sess: Session, msg) -> bool:
+        """A message arrived on a link with an uplink delay: held until due (`deliver_due`); True if it is a
+        setpoint addressed to us, which ticks the lockstep clock on arrival."""
+        sess.up.push(self.t_us, msg)
+        if msg.get_type() not in SETPOINTS:
+            return False
+        return self._addressed(msg, False)
+
+    def deliver_due(self) -> None:
+        """Handle what the uplink delays have made due, link by link, in arrival order."""
+        t = self.t_us
+        for sess in self.sessions:
+            if sess.up is not None:
+                for m in sess.up.pop_due(t):
+                    self.handle(sess, m)
 
     def handle(self, sess: Session, msg) -> bool:
         """Process one message; True if it was a setpoint (in lockstep, the caller then steps).
@@ -214,10 +266,12 @@ class Autopilot:
                      key="internal")
             return False
 
-    def _targeted(self, msg, system_only: bool) -> bool:
-        ts = msg.target_system
+    def _addressed(self, msg, system_only: bool) -> bool:
         tc = 0 if system_only else msg.target_component
-        if ts in (0, self.sysid) and tc in (0, self.compid):
+        return msg.target_system in (0, self.sysid) and tc in (0, self.compid)
+
+    def _targeted(self, msg, system_only: bool) -> bool:
+        if self._addressed(msg, system_only):
             return True
         self.counters["wrong_target"] += 1
         return False

@@ -202,6 +202,12 @@ class Commands:
 
     def _set_interval(self, sess, msg, cmd, p) -> None:
         mid = int(p[0])
+        too_fast = self.streams.too_fast(mid, p[1])
+        if too_fast:
+            self.counters["bad_commands"] += 1
+            self._ack(sess, msg, cmd, mavlink.MAV_RESULT_DENIED)
+            self.say(mavlink.MAV_SEVERITY_INFO, too_fast, key=f"interval_fast:{mid}")
+            return
         key = self.streams.set_message_interval(sess, mid, p[1])
         if key is None:
             self.counters["bad_commands"] += 1

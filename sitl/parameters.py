@@ -189,6 +189,8 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             p("ANGLE_MAX", INT16, inner, "max_tilt", 1000.0, 8000.0, deg * 100.0),
             p("PILOT_TKOFF_ALT", REAL32, hold, "takeoff_altitude", 50.0, 10000.0, 100.0),
         ]
+        if s.loop_rate_hz:
+            out.append(ro("SCHED_LOOP_RATE", INT16, lambda: s.loop_rate_hz, "read at boot ([sitl].loop_rate_hz)"))
     return ParamTable(out, bytewise=px4)
 
 

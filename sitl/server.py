@@ -17,6 +17,13 @@ of the autopilot's clock.
 
 Both loops read the wall clock through `monotonic` (``time.monotonic``
 unless a test passes another).
+
+Link delays (``[sitl.link]``) are in autopilot time and the same in both
+loops: what arrives on a delayed uplink is held and handled at the start of
+the first step at or after it is due (in lockstep a setpoint still ticks the
+clock when it arrives); what is sent on a delayed downlink is written at the
+first step (real time: loop pass) at or after it is due.  In lockstep the
+keep-alive delivers whatever is still held, since no setpoint means no time.
 """
 
 from __future__ import annotations
@@ -146,9 +153,14 @@ class Server:
         while not self.stopping:
             got = False
             for sess in sessions:
-                for m in sess.link.poll():
-                    got = True
-                    if ap.handle(sess, m):
+                msgs = sess.link.poll()
+                if not msgs:
+                    continue
+                got = True
+                # A setpoint ticks the clock when it arrives; a delayed one is applied when due (`Autopilot.step`).
+                receive = ap.handle if sess.up is None else ap.hold
+                for m in msgs:
+                    if receive(sess, m):
                         ap.step()
                         last_step = 0.0  # refreshed below, once per batch
             now = self.monotonic()
@@ -171,8 +183,9 @@ class Server:
         next_hb_us = 1_000_000
         while not self.stopping:
             for sess in ap.sessions:
+                receive = ap.handle if sess.up is None else ap.hold
                 for m in sess.link.poll():
-                    ap.handle(sess, m)
+                    receive(sess, m)
             for _ in range(clock.due(MAX_BATCH)):
                 ap.step()
                 clock.steps += 1
@@ -180,6 +193,7 @@ class Server:
                     ap.send_heartbeat()
                     next_hb_us += 1_000_000
             ap.flush_events()
+            ap.release()
             self._wait(min(MAX_IDLE_WAIT_S, clock.until_next()))
 
     def status(self) -> dict:

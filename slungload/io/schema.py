@@ -527,6 +527,34 @@ class Streams(Table):
         setattr(self, key, hz)
 
 
+class StreamPhase(Table):
+    """[sitl.stream_phase]: each stream is due at its phase plus whole intervals [s] (its first due time at boot;
+    after a request, one interval plus the phase later), so streams of different rates need not coincide."""
+
+    sys_status: float = num(0.0, "s", "SYS_STATUS", ge=0, le=60.0)
+    system_time: float = num(0.0, "s", "SYSTEM_TIME (real time; in lockstep every step ends with it)", ge=0,
+                             le=60.0)
+    local_position_ned: float = num(0.0, "s", "LOCAL_POSITION_NED", ge=0, le=60.0)
+    attitude: float = num(0.0, "s", "ATTITUDE", ge=0, le=60.0)
+    attitude_quaternion: float = num(0.0, "s", "ATTITUDE_QUATERNION", ge=0, le=60.0)
+    highres_imu: float = num(0.0, "s", "HIGHRES_IMU", ge=0, le=60.0)
+    payload: float = num(0.0, "s", "DEBUG_VECT \"PAYLOAD\"", ge=0, le=60.0)
+
+
+class LinkDelay(Table):
+    """[sitl.link]: one-way delay and jitter of every link, per direction, in autopilot time (0: none)."""
+
+    up_delay_s: float = num(0.0, "s", "companion -> autopilot: every message received is handled this much later "
+                            "(lockstep: at the first step at or after it)", ge=0, le=10.0)
+    up_jitter_s: float = num(0.0, "s", "extra uplink delay, uniform in [0, up_jitter_s] per message, order kept",
+                             ge=0, le=10.0)
+    down_delay_s: float = num(0.0, "s", "autopilot -> companion: every message sent is written this much later "
+                              "(the lockstep tick never)", ge=0, le=10.0)
+    down_jitter_s: float = num(0.0, "s", "extra downlink delay, uniform in [0, down_jitter_s] per message, order "
+                               "kept", ge=0, le=10.0)
+    seed: int = num(0, doc="random seed of the jitter", ge=0)
+
+
 class Failsafe(Table):
     """[sitl.failsafe]"""
 
@@ -604,6 +632,12 @@ class SitlSettings(Table):
     streams_at_boot: bool | None = num(None, doc="stream at boot without being asked; default: px4 yes, "
                                        "ardupilot no")
     streams: Streams = num(default_factory=Streams, doc="stream rates")
+    stream_phase: StreamPhase = num(default_factory=StreamPhase, doc="stream phases")
+    max_stream_rate_hz: float = num(0.0, "Hz", "px4: no stream faster than this (PX4 accepts faster requests and "
+                                    "streams at its own rate); 0 = no limit", ge=0, le=10000.0)
+    loop_rate_hz: float = num(0.0, "Hz", "ardupilot: SCHED_LOOP_RATE (ArduCopter 400); SET_MESSAGE_INTERVAL faster "
+                              "than 0.8 x this is refused, as ArduPilot does; 0 = no limit", ge=0, le=2000.0)
+    link: LinkDelay = num(default_factory=LinkDelay, doc="link delay and jitter")
     failsafe: Failsafe = num(default_factory=Failsafe, doc="failsafes")
     inner: Inner = num(default_factory=Inner, doc="inner loops")
     hold: HoldSettings = num(default_factory=HoldSettings, doc="position hold, takeoff, landing")

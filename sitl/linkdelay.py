@@ -1,0 +1,52 @@
+"""One direction of a link's delay, in autopilot time: what was sent at t comes out at t + delay + jitter.
+
+Pure (no I/O, no clock of its own): the caller pushes each message with the autopilot time it entered the
+link and pops what is due at the time it looks.  Each message gets an extra delay uniform in [0, jitter]
+from a seeded generator, so a run is the same for the same seed; the order is kept, as on a serial link
+(a message is never due before the one pushed before it).  The SITL holds its uplink and downlink in these
+(`sitl.streams.DelayedLink`, `sitl.autopilot.Autopilot.hold`): docs/sitl.md, "Link delay and stream timing".
+"""
+
+from __future__ import annotations
+
+import random
+from collections import deque
+
+
+class DelayLine:
+    """A FIFO of (due time [us], item): `push(t_us, item)`, then `pop_due(t_us)` / `pop_all()`."""
+
+    def __init__(self, delay_s: float, jitter_s: float, seed: str):
+        self.delay_us = int(round(delay_s * 1e6))
+        self.jitter_us = jitter_s * 1e6
+        self._rng = random.Random(seed)  # str seeds are hashed the same way in every process
+        self._queue: deque = deque()
+        self._last_due = None
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def push(self, t_us: int, item) -> int:
+        """Hold `item`, sent at autopilot time `t_us`; returns the time [us] it is due."""
+        due = t_us + self.delay_us
+        if self.jitter_us:
+            due += int(round(self._rng.uniform(0.0, self.jitter_us)))
+        if self._last_due is not None and due < self._last_due:
+            due = self._last_due  # a link does not reorder: never before the previous message
+        self._last_due = due
+        self._queue.append((due, item))
+        return due
+
+    def pop_due(self, t_us: int) -> list:
+        """The items due at or before `t_us`, in order, taken out."""
+        q = self._queue
+        out = []
+        while q and q[0][0] <= t_us:
+            out.append(q.popleft()[1])
+        return out
+
+    def pop_all(self) -> list:
+        """Every item held, in order, taken out (whatever its due time)."""
+        out = [item for _, item in self._queue]
+        self._queue.clear()
+        return out
