@@ -57,10 +57,12 @@ def test_jitter_never_reorders_messages_sent_together():
 
 # --- an in-process lockstep SITL ------------------------------------------------------------------------------
 
-def lockstep(tmp_path, monkeypatch, sitl: str, rate: float, respond, base: str = "paper"):
-    """A lockstep `Server` in this process: `respond(datagrams)` runs at each of its waits with the datagrams
-    (each a list of messages) it wrote since the last call and returns the messages to send (each in its own
-    datagram), or None to stop it.  Returns (server, every datagram written)."""
+def lockstep(tmp_path, monkeypatch, sitl: str, rate: float, respond, base: str = "paper", clock: str = "lockstep",
+             stamps: list | None = None):
+    """A lockstep (or `clock`) `Server` in this process: `respond(datagrams)` runs at each of its waits with the
+    datagrams (each a list of messages) it wrote since the last call and returns the messages to send (each in
+    its own datagram), or None to stop it.  Returns (server, every datagram written); `stamps` gets the
+    autopilot time [us] of each write."""
     from sitl import config, server as server_module
 
     cfg = config.load(write_config(tmp_path / f"ls{len(list(tmp_path.iterdir()))}.toml", base=base, sitl=sitl))
@@ -73,6 +75,8 @@ def lockstep(tmp_path, monkeypatch, sitl: str, rate: float, respond, base: str =
         assert all(x.get_type() != "BAD_DATA" for x in msgs)
         written.append(msgs)
         new.append(msgs)
+        if stamps is not None:
+            stamps.append(server.ap.t_us)
 
     link, transport = memory_link(cfg.settings.sysid, cfg.settings.compid, on_write)
     monkeypatch.setattr(server_module, "open_link", lambda *a, **kw: link)
@@ -86,10 +90,10 @@ def lockstep(tmp_path, monkeypatch, sitl: str, rate: float, respond, base: str =
         else:
             transport.incoming.extend(msg.pack(sender) for msg in out)
 
-    clock = FakeWallClock(None, script, until=3600.0)  # fake seconds: a run that stops ticking still ends
-    server = server_module.Server(cfg, ["udpin:127.0.0.1:0"], clock="lockstep", rate_hz=rate, monotonic=clock)
-    clock.server = server
-    server.waiter = clock
+    wall = FakeWallClock(None, script, until=3600.0)  # fake seconds: a run that stops ticking still ends
+    server = server_module.Server(cfg, ["udpin:127.0.0.1:0"], clock=clock, rate_hz=rate, monotonic=wall)
+    wall.server = server
+    server.waiter = wall
     server.serve()
     return server, written
 
@@ -237,6 +241,33 @@ def test_timesync_round_trip_in_autopilot_time_is_up_plus_down(tmp_path, monkeyp
     (reply, tick), = [(x, t) for x, t in comp.of("TIMESYNC") if x.ts1 == ts1]
     assert reply.tc1 == (100 + 4) * 1_000_000  # answered when it arrived, up_delay after it was sent [ns]
     assert tick - 100 == 4 + 6  # the round trip the companion measures: up + down
+
+
+def test_real_time_delays_are_the_same_in_autopilot_time(tmp_path, monkeypatch):
+    """The same delay lines in real time: a TIMESYNC answered up_delay after it arrived, written down_delay
+    later; every state sample written down_delay after its timestamp."""
+    stamps, arrived = [], []
+
+    def respond(datagrams):
+        t = server_time()
+        if t >= 300_000:
+            return None
+        if not arrived and t >= 100_000:
+            arrived.append(t)  # read at the SITL's next loop pass, at this autopilot time
+            return [m.MAVLink_timesync_message(0, 42)]
+        return []
+
+    def server_time():
+        return stamps[-1] if stamps else 0
+
+    _, written = lockstep(tmp_path, monkeypatch,
+                          airborne_px4(500.0, ATT_EVERY_STEP + link_section(up=0.004, down=0.006)), 500.0, respond,
+                          clock="realtime", stamps=stamps)
+    sent = [(at, x) for at, d in zip(stamps, written) for x in d]
+    (at, reply), = [(at, x) for at, x in sent if x.get_type() == "TIMESYNC"]
+    assert reply.tc1 == (arrived[0] + 4000) * 1000 and at == arrived[0] + 4000 + 6000
+    lags = {at - 1000 * x.time_boot_ms for at, x in sent if x.get_type() == "ATTITUDE"}
+    assert lags == {6000}
 
 
 def test_the_keepalive_delivers_what_the_delays_hold_while_no_setpoint_comes(tmp_path, monkeypatch):
