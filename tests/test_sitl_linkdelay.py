@@ -6,8 +6,6 @@ clock (`sitl.harness.memory_link`, `FakeWallClock`); the test is the companion: 
 it reads every datagram the SITL wrote and answers, one setpoint per step, so a run is deterministic.
 """
 
-import math
-
 import pytest
 
 from sitl.autopilot import STATUSTEXT_CHUNK
@@ -398,5 +396,4 @@ def test_px4_accepts_any_rate_but_never_streams_faster_than_its_cap(tmp_path, mo
     assert interval_reports(comp) == [interval_ms * 1000]
     assert [x.time_boot_ms for x, _ in comp.of("ATTITUDE")] == [1] + list(range(1 + interval_ms, 101, interval_ms))
     ticks = tick_steps(written)
-    assert ticks == list(range(1, ticks[-1] + 1))  # the lockstep clock still ticks every 1 ms
-    assert math.isclose(len(ticks), 100, abs_tol=1)
+    assert ticks == list(range(1, 101))  # the lockstep clock still ticks every 1 ms
