@@ -39,7 +39,7 @@ import numpy as np
 from slungload.io.schema import SitlSettings, check_rate
 from sitl.control import PositionController, loop_gains
 from sitl.personality import PERSONALITIES, Mode
-from slungload.autopilot_loops import AM_SIZE, ATTITUDE, DIRECT, RATE, advance, motors
+from slungload.autopilot_loops import AM_SIZE, ATTITUDE, DIRECT, RATE, advance, hover_demand, motors
 from slungload.plant import Plant, accel_and_tension, cable_tension
 from slungload import flatness, frames
 from slungload.contract import Normalization
@@ -72,7 +72,6 @@ class Vehicle:
         self.plant = Plant(world.plant, world.plant_rate_hz, lim.u1_max, lim.tau_max)
         self.norm = Normalization(u1_max=lim.u1_max, tau_max=lim.tau_max)
         self.hover_thrust = self.params.hover_thrust
-        self.hover_throttle = self.hover_thrust / lim.u1_max
         self.pos = PositionController(self.hover_thrust, self.params.g, settings.hold)
         self._p = self.params.as_array()
         self._work = np.zeros((5, 8))
@@ -152,6 +151,13 @@ class Vehicle:
         s = self.settings
         limit = s.px4.mc_pitchrate_max if self.pers.name == "px4" else s.ardupilot.atc_rate_p_max
         return limit if limit > 0.0 else math.inf
+
+    @property
+    def hover_throttle(self) -> float:
+        """The normalized thrust command that hovers, as the autopilot's hover-thrust estimate has it: through
+        the motors' real curve and the autopilot's compensation (`slungload.autopilot_loops.hover_demand`)."""
+        m = self.settings.motors
+        return hover_demand(self.hover_thrust / self.norm.u1_max, m.thrust_expo, m.compensation)
 
     @property
     def t_boot(self) -> float:

@@ -133,6 +133,14 @@ def _motor_thrust(w, curve, comp):
     return math.copysign((1.0 - curve) * c + curve * c * c, w)
 
 
+def hover_demand(h: float, curve: float, comp: float) -> float:
+    """The thrust demand (fraction of full scale) whose delivered thrust is the fraction `h`: what the
+    autopilot's hover-thrust estimate converges to (PX4 MPC_THR_HOVER, ArduPilot MOT_THST_HOVER), curve
+    included.  Inverts the real curve, then applies the compensation the autopilot inverts."""
+    c = h if curve == 0.0 else (-(1.0 - curve) + math.sqrt((1.0 - curve) ** 2 + 4.0 * curve * h)) / (2.0 * curve)
+    return (1.0 - comp) * c + comp * c * c
+
+
 @njit
 def motors(u1_sp, tau_sp, gains):
     """(u1, tau) the motors deliver for a demand, before their lag (the mixer and the thrust curve)."""

@@ -270,6 +270,18 @@ def test_thrust_curve_mismatch_shows_and_matching_is_linear():
     assert direct_thrust(plain, 6.86, 0.01) == (6.86, 0.01)
 
 
+@pytest.mark.parametrize("expo,comp", [(0.3, 0.0), (0.55, 0.65), (0.0, 0.0)])
+def test_the_hover_throttle_reported_hovers_through_the_thrust_curve(expo, comp):
+    # MPC_THR_HOVER / MOT_THST_HOVER: the demand whose delivered thrust holds the vehicle, curve included, as
+    # an autopilot's hover-thrust estimate converges to it; a companion normalizing on it is exact at hover.
+    cfg = settings(thrust_expo=expo, compensation=comp)
+    v = Vehicle(cfg.world, cfg.settings, 250.0)
+    gains = loop_gains(cfg.settings, I_THETA, U1_MAX, TAU_MAX)
+    assert direct_thrust(gains, v.hover_throttle * U1_MAX)[0] == pytest.approx(v.hover_thrust, rel=1e-12)
+    if expo != comp:
+        assert abs(v.hover_throttle - v.hover_thrust / U1_MAX) > 0.01  # not the linear guess
+
+
 def offboard_vehicle(cfg):
     """A held airborne PX4 vehicle switched to OFFBOARD on an actuator stream at hover, flown 5 periods so."""
     v = Vehicle(cfg.world, cfg.settings, 250.0)
