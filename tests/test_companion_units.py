@@ -41,26 +41,23 @@ def state_messages(state, t_ms):
 
 
 def test_assembler_fuses_sources_that_come_at_their_own_times():
-    # Real time: a step on each new attitude sample; position (50 Hz) and payload sampled earlier are carried to
-    # the newest sample's time along their own rates, and their ages reported.
+    # Real time: a step at the autopilot's time now; position (50 Hz) and payload sampled earlier are carried
+    # to the newest sample's time along their own rates, and every age is reported at the step's time.
     a = StateAssembler(max_age_s=0.05)
     pos, att, pay = state_messages(STATE, 1000)
     a.on_message(roundtrip(pos), t_rx=10.0)
     a.on_message(roundtrip(MAV.debug_vect_encode(b"PAYLOAD", 1_002_000, pay.x, pay.y, math.nan)), t_rx=10.002)
-    assert not a.has_new_step()  # no attitude yet
+    assert a.take(1.003, 10.003)[2] is None  # no attitude yet: incomplete
     a.on_message(roundtrip(MAV.attitude_encode(1004, 0.0, att.pitch, 0.0, 0.0, att.pitchspeed, 0.0)), t_rx=10.004)
-    assert a.has_new_step()
-    t, t_rx, s, ages = a.take()
-    assert (t, t_rx) == (pytest.approx(1.004), 10.004)
-    assert ages == pytest.approx((1.004, 0.004, 0.0, 0.002))
+    assert not a.has_new_step()  # samples are no lockstep tick
+    t, t_rx, s, ages = a.take(1.010, 10.011)
+    assert (t, t_rx) == (1.010, 10.011)
+    assert ages == pytest.approx((1.004, 0.010, 0.006, 0.008))
     expect = STATE.copy()
-    expect[0] += STATE[1] * 0.004  # x + xd age
+    expect[0] += STATE[1] * 0.004  # x + xd age, to the newest sample (the attitude's)
     expect[2] += STATE[3] * 0.004
     expect[6] += STATE[7] * 0.002  # alpha + alphad age
     np.testing.assert_allclose(s, expect, rtol=1e-6)  # float32 on the wire
-    assert not a.has_new_step()  # used once
-    a.on_message(roundtrip(pos), 10.005)  # a position sample alone calls for no step
-    assert not a.has_new_step()
 
 
 def test_assembler_steps_on_the_lockstep_clock_and_answers_every_tick():

@@ -24,6 +24,7 @@ from companion.config import load as load_scenario
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink.flight import Flight
 from companion.mavlink.session import Refused, Session, Timeout
+from companion.mavlink.watchdog import Watchdog
 from companion.mission import Outcome, RunOptions
 from slungload.io.dialect import mavlink
 from slungload.io.ports import free_udp_port
@@ -212,15 +213,18 @@ class FakeAutopilot:
         return [t for t, w in self.log if w == what]
 
 
-def flight_against(fake, tmp_path, *overrides, arm=True, lockstep=False):
-    """A `Flight` whose session talks to `fake` (the verbs run as `fly` runs them, without opening a link)."""
+def flight_against(fake, tmp_path, *overrides, arm=True):
+    """A `Flight` whose session talks to `fake` in real time (the verbs run as `fly` runs them, without opening
+    a link), with the flight watchdog of a real one."""
     sets = {"mavlink.hover_throttle": 0.343, "mission.hold_before_s": 1.0, **dict(overrides)}
     scn = load_scenario("transport", overrides=sets)
     flight = Flight(RunOptions(connect="udpout:127.0.0.1:9", scenario=scn, arm=arm, log_dir=tmp_path,
-                               lockstep=lockstep, autopilot=fake.kind))
+                               autopilot=fake.kind))
     flight.tele = SimpleNamespace(status=lambda **k: None, event=lambda *a: None, publish_step=lambda *a: None)
     flight.log = FlightLog(FLIGHT_COLUMNS)
-    flight.session = Session(fake, flight.ms, clock=fake.clock, on_event=lambda text, sev: None)
+    watchdog = Watchdog(scn.config.watchdog, scn.model.as_array(), False, warn=lambda text: None,
+                        link_counts=lambda: (0, 1))
+    flight.session = Session(fake, flight.ms, clock=fake.clock, on_event=lambda text, sev: None, watchdog=watchdog)
     flight.session.waiter = SimpleNamespace(wait=lambda fds, timeout: None)  # the fake's clock runs per poll
     return flight
 

@@ -103,7 +103,7 @@ class Rig:
         self.now = 0.0
         self.wd, self.warnings = watchdog(lockstep, **settings)
         self.session = Session(self.link, MavlinkSettings(link_lost_s=1e9), clock=lambda: self.now,
-                               watchdog=self.wd)
+                               watchdog=self.wd, lockstep=lockstep)
         self.link.inbox.append(heartbeat("OFFBOARD"))
         self.session.pump()
         ctrl = SCN.build_controller()
@@ -116,6 +116,8 @@ class Rig:
         self.plant = Plant(SCN.plant, SCN.plant_rate_hz, SCN.plant_limits.u1_max, SCN.plant_limits.tau_max,
                            SCN.initial_state())
         self.flies, self.mode, self.period_ms = flies, mode, int(round(1000 / ctrl.rate_hz))
+        self.session.step_period_s = self.period_ms * 1e-3  # real time: a step per period of the clock
+        self.lockstep = lockstep
         self.t_ms = 1000
 
     def fly(self, seconds: float, fault=None, period_s=None):
@@ -125,6 +127,8 @@ class Rig:
             msgs = state_set(state, self.t_ms) if fault is None else fault(k, state, self.t_ms)
             if self.t_ms % 1000 == 0:
                 msgs.insert(0, heartbeat(self.mode))
+            if self.lockstep:
+                msgs.append(parsed(AP.system_time_encode(0, self.t_ms)))  # the SITL's tick ends every step
             self.link.inbox += msgs
             self.now += self.period_ms * 1e-3 if period_s is None else period_s(k)
             before = len(self.link.sent)

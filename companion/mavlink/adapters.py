@@ -71,13 +71,16 @@ class SetpointAdapter:
     carries_attitude = True  # can send attitude-level commands
 
     def __init__(self, mav, target_system: int, target_component: int, norm: Normalization,
-                 inner: InnerLoopModel | None = None, attitude_level: bool = False):
+                 inner: InnerLoopModel | None = None, attitude_level: bool = False,
+                 controller_u1_max: float | None = None):
         self.mav = mav  # a pymavlink MAVLink instance (encoder)
         self.target_system = target_system
         self.target_component = target_component
         self.norm = norm
         self.inner = inner
         self.attitude_level = attitude_level
+        self.controller_u1_max = controller_u1_max if controller_u1_max is not None else norm.u1_max
+        self.thrust_saturated = 0  # setpoints whose thrust was beyond the autopilot's full scale
         if attitude_level and not self.carries_attitude:
             raise ValueError(f"the {self.name} setpoint carries torque, not an attitude")
 
@@ -97,7 +100,12 @@ class SetpointAdapter:
         raise NotImplementedError
 
     def _throttle(self, u1: float) -> float:
-        _check("thrust u1", u1, 0.0, self.norm.u1_max * (1 + 1e-9))
+        # The controller's thrust limit is its model's; the autopilot's full scale (its hover throttle through
+        # its thrust curve) may be lower: there the command saturates, as the autopilot's own would.
+        _check("thrust u1", u1, 0.0, max(self.controller_u1_max, self.norm.u1_max) * (1 + 1e-9))
+        if u1 > self.norm.u1_max:
+            self.thrust_saturated += 1
+            u1 = self.norm.u1_max
         return _check("normalized thrust", self.norm.throttle(u1), 0.0, 1.0)
 
 

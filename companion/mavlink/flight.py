@@ -595,8 +595,10 @@ class Flight:
                                        "SET_ATTITUDE_TARGET thrust is thrust, not a climb rate")
         self.inner = inner
         self.norm = norm
+        session.step_period_s = 1.0 / self.rate
         self.adapter = ADAPTERS[self.setpoint](session.mav, session.target_system, session.target_component, norm,
-                                               inner, attitude_level=self.attitude_level)
+                                               inner, attitude_level=self.attitude_level,
+                                               controller_u1_max=scn.limits.u1_max)
         request_streams(session, self.stream_rates())
         wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
@@ -633,9 +635,12 @@ class Flight:
             delay, source = 0.5 * rtt * 1e-9, f"half the TIMESYNC round trip of {rtt * 1e-6:.1f} ms"
         inner = self.inner
         say(f"predictor: setpoint delay {1e3 * delay:.1f} ms ({source})")
-        return Predictor(self.scn.model.as_array(), "attitude" if self.attitude_level else "torque", delay,
+        pred = Predictor(self.scn.model.as_array(), "attitude" if self.attitude_level else "torque", delay,
                          self.norm.u1_max, self.norm.tau_max, dt_max=pc.dt_max,
                          w_a=inner.attitude_bandwidth if inner else 0.0, w_r=inner.rate_bandwidth if inner else 0.0)
+        # In flight when the loop starts: the neutral setpoints of the pre-roll (hover thrust, no torque, level).
+        pred.record(-math.inf, self.scn.model.hover_thrust, 0.0, 0.0, 0.0)
+        return pred
 
     def on_ground(self) -> bool:
         """Whether the mission starts on the ground; raise if it cannot start.
@@ -815,6 +820,7 @@ class Flight:
             "outcome": {**self.outcome, "name": Outcome(self.exit_code).name, "exit_code": self.exit_code},
             "left_vehicle": self.left, "watchdog": session.watchdog.as_dict(),
             "loop": loop.stats.as_dict() if loop is not None else None,
+            "thrust_saturated": self.adapter.thrust_saturated if self.adapter is not None else None,
             "t0_autopilot_s": loop.t0 if loop is not None else None,  # the log's t = 0 on the autopilot's clock
             "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
             "timesync_offset_ns": session.timesync.offset_ns,

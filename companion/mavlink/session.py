@@ -94,10 +94,12 @@ class Session:
         self._next_heartbeat = -math.inf
         self._next_timesync = -math.inf
         # Called with (t_autopilot, t_received, state, ages) at each step (`StateAssembler.take`): in real time
-        # for each new attitude sample of a complete state, in lockstep for each tick of the SITL's clock (state
-        # None while incomplete: every tick is answered).  The mission swaps it (idle keep-alive in lockstep,
-        # pre-roll stream, the control loop).
+        # once per `step_period_s` of our clock while the state is complete, in lockstep for each tick of the
+        # SITL's clock (state None while incomplete: every tick is answered).  The mission swaps it (idle
+        # keep-alive in lockstep, pre-roll stream, the control loop).
         self.on_state = None
+        self.step_period_s = 0.02  # real time: the control period (the mission sets it)
+        self._next_step = -math.inf
 
     # --- the reader -------------------------------------------------------------------------------------------
     @property
@@ -109,19 +111,30 @@ class Session:
         self.counts["sent"] += 1
 
     def pump(self, timeout: float = 0.0) -> int:
-        """Read and dispatch what has arrived (waiting at most `timeout` s for the first); return the count."""
+        """Read and dispatch what has arrived (waiting at most `timeout` s for the first, and in real time not
+        past the next control step); return the count."""
         msgs = self.link.poll()
         if not msgs and timeout > 0:
+            if self.on_state is not None and not self.lockstep:
+                timeout = min(timeout, max(0.0, self._next_step - self.clock()))
             fd = self.link.fileno()
             self.waiter.wait(() if fd is None else (fd,), timeout)
             msgs = self.link.poll()
         now = self.clock()
         for m in msgs:
             self._dispatch(m, now)
-        if self.on_state is not None and self.assembler.has_new_step():
-            t_ap, t_rx, state, ages = self.assembler.take()
-            if state is not None or self.lockstep:
-                self.on_state(t_ap, t_rx, state, ages)
+        if self.on_state is not None:
+            if self.lockstep:
+                if self.assembler.has_new_step():
+                    self.on_state(*self.assembler.take())
+            elif now >= self._next_step:
+                # On our clock, in phase; after a stall the next step is a period from now (the loop counts
+                # what it missed from its steps' spacing).  The step is at the autopilot's time now.
+                nxt = self._next_step + self.step_period_s
+                self._next_step = nxt if nxt > now else now + self.step_period_s
+                t_ap, t_rx, state, ages = self.assembler.take(self.autopilot_now(), now)
+                if state is not None:
+                    self.on_state(t_ap, t_rx, state, ages)
         self._housekeeping(now)
         return len(msgs)
 

@@ -12,9 +12,10 @@ up to 250 Hz), so nothing here waits for samples that share a timestamp: the sta
 newest sample of each source, each carried to the newest sample's time along its own rates
 (``x + vx age``, ``theta + thetad age``, ``alpha + alphad age``), and every step reports the age of each.
 
-When to step (`has_new_step`): in lockstep on each new SYSTEM_TIME, the SITL's clock that ends every one of
-its steps (its one setpoint per period is the answer); in real time on each new attitude sample, the fastest
-stream.  A state is *complete* when every source has a finite sample; *fresh* when no source is older than
+When to step: in lockstep on each new SYSTEM_TIME (`has_new_step`), the SITL's clock that ends every one of
+its steps (its one setpoint per period is the answer); in real time on the companion's own clock, once per
+control period (`companion.mavlink.session`), at the autopilot's time then (TIMESYNC): a link's jitter
+bunches samples, and a loop run per sample would run late, or twice, or not at all.  A state is *complete* when every source has a finite sample; *fresh* when no source is older than
 the allowed age (receive time, real time).  The loop never commands on a stale, incomplete or non-finite
 state.
 """
@@ -44,7 +45,7 @@ class StateAssembler:
     """Feed it every message (`on_message`); when `has_new_step`, `take` the fused state."""
 
     max_age_s: float = 0.2  # a source older than this (receive time) is stale in real time
-    lockstep: bool = False  # step on the SITL's SYSTEM_TIME clock (lockstep) or on each new attitude sample
+    lockstep: bool = False  # step on the SITL's SYSTEM_TIME clock (lockstep) or when told (`take` at a time)
     samples: dict = field(default_factory=dict)
     rejected: dict = field(default_factory=lambda: {"nonfinite": 0, "quaternion": 0})
     tick: Sample | None = None  # lockstep: the newest SYSTEM_TIME (its time is the autopilot's now)
@@ -88,23 +89,19 @@ class StateAssembler:
         """Sources missing or older than `max_age_s` at local time `now`."""
         return [s for s in SOURCES if s not in self.samples or now - self.samples[s].t_rx > self.max_age_s]
 
-    def step_time(self) -> float | None:
-        """The autopilot time [s] of the event that calls for a step: the lockstep tick, or the newest attitude."""
-        ev = self.tick if self.lockstep else self.samples.get("attitude")
-        return None if ev is None else ev.t_ap
-
     def has_new_step(self) -> bool:
-        """A step is due: its event is newer than the last one used (at 1 ms, the resolution of time_boot_ms)."""
-        t = self.step_time()
-        return t is not None and t > self._used_t + 0.5e-3
+        """Lockstep: a tick newer than the last one used (at 1 ms, the resolution of time_boot_ms)."""
+        return self.tick is not None and self.tick.t_ap > self._used_t + 0.5e-3
 
-    def take(self) -> tuple[float, float, np.ndarray | None, tuple]:
-        """(event time, its receive time, fused state or None if incomplete, ages); marks the event used.
+    def take(self, t_ap: float | None = None, t_rx: float | None = None) -> tuple[float, float, np.ndarray | None,
+                                                                             tuple]:
+        """(step time, its receive time, fused state or None if incomplete, ages); in lockstep marks the tick
+        used, in real time the step is at autopilot time `t_ap`, local time `t_rx`.
 
         The state is at the newest sample's time ``t_f``; `ages` are (t_f, age of position, attitude,
-        payload at the event time) [s].
+        payload at the step time) [s].
         """
-        ev = self.tick if self.lockstep else self.samples["attitude"]
+        ev = self.tick if self.lockstep else Sample((), t_ap, t_rx)
         self._used_t = ev.t_ap
         if not self.complete():
             return ev.t_ap, ev.t_rx, None, ()

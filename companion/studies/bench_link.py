@@ -46,17 +46,27 @@ class Case:
     overrides: dict = field(default_factory=dict)  # config keys, on both sides
     setpoint: str | None = None  # None: the config's
     e_F_max: float | None = None  # the target, None: "flies"
+    config: str | None = None  # None: the bench's --config
 
 
-def cases(bandwidth_key: str) -> list[Case]:
+def bandwidth(sitl, factor: float) -> dict:
+    """Overrides that scale the personality's inner loops' bandwidth by `factor`: its attitude gain and the
+    rate loop's authority (as `slungload.autopilot_loops.scaled` does offline)."""
+    if sitl.personality == "px4":
+        return {"sitl.px4.mc_pitch_p": sitl.px4.mc_pitch_p * factor, "sitl.px4.authority": sitl.px4.authority * factor}
+    a = sitl.ardupilot
+    return {"sitl.ardupilot.atc_ang_pit_p": a.atc_ang_pit_p * factor, "sitl.ardupilot.authority": a.authority * factor}
+
+
+def cases(sitl) -> list[Case]:
     link = {"sitl.link.up_delay_s": 0.010, "sitl.link.up_jitter_s": 0.005, "sitl.link.down_delay_s": 0.010,
             "sitl.link.down_jitter_s": 0.005}
     return [
         Case("10 ms + 5 ms jitter", link, e_F_max=E_F_RMS_MAX),
         Case("30 ms", {"sitl.link.up_delay_s": 0.030, "sitl.link.up_jitter_s": 0.0, "sitl.link.down_delay_s": 0.030,
                        "sitl.link.down_jitter_s": 0.0}),
-        Case("inner loops x0.5", {**link, bandwidth_key: 0.5}, e_F_max=E_F_RMS_OFF_BANDWIDTH),
-        Case("inner loops x1.5", {**link, bandwidth_key: 1.5}, e_F_max=E_F_RMS_OFF_BANDWIDTH),
+        Case("inner loops x0.5", {**link, **bandwidth(sitl, 0.5)}, e_F_max=E_F_RMS_OFF_BANDWIDTH),
+        Case("inner loops x1.5", {**link, **bandwidth(sitl, 1.5)}, e_F_max=E_F_RMS_OFF_BANDWIDTH),
     ]
 
 
@@ -80,12 +90,11 @@ def truth_metrics(run: Path, summary: dict, scn) -> dict:
 
 def fly_case(config: str, case: Case, controller: str | None, duration: float, out: Path) -> dict:
     """One lockstep flight of `case`; its truth metrics, or the outcome that ended it."""
+    config = case.config or config
     over = dict(case.overrides)
-    if controller is not None:
-        over["controller.type"] = controller
-    scn = load_scenario(config, overrides=over)
+    scn = load_scenario(config, controller, overrides=over)
     port = free_udp_port()
-    sets = [a for k, v in over.items() for a in ("--set", f"{k}={v}")]
+    sets = [a for k, v in over.items() for a in ("--set", f"{k}={str(v).lower() if isinstance(v, bool) else v}")]
     cmd = sitl_command(config, f"udpin:127.0.0.1:{port}", clock="lockstep", log_dir=out / "sitl",
                        extra=["--no-telemetry", *sets])
     options = RunOptions(connect=f"udpout:127.0.0.1:{port}", scenario=scn, duration=duration, log_dir=out,
@@ -96,8 +105,9 @@ def fly_case(config: str, case: Case, controller: str | None, duration: float, o
             contextlib.redirect_stderr(said):
         result = fly(options)
     if result.outcome is not Outcome.COMPLETED:
-        last = [ln for ln in said.getvalue().splitlines() if ln.strip()][-3:]
-        return {"outcome": result.outcome.name, "why": " / ".join(last)}
+        said_lines = said.getvalue().splitlines()
+        why = [ln for ln in said_lines if "error:" in ln or "Crash" in ln] or said_lines[-1:]
+        return {"outcome": result.outcome.name, "why": why[0].replace("companion: ", "")}
     return {"outcome": "COMPLETED", **truth_metrics(out, result.metrics, scn)}
 
 
@@ -117,12 +127,13 @@ def verdict(case: Case, m: dict) -> tuple[bool, str]:
 def bench_link(args) -> int:
     config = args.config or "px4"
     base = load_scenario(config)
-    key = BANDWIDTH_KEY[base.config.sitl.personality]
     controllers = [None, *args.controllers]  # None: the config's own (the cascade)
-    runs = [(c, case) for c in controllers for case in cases(key)]
-    runs.append(("improved", Case("actuator, 5 ms", {"sitl.link.up_delay_s": 0.005, "sitl.link.down_delay_s": 0.005,
-                                                     "sitl.link.up_jitter_s": 0.0, "sitl.link.down_jitter_s": 0.0},
-                                  setpoint="actuator")))
+    runs = [(c, case) for c in controllers for case in cases(base.config.sitl)]
+    # The torque-level law the paper reproduction flies, on the demo's own vehicle (500 Hz, no noise), through
+    # 5 ms each way: what crashed every time before the predictor.
+    runs.append((None, Case("actuator, 5 ms", {"sitl.link.up_delay_s": 0.005, "sitl.link.down_delay_s": 0.005,
+                                               "mavlink.predictor.enabled": True}, setpoint="actuator",
+                            config="demo")))
     print(f"# companion bench link --config {config} --duration {args.duration:g}"
           + (f" --controllers {' '.join(args.controllers)}" if args.controllers else ""))
     print("| controller | setpoint | case | outcome | e_F rms [mm] | e_F max [mm] | thrust TV [N/s] | "
@@ -135,10 +146,10 @@ def bench_link(args) -> int:
             ok, why = verdict(case, m)
             # The targets are the config's controller's (and the actuator case's); paper and lqr are measured
             # against the same numbers, not judged.
-            if ctrl is None or case.setpoint == "actuator":
+            if ctrl is None:
                 ok_all &= ok
-            name = ctrl or base.controller.type
-            sp = case.setpoint or base.settings["mavlink"].setpoint
+            scn = load_scenario(case.config or config, ctrl)
+            name, sp = scn.controller.type, case.setpoint or scn.settings["mavlink"].setpoint
             if m["outcome"] == "COMPLETED":
                 row = (f"{1e3 * m['e_F_rms_m']:.2f} | {1e3 * m['e_F_max_m']:.2f} | {m['tv_N_per_s']:.2f} | "
                        f"[{m['u1_lo']:.2f}, {m['u1_hi']:.2f}]")
@@ -146,8 +157,3 @@ def bench_link(args) -> int:
                 row = f"- | - | - | - ({m['why'][:120]})"
             print(f"| {name} | {sp} | {case.name} | {m['outcome']} | {row} | {why} |", flush=True)
     return 0 if ok_all else 1
-
-
-# The sitl key that scales the personality's inner-loop bandwidth (the autopilot as it really is, against the
-# design the companion assumes).
-BANDWIDTH_KEY = {"px4": "sitl.px4.bandwidth_scale", "ardupilot": "sitl.ardupilot.bandwidth_scale"}
