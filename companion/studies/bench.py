@@ -112,6 +112,8 @@ def add_parser(sub) -> None:
     b.add_argument("--duration", type=float, default=100.0, help="link: flight length [s] (default 100)")
     b.add_argument("--controllers", nargs="*", default=["paper", "lqr"],
                    help="link: also fly these through the same link (default paper lqr)")
+    b.add_argument("--out", help="link: also write the table to this file (docs/results/link-CONFIG.md, which "
+                                 "`companion results` puts in docs/results.md)")
     b.set_defaults(func=lambda args: TARGETS[args.target](args))
 
 

@@ -134,11 +134,17 @@ def bench_link(args) -> int:
     runs.append((None, Case("actuator, 5 ms", {"sitl.link.up_delay_s": 0.005, "sitl.link.down_delay_s": 0.005,
                                                "mavlink.predictor.enabled": True}, setpoint="actuator",
                             config="demo")))
-    print(f"# companion bench link --config {config} --duration {args.duration:g}"
-          + (f" --controllers {' '.join(args.controllers)}" if args.controllers else ""))
-    print("| controller | setpoint | case | outcome | e_F rms [mm] | e_F max [mm] | thrust TV [N/s] | "
-          "thrust [x hover] | target |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    lines = []
+
+    def say(line: str) -> None:
+        print(line, flush=True)
+        lines.append(line)
+
+    say(f"# companion bench link --config {config} --duration {args.duration:g}"
+        + (f" --controllers {' '.join(args.controllers)}" if args.controllers else ""))
+    say("| controller | setpoint | case | outcome | e_F rms [mm] | e_F max [mm] | thrust TV [N/s] | "
+        "thrust [x hover] | target |")
+    say("|---|---|---|---|---|---|---|---|---|")
     ok_all = True
     with tempfile.TemporaryDirectory() as tmp:
         for i, (ctrl, case) in enumerate(runs):
@@ -155,5 +161,8 @@ def bench_link(args) -> int:
                        f"[{m['u1_lo']:.2f}, {m['u1_hi']:.2f}]")
             else:
                 row = f"- | - | - | - ({m['why'][:120]})"
-            print(f"| {name} | {sp} | {case.name} | {m['outcome']} | {row} | {why} |", flush=True)
+            say(f"| {name} | {sp} | {case.name} | {m['outcome']} | {row} | {why} |")
+    if args.out:
+        # The table as printed, for `companion results` to put in docs/results.md.
+        Path(args.out).write_text("```\n" + lines[0] + "\n```\n\n" + "\n".join(lines[1:]) + "\n")
     return 0 if ok_all else 1

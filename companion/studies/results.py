@@ -109,7 +109,7 @@ def generate(out: Path = DOCS / "results.md") -> Path:
             "",
         ]))
     ablation = _ablations(load_scenario, simulate)
-    out.write_text(_page(table, sections, ablation, backend()))
+    out.write_text(_page(table, sections, ablation, backend(), sorted(fig_dir.glob("link-*.md"))))
     return out
 
 
@@ -149,7 +149,7 @@ def _verdict(ok: bool) -> str:
     return "**holds**" if ok else "**does not hold**"
 
 
-def _page(table: dict, sections: list[str], ab: dict, backend: str) -> str:
+def _page(table: dict, sections: list[str], ab: dict, backend: str, links: list[Path]) -> str:
     p = table["paper"]
     pp, pi = p["paper"], p["improved"]
     dx, dz = ab["paper_dx_only"], ab["paper_dz_only"]
@@ -211,6 +211,19 @@ def _page(table: dict, sections: list[str], ab: dict, backend: str) -> str:
             ratio = (q[key] / i[key]) if better else (i[key] / q[key])
             cmp.append(f"| {scen} | {label} | {_mm(i[key])} | {_mm(q[key])} | "
                        f"{'improved better' if better else 'lqr better'} by {ratio:.1f}x |")
+    if links:
+        lines += [
+            "",
+            "## Through a real autopilot's link",
+            "",
+            "Flown over MAVLink in lockstep against the SITL made to look like a real vehicle (configs/px4.toml, "
+            "configs/ardupilot.toml: delay and jitter each way, 250 Hz state with position at 50 Hz, estimator "
+            "noise and latency, the autopilot's own inner loops, thrust curve, motor lag) and judged on the SITL's "
+            "truth; each table is the output of the command above it (`companion bench link --out FILE`, "
+            "docs/performance.md), kept in docs/results/ and copied here.",
+        ]
+        for f in links:
+            lines += ["", f"### {f.stem.removeprefix('link-')}", "", f.read_text().rstrip()]
     lines += [
         "",
         "## Improved vs LQR",
