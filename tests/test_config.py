@@ -18,7 +18,7 @@ from slungload.io.config import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED = {"paper", "improved", "lqr", "demo", "transport", "wind", "mismatch", "cascade"}
+SHIPPED = {"paper", "improved", "lqr", "demo", "transport", "wind", "mismatch", "cascade", "px4", "ardupilot"}
 
 
 def paper():
