@@ -349,5 +349,5 @@ def test_results_groups_configs_by_their_resolved_documents():
     groups = {}
     for name in sorted(SHIPPED):
         groups.setdefault(_scenario_key(ROOT / "configs" / f"{name}.toml"), []).append(name)
-    assert sorted(groups.values()) == [["cascade"], ["demo"], ["improved", "lqr", "paper"], ["mismatch"],
-                                       ["transport"], ["wind"]]
+    assert sorted(groups.values()) == [["ardupilot"], ["cascade"], ["demo"], ["improved", "lqr", "paper"],
+                                       ["mismatch"], ["px4"], ["transport"], ["wind"]]
