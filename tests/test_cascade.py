@@ -113,6 +113,20 @@ def test_analyze_reports_the_cascade_tolerates_realistic_links():
     assert r["margins"]["thrust"].phase_margin > 45.0
 
 
+def test_analyze_through_rates_puts_the_attitude_loop_across_the_link():
+    # Through rates setpoints the companion closes the attitude loop the autopilot would have closed: its
+    # delay is then inside that loop, and less of it is tolerated than through attitude setpoints.
+    scn = config.load(CASCADE)
+    att, rates = analyze.analyze(scn, "attitude"), analyze.analyze(scn, "rates")
+    assert att["setpoint"] == "attitude" and rates["setpoint"] == "rates"
+    assert 0.0 < rates["largest_delay_s"] < 0.75 * att["largest_delay_s"]
+    # A torque-level law through rates inverts a model of the rate loop, whose bandwidth it must be told.
+    with pytest.raises(ConfigError, match="mavlink.rate_loop_bandwidth"):
+        analyze.analyze(config.load(os.path.join(ROOT, "configs", "lqr.toml")), "rates")
+    with pytest.raises(ConfigError, match="--setpoint"):
+        analyze.analyze(scn, "actuator")
+
+
 def test_link_is_a_pure_delay_in_plant_steps():
     arrive = ap.arrivals(6, 2, 3)  # a command every 2 plant steps, 3 steps of delay
     np.testing.assert_array_equal(arrive, [3, 5, 7, 9, 11, 13])

@@ -10,8 +10,16 @@ discrete-time linear system; no model is rewritten here, so what is analysed is 
   from the frequency response on the unit circle;
 * the largest command delay with every closed-loop eigenvalue inside the unit circle (the delay is exact:
   whole plant steps of commands in flight), found by bisection;
-* for an attitude-level controller, the range of the inner loops' bandwidth (`autopilot_loops.scaled`)
-  that stays stable at the configured delay.
+* for a loop through the autopilot's loops, the range of their bandwidth (`autopilot_loops.scaled`) that
+  stays stable at the configured delay.
+
+`setpoint` is the adapter the commands go through (companion/mavlink/adapters.py), with the same arithmetic:
+``actuator`` the torque-level law's (u1, tau) straight to the plant; ``attitude`` a pitch setpoint with
+rate feedforward into the autopilot's attitude P and rate PID (the cascade's own output; a torque-level
+law's torque through the modelled loops); ``rates`` a pitch-rate command into the rate PID, the attitude
+loop closed by the companion across the link (the cascade: ``w_a (theta_sp - theta) + q_ff``; a torque-level
+law: ``thetad + tau / (I w_r)``).  The model gains w_a, w_r are `[mavlink] attitude_loop_bandwidth`
+(default the autopilot's MC_PITCH_P of `[simulation.px4]`) and `rate_loop_bandwidth`.
 
 numpy only.
 """
@@ -96,10 +104,16 @@ def margins(w: np.ndarray, L: np.ndarray) -> Margins:
 class Loop:
     """One controller period of the offline simulator's loop as a map of a flat state vector, at hover."""
 
-    def __init__(self, scn, delay_steps: int, bandwidth_scale: float = 1.0):
+    def __init__(self, scn, delay_steps: int, bandwidth_scale: float = 1.0, setpoint: str | None = None):
         self.ctrl = scn.build_controller()
         self.slots = MEM_STATES[self.ctrl.kernel]
-        self.attitude = self.ctrl.kernel is cascade.cascade_kernel
+        self.attitude_level = self.ctrl.kernel is cascade.cascade_kernel
+        self.setpoint = setpoint or default_setpoint(scn)
+        self.attitude = self.setpoint != "actuator"  # through the autopilot's loops
+        ms = scn.settings["mavlink"]
+        self.w_a = ms.attitude_loop_bandwidth or scn.config.simulation.px4.mc_pitch_p
+        self.w_r = ms.rate_loop_bandwidth
+        self.I = scn.model.I_theta
         self.n_sub = int(round(scn.plant_rate_hz / scn.controller.rate_hz))
         self.dt_ctrl = 1.0 / scn.controller.rate_hz
         self.dt = 1.0 / scn.plant_rate_hz
@@ -142,14 +156,13 @@ class Loop:
             i += len(AP_STATES)
         H = X[i:].reshape(self.m, self.nc)
         self.ctrl.kernel(self.ctrl.cp, self.ctrl.p, mem, T_NOMINAL, s, self.ref, self._work, self._out)
-        o = self._out
-        new = np.array([o[OUT_THETA_SP], o[OUT_Q_SP], o[OUT_U1]] if self.attitude else [o[OUT_U1], o[OUT_TAU]])
-        H = np.vstack([new, H[:-1]])
+        H = np.vstack([self.command(self._out, s), H[:-1]])
+        mode = ap.RATE if self.setpoint == "rates" else ap.ATTITUDE
         y = 0.0
         for j in range(self.n_sub):
             c = H[-(-(self.d - j) // self.n_sub) if self.d > j else 0]  # the newest command arrived by step j
             if self.attitude:
-                u1_m, tau_m = ap.inner_step(s, ap.ATTITUDE, c[0], c[1], c[2], self.gains, apm, self.dt)
+                u1_m, tau_m = ap.inner_step(s, mode, c[0], c[1], c[2], self.gains, apm, self.dt)
                 u1, tau = clamp_inputs(u1_m, tau_m, self.u1_max, self.tau_max)
             else:
                 u1, tau = clamp_inputs(c[0], c[1], self.u1_max, self.tau_max)
@@ -159,6 +172,21 @@ class Loop:
             rk4_steps(s, u1, tau, 0.0, 0.0, 0.0, self.p_plant, self.dt, 1, self._rk)
         parts = [s, mem[list(self.slots)]] + ([apm[list(AP_STATES)]] if self.attitude else []) + [H.ravel()]
         return np.concatenate(parts), y
+
+    def command(self, o: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """What the adapter sends for the kernel output `o` at state `s`: (u1, tau), or the autopilot's
+        (a, b, u1) of `autopilot_loops.inner_step` (attitude: pitch, rate feedforward; rates: pitch rate)."""
+        if not self.attitude:
+            return np.array([o[OUT_U1], o[OUT_TAU]])
+        if self.attitude_level:
+            theta_sp, q_ff = o[OUT_THETA_SP], o[OUT_Q_SP]
+            if self.setpoint == "rates":
+                return np.array([self.w_a * (theta_sp - s[4]) + q_ff, 0.0, o[OUT_U1]])
+            return np.array([theta_sp, q_ff, o[OUT_U1]])
+        q_needed = s[5] + o[OUT_TAU] / (self.I * self.w_r)  # at hover the reference's pitch rate is 0
+        if self.setpoint == "rates":
+            return np.array([q_needed, 0.0, o[OUT_U1]])
+        return np.array([s[4] + q_needed / self.w_a, 0.0, o[OUT_U1]])
 
     def linearize(self, channel: int | None = None):
         """(A, B, C, D) of the period map at hover; B, C, D for the loop broken at plant input `channel`.
@@ -202,32 +230,34 @@ def loop_margins(loop: Loop, channel: int, n_freq: int = 4000) -> Margins:
     return margins(w, L)
 
 
-def largest_delay(scn, bandwidth_scale: float = 1.0, max_s: float = MAX_DELAY_S) -> float:
+def largest_delay(scn, bandwidth_scale: float = 1.0, max_s: float = MAX_DELAY_S, setpoint: str | None = None) \
+        -> float:
     """Largest command delay [s] (whole plant steps) with a stable linearized loop; 0 if unstable without."""
     hi = int(round(max_s * scn.plant_rate_hz))
-    if not Loop(scn, 0, bandwidth_scale).stable():
+    if not Loop(scn, 0, bandwidth_scale, setpoint).stable():
         return 0.0
-    if Loop(scn, hi, bandwidth_scale).stable():
+    if Loop(scn, hi, bandwidth_scale, setpoint).stable():
         return max_s
     lo = 0
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        lo, hi = (mid, hi) if Loop(scn, mid, bandwidth_scale).stable() else (lo, mid)
+        lo, hi = (mid, hi) if Loop(scn, mid, bandwidth_scale, setpoint).stable() else (lo, mid)
     return lo / scn.plant_rate_hz
 
 
-def bandwidth_range(scn, delay_steps: int, lo: float = MIN_SCALE, hi: float = MAX_SCALE, tol: float = 0.01):
+def bandwidth_range(scn, delay_steps: int, lo: float = MIN_SCALE, hi: float = MAX_SCALE, tol: float = 0.01,
+                    setpoint: str | None = None):
     """(lowest, highest) inner-loop bandwidth factor stable at `delay_steps`, by bisection from 1 (log scale)."""
     def edge(bound: float) -> float:
-        if Loop(scn, delay_steps, bound).stable():
+        if Loop(scn, delay_steps, bound, setpoint).stable():
             return bound
         good, bad = 0.0, math.log(bound)
         while abs(bad - good) > tol:
             mid = 0.5 * (good + bad)
-            good, bad = (mid, bad) if Loop(scn, delay_steps, math.exp(mid)).stable() else (good, mid)
+            good, bad = (mid, bad) if Loop(scn, delay_steps, math.exp(mid), setpoint).stable() else (good, mid)
         return math.exp(good)
 
-    if not Loop(scn, delay_steps).stable():
+    if not Loop(scn, delay_steps, setpoint=setpoint).stable():
         return math.nan, math.nan
     return edge(lo), edge(hi)
 
@@ -245,15 +275,33 @@ def linearizable(scn) -> bool:
     return c.sliding is None or (c.sliding.altitude.switching == "boundary" and c.sliding.flat.switching == "boundary")
 
 
-def analyze(scn) -> dict:
-    """The numbers `companion analyze` prints for the controller of `scn`."""
+def default_setpoint(scn) -> str:
+    """The config's setpoint; for the cascade, whose attitude an actuator setpoint cannot carry, `attitude`."""
+    sp = scn.settings["mavlink"].setpoint
+    return "attitude" if sp == "actuator" and scn.controller.type == "cascade" else sp
+
+
+def check_setpoint(scn, setpoint: str) -> None:
+    if setpoint == "actuator" and scn.controller.type == "cascade":
+        raise ConfigError("--setpoint", "the cascade outputs an attitude: analyze it through attitude or rates")
+    if setpoint != "actuator" and scn.controller.type != "cascade" and not scn.settings["mavlink"].rate_loop_bandwidth:
+        raise ConfigError("mavlink.rate_loop_bandwidth", f"{scn.controller.type} through {setpoint} setpoints "
+                                                         "inverts a model of the autopilot's rate loop: give its "
+                                                         "bandwidth [rad/s]")
+
+
+def analyze(scn, setpoint: str | None = None) -> dict:
+    """The numbers `companion analyze` prints for the controller of `scn` through `setpoint` (default the config's)."""
+    setpoint = setpoint or default_setpoint(scn)
+    check_setpoint(scn, setpoint)
     delay = int(round(scn.config.simulation.delay_s * scn.plant_rate_hz))
-    loop = Loop(scn, delay)
-    out = {"controller": scn.controller.type, "delay_s": delay / scn.plant_rate_hz, "stable": loop.stable()}
+    loop = Loop(scn, delay, setpoint=setpoint)
+    out = {"controller": scn.controller.type, "setpoint": setpoint, "delay_s": delay / scn.plant_rate_hz,
+           "stable": loop.stable()}
     out["margins"] = {name: loop_margins(loop, ch) for name, ch in CHANNELS.items()}
-    out["largest_delay_s"] = largest_delay(scn)
+    out["largest_delay_s"] = largest_delay(scn, setpoint=setpoint)
     if loop.attitude:
-        out["bandwidth_range"] = bandwidth_range(scn, delay)
+        out["bandwidth_range"] = bandwidth_range(scn, delay, setpoint=setpoint)
     return out
 
 
@@ -266,7 +314,8 @@ def _bound(value: float, bound: float, text: str) -> str:
 
 
 def print_analysis(r: dict) -> None:
-    print(f"{r['controller']}: linearized at hover, command delay {1e3 * r['delay_s']:g} ms, "
+    print(f"{r['controller']} through {r['setpoint']} setpoints: linearized at hover, command delay "
+          f"{1e3 * r['delay_s']:g} ms, "
           f"{'stable' if r['stable'] else 'UNSTABLE'}")
     for name, m in r["margins"].items():
         print(f"  loop broken at the plant {name}: gain margin {_db(m.gain_margin)} ({_db(m.gain_margin_down)} "
@@ -288,7 +337,21 @@ def cmd_analyze(args) -> int:
         raise ConfigError("controller.type", f"{scn.controller.type} switches with sign() or super-twisting: it has "
                                              f"no linearization; analyze a linear or boundary-layer law "
                                              f"({', '.join(LINEARIZABLE)})")
-    print_analysis(analyze(scn))
+    print_analysis(analyze(scn, args.setpoint))
+    if args.controller is None:
+        # Each other controller the config can fly, through the same setpoint where it can take it.
+        for name in LINEARIZABLE:
+            if name == scn.controller.type:
+                continue
+            try:
+                other = config.load(args.config, name, args.overrides)
+                if not linearizable(other):
+                    raise ConfigError("controller.type", "switches with sign(): no linearization")
+                r = analyze(other, args.setpoint)
+            except ConfigError as exc:
+                print(f"{name}: not analysed ({exc})")
+                continue
+            print_analysis(r)
     return 0
 
 
@@ -298,5 +361,9 @@ def add_parser(sub) -> None:
     s = sub.add_parser("analyze", help="stability margins, delay and inner-loop bandwidth a controller tolerates")
     s.add_argument("--config", required=True, help="scenario: a shipped name or a TOML file")
     add_set_argument(s)
-    s.add_argument("--controller", choices=LINEARIZABLE, help="override controller.type")
+    s.add_argument("--controller", choices=LINEARIZABLE, help="only this controller (default: the config's, then "
+                                                              "each other one the config can fly)")
+    s.add_argument("--setpoint", choices=("actuator", "rates", "attitude"),
+                   help="the adapter the commands go through (default mavlink.setpoint; attitude for the cascade "
+                        "where that is actuator)")
     s.set_defaults(func=cmd_analyze)
