@@ -97,7 +97,8 @@ def build(resolved: scenario_files.Resolved) -> Scenario:
     """The scenario of a validated file."""
     cfg = resolved.config
     world = scenario_files.world(resolved)
-    settings = {"mavlink": cfg.mavlink, "mission": cfg.mission, "telemetry": cfg.telemetry.build()}
+    settings = {"mavlink": cfg.mavlink, "mission": cfg.mission, "telemetry": cfg.telemetry.build(),
+                "estimator": cfg.estimator}
     return Scenario(**world.__dict__, controller=controller_spec(cfg.controller), raw=resolved.document,
                     settings=settings, config=cfg)
 

@@ -97,6 +97,7 @@ class Autopilot:
             "HEARTBEAT": (ANY, _ignore), "SYSTEM_TIME": (ANY, _ignore), "PING": (ANY, _ignore),
         }
         self.steps = 0
+        self._epoch_started = False
         self.measure()
 
     def _session(self, i: int, link: Link, lk) -> Session:
@@ -203,6 +204,8 @@ class Autopilot:
         if self._uplink_held:
             self.deliver_due()
         v = self.vehicle
+        if v.world_running and v.world_ticks == 0 and not self._epoch_started:
+            self.start_epoch()
         log = self.truth_log
         pub = self.truth_pub
         moved = False
@@ -222,6 +225,21 @@ class Autopilot:
                 log.add(t0, s0, v.applied, v.dist, v.t_boot - v.dt)
             if pub is not None:
                 pub.publish(t0, s0, v.dist)
+
+    def start_epoch(self) -> None:
+        """The world starts: streams, link jitter and sensor noise start from it, as they did at boot.
+
+        What the autopilot did before (how many steps a companion took to connect, which the wall clock
+        decides in lockstep) then changes nothing of the flight: the same setpoints give the same truth.
+        """
+        self._epoch_started = True
+        now = self.t_us
+        self.streams.rephase()
+        self.sensors.restart()
+        for sess in self.sessions:
+            for line in (sess.up, sess.held.line if sess.held is not None else None):
+                if line is not None:
+                    line.epoch_us = now
 
     # --- messages in ---------------------------------------------------------------------------------------------
 

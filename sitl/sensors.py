@@ -88,6 +88,12 @@ class Sensors:
         self._rng = np.random.default_rng(noise.seed)
         self._history: deque[Measurement] = deque()
 
+    def restart(self) -> None:
+        """At the world's start: the noise from its seed again and no history, so the flight does not depend on
+        how long the autopilot ran before."""
+        self._rng = np.random.default_rng(self.noise.seed)
+        self._history.clear()
+
     def sample(self, t_us: int, state, xdd: float, zdd: float, tension: float) -> Measurement:
         """The measurement the streams report now: the true values at `t_us` plus noise, each source as it was
         its latency ago (whole periods; before that much history, the oldest sample)."""

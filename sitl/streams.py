@@ -135,6 +135,13 @@ class Streams:
                 sess.interval_us[k] = self._interval_of_rate(rates_hz[k] if at_boot else 0.0)
                 sess.next_due_us[k] = self.phase_us[k]
 
+    def rephase(self) -> None:
+        """At the world's start: every stream due at its phase from now, as at boot."""
+        now = self.now_us()
+        for sess in self.sessions:
+            for k in STREAM_ORDER:
+                sess.next_due_us[k] = now + self.phase_us[k]
+
     def _limit(self, us: int) -> int:
         """A stream interval [us] (> 0) as the autopilot runs it: ArduPilot in whole milliseconds, at least
         its loop period / 0.8 (cap_message_interval); PX4 never faster than its cap."""

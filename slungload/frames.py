@@ -36,7 +36,12 @@ def mavlink_from_state(s) -> dict:
     """The MAVLink quantities of a paper-frame state (inverse of `state_from_mavlink`)."""
     x, xd, z, zd, th, thd, al, ald = (float(v) for v in s)
     return {"x": x, "vx": xd, "z": -z, "vz": -zd, "pitch": -th, "pitch_rate": -thd,
-            "payload_angle": -al, "payload_rate": -ald}
+            "payload_angle": payload_angle_from_alpha(al), "payload_rate": payload_angle_from_alpha(ald)}
+
+
+def payload_angle_from_alpha(alpha: float) -> float:
+    """The PAYLOAD contract's cable angle (positive: payload toward +North) of a paper-frame alpha (or a rate)."""
+    return -alpha
 
 
 def pitch_from_theta(theta: float) -> float:

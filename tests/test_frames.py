@@ -39,6 +39,7 @@ def test_payload_angle_sign():
     # alpha > 0: the payload trails toward -x (south), so the cable turned from +Down toward -North: negative.
     m = frames.mavlink_from_state([0, 0, 2, 0, 0, 0, 0.05, -0.2])
     assert m["payload_angle"] == -0.05 and m["payload_rate"] == 0.2
+    assert frames.payload_angle_from_alpha(0.05) == m["payload_angle"]  # what the swing estimator reports
     # Payload position from the MAVLink angle: north offset l sin(angle) (rotation about +East).
     l, angle = 0.3, m["payload_angle"]
     assert l * math.sin(angle) == pytest.approx(-l * math.sin(0.05))  # = x_p - x = -l sin(alpha)

@@ -70,6 +70,16 @@ def test_the_torque_law_through_5_ms_each_way_needs_the_predictor(tmp_path):
     assert m["e_F_rms_m"] < 1e-3 and 0.5 <= m["u1_lo"] and m["u1_hi"] <= 2.0, m
 
 
+def test_a_lockstep_flight_through_a_jittered_link_is_reproducible(tmp_path):
+    # Jitter, noise, 50 Hz streams and the predictor's TIMESYNC delay: the same flight twice, whatever the wall
+    # clock did meanwhile (how fast the companion connected, its 1 Hz heartbeats): the same truth, to the bit.
+    for run in ("a", "b"):
+        r, _ = fly(CONFIGS / "px4.toml", tmp_path / run, duration=4.0)
+        assert r.returncode == 0, r.stderr
+    a, b = ((tmp_path / run / "sitl" / "truth.csv").read_bytes() for run in ("a", "b"))
+    assert len(a) > 10_000 and a == b
+
+
 def test_the_cascade_flies_the_px4_link(tmp_path):
     # configs/px4.toml: 10 ms + up to 5 ms each way, 250 Hz state, position at 50 Hz, noise, estimator latency,
     # PX4's inner loops, an uncompensated thrust curve, motor lag; rates setpoints with the predictor.
@@ -99,3 +109,21 @@ def test_the_ardupilot_vehicle_flies(tmp_path):
     assert s["autopilot"] == "ardupilot" and "BRAKE" in s["left_vehicle"]
     m = truth(tmp_path, s, CONFIGS / "ardupilot.toml")
     assert m["e_F_rms_m"] < 5e-3, m
+
+
+def test_the_swing_estimated_from_the_imu_flies_without_a_cable_sensor(tmp_path):
+    # No DEBUG_VECT at all: the cable angle from HIGHRES_IMU's specific force (companion/estimation/swing.py).
+    r, s = fly(CONFIGS / "px4.toml", tmp_path, "estimator.swing=imu", duration=10.0)
+    assert r.returncode == 0, r.stderr
+    # PX4 streams DEBUG_VECT at boot until the companion turns it off; it is never used.
+    assert s["session_counts"].get("DEBUG_VECT", 0) < 50 and s["session_counts"]["HIGHRES_IMU"] > 2000
+    # The SITL holds its world still until OFFBOARD, rates and all, which no pendulum does: the estimate
+    # takes about a second to settle once the world moves, and that second is most of the error.
+    m = truth(tmp_path, s, CONFIGS / "px4.toml")
+    assert m["e_F_rms_m"] < 1e-2, m
+    log = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)
+    tr = np.genfromtxt(tmp_path / "sitl" / "truth.csv", delimiter=",", names=True)
+    ages = np.vstack([log["age_position_s"], log["age_attitude_s"], log["age_payload_s"]]).min(axis=0)
+    t_act = log["t"] + s["t0_autopilot_s"] - ages + log["horizon_s"]  # the time the state was carried to
+    err = log["alpha"] - np.interp(t_act, tr["t_boot"], tr["alpha"])
+    assert np.sqrt(np.mean(err[log["t"] > 2.0] ** 2)) < 2e-3  # issue 11's target: 5e-3 rad

@@ -48,6 +48,7 @@ from companion.controllers.base import (
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
 from companion.estimation.predictor import Predictor
+from companion.estimation.swing import SwingEstimator
 from companion.mavlink.adapters import (
     ADAPTERS, IGNORE_ATTITUDE, IGNORE_THROTTLE, InnerLoopModel, SetpointAdapter, SetpointError,
 )
@@ -63,11 +64,22 @@ NAN = math.nan
 EXIT_INTERRUPTED = 130  # Ctrl-C or SIGTERM (128 + SIGINT, as shells report it)
 STREAM_GAP_S = 0.5  # setpoints further apart are no stream (PX4 wants more than 2 Hz before OFFBOARD)
 
-# Streams a companion does not need at the control rate; turned off so neither side spends time on them.
-UNUSED_STREAMS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU)
-STATE_STREAMS = (("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAV_DATA_STREAM_POSITION),
-                 ("ATTITUDE", mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAV_DATA_STREAM_EXTRA1),
-                 ("DEBUG_VECT", mavlink.MAVLINK_MSG_ID_DEBUG_VECT, None))
+# The state streams (name, message id, the legacy REQUEST_DATA_STREAM group or None), one per source of
+# companion.mavlink.state.SOURCES; the payload's from a cable sensor or, estimated, from the IMU.
+POSITION = ("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAV_DATA_STREAM_POSITION)
+ATTITUDE = ("ATTITUDE", mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAV_DATA_STREAM_EXTRA1)
+PAYLOAD = {"sensor": ("DEBUG_VECT", mavlink.MAVLINK_MSG_ID_DEBUG_VECT, None),
+           "imu": ("HIGHRES_IMU", mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAV_DATA_STREAM_RAW_SENSORS)}
+
+
+def state_streams(swing: str) -> tuple:
+    return POSITION, ATTITUDE, PAYLOAD[swing]
+
+
+def unused_streams(swing: str) -> tuple:
+    """Streams a companion does not need at the control rate; turned off so neither side spends time on them."""
+    return (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+            PAYLOAD["sensor" if swing == "imu" else "imu"][1])
 SETPOINT_MESSAGE = {"actuator": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATTITUDE_TARGET",
                     "attitude": "SET_ATTITUDE_TARGET"}
 # Attitude-loop gain parameters [1/s]: for a P attitude loop this is its bandwidth.
@@ -276,8 +288,8 @@ def normalization(session: Session, hover_thrust: float, tau_max: float, hover_t
 def state_missing(session: Session) -> str:
     """What a complete state still lacks, and what did arrive, as of now."""
     a, counts = session.assembler, session.counts
-    names = {src: name for src, (name, _, _) in zip(SOURCES, STATE_STREAMS)}
-    missing = [f"{src} ({names[src]}{' named PAYLOAD' if src == 'payload' else ''})" for src in SOURCES
+    names = {src: name for src, (name, _, _) in zip(SOURCES, state_streams("imu" if a.swing else "sensor"))}
+    missing = [f"{src} ({names[src]}{' named PAYLOAD' if names[src] == 'DEBUG_VECT' else ''})" for src in SOURCES
                if src not in a.samples]
     arrived = [f"{name} x{counts[name]}" for name in (*names.values(), "ATTITUDE_QUATERNION") if counts[name]]
     refused = [f"{n} {kind}" for kind, n in a.rejected.items() if n]
@@ -351,11 +363,11 @@ def inner_loop_model(session: Session, scn, ms, need_rate: bool) -> InnerLoopMod
     return InnerLoopModel(I_theta=scn.model.I_theta, rate_bandwidth=rate, attitude_bandwidth=att)
 
 
-def request_streams(session: Session, rates_hz: dict) -> None:
+def request_streams(session: Session, rates_hz: dict, swing: str = "sensor") -> None:
     """The state streams at their rates (`rates_hz`: message name -> Hz), the unused ones off."""
-    for msg_id in UNUSED_STREAMS:
+    for msg_id in unused_streams(swing):
         session.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)  # a refusal changes nothing
-    for name, msg_id, legacy in STATE_STREAMS:
+    for name, msg_id, legacy in state_streams(swing):
         rate_hz = rates_hz[name]
         if session.request_message_interval(msg_id, rate_hz):
             continue
@@ -364,8 +376,8 @@ def request_streams(session: Session, rates_hz: dict) -> None:
         session.request_data_stream(legacy, rate_hz)
 
 
-def link_plan(rate_hz: float, setpoint: str) -> budget.Plan:
-    return budget.Plan(rate_hz, tuple(n for n, _, _ in STATE_STREAMS), (SETPOINT_MESSAGE[setpoint],),
+def link_plan(rate_hz: float, setpoint: str, swing: str = "sensor") -> budget.Plan:
+    return budget.Plan(rate_hz, tuple(n for n, _, _ in state_streams(swing)), (SETPOINT_MESSAGE[setpoint],),
                        {"HEARTBEAT": 1, "SYS_STATUS": 1, "TIMESYNC": 1, "STATUSTEXT": 1},
                        {"HEARTBEAT": 1, "TIMESYNC": 1})
 
@@ -409,7 +421,8 @@ class Flight:
         self.rate = self.controller.rate_hz
         self.state_rate = self.ms.state_rate_hz or self.rate
         if self.endpoint.kind == "serial":
-            report = budget.check(link_plan(self.state_rate, self.setpoint), options.baud)
+            report = budget.check(link_plan(self.state_rate, self.setpoint, scn.settings["estimator"].swing),
+                                  options.baud)
             say(f"link budget: {100 * report['use']:.0f} % of {options.baud} baud at {self.state_rate:g} Hz")
         self.out = Path(options.log_dir) if options.log_dir else \
             Path("runs") / f"{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -599,7 +612,11 @@ class Flight:
         self.adapter = ADAPTERS[self.setpoint](session.mav, session.target_system, session.target_component, norm,
                                                inner, attitude_level=self.attitude_level,
                                                controller_u1_max=scn.limits.u1_max)
-        request_streams(session, self.stream_rates())
+        est = scn.settings["estimator"]
+        if est.swing == "imu":
+            session.assembler.swing = SwingEstimator(scn.model.as_array(), est.accel_noise, est.process_noise,
+                                                     est.bias_noise)
+        request_streams(session, self.stream_rates(), est.swing)
         wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
         # leave the state stale in real time.
@@ -619,7 +636,8 @@ class Flight:
     def stream_rates(self) -> dict:
         """The rate [Hz] to ask for each state stream: position and payload may be slower than the attitude."""
         ms, r = self.ms, self.state_rate
-        return {"LOCAL_POSITION_NED": ms.position_rate_hz or r, "ATTITUDE": r, "DEBUG_VECT": ms.payload_rate_hz or r}
+        return {"LOCAL_POSITION_NED": ms.position_rate_hz or r, "ATTITUDE": r, "DEBUG_VECT": ms.payload_rate_hz or r,
+                "HIGHRES_IMU": r}
 
     def _predictor(self) -> Predictor | None:
         """The predictor of this flight, its setpoint delay fixed now: configured, or half the TIMESYNC round trip."""

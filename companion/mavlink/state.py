@@ -4,7 +4,9 @@ Sources (the SITL's documented contract, docs/mavlink.md):
 
 * position:  LOCAL_POSITION_NED (x, vx, z, vz)
 * attitude:  ATTITUDE (pitch, pitchspeed) or ATTITUDE_QUATERNION (q, pitchspeed)
-* payload:   DEBUG_VECT named "PAYLOAD" (cable angle, rate)
+* payload:   DEBUG_VECT named "PAYLOAD" (cable angle, rate) from a cable sensor, or (`swing` set,
+             `[estimator] swing = "imu"`) the swing estimated from HIGHRES_IMU's specific force and the
+             attitude (companion/estimation/swing.py): no real autopilot reports a cable angle
 
 Each source keeps its newest sample with its autopilot timestamp [s] and the local receive time (monotonic).
 Real autopilots stream them at different rates and phases (PX4: position from the EKF at 30-100 Hz, attitude
@@ -49,6 +51,8 @@ class StateAssembler:
     samples: dict = field(default_factory=dict)
     rejected: dict = field(default_factory=lambda: {"nonfinite": 0, "quaternion": 0})
     tick: Sample | None = None  # lockstep: the newest SYSTEM_TIME (its time is the autopilot's now)
+    swing: object = None  # a companion.estimation.swing.SwingEstimator: the payload from the IMU, not a sensor
+    swing_estimate: object = None  # its newest SwingEstimate
     _used_t: float = -math.inf
 
     def on_message(self, msg, t_rx: float) -> str | None:
@@ -68,9 +72,11 @@ class StateAssembler:
                 return None
             vals = (pitch, msg.pitchspeed)
             src, t_ap = "attitude", msg.time_boot_ms * 1e-3
-        elif mtype == "DEBUG_VECT" and _name(msg.name) == PAYLOAD_NAME:
+        elif mtype == "DEBUG_VECT" and _name(msg.name) == PAYLOAD_NAME and self.swing is None:
             vals = (msg.x, msg.y)
             src, t_ap = "payload", msg.time_usec * 1e-6
+        elif mtype == "HIGHRES_IMU" and self.swing is not None:
+            return self._swing_from_imu(msg, t_rx)
         elif mtype == "SYSTEM_TIME":
             self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
             return None
@@ -81,6 +87,22 @@ class StateAssembler:
             return None
         self.samples[src] = Sample(vals, t_ap, t_rx)
         return src
+
+    def _swing_from_imu(self, msg, t_rx: float) -> str | None:
+        """The payload sample of the swing estimator, updated with an IMU sample (paper frame inside)."""
+        att = self.samples.get("attitude")
+        f = (msg.xacc, msg.zacc)
+        if att is None or not all(math.isfinite(v) for v in f):
+            if att is not None:
+                self.rejected["nonfinite"] += 1
+            return None
+        t = msg.time_usec * 1e-6
+        pitch = att.values[0] + att.values[1] * (t - att.t_ap)  # the attitude carried to the IMU's time
+        e = self.swing.update(t, frames.theta_from_pitch(pitch), msg.xacc, -msg.zacc)  # FRD z down: thrust axis up
+        self.swing_estimate = e
+        self.samples["payload"] = Sample((frames.payload_angle_from_alpha(e.alpha),
+                                          frames.payload_angle_from_alpha(e.alphad)), t, t_rx)
+        return "payload"
 
     def complete(self) -> bool:
         return all(s in self.samples for s in SOURCES)

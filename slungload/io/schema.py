@@ -425,6 +425,18 @@ class Predictor(Table):
     dt_max: float = num(0.001, "s", "longest integration step of the prediction", gt=0, le=0.02)
 
 
+class Estimator(Table):
+    """[estimator]: where the companion's cable angle comes from (docs/mavlink.md, "State")."""
+
+    swing: Literal["sensor", "imu"] = num("sensor", doc="sensor: the PAYLOAD DEBUG_VECT of a cable sensor | imu: "
+                                          "estimated from HIGHRES_IMU's specific force (companion/estimation/swing.py)")
+    accel_noise: float = num(0.02, "m/s^2", "the accelerometer's 1-sigma noise", gt=0, le=10.0)
+    process_noise: float = num(0.1, "rad/s^2/sqrt(Hz)", "unmodelled angular acceleration of the cable (a force "
+                               "on the payload)", gt=0, le=100.0)
+    bias_noise: float = num(0.05, "m/s^2/sqrt(s)", "how fast a force on the body (over M) may change", gt=0,
+                            le=100.0)
+
+
 class MavlinkSettings(Table):
     """[mavlink]: the companion's MAVLink identity and timeouts (docs/mavlink.md)."""
 
@@ -744,6 +756,7 @@ class ScenarioConfig(Table):
     mission: MissionSettings = num(default_factory=MissionSettings, doc="the companion's mission")
     mavlink: MavlinkSettings = num(default_factory=MavlinkSettings, doc="the companion's MAVLink link")
     watchdog: WatchdogSettings = num(default_factory=WatchdogSettings, doc="the companion's flight watchdog")
+    estimator: Estimator = num(default_factory=Estimator, doc="the companion's swing estimate")
     telemetry: Telemetry = num(default_factory=Telemetry, doc="zenoh telemetry")
     sitl: SitlSettings = num(default_factory=SitlSettings, doc="the SITL")
 
