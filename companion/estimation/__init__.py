@@ -1,1 +1,1 @@
-"""State estimation for the flight loop: the predictor that carries a delayed state to the moment a setpoint acts."""
+"""State estimation for the flight loop: the delay predictor, and the payload's swing from the IMU."""
