@@ -17,6 +17,17 @@ about +East, right-handed, so positive when the payload is toward +North
 
 A sign error here crashes real vehicles: tests/test_frames.py checks each
 line by hand-worked cases.
+
+The 3D world's state (`slungload.plant3d`, NED/FRD, attitude quaternion body
+FRD to NED, unit cable vector c from vehicle to payload) restricted to the
+North-Down plane is the planar state (`state3d_from_planar` and back)::
+
+    p = (x, 0, -z)      v = (xd, 0, -zd)       q = (cos(-theta/2), 0, sin(-theta/2), 0)
+    w = (0, -thetad, 0)  c = (-sin alpha, 0, cos alpha)   cd = -alphad (cos alpha, 0, sin alpha)
+    tau_frd = (0, -tau, 0)   f_ext = (fx, 0, -fz)
+
+Quaternions are (w, x, y, z), Hamilton, as MAVLink's: `dcm_from_quaternion`
+maps body vectors to NED.
 """
 
 from __future__ import annotations
@@ -100,3 +111,98 @@ def specific_force_frd(xdd: float, zdd: float, theta: float, g: float) -> tuple[
 def z_from_down(z_d: float) -> float:
     """Paper altitude z (up) of a NED Down coordinate (LOCAL_POSITION_NED.z)."""
     return -z_d
+
+
+# ------------------------------------------------------------------------------ quaternions and the 3D state
+
+def quaternion_multiply(a, b) -> np.ndarray:
+    """Hamilton product a (x) b of (w, x, y, z) quaternions: the rotation b, then a."""
+    aw, av = float(a[0]), np.asarray(a[1:4], dtype=np.float64)
+    bw, bv = float(b[0]), np.asarray(b[1:4], dtype=np.float64)
+    return np.concatenate(([aw * bw - av @ bv], aw * bv + bw * av + np.cross(av, bv)))
+
+
+def dcm_from_quaternion(q) -> np.ndarray:
+    """The rotation matrix R of a (w, x, y, z) quaternion (normalized first): v_ned = R v_frd for body-to-NED q."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / _norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quaternion_from_axis_angle(axis, angle: float) -> np.ndarray:
+    """The (w, x, y, z) quaternion of a right-handed rotation by `angle` [rad] about `axis` (normalized first)."""
+    a = np.asarray(axis, dtype=np.float64) / _norm(axis)
+    return np.concatenate(([math.cos(angle / 2.0)], math.sin(angle / 2.0) * a))
+
+
+def _norm(v) -> float:
+    n = float(np.linalg.norm(np.asarray(v, dtype=np.float64)))
+    if not (n > 0.0 and math.isfinite(n)):
+        raise ValueError("vector has no direction")
+    return n
+
+
+def state3d_from_planar(s) -> np.ndarray:
+    """The 3D state (`slungload.plant3d` layout) of a planar state, in the North-Down plane."""
+    x, xd, z, zd, th, thd, al, ald = (float(v) for v in s)
+    return np.array([x, 0.0, -z, xd, 0.0, -zd,
+                     math.cos(-th / 2.0), 0.0, math.sin(-th / 2.0), 0.0,
+                     0.0, -thd, 0.0,
+                     -math.sin(al), 0.0, math.cos(al),
+                     -math.cos(al) * ald, 0.0, -math.sin(al) * ald])
+
+
+def planar_from_state3d(s3, tol: float = 1e-9) -> np.ndarray:
+    """The planar state of a 3D state in the North-Down plane; ValueError if it is farther than `tol` from it.
+
+    The pitch is read from the rotation matrix (atan2, any angle), the cable angle from c (atan2).
+    """
+    s3 = np.asarray(s3, dtype=np.float64)
+    q = s3[6:10] / _norm(s3[6:10])
+    out_of_plane = np.abs([s3[1], s3[4], q[1], q[3], s3[10], s3[12], s3[14], s3[17]])
+    if out_of_plane.max() > tol:
+        raise ValueError(f"the state is not in the North-Down plane (off by {out_of_plane.max():.3g})")
+    R = dcm_from_quaternion(q)
+    theta = -math.atan2(R[0, 2], R[2, 2])
+    c_n, c_d = s3[13], s3[15]
+    alpha = math.atan2(-c_n, c_d)
+    alphad = -(math.cos(alpha) * s3[16] + math.sin(alpha) * s3[18])
+    return np.array([s3[0], s3[3], -s3[2], -s3[5], theta, -s3[11], alpha, alphad])
+
+
+def rate3d_from_planar(s, ds) -> np.ndarray:
+    """d/dt of `state3d_from_planar(s)` when the planar state moves at `ds` (the map's tangent)."""
+    x, xd, z, zd, th, thd, al, ald = (float(v) for v in s)
+    dx, dxd, dz, dzd, dth, dthd, dal, dald = (float(v) for v in ds)
+    ca, sa = math.cos(al), math.sin(al)
+    return np.array([dx, 0.0, -dz, dxd, 0.0, -dzd,
+                     -0.5 * math.sin(-th / 2.0) * -dth, 0.0, 0.5 * math.cos(-th / 2.0) * -dth, 0.0,
+                     0.0, -dthd, 0.0,
+                     -ca * dal, 0.0, -sa * dal,
+                     sa * dal * ald - ca * dald, 0.0, -ca * dal * ald - sa * dald])
+
+
+def planar_rate_from_3d(s3, ds3) -> np.ndarray:
+    """The planar state's rate of a 3D state `s3` in the plane moving at `ds3` (inverse of `rate3d_from_planar`)."""
+    s = planar_from_state3d(s3)
+    ca, sa = math.cos(s[6]), math.sin(s[6])
+    s3, ds3 = np.asarray(s3, dtype=np.float64), np.asarray(ds3, dtype=np.float64)
+    # theta = -2 atan2(qy, qw) in the plane, so theta' = -2 (qw qy' - qy qw') / (qw^2 + qy^2).
+    qw, qy = s3[6], s3[8]
+    thetad = -2.0 * (qw * ds3[8] - qy * ds3[6]) / (qw * qw + qy * qy)
+    # alpha' = -(cos alpha cd_n + sin alpha cd_d); differentiated, the terms in alpha' cancel (c' is along the
+    # tangent (-cos alpha, -sin alpha)), leaving the tangent component of c''.
+    return np.array([ds3[0], ds3[3], -ds3[2], -ds3[5], thetad, -ds3[11],
+                     -(ca * ds3[13] + sa * ds3[15]), -(ca * ds3[16] + sa * ds3[18])])
+
+
+def inputs3d_from_planar(u1: float, tau: float, fx: float = 0.0, fz: float = 0.0,
+                         tq: float = 0.0) -> tuple[float, tuple, tuple]:
+    """(thrust [N], body torques FRD [N m], force on the vehicle NED [N]) of the planar inputs.
+
+    The planar torque and its disturbance act together about body y: tau_y = -(tau + tq).
+    """
+    return float(u1), (0.0, -(tau + tq), 0.0), (fx, 0.0, -fz)

@@ -73,6 +73,13 @@ BAD = [
     (lambda d: d["vehicle"].update(M=-0.5), "vehicle.M", "must be positive, got -0.5"),
     (lambda d: d["vehicle"].update(l=0.0), "vehicle.l", "positive"),
     (lambda d: d["plant"].update(m_c=-1.0), "plant.m_c", "positive"),
+    (lambda d: d.update(world={"model": "3D"}), "world.model", "one of planar, 3d"),
+    (lambda d: d["vehicle"].update(J=[0.05, 0.1]), "vehicle.J", "expected 3 values"),
+    (lambda d: d["vehicle"].update(J=[0.05, 0.0, 0.2]), "vehicle.J[1]", "positive"),
+    (lambda d: d["vehicle"].update(J=[0.05, 0.12, 0.2]), "vehicle.J", "must equal the pitch inertia I_theta = 0.1"),
+    (lambda d: d["plant"].update(J=[0.05, 0.12, 0.2]), "plant.J", "must equal the pitch inertia I_theta = 0.1"),
+    (lambda d: d["vehicle"].update(J=[0.05, 0.1, 0.2]) or d["plant"].update(I_theta=0.12), "plant.I_theta",
+     "set plant.J too"),
     (lambda d: d["controller"]["paper"].update(sigma_poles=[-2, -2, 2, -2, -2]), "controller.paper.sigma_poles",
      "not Hurwitz"),
     (lambda d: d["controller"]["paper"].update(sigma_gains=[1, 1, 1, 1, 1]), "controller.paper.sigma_gains",
@@ -105,6 +112,21 @@ BAD = [
     (lambda d: d.update(telemetry={"connect": ["tcp/8.8.8.8:7447"]}), "telemetry.connect[0]", "not a loopback"),
     (lambda d: d.update(extends="paper.toml"), "extends", "resolved when a file is read"),
 ]
+
+
+def test_world_model_and_inertia_defaults():
+    cfg = validate(paper(), "paper.toml")
+    assert cfg.world.model == "planar"
+    # J defaults to I_theta about all three axes; the world's J to the vehicle's, or to a replaced plant.I_theta.
+    assert cfg.vehicle.inertia() == (0.1, 0.1, 0.1) and cfg.plant.inertia(cfg.vehicle) == (0.1, 0.1, 0.1)
+    cfg = validate(mutate(lambda d: d.update(world={"model": "3d"}) or d["vehicle"].update(J=[0.05, 0.1, 0.2])),
+                   "paper.toml")
+    assert cfg.world.model == "3d"
+    assert cfg.vehicle.inertia() == (0.05, 0.1, 0.2) and cfg.plant.inertia(cfg.vehicle) == (0.05, 0.1, 0.2)
+    cfg = validate(mutate(lambda d: d["plant"].update(I_theta=0.12)), "paper.toml")
+    assert cfg.plant.inertia(cfg.vehicle) == (0.12, 0.12, 0.12)
+    cfg = validate(mutate(lambda d: d["plant"].update(J=[0.06, 0.1, 0.3])), "paper.toml")
+    assert cfg.plant.inertia(cfg.vehicle) == (0.06, 0.1, 0.3) and cfg.vehicle.inertia() == (0.1, 0.1, 0.1)
 
 
 @pytest.mark.parametrize("fn,key,words", BAD)

@@ -88,3 +88,57 @@ def test_normalization():
     assert n.pitch_control(5.0) == -1.0
     with pytest.raises(ValueError):
         Normalization.from_hover(6.86, 1.2, 1.0)
+
+
+# ------------------------------------------------------------------------------ quaternions and the 3D state
+
+def test_quaternion_rotation_matrix_by_hand():
+    # Roll right 90 degrees (about +Forward): the body's right wing (+y) points Down.
+    q = frames.quaternion_from_axis_angle((1, 0, 0), math.pi / 2)
+    np.testing.assert_allclose(frames.dcm_from_quaternion(q) @ [0, 1, 0], [0, 0, 1], atol=1e-15)
+    # Yaw 90 degrees (about +Down): the nose points East.
+    q = frames.quaternion_from_axis_angle((0, 0, 1), math.pi / 2)
+    np.testing.assert_allclose(frames.dcm_from_quaternion(q) @ [1, 0, 0], [0, 1, 0], atol=1e-15)
+    # The pitch quaternion of the MAVLink messages is the body-to-NED one: nose up by 90 degrees, body x is Up.
+    np.testing.assert_allclose(frames.dcm_from_quaternion(frames.quaternion_from_pitch(math.pi / 2)) @ [1, 0, 0],
+                               [0, 0, -1], atol=1e-15)
+    # The product composes rotations: yaw then (in the body) pitch = R(yaw) R(pitch).
+    a, b = frames.quaternion_from_axis_angle((0, 0, 1), 0.7), frames.quaternion_from_axis_angle((0, 1, 0), -0.3)
+    np.testing.assert_allclose(frames.dcm_from_quaternion(frames.quaternion_multiply(a, b)),
+                               frames.dcm_from_quaternion(a) @ frames.dcm_from_quaternion(b), atol=1e-15)
+    with pytest.raises(ValueError):
+        frames.dcm_from_quaternion((0, 0, 0, 0))
+
+
+def test_planar_state_in_3d_by_hand():
+    # Nose down by theta = 0.2 (thrust toward North), payload trailing south by alpha = 0.1.
+    s3 = frames.state3d_from_planar([2.0, 1.0, 3.0, 0.5, 0.2, -0.3, 0.1, 0.4])
+    np.testing.assert_array_equal(s3[0:6], [2.0, 0.0, -3.0, 1.0, 0.0, -0.5])  # NED: up is negative Down
+    thrust = frames.dcm_from_quaternion(s3[6:10]) @ [0, 0, -1]
+    np.testing.assert_allclose(thrust, [math.sin(0.2), 0.0, -math.cos(0.2)], atol=1e-15)  # paper (sin, cos) up
+    assert s3[11] == 0.3  # FRD pitch rate = -thetad
+    np.testing.assert_allclose(s3[13:16], [-math.sin(0.1), 0.0, math.cos(0.1)])  # payload south and below
+    np.testing.assert_allclose(s3[16:19], [-math.cos(0.1) * 0.4, 0.0, -math.sin(0.1) * 0.4])
+    assert frames.inputs3d_from_planar(7.0, 0.02, 0.5, -0.1, 0.01) == (7.0, (0.0, -0.03, 0.0), (0.5, 0.0, 0.1))
+
+
+def test_planar_and_3d_states_round_trip_and_the_plane_is_enforced():
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        s = rng.uniform(-3.0, 3.0, 8)
+        np.testing.assert_allclose(frames.planar_from_state3d(frames.state3d_from_planar(s)), s, atol=1e-14)
+    s3 = frames.state3d_from_planar([0, 0, 1, 0, 0.1, 0, 0.2, 0])
+    s3[14] = 1e-6  # the payload a micrometre east
+    with pytest.raises(ValueError, match="North-Down plane"):
+        frames.planar_from_state3d(s3)
+
+
+def test_the_rate_maps_are_the_tangent_of_the_state_map():
+    rng = np.random.default_rng(1)
+    h = 1e-6
+    for _ in range(20):
+        s, ds = rng.uniform(-2.0, 2.0, 8), rng.uniform(-2.0, 2.0, 8)
+        numeric = (frames.state3d_from_planar(s + h * ds) - frames.state3d_from_planar(s - h * ds)) / (2 * h)
+        np.testing.assert_allclose(frames.rate3d_from_planar(s, ds), numeric, atol=1e-8)
+        back = frames.planar_rate_from_3d(frames.state3d_from_planar(s), frames.rate3d_from_planar(s, ds))
+        np.testing.assert_allclose(back, ds, atol=1e-12)

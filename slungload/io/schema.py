@@ -73,6 +73,18 @@ class Table(BaseModel):
 
 # ------------------------------------------------------------------------------------------------- the world
 
+Inertia = list[Annotated[float, Field(gt=0)]]
+_J_DOC = ("[Jx, Jy, Jz], principal inertias about body FRD x (roll), y (pitch), z (yaw) of the 3D world; Jy is the "
+          "pitch inertia and must equal {table}; default: {table} about all three axes")
+
+
+def _check_pitch_inertia(J, I_theta: float, key: str) -> None:
+    # One pitch inertia for both models: the planar model is the 3D one restricted to the x-z plane.
+    if J is not None and J[1] != I_theta:
+        raise FieldError(key, f"Jy = {J[1]:g} must equal the pitch inertia I_theta = {I_theta:g} "
+                              "(the planar model is the 3D one in the x-z plane)")
+
+
 class Vehicle(Table):
     """[vehicle]: the controller's model of the vehicle (Table I for the paper)."""
 
@@ -83,6 +95,16 @@ class Vehicle(Table):
     I_theta: float = num(unit="kg m^2", doc="pitch inertia", gt=0)
     u1_max: float = num(unit="N", doc="maximum total thrust (the controller clips to [0, u1_max])", gt=0)
     tau_max: float = num(unit="N m", doc="maximum |pitch torque|", gt=0)
+    J: Inertia | None = num(None, "kg m^2", _J_DOC.format(table="I_theta"), min_length=3, max_length=3)
+
+    @model_validator(mode="after")
+    def _pitch_inertia(self):
+        _check_pitch_inertia(self.J, self.I_theta, "J")
+        return self
+
+    def inertia(self) -> tuple[float, float, float]:
+        """J = diag(Jx, Jy, Jz) of the 3D world: the given J, else I_theta about all three axes."""
+        return tuple(self.J) if self.J is not None else (self.I_theta,) * 3
 
 
 class Plant(Table):
@@ -95,7 +117,25 @@ class Plant(Table):
     I_theta: float | None = num(None, "kg m^2", "pitch inertia (default vehicle.I_theta)", gt=0)
     u1_max: float | None = num(None, "N", "maximum total thrust (default vehicle.u1_max)", gt=0)
     tau_max: float | None = num(None, "N m", "maximum |pitch torque| (default vehicle.tau_max)", gt=0)
+    J: Inertia | None = num(None, "kg m^2", _J_DOC.format(table="the plant's I_theta") + "; default vehicle.J, "
+                            "or the plant's I_theta about all three axes when only plant.I_theta is set",
+                            min_length=3, max_length=3)
     rate_hz: float = num(2000.0, "Hz", "RK4 integration rate; inputs are held over each step", gt=0)
+
+    def inertia(self, vehicle: Vehicle) -> tuple[float, float, float]:
+        """The world's J: plant.J, else vehicle.J, else the plant's I_theta about all three axes."""
+        if self.J is not None:
+            return tuple(self.J)
+        if self.I_theta is not None and vehicle.J is None:
+            return (self.I_theta,) * 3
+        return vehicle.inertia()
+
+
+class World(Table):
+    """[world]: which model of the world the SITL flies."""
+
+    model: Literal["planar", "3d"] = num("planar", doc="planar: the paper's x-z plant (slungload.plant) | 3d: the "
+                                         "rigid body with a spherical-pendulum payload (slungload.plant3d)")
 
 
 class Sinusoid(Table):
@@ -736,6 +776,7 @@ class ScenarioConfig(Table):
                               "resolved when the file is read")
     vehicle: Vehicle = num(doc="the controller's model")
     plant: Plant = num(default_factory=Plant, doc="the simulated world")
+    world: World = num(default_factory=World, doc="the world's model")
     reference: ReferenceTables = num(doc="references")
     initial: Initial = num(default_factory=Initial, doc="initial state")
     disturbance: list[DisturbanceSource] = num(default_factory=list, doc="disturbances, summed")
@@ -753,6 +794,12 @@ class ScenarioConfig(Table):
             raise FieldError("extends", "is resolved when a file is read (slungload.io.config.read_document); "
                                         "this document was not")
         _divides(self.controller.rate_hz, self.plant.rate_hz, "controller.rate_hz")
+        plant_I = self.vehicle.I_theta if self.plant.I_theta is None else self.plant.I_theta
+        _check_pitch_inertia(self.plant.J, plant_I, "plant.J")
+        if self.plant.J is None and self.plant.I_theta is not None and self.vehicle.J is not None \
+                and self.vehicle.J[1] != plant_I:
+            raise FieldError("plant.I_theta", f"replaces the pitch inertia vehicle.J[1] = {self.vehicle.J[1]:g} "
+                                              "of the world's J: set plant.J too")
         if self.sitl.lockstep_rate_hz is None:
             self.sitl.lockstep_rate_hz = self.controller.rate_hz
         else:
