@@ -161,7 +161,7 @@ def test_energy_and_horizontal_momentum_are_conserved_in_free_fall():
         pl = plant3d.Plant3D(P3, 2000, state=s0)
         e0 = plant3d.mechanical_energy(pl.state, P3)
         drift, tension_min = 0.0, math.inf
-        for _ in range(20):
+        for _ in range(40):  # 2 s
             tension_min = min(tension_min, pl.step(plant3d.inputs(0.0), n=100))
             drift = max(drift, abs(plant3d.mechanical_energy(pl.state, P3) - e0))
         assert drift < 1e-8 * max(1.0, abs(e0)), drift
