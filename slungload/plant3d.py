@@ -21,7 +21,9 @@ the tension eliminated by the constraint c . c = 1 (`_cable`).  The tension
 is returned, not enforced: a negative one means the real cable would go slack
 and the model no longer holds (`cable_tension`; `rk4_steps` returns the least
 tension seen over the steps).  Integration is fixed-step RK4 followed by a
-projection back onto the constraints (`renormalize`).
+projection back onto the constraints (`renormalize`).  `specific_force` (what
+the IMU reads) and `payload_force` (the payload's force with its drag) are
+what the sensors and the truth log need.
 """
 
 from __future__ import annotations
@@ -50,6 +52,18 @@ def inputs(thrust: float, tau=(0.0, 0.0, 0.0), f_ext=(0.0, 0.0, 0.0), f_L=(0.0, 
 
 
 @njit(refcount=False)
+def _payload_force(s, u, p):
+    """The force on the payload other than gravity and the cable, NED [N]: f_L and the drag in the wind."""
+    l = p[P_L]
+    # Payload velocity relative to the air, and its quadratic drag.
+    vr_n = s[3] + l * s[16] - u[U_WIND]
+    vr_e = s[4] + l * s[17] - u[U_WIND + 1]
+    vr_d = s[5] + l * s[18] - u[U_WIND + 2]
+    k = p[P3_CDL] * math.sqrt(vr_n * vr_n + vr_e * vr_e + vr_d * vr_d)
+    return u[U_FL] - k * vr_n, u[U_FL + 1] - k * vr_e, u[U_FL + 2] - k * vr_d
+
+
+@njit(refcount=False)
 def _cable(s, u, p):
     """The forces and the constraint: (F_n, F_e, F_d, a_n, a_e, a_d, lam, T).
 
@@ -75,14 +89,7 @@ def _cable(s, u, p):
     Fd = u1 * bd + u[U_FEXT + 2]
     c_n, c_e, c_d = s[13], s[14], s[15]
     cd_n, cd_e, cd_d = s[16], s[17], s[18]
-    # Payload velocity relative to the air, and its quadratic drag.
-    vr_n = s[3] + l * cd_n - u[U_WIND]
-    vr_e = s[4] + l * cd_e - u[U_WIND + 1]
-    vr_d = s[5] + l * cd_d - u[U_WIND + 2]
-    k = p[P3_CDL] * math.sqrt(vr_n * vr_n + vr_e * vr_e + vr_d * vr_d)
-    Ln = u[U_FL] - k * vr_n
-    Le = u[U_FL + 1] - k * vr_e
-    Ld = u[U_FL + 2] - k * vr_d
+    Ln, Le, Ld = _payload_force(s, u, p)
     an = (Ln / mc - Fn / M) / l
     ae = (Le / mc - Fe / M) / l
     ad = (Ld / mc - Fd / M) / l
@@ -96,6 +103,34 @@ def _cable(s, u, p):
 def cable_tension(s, u, p):
     """Cable tension [N] for the taut-cable model; negative means the cable would go slack."""
     return _cable(s, u, p)[7]
+
+
+@njit(refcount=False)
+def payload_force(s, u, p, out):
+    """Write into `out` (3,) the force on the payload other than gravity and the cable, NED [N]: f_L plus the drag."""
+    out[0], out[1], out[2] = _payload_force(s, u, p)
+
+
+@njit(refcount=False)
+def specific_force(s, u, p, out):
+    """Write into `out` (3,) what the vehicle's accelerometer reads, body FRD [m/s^2]: R^T (F + T c) / M.
+
+    The acceleration minus gravity: thrust, external force and cable, not gravity (at hover (0, 0, -g)).
+    """
+    M = p[P_M]
+    Fn, Fe, Fd, an, ae, ad, lam, T = _cable(s, u, p)
+    fn = (Fn + T * s[13]) / M
+    fe = (Fe + T * s[14]) / M
+    fd = (Fd + T * s[15]) / M
+    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    n2 = qw * qw + qx * qx + qy * qy + qz * qz
+    # The columns of R(q / |q|) are the body axes in NED; R^T f is f along each.
+    out[0] = ((n2 - 2.0 * (qy * qy + qz * qz)) * fn + 2.0 * (qx * qy + qw * qz) * fe
+              + 2.0 * (qx * qz - qw * qy) * fd) / n2
+    out[1] = (2.0 * (qx * qy - qw * qz) * fn + (n2 - 2.0 * (qx * qx + qz * qz)) * fe
+              + 2.0 * (qy * qz + qw * qx) * fd) / n2
+    out[2] = (2.0 * (qx * qz + qw * qy) * fn + 2.0 * (qy * qz - qw * qx) * fe
+              + (n2 - 2.0 * (qx * qx + qy * qy)) * fd) / n2
 
 
 @njit(refcount=False)

@@ -81,6 +81,20 @@ def reference_derivatives(s, u, p: PhysicalParams3D):
     return np.concatenate((v, x[0:3], qd, wd, cd, x[3:6])), x[6]
 
 
+def reference_readings(s, u, p: PhysicalParams3D):
+    """(specific force FRD, force on the payload NED): R^T (v' - g e3), and f_L with the drag."""
+    ds, _ = reference_derivatives(s, u, p)
+    v_rel = s[3:6] + p.l * s[16:19] - u[10:13]
+    return (frames.dcm_from_quaternion(s[6:10]).T @ (ds[3:6] - p.g * E3),
+            u[7:10] - p.cd_L * np.linalg.norm(v_rel) * v_rel)
+
+
+def kernel3(fn, s, u, p):
+    out = np.zeros(3)
+    fn(np.asarray(s, dtype=np.float64), u, p.as_array(), out)
+    return out
+
+
 def derivatives3d(s, u, p):
     out = np.zeros(plant3d.N_STATE)
     plant3d.derivatives(np.asarray(s, dtype=np.float64), u, p.as_array(), out)
@@ -95,6 +109,9 @@ def test_kernel_matches_the_plain_reference():
             ref, T = reference_derivatives(s, u, p)
             np.testing.assert_allclose(derivatives3d(s, u, p), ref, rtol=1e-11, atol=1e-11)
             assert plant3d.cable_tension(s, u, p.as_array()) == pytest.approx(T, rel=1e-11, abs=1e-11)
+            f_imu, f_L = reference_readings(s, u, p)
+            np.testing.assert_allclose(kernel3(plant3d.specific_force, s, u, p), f_imu, rtol=1e-11, atol=1e-11)
+            np.testing.assert_allclose(kernel3(plant3d.payload_force, s, u, p), f_L, rtol=1e-12, atol=1e-12)
 
 
 def test_rk4_matches_a_reference_integrator():
@@ -135,6 +152,8 @@ def test_derivatives_restricted_to_the_plane_match_the_planar_plant(params):
         np.testing.assert_allclose(ds3, frames.rate3d_from_planar(s, ds), rtol=0, atol=1e-9)
         assert plant3d.cable_tension(s3, planar_inputs3d(*inp), p3.as_array()) == pytest.approx(
             plant.cable_tension(s, inp[0], inp[2], inp[3], params.as_array()), abs=1e-9)
+        np.testing.assert_allclose(kernel3(plant3d.specific_force, s3, planar_inputs3d(*inp), p3),
+                                   frames.specific_force_frd(ds[1], ds[3], s[4], params.g), rtol=0, atol=1e-9)
 
 
 @PLANAR
@@ -218,6 +237,9 @@ def test_hovering_pair_is_an_equilibrium_with_tension_m_c_g():
     u = plant3d.inputs(P3.hover_thrust)
     np.testing.assert_allclose(derivatives3d(s, u, P3), 0.0, atol=1e-15)
     assert plant3d.cable_tension(s, u, P3.as_array()) == pytest.approx(P3.m_c * P3.g, rel=1e-15)
+    np.testing.assert_allclose(kernel3(plant3d.specific_force, s, u, P3), (0.0, 0.0, -P3.g), rtol=1e-15)
+    # Falling together without swing, the accelerometer reads nothing.
+    np.testing.assert_array_equal(kernel3(plant3d.specific_force, s, plant3d.inputs(0.0), P3), 0.0)
 
 
 def test_payload_in_a_steady_wind_hangs_downwind_at_the_drag_angle():
