@@ -279,6 +279,14 @@ def test_planar_parameters_are_unchanged_and_the_3d_ones_extend_them():
         PhysicalParams3D(M=0.5, m_c=0.2, l=0.3, g=9.8, J=(0.1, 0.0, 0.1))
 
 
+def test_the_state_is_the_truth_logs_layout():
+    """Issue 11's truth.csv columns after t, in order: the kernels' state layout."""
+    columns = "p_n, p_e, p_d, v_n, v_e, v_d, qw, qx, qy, qz, wx, wy, wz, c_n, c_e, c_d, cd_n, cd_e, cd_d"
+    assert plant3d.STATE_NAMES == tuple(columns.split(", ")) and len(plant3d.STATE_NAMES) == plant3d.N_STATE
+    assert [plant3d.STATE_NAMES[i] for i in (plant3d.S_P, plant3d.S_V, plant3d.S_Q, plant3d.S_W, plant3d.S_C,
+                                             plant3d.S_CD)] == ["p_n", "v_n", "qw", "wx", "c_n", "cd_n"]
+
+
 def test_plant3d_refuses_wrong_shapes():
     with pytest.raises(ValueError, match="19"):
         plant3d.Plant3D(P3, 2000, state=np.zeros(8))
