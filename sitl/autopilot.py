@@ -36,7 +36,7 @@ STATUSTEXT_CHUNK = 50  # bytes of text per STATUSTEXT
 # Whom a message must be addressed to: None (anyone), the system, or the system and component.
 ANY, SYSTEM, COMPONENT = None, "system", "component"
 # The messages that tick the lockstep clock (when addressed to us), valid or not.
-SETPOINTS = frozenset(("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET"))
+SETPOINTS = frozenset(("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"))
 
 
 class Autopilot:
@@ -78,12 +78,16 @@ class Autopilot:
             build_table(s, self.vehicle, self.px4, self.sysid, self.compid, self.counters, self.link_total,
                         self.streams.set_default_rate),
             self.sessions, self.counters, self.say, self.px4)
-        self.commands = Commands(self.vehicle, self.streams, self.counters, self.say, self.flush_events,
-                                 self.heartbeat)
+        self.commands = Commands(self.vehicle, self.streams, self.counters, self.say, self.flush_events, {
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: lambda: sensors.autopilot_version(self.px4),
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
+            mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION:
+                lambda: sensors.flight_information(self.vehicle, self.unix_at_boot_us, self.t_us)})
         # Message type -> (whom it must be addressed to, handler(sess, msg) -> True if it was a setpoint).
         self._handlers = {
             "SET_ACTUATOR_CONTROL_TARGET": (COMPONENT, self._on_actuator),
             "SET_ATTITUDE_TARGET": (COMPONENT, self._on_attitude),
+            "SET_POSITION_TARGET_LOCAL_NED": (COMPONENT, self._on_position_target),
             "COMMAND_LONG": (COMPONENT, self.commands.on_command),
             "COMMAND_INT": (COMPONENT, self.commands.on_command),
             "SET_MODE": (SYSTEM, self.commands.on_set_mode),
@@ -135,8 +139,20 @@ class Autopilot:
         msg = self.state_msgs.by_stream.get(key)
         if msg is not None:
             return msg
+        v = self.vehicle
+        home = self.settings.home
         if key == "sys_status":
-            return sensors.sys_status(self.vehicle, self.link_total, self.counters["wrong_target"])
+            return sensors.sys_status(v, self.link_total, self.counters["wrong_target"])
+        if key == "global_position_int":
+            return sensors.global_position_int(home, self.state_msgs.local_position_ned, v.home_ned[2], v.yaw)
+        if key == "gps_raw_int":
+            return sensors.gps_raw_int(home, self.state_msgs.local_position_ned, v.warmed_up)
+        if key == "home_position":
+            return sensors.home_position(home, v, self.t_us)
+        if key == "extended_sys_state":
+            return sensors.extended_sys_state(v)
+        if key == "battery_status":
+            return sensors.battery_status(v)
         return sensors.system_time(self.unix_at_boot_us, self.t_us)
 
     def _tick_message(self):
@@ -293,6 +309,11 @@ class Autopilot:
 
     def _on_attitude(self, sess, msg) -> bool:
         self._setpoint_outcome(*self.vehicle.offer_attitude(msg.type_mask, msg.q, msg.body_pitch_rate, msg.thrust))
+        return True
+
+    def _on_position_target(self, sess, msg) -> bool:
+        self._setpoint_outcome(*self.vehicle.offer_position_target(
+            msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)))
         return True
 
     def _on_timesync(self, sess, msg) -> bool:

@@ -66,7 +66,9 @@ def command_args(px4: bool) -> dict:
     return {
         mavlink.MAV_CMD_COMPONENT_ARM_DISARM: (
             Arg(0, "arm", choices=(0.0, 1.0)),
-            Arg(1, "force", choices=(0.0, FORCE_MAGIC) if px4 else (0.0, FORCE_MAGIC, ARDUPILOT_FORCE_MAGIC))),
+            # NaN: unset (MAVSDK sends it), as PX4 and ArduPilot read it: not the magic number, not forced.
+            Arg(1, "force", choices=(0.0, FORCE_MAGIC) if px4 else (0.0, FORCE_MAGIC, ARDUPILOT_FORCE_MAGIC),
+                unset_ok=True)),
         # PX4: base mode, main mode, sub mode; ArduPilot: base mode, mode number (param3 unused).
         mavlink.MAV_CMD_DO_SET_MODE: (Arg(0, "base mode", **byte), Arg(1, "main mode", **byte),
                                       Arg(2, "sub mode", **byte)) if px4 else
@@ -79,6 +81,7 @@ def command_args(px4: bool) -> dict:
         mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: (_message_id(0, 0xFFFF),),
         mavlink.MAV_CMD_REQUEST_MESSAGE: (_message_id(0),),
         mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: (Arg(0, "version", choices=(1.0,)),),
+        mavlink.MAV_CMD_GET_HOME_POSITION: (),
     }
 
 
@@ -92,7 +95,7 @@ class Commands:
     vehicle's events after a command changed something."""
 
     def __init__(self, vehicle, streams: Streams, counters: dict, say: Callable, flush_events: Callable,
-                 heartbeat: Callable):
+                 on_request: dict):
         self.vehicle = vehicle
         self.pers = vehicle.pers
         self.px4 = self.pers.name == "px4"
@@ -100,7 +103,7 @@ class Commands:
         self.counters = counters
         self.say = say
         self.flush_events = flush_events
-        self.heartbeat = heartbeat
+        self.on_request = on_request  # message id -> the message REQUEST_MESSAGE answers with (not a stream)
         self.args = command_args(self.px4)
         self._handlers = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._arm,
@@ -112,6 +115,7 @@ class Commands:
             mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._get_interval,
             mavlink.MAV_CMD_REQUEST_MESSAGE: self._request_message,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._capabilities,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._home,
         }
 
     def on_command(self, sess: Session, msg) -> None:
@@ -165,7 +169,7 @@ class Commands:
     # --- flight --------------------------------------------------------------------------------------------------
 
     def _arm(self, sess, msg, cmd, p) -> None:
-        force = p[1] != 0
+        force = p[1] in (FORCE_MAGIC, ARDUPILOT_FORCE_MAGIC)
         v = self.vehicle
         ok, reason = v.arm(force) if p[0] == 1 else v.disarm(force)
         self._result(sess, msg, cmd, ok, reason)
@@ -226,11 +230,8 @@ class Commands:
     def _one_message(self, mid: int):
         if mid in MSG_STREAM:
             return self.streams.message(MSG_STREAM[mid])
-        if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return sensors.autopilot_version(self.px4)
-        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            return self.heartbeat()
-        return None
+        make = self.on_request.get(mid)
+        return None if make is None else make()
 
     def _request_message(self, sess, msg, cmd, p) -> None:
         out = self._one_message(int(p[0]))
@@ -240,6 +241,11 @@ class Commands:
             return
         self._ack(sess, msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
         sess.link.send(out)
+
+    def _home(self, sess, msg, cmd, p) -> None:
+        """MAV_CMD_GET_HOME_POSITION (deprecated for REQUEST_MESSAGE, still sent by clients): HOME_POSITION."""
+        self._ack(sess, msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
+        sess.link.send(self.streams.message("home_position"))
 
     def _capabilities(self, sess, msg, cmd, p) -> None:
         self._ack(sess, msg, cmd, mavlink.MAV_RESULT_ACCEPTED)

@@ -6,7 +6,7 @@ simulator flies), with the personality's gains from ``[sitl.px4]`` or
 ``[sitl.ardupilot]`` and the motors of ``[sitl.motors]``: `loop_gains`
 builds them.  The position controller (once per lockstep period, in Python)
 turns a position or climb-rate goal into a pitch and a thrust for those
-loops.  It does not know the payload: like PX4 or ArduPilot it treats the
+loops; SET_POSITION_TARGET_LOCAL_NED adds a horizontal velocity goal.  It does not know the payload: like PX4 or ArduPilot it treats the
 vehicle plus load as one mass, and the slow outer loop leaves the swing to
 damp itself.
 """
@@ -28,7 +28,8 @@ def loop_gains(settings, inertia: float, u1_max: float, tau_max: float) -> np.nd
 
 
 class PositionController:
-    """Hold a point, climb or descend at a rate, or fly level: gives (pitch theta [rad], thrust u1 [N]).
+    """Hold a point, fly a horizontal velocity, climb or descend at a rate, or fly level: gives (pitch theta [rad],
+    thrust u1 [N]).
 
     Second-order loops of bandwidth `wx`, `wz` (critically damped), an
     integral on altitude, and the autopilot's hover thrust as feedforward.
@@ -45,14 +46,17 @@ class PositionController:
         self.iz = 0.0
 
     def command(self, s, dt: float, x_sp: float | None, z_sp: float | None, vz_sp: float = 0.0,
-                integrate: bool = True) -> tuple[float, float]:
-        """`x_sp` None: level (no horizontal control).  `z_sp` None: track climb rate `vz_sp` [m/s]."""
+                integrate: bool = True, vx_sp: float | None = None) -> tuple[float, float]:
+        """`x_sp` None: track the horizontal velocity `vx_sp` [m/s] (its feedforward when `x_sp` is given), or
+        with both None fly level (no horizontal control).  `z_sp` None: track climb rate `vz_sp` [m/s]."""
         wx = self.hold.horizontal_bandwidth
         wz = self.hold.vertical_bandwidth
         if x_sp is None:
-            ax = 0.0
-        else:
+            ax = 0.0 if vx_sp is None else 2.0 * wx * (vx_sp - s[1])
+        elif vx_sp is None:
             ax = wx * wx * (x_sp - s[0]) - 2.0 * wx * s[1]
+        else:
+            ax = wx * wx * (x_sp - s[0]) + 2.0 * wx * (vx_sp - s[1])
         if z_sp is None:
             az = 2.0 * wz * (vz_sp - s[3]) + self.iz
             err = 0.0

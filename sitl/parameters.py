@@ -129,7 +129,9 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
         return Param(name, ptype, getter, None, why_readonly=why)
 
     px, ac = s.px4, s.ardupilot
-    hover = "read-only (hover thrust/u1_max)"
+    def hover(name):
+        """MPC_THR_HOVER / MOT_THST_HOVER: written, it sets the world's motors (`Vehicle.set_hover_throttle`)."""
+        return Param(name, REAL32, lambda: v.hover_throttle, v.set_hover_throttle, 0.1, 0.8)
     deg = 180.0 / math.pi
     out = [
         ro("SIM_LS_RATE", REAL32, lambda: v.rate_hz),
@@ -177,7 +179,7 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             p("COM_FAIL_ACT_T", REAL32, f, "hold_before_land_s", 0.0, 600.0),
             p("COM_DISARM_LAND", REAL32, f, "disarm_after_land_s", 0.0, 600.0),
             p("COM_DISARM_PRFLT", REAL32, f, "disarm_preflight_s", 0.0, 600.0),
-            ro("MPC_THR_HOVER", REAL32, lambda: v.hover_throttle, hover),
+            hover("MPC_THR_HOVER"),
             p("MPC_LAND_SPEED", REAL32, hold, "land_speed", 0.1, 5.0),
             p("MPC_TKO_SPEED", REAL32, hold, "takeoff_speed", 0.1, 10.0),
             p("MIS_TAKEOFF_ALT", REAL32, hold, "takeoff_altitude", 0.5, 100.0),
@@ -196,7 +198,7 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             p("GUID_TIMEOUT", REAL32, f, "guided_timeout_s", 0.1, 60.0),
             Param("GUID_OPTIONS", INT32, lambda: float(hold.guid_options),
                   lambda x: setattr(hold, "guid_options", int(x)), 0, 2**31 - 1),
-            ro("MOT_THST_HOVER", REAL32, lambda: v.hover_throttle, hover),
+            hover("MOT_THST_HOVER"),
             p("LAND_SPEED", INT16, hold, "land_speed", 30.0, 500.0, 100.0),
             p("WPNAV_SPEED_UP", REAL32, hold, "climb_speed_up", 10.0, 2000.0, 100.0),
             p("WPNAV_SPEED_DN", REAL32, hold, "climb_speed_down", 10.0, 2000.0, 100.0),

@@ -5,9 +5,19 @@
 payload);
 `StateMessages` writes a measurement into the five state-set messages, every
 sign flip through `slungload.frames`.  The status messages (HEARTBEAT,
-SYS_STATUS, SYSTEM_TIME, AUTOPILOT_VERSION) are built by the functions at the
-end from the vehicle and the autopilot's counters.  docs/mavlink.md has the
-message contract.
+SYS_STATUS, SYSTEM_TIME, AUTOPILOT_VERSION) and the status a standard client needs
+(GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION, EXTENDED_SYS_STATE,
+BATTERY_STATUS, FLIGHT_INFORMATION) are built by the functions at the end
+from the vehicle, the measured local position and the autopilot's counters.
+docs/mavlink.md has the message contract.
+
+Geodetic positions are the local NED position mapped flat-earth onto
+``[sitl.home]`` (the local origin, on the ground): lat = lat0 + n / R,
+lon = lon0 + e / (R cos lat0), alt = alt0 - d, R = 6378137 m (WGS-84's
+equatorial radius).  Within a few kilometres of the origin that is within
+centimetres of the ellipsoid's local tangent plane, which is what the
+autopilots' own map projections (PX4 MapProjection, ArduPilot Location) do
+near their origin.
 """
 
 from __future__ import annotations
@@ -42,7 +52,8 @@ CAP_ARDUPILOT = (CAPABILITIES | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
 VERSION_PX4 = (1 << 24) | (14 << 16) | (0 << 8) | 255
 VERSION_ARDUPILOT = (4 << 24) | (7 << 16) | (0 << 8) | 255
 PRODUCT_ID = 0x534954  # "SIT"
-SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+EARTH_RADIUS_M = 6378137.0  # WGS-84 equatorial radius, the flat-earth map's scale
+SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
            | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
            | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
@@ -190,13 +201,23 @@ def heartbeat(vehicle, autopilot: int, px4: bool):
 
 
 def sys_status(vehicle, link_total, wrong_target: int):
-    """SYS_STATUS: sensor health, the link's drop rate and error counts; `link_total(name)` sums a link counter."""
+    """SYS_STATUS: sensor health, the battery, the link's drop rate and error counts; `link_total(name)` sums a
+    link counter.  MAV_SYS_STATUS_PREARM_CHECK is present and enabled, healthy when arming would pass now; the
+    GPS (a position) is healthy once the estimator has warmed up."""
     errors = link_total("crc_errors") + link_total("bad_frames")
     rx = link_total("rx_messages") + errors
     drop = min(10000, int(10000 * errors / rx)) if rx else 0
     vc = vehicle.counters
+    v = vehicle
+    present = SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    health = 0
+    if not v.crashed:
+        health = SENSORS if v.warmed_up else SENSORS & ~mavlink.MAV_SYS_STATUS_SENSOR_GPS
+        if not v.arm_refusal():
+            health |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
     return mavlink.MAVLink_sys_status_message(
-        SENSORS, SENSORS, SENSORS if not vehicle.crashed else 0, 100, 16800, -1, -1, drop,
+        present, present, health, 100, int(round(v.battery_voltage * 1000)), int(round(v.current_a * 100)),
+        int(round(v.battery_remaining * 100)), drop,
         min(errors, 65535), min(vc["setpoints_rejected"], 65535), min(vc["setpoints_ignored_mode"], 65535),
         min(wrong_target, 65535), min(link_total("unknown_messages"), 65535))
 
@@ -209,3 +230,82 @@ def autopilot_version(px4: bool):
     return mavlink.MAVLink_autopilot_version_message(
         CAP_PX4 if px4 else CAP_ARDUPILOT, VERSION_PX4 if px4 else VERSION_ARDUPILOT, 0, 0, 0, [0] * 8, [0] * 8,
         [0] * 8, 0, 0, PRODUCT_ID, [0] * 18)
+
+
+def geodetic(home, n: float, e: float, d: float) -> tuple[float, float, float]:
+    """(lat [deg], lon [deg], alt AMSL [m]) of the local NED position (n, e, d) [m], flat-earth about `home`
+    ([sitl.home], the local origin)."""
+    lat = home.lat + math.degrees(n / EARTH_RADIUS_M)
+    lon = home.lon + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(home.lat))))
+    return lat, lon, home.alt - d
+
+
+def _e7(deg: float) -> int:
+    return int(round(deg * 1e7))
+
+
+def _heading_cdeg(yaw: float) -> int:
+    return int(round(math.degrees(yaw) * 100.0)) % 36000
+
+
+def global_position_int(home, lpos, home_d: float, yaw: float):
+    """GLOBAL_POSITION_INT of the measured local position `lpos` (a LOCAL_POSITION_NED, its sample time);
+    relative_alt above home, whose down coordinate is `home_d`."""
+    lat, lon, alt = geodetic(home, lpos.x, lpos.y, lpos.z)
+    return mavlink.MAVLink_global_position_int_message(
+        lpos.time_boot_ms, _e7(lat), _e7(lon), int(round(alt * 1000)), int(round((home_d - lpos.z) * 1000)),
+        int(round(lpos.vx * 100)), int(round(lpos.vy * 100)), int(round(lpos.vz * 100)), _heading_cdeg(yaw))
+
+
+def gps_raw_int(home, lpos, fix: bool):
+    """GPS_RAW_INT: a 3D fix (12 satellites, HDOP 0.8) at the measured position once the estimator is ready, else
+    no fix."""
+    lat, lon, alt = geodetic(home, lpos.x, lpos.y, lpos.z)
+    speed = math.hypot(lpos.vx, lpos.vy)
+    cog = _heading_cdeg(math.atan2(lpos.vy, lpos.vx)) if speed > 0.1 else 0xFFFF
+    return mavlink.MAVLink_gps_raw_int_message(
+        lpos.time_boot_ms * 1000, mavlink.GPS_FIX_TYPE_3D_FIX if fix else mavlink.GPS_FIX_TYPE_NO_FIX, _e7(lat),
+        _e7(lon), int(round(alt * 1000)), 80, 120, int(round(speed * 100)), cog, 12 if fix else 0,
+        int(round(alt * 1000)), 300, 500, 100, 0, 0)
+
+
+def home_position(home, vehicle, t_us: int):
+    """HOME_POSITION: where the vehicle was armed on the ground (its airborne start: the ground below it)."""
+    n, e, d = vehicle.home_ned
+    lat, lon, alt = geodetic(home, n, e, d)
+    return mavlink.MAVLink_home_position_message(_e7(lat), _e7(lon), int(round(alt * 1000)), n, e, d,
+                                                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us)
+
+
+def extended_sys_state(vehicle):
+    """EXTENDED_SYS_STATE: a multicopter (VTOL state MC) and the landed state."""
+    v = vehicle
+    m = mavlink
+    if v.landed or v.crashed:
+        landed = m.MAV_LANDED_STATE_ON_GROUND
+    elif v.mode.kind == "takeoff" or (v.mode.kind == "guided" and v.guided_sub == "takeoff"):
+        landed = m.MAV_LANDED_STATE_TAKEOFF
+    elif v.mode.kind == "land" or (v.mode.kind == "rtl" and v.rtl_phase == "land"):
+        landed = m.MAV_LANDED_STATE_LANDING
+    else:
+        landed = m.MAV_LANDED_STATE_IN_AIR
+    return m.MAVLink_extended_sys_state_message(m.MAV_VTOL_STATE_MC, landed)
+
+
+def battery_status(vehicle):
+    """BATTERY_STATUS of the battery model ([sitl.battery]): cell voltages, current, charge used and left."""
+    b = vehicle.settings.battery
+    cell_mv = int(round(vehicle.battery_voltage * 1000 / b.cells))
+    cells = [cell_mv] * b.cells + [0xFFFF] * (10 - b.cells)
+    return mavlink.MAVLink_battery_status_message(
+        0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 0x7FFF, cells,
+        int(round(vehicle.current_a * 100)), int(round(vehicle.consumed_mah)), -1,
+        int(round(vehicle.battery_remaining * 100)), 0, mavlink.MAV_BATTERY_CHARGE_STATE_OK)
+
+
+def flight_information(vehicle, unix_at_boot_us: int, t_us: int):
+    """FLIGHT_INFORMATION: the UTC times [us] of the last arming and lift-off (0: not armed / not flown)."""
+    v = vehicle
+    armed = unix_at_boot_us + int(round(v.armed_at * 1e6)) if v.armed else 0
+    takeoff = unix_at_boot_us + int(round(v.takeoff_at * 1e6)) if v.armed and v.takeoff_at is not None else 0
+    return mavlink.MAVLink_flight_information_message((t_us // 1000) & 0xFFFFFFFF, armed, takeoff, 0)

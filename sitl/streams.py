@@ -35,17 +35,25 @@ STREAM_MSG = {"local_position_ned": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
               "highres_imu": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
               "payload": mavlink.MAVLINK_MSG_ID_DEBUG_VECT,
               "sys_status": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
-              "system_time": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME}
+              "system_time": mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+              "global_position_int": mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+              "gps_raw_int": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+              "home_position": mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+              "extended_sys_state": mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+              "battery_status": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS}
 MSG_STREAM = {v: k for k, v in STREAM_MSG.items()}
+# The status streams (not part of the state set a lockstep client waits for).
+STATUS_STREAMS = ("sys_status", "system_time", "extended_sys_state", "battery_status", "home_position",
+                  "gps_raw_int", "global_position_int")
 # Send order within one step: status first, the state set last, ending with PAYLOAD.
-STREAM_ORDER = ("sys_status", "system_time") + STATE_STREAMS
+STREAM_ORDER = STATUS_STREAMS + STATE_STREAMS
 # ArduPilot's REQUEST_DATA_STREAM groups, for the messages this SITL has.
 DATA_STREAMS = {
     mavlink.MAV_DATA_STREAM_RAW_SENSORS: ("highres_imu",),
-    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("sys_status",),
-    mavlink.MAV_DATA_STREAM_POSITION: ("local_position_ned",),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("sys_status", "gps_raw_int", "extended_sys_state"),
+    mavlink.MAV_DATA_STREAM_POSITION: ("local_position_ned", "global_position_int"),
     mavlink.MAV_DATA_STREAM_EXTRA1: ("attitude", "attitude_quaternion", "payload"),
-    mavlink.MAV_DATA_STREAM_EXTRA3: ("system_time",),
+    mavlink.MAV_DATA_STREAM_EXTRA3: ("system_time", "battery_status"),
 }
 HEARTBEAT_INTERVAL_US = 1_000_000  # heartbeats are not a stream: always 1 Hz
 # ArduPilot (GCS_Common.cpp, cap_message_interval): no stream interval below SCHED_LOOP_RATE's period / 0.8.

@@ -47,8 +47,12 @@ from slungload.io.dialect import GUID_OPTIONS_THRUST, mavlink
 from slungload.references import REF_F, REF_Z
 from slungload.scenario import World
 
-STREAM_GAP_S = 0.5  # a setpoint stream is "present" while setpoints come faster than 2 Hz ...
-STREAM_MIN_S = 1.0  # ... and has been for more than 1 s (PX4's rule for entering OFFBOARD)
+# SET_POSITION_TARGET_LOCAL_NED: bits of the type mask this SITL reads (the rest, accelerations and yaw, ignored).
+POS_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+              | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+VEL_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+              | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+POSITION_TARGET_MAX = 10_000.0  # [m], [m/s]: beyond this a position target is rejected as nonsense
 DIST_CHUNK = 16384  # world ticks of disturbance table computed at a time
 # ArduCopter's throttle channel as the arming check reads it (defaults RC3_MIN 1100, RC3_MAX 1900, RC3_DZ 30,
 # THR_DZ 100): a throttle stick above RC3_MIN + RC3_DZ is "too high" in a manual-throttle mode, above the top of
@@ -72,6 +76,7 @@ class Vehicle:
         self.plant = Plant(world.plant, world.plant_rate_hz, lim.u1_max, lim.tau_max)
         self.norm = Normalization(u1_max=lim.u1_max, tau_max=lim.tau_max)
         self.hover_thrust = self.params.hover_thrust
+        self.hover_written: float | None = None  # MPC_THR_HOVER / MOT_THST_HOVER as written (None: never)
         self.pos = PositionController(self.hover_thrust, self.params.g, settings.hold)
         self._p = self.params.as_array()
         self._work = np.zeros((5, 8))
@@ -117,9 +122,12 @@ class Vehicle:
         self.cmd_kind = None  # None | DIRECT | RATE | ATTITUDE
         self.cmd = (0.0, 0.0, 0.0)  # (a, b, u1) as `autopilot_loops.advance` takes them
         self.cmd_climb: float | None = None  # ArduPilot thrust-as-climb-rate [m/s], else None
+        self.pos_target: tuple | None = None  # SET_POSITION_TARGET_LOCAL_NED: (n, d, vn, vd), None where ignored
         self.sp_last = -math.inf
-        self.sp_stream_start = -math.inf
         self.sp_last_accepted = -math.inf
+        self.takeoff_at: float | None = None  # boot time of the last lift-off (FLIGHT_INFORMATION)
+        self.consumed_mah = 0.0  # the battery's charge used
+        self.current_a = settings.battery.idle_current
         self.rc_throttle_pwm: int | None = None  # RC_CHANNELS_OVERRIDE channel 3 [us]; None: no RC input
         self.rc_throttle_at = -math.inf
 
@@ -129,6 +137,7 @@ class Vehicle:
             self.landed = False
             self.armed = True
             self.took_off = True
+            self.takeoff_at = 0.0
             self.world_running = False
             self.mode = self.pers.by_name(self.pers.hold_mode)
         else:
@@ -158,6 +167,35 @@ class Vehicle:
         the motors' real curve and the autopilot's compensation (`slungload.autopilot_loops.hover_demand`)."""
         m = self.settings.motors
         return hover_demand(self.hover_thrust / self.norm.u1_max, m.thrust_expo, m.compensation)
+
+    def set_hover_throttle(self, throttle: float) -> None:
+        """MPC_THR_HOVER / MOT_THST_HOVER written: the world's motors become ones that hover at `throttle`.
+
+        The hover thrust [N] is the vehicle's weight, so what changes is the motors' full-scale thrust u1_max:
+        the command `throttle` delivers (through the autopilot's compensation and the real curve) the fraction
+        h of full scale, and u1_max becomes hover_thrust / h.  The thrust normalization, the plant's thrust
+        limit and the loops' mixer follow, so `hover_throttle` reads back `throttle`.  The torque scale stays.
+        """
+        m = self.settings.motors
+        e, ec = m.thrust_expo, m.compensation
+        c = throttle if ec == 0.0 else (-(1.0 - ec) + math.sqrt((1.0 - ec) ** 2 + 4.0 * ec * throttle)) / (2.0 * ec)
+        h = (1.0 - e) * c + e * c * c
+        u1_max = self.hover_thrust / h
+        self.norm = Normalization(u1_max=u1_max, tau_max=self.norm.tau_max)
+        self.plant.u1_max = u1_max
+        self.hover_written = throttle
+        self.refresh_loops()
+
+    @property
+    def home_ned(self) -> tuple[float, float, float]:
+        """Home, local NED [m]: where the vehicle sat on the ground when armed (airborne start: the ground below
+        its start).  Planar: east 0."""
+        return self.home_x, 0.0, -self.params.l
+
+    @property
+    def yaw(self) -> float:
+        """Heading [rad] (planar: north)."""
+        return 0.0
 
     @property
     def t_boot(self) -> float:
@@ -207,8 +245,9 @@ class Vehicle:
     # --- modes ---------------------------------------------------------------------------------------------------
 
     def stream_present(self) -> bool:
-        t = self.t_boot
-        return t - self.sp_last <= STREAM_GAP_S + 1e-9 and self.sp_last - self.sp_stream_start >= STREAM_MIN_S - 1e-9
+        """PX4 >= 1.14's offboard check (commander's OffboardChecks): a valid setpoint newer than COM_OF_LOSS_T.
+        One is enough; no stream of a given rate or length is needed."""
+        return self.t_boot - self.sp_last <= self.settings.failsafe.offboard_loss_s + 1e-9
 
     def _capture_hold(self) -> None:
         s = self.plant.state
@@ -220,7 +259,7 @@ class Vehicle:
         if self.crashed:
             return False, "mode change refused: vehicle crashed"
         if mode.kind == "offboard" and not self.stream_present():
-            return False, "Offboard refused: no setpoint stream (>2 Hz for 1 s)"
+            return False, "Offboard refused: no setpoint newer than COM_OF_LOSS_T"
         if mode.kind == "manual" and not self.landed:
             return False, f"{mode.name} refused in flight: no RC input"
         if mode is self.mode and not internal:
@@ -236,6 +275,7 @@ class Vehicle:
             self._capture_hold()
         if mode.kind == "guided":
             self.guided_sub = "position"
+            self.pos_target = None
         if mode.kind == "offboard":
             # The stream that allowed the switch is the one now flown: its last setpoint is in force from now,
             # and the loss timeout counts from it (not from whenever a setpoint was last accepted).
@@ -318,6 +358,10 @@ class Vehicle:
         self.armed = False
         self.event(mavlink.MAV_SEVERITY_INFO,
                    "Disarmed" + (f": {reason}" if reason else (" (forced)" if force else "")))
+        if self.pers.name == "px4" and self.landed and self.mode.kind in ("land", "rtl", "takeoff"):
+            # PX4 (commander, the user's mode intention on disarm): out of an auto mode that cannot arm, back to
+            # hold, so a client can arm again at once.
+            self.set_mode(self.pers.by_name(self.pers.hold_mode), internal=True)
         return True, ""
 
     def takeoff(self, altitude: float | None) -> tuple[bool, str]:
@@ -344,10 +388,7 @@ class Vehicle:
     # --- setpoints -----------------------------------------------------------------------------------------------
 
     def _note_valid_setpoint(self) -> None:
-        t = self.t_boot
-        if t - self.sp_last > STREAM_GAP_S + 1e-9:
-            self.sp_stream_start = t
-        self.sp_last = t
+        self.sp_last = self.t_boot
 
     def _accepts_setpoints(self) -> bool:
         return self.mode.kind in ("offboard", "guided") and not self.crashed
@@ -365,6 +406,39 @@ class Vehicle:
         self._note_valid_setpoint()
         self.cmd_kind = DIRECT
         self.cmd = (self.norm.torque(pitch), 0.0, self.norm.thrust(throttle))
+        self.cmd_climb = None
+        self.pos_target = None
+        return self._take()
+
+    def offer_position_target(self, frame: int, type_mask: int, pos, vel) -> tuple[str, str]:
+        """SET_POSITION_TARGET_LOCAL_NED: a position (n, e, d) [m] and/or a velocity (vn, ve, vd) [m/s], NED, as its
+        type mask says (accelerations, force and yaw are not read), flown by the position controller.
+
+        Planar: east and its velocity are read and must be finite, but the vehicle flies the north-down plane.
+        Only MAV_FRAME_LOCAL_NED.  Each axis (north, down) takes its position if given, else its velocity, else
+        holds; a velocity given with its position is the feedforward.
+        """
+        if frame != mavlink.MAV_FRAME_LOCAL_NED:
+            return self._reject(f"position target: frame {frame} not supported (only MAV_FRAME_LOCAL_NED)")
+        use_pos = (type_mask & POS_IGNORE) != POS_IGNORE
+        use_vel = (type_mask & VEL_IGNORE) != VEL_IGNORE
+        if not (use_pos or use_vel):
+            return self._reject("position target ignores both position and velocity")
+        m = mavlink
+        bits = (m.POSITION_TARGET_TYPEMASK_X_IGNORE, m.POSITION_TARGET_TYPEMASK_Z_IGNORE,
+                m.POSITION_TARGET_TYPEMASK_VX_IGNORE, m.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+        values = (pos[0], pos[2], vel[0], vel[2])
+        target = []
+        for bit, val in zip(bits, values):
+            if type_mask & bit:
+                target.append(None)
+                continue
+            if not (math.isfinite(val) and abs(val) <= POSITION_TARGET_MAX):
+                return self._reject(f"position target: {val:g} not finite or out of range")
+            target.append(float(val))
+        self._note_valid_setpoint()
+        self.pos_target = tuple(target)
+        self.cmd_kind = None
         self.cmd_climb = None
         return self._take()
 
@@ -407,6 +481,7 @@ class Vehicle:
         self.cmd_kind = ATTITUDE if use_att else RATE
         self.cmd = (theta if use_att else rate, rate if use_att else 0.0, u1)
         self.cmd_climb = climb
+        self.pos_target = None
         return self._take()
 
     def _reject(self, reason: str) -> tuple[str, str]:
@@ -420,9 +495,9 @@ class Vehicle:
         self.counters["setpoints_accepted"] += 1
         self.sp_last_accepted = self.t_boot
         if self.mode.kind == "guided":
-            if self.guided_sub != "attitude" and self.guided_sub == "level":
+            if self.guided_sub == "level":
                 self.event(mavlink.MAV_SEVERITY_INFO, "Guided: attitude setpoints resumed")
-            self.guided_sub = "attitude"
+            self.guided_sub = "attitude" if self.pos_target is None else "target"
             if not self.world_running and not self.crashed:
                 self._start_world()
         return "applied", ""
@@ -448,6 +523,13 @@ class Vehicle:
             self.guided_sub = "level"
             self.event(mavlink.MAV_SEVERITY_WARNING,
                        f"Guided: no attitude target for {f.guided_timeout_s:g} s, level, climb rate 0")
+        if kind == "guided" and self.guided_sub == "target" and t - self.sp_last_accepted > f.guided_timeout_s + 1e-9:
+            # ArduCopter's guided velocity control stops after GUID_TIMEOUT without a target; a position stays.
+            n, d, vn, vd = self.pos_target
+            stopped = (n, d, vn if n is not None else None, vd if d is not None else None)
+            if stopped != self.pos_target:
+                self.pos_target = stopped
+                self.event(mavlink.MAV_SEVERITY_WARNING, f"Guided: no velocity target for {f.guided_timeout_s:g} s, stop")
         s = self.plant.state
         if kind == "takeoff" and not self.landed and s[2] >= self.takeoff_z - 0.05:
             self.set_mode(self.pers.by_name("AUTO.LOITER"), internal=True)
@@ -476,6 +558,9 @@ class Vehicle:
         s = self.plant.state
         dt = self.dt
         integrate = not self.landed
+        if (kind == "offboard" or (kind == "guided" and self.guided_sub == "target")) and \
+                self.pos_target is not None:
+            return self._fly_position_target(s, dt, integrate)
         if kind == "offboard" or (kind == "guided" and self.guided_sub == "attitude"):
             if self.cmd_kind is None:
                 return DIRECT, 0.0, 0.0, 0.0
@@ -508,6 +593,14 @@ class Vehicle:
         theta, u1 = self.pos.command(s, dt, self.target_x, self.target_z, 0.0, integrate)
         return ATTITUDE, theta, 0.0, u1
 
+    def _fly_position_target(self, s, dt: float, integrate: bool) -> tuple[int, float, float, float]:
+        """A SET_POSITION_TARGET_LOCAL_NED goal through the position controller (NED to the paper frame: x = n,
+        z = -d)."""
+        n, d, vn, vd = self.pos_target
+        theta, u1 = self.pos.command(s, dt, n, None if d is None else -d, 0.0 if vd is None else -vd, integrate,
+                                     vx_sp=0.0 if vn is None else vn)
+        return ATTITUDE, theta, 0.0, u1
+
     def _disturbance(self) -> tuple[float, float, float]:
         if not self.world.disturbances:
             return 0.0, 0.0, 0.0
@@ -523,6 +616,7 @@ class Vehicle:
     def tick(self) -> bool:
         """Advance one lockstep period; True if the world (physics) moved."""
         self._supervise()
+        self._drain()
         if not self.world_running or self.crashed:
             self.boot_ticks += 1
             return False
@@ -535,6 +629,7 @@ class Vehicle:
                 self.landed = False
                 self.landed_at = None
                 self.took_off = True
+                self.takeoff_at = self.t_boot
                 self.event(mavlink.MAV_SEVERITY_INFO, "Lift-off")
             else:
                 self.applied = (thrust, 0.0)
@@ -547,6 +642,31 @@ class Vehicle:
         self.world_ticks += 1
         self.boot_ticks += 1
         return True
+
+    def _drain(self) -> None:
+        """The battery over the last tick: hover_current * (thrust / hover thrust)^1.5 armed, idle_current not."""
+        b = self.settings.battery
+        if self.armed:
+            self.current_a = b.idle_current + b.hover_current * (max(0.0, self.applied[0]) / self.hover_thrust) ** 1.5
+        else:
+            self.current_a = b.idle_current
+        self.consumed_mah += self.current_a * self.dt / 3.6
+
+    @property
+    def battery_remaining(self) -> float:
+        """The charge left, a fraction in [0, 1]."""
+        return max(0.0, 1.0 - self.consumed_mah / self.settings.battery.capacity_mah)
+
+    @property
+    def battery_voltage(self) -> float:
+        b = self.settings.battery
+        return b.voltage_empty + (b.voltage_full - b.voltage_empty) * self.battery_remaining
+
+    def arm_refusal(self) -> str:
+        """Why arming would be refused now ("" if it would pass): SYS_STATUS's pre-arm check."""
+        if self.crashed:
+            return "crashed"
+        return self._arducopter_arm_check() if self.pers.name == "ardupilot" else self._px4_arm_check()
 
     def _check_flight(self) -> None:
         s = self.plant.state

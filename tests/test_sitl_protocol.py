@@ -111,13 +111,14 @@ def test_parameters_list_read_set(px4):
     assert struct.unpack("<i", struct.pack("<f", sysid.param_value))[0] == 1
     # Read-only, out of range and unknown: refused with the value in force, and a STATUSTEXT.
     px4.clear()
-    assert px4.set_param("MPC_THR_HOVER", 0.5).param_value == pytest.approx(0.343, rel=1e-6)
+    assert px4.set_param("SIM_LS_RATE", 100.0).param_value == pytest.approx(500.0)
     assert "read-only" in px4.wait("STATUSTEXT").text
+    assert px4.set_param("MPC_THR_HOVER", 0.9).param_value == pytest.approx(0.343, rel=1e-6)  # outside 0.1 .. 0.8
     assert px4.set_param("COM_OF_LOSS_T", -3.0).param_value == pytest.approx(2.5)
     px4.send(m.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, m.MAV_PARAM_TYPE_REAL32))
     assert "NO_SUCH_PARAM" in px4.wait("STATUSTEXT", lambda s: "NO_SUCH" in s.text).text
     cnt = px4.param("SIM_CNT_PARAM").param_value
-    assert struct.unpack("<i", struct.pack("<f", cnt))[0] == 3
+    assert struct.unpack("<i", struct.pack("<f", cnt))[0] == 4
 
 
 def test_ardupilot_params_float_integers_and_65535_echo(ap):
@@ -322,17 +323,23 @@ def int_param(c, name):
         else int(v)
 
 
-def test_offboard_refused_without_a_stream_then_accepted(px4):
+def test_offboard_needs_one_setpoint_newer_than_com_of_loss_t(px4):
+    """PX4 >= 1.14 (commander's offboard check): one valid setpoint newer than COM_OF_LOSS_T, no stream length."""
     px4.clear()
     assert px4.set_mode_px4(6).result == m.MAV_RESULT_TEMPORARILY_REJECTED
     assert "Offboard" in px4.wait("STATUSTEXT", lambda s: "Offboard" in s.text).text
     px4.set_interval(m.MAVLINK_MSG_ID_DEBUG_VECT, 2000)
-    advance(px4, 400)  # 0.8 s of setpoints: not yet "more than 1 s"
-    assert px4.set_mode_px4(6).result == m.MAV_RESULT_TEMPORARILY_REJECTED
-    advance(px4, 150)
+    advance(px4, 1)  # one setpoint
     assert px4.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED
     hb = px4.wait_heartbeat(cond=lambda h: h.custom_mode == 6 << 16)
     assert mavutil.mode_string_v10(hb) == "OFFBOARD"
+    assert px4.set_mode_px4(4, 3).result == m.MAV_RESULT_ACCEPTED  # AUTO.LOITER
+    # 1.02 s of rejected setpoints (throttle out of range: they tick the clock, they are not valid): the last
+    # valid one is older than COM_OF_LOSS_T (1 s).
+    advance(px4, 510, throttle=2.0)
+    assert px4.set_mode_px4(6).result == m.MAV_RESULT_TEMPORARILY_REJECTED
+    advance(px4, 1)
+    assert px4.set_mode_px4(6).result == m.MAV_RESULT_ACCEPTED
     # Other modes by number; unsupported ones are denied.
     assert px4.set_mode_px4(4, 6).result == m.MAV_RESULT_ACCEPTED  # AUTO.LAND
     assert px4.set_mode_px4(1).result == m.MAV_RESULT_DENIED  # MANUAL: not in this SITL (no RC)

@@ -576,6 +576,13 @@ class Streams(Table):
     attitude_quaternion: float = num(50.0, "Hz", "ATTITUDE_QUATERNION", ge=0, le=10000.0)
     highres_imu: float = num(50.0, "Hz", "HIGHRES_IMU", ge=0, le=10000.0)
     payload: float = num(50.0, "Hz", "DEBUG_VECT \"PAYLOAD\" (cable angle and rate)", ge=0, le=10000.0)
+    # PX4's rates on a normal-mode link (mavlink_main.cpp); a client also asks for them (REQUEST_MESSAGE).
+    global_position_int: float = num(5.0, "Hz", "GLOBAL_POSITION_INT (from [sitl.home])", ge=0, le=10000.0)
+    gps_raw_int: float = num(1.0, "Hz", "GPS_RAW_INT (a 3D fix at the true position)", ge=0, le=10000.0)
+    home_position: float = num(0.5, "Hz", "HOME_POSITION", ge=0, le=10000.0)
+    extended_sys_state: float = num(1.0, "Hz", "EXTENDED_SYS_STATE (landed state, VTOL state MC)", ge=0,
+                                    le=10000.0)
+    battery_status: float = num(0.5, "Hz", "BATTERY_STATUS ([sitl.battery])", ge=0, le=10000.0)
 
     # The SITL reads and sets rates by stream key (PARAM_SET and SET_MESSAGE_INTERVAL change them live).
     def __getitem__(self, key: str) -> float:
@@ -597,6 +604,11 @@ class StreamPhase(Table):
     attitude_quaternion: float = num(0.0, "s", "ATTITUDE_QUATERNION", ge=0, le=60.0)
     highres_imu: float = num(0.0, "s", "HIGHRES_IMU", ge=0, le=60.0)
     payload: float = num(0.0, "s", "DEBUG_VECT \"PAYLOAD\"", ge=0, le=60.0)
+    global_position_int: float = num(0.0, "s", "GLOBAL_POSITION_INT", ge=0, le=60.0)
+    gps_raw_int: float = num(0.0, "s", "GPS_RAW_INT", ge=0, le=60.0)
+    home_position: float = num(0.0, "s", "HOME_POSITION", ge=0, le=60.0)
+    extended_sys_state: float = num(0.0, "s", "EXTENDED_SYS_STATE", ge=0, le=60.0)
+    battery_status: float = num(0.0, "s", "BATTERY_STATUS", ge=0, le=60.0)
 
 
 class LinkDelay(Table):
@@ -661,6 +673,34 @@ class HoldSettings(Table):
                           "MPC_TILTMAX_AIR, ArduPilot ANGLE_MAX)", gt=0, le=1.4)
 
 
+class Home(Table):
+    """[sitl.home]: the geodetic origin of the local NED frame (PX4 SITL's default: Zurich); GLOBAL_POSITION_INT
+    and GPS_RAW_INT are the local position mapped onto it flat-earth (docs/sitl.md)."""
+
+    lat: float = num(47.397742, "deg", "latitude of the local origin (WGS-84)", ge=-89.0, le=89.0)
+    lon: float = num(8.545594, "deg", "longitude of the local origin (WGS-84)", ge=-180.0, le=180.0)
+    alt: float = num(488.0, "m", "altitude (AMSL) of the ground at the local origin", ge=-500.0, le=9000.0)
+
+
+class Battery(Table):
+    """[sitl.battery]: a simple battery for BATTERY_STATUS and SYS_STATUS (reported only: the thrust does not
+    depend on it).  The current is hover_current * (thrust / hover thrust)^1.5 armed (momentum theory: power
+    ~ thrust^1.5), idle_current disarmed; the voltage falls linearly from full to empty with the charge used."""
+
+    capacity_mah: float = num(5000.0, "mAh", "capacity", gt=0, le=1e6)
+    voltage_full: float = num(16.8, "V", "voltage full (4S: 4.2 V a cell)", gt=0, le=100.0)
+    voltage_empty: float = num(14.0, "V", "voltage empty (4S: 3.5 V a cell)", gt=0, le=100.0)
+    cells: int = num(4, doc="cells in series (BATTERY_STATUS reports each cell's voltage)", ge=1, le=10)
+    hover_current: float = num(20.0, "A", "current at the hover thrust", ge=0, le=1000.0)
+    idle_current: float = num(0.5, "A", "current disarmed (avionics)", ge=0, le=100.0)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.voltage_empty >= self.voltage_full:
+            raise FieldError("voltage_empty", "must be below voltage_full")
+        return self
+
+
 class Noise(Table):
     """[sitl.noise]: standard deviations of white noise added to what is sent, and each source's latency."""
 
@@ -717,6 +757,8 @@ class SitlSettings(Table):
     motors: Motors = num(default_factory=Motors, doc="motor lag and thrust curve")
     hold: HoldSettings = num(default_factory=HoldSettings, doc="position hold, takeoff, landing")
     noise: Noise = num(default_factory=Noise, doc="sensor noise")
+    home: Home = num(default_factory=Home, doc="the geodetic origin (GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION)")
+    battery: Battery = num(default_factory=Battery, doc="the battery (BATTERY_STATUS, SYS_STATUS)")
     limits: CrashLimits = num(default_factory=CrashLimits, doc="crash limits")
 
     @model_validator(mode="after")
