@@ -5,10 +5,10 @@ inner loops are `slungload.autopilot_loops` (the same kernel the offline
 simulator flies), with the personality's gains from ``[sitl.px4]`` or
 ``[sitl.ardupilot]`` and the motors of ``[sitl.motors]``: `loop_gains`
 builds them.  The position controller (once per lockstep period, in Python)
-turns a position or climb-rate goal into a pitch and a thrust for those
-loops; SET_POSITION_TARGET_LOCAL_NED adds a horizontal velocity goal.  It does not know the payload: like PX4 or ArduPilot it treats the
-vehicle plus load as one mass, and the slow outer loop leaves the swing to
-damp itself.
+turns a position, horizontal velocity (SET_POSITION_TARGET_LOCAL_NED) or
+climb-rate goal into a pitch and a thrust for those loops.  It does not know
+the payload: like PX4 or ArduPilot it treats the vehicle plus load as one
+mass, and the slow outer loop leaves the swing to damp itself.
 """
 
 from __future__ import annotations

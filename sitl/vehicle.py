@@ -26,6 +26,12 @@ pilot flies.  There is no RC: the stick reads low unless a ground station
 overrides channel 3 (RC_CHANNELS_OVERRIDE, for `RC_OVERRIDE_S`); the stick
 is read by the arming check only.
 
+Setpoints: actuator, attitude (through the personality's inner loops) and
+position targets (SET_POSITION_TARGET_LOCAL_NED, through the position
+controller), each a valid setpoint for PX4's offboard entry and loss rules.
+The battery (``[sitl.battery]``) drains with the thrust; it is reported,
+never limits the thrust.
+
 Events (STATUSTEXT severity and text) are queued in `events` for the MAVLink
 side to send.
 """
@@ -76,7 +82,6 @@ class Vehicle:
         self.plant = Plant(world.plant, world.plant_rate_hz, lim.u1_max, lim.tau_max)
         self.norm = Normalization(u1_max=lim.u1_max, tau_max=lim.tau_max)
         self.hover_thrust = self.params.hover_thrust
-        self.hover_written: float | None = None  # MPC_THR_HOVER / MOT_THST_HOVER as written (None: never)
         self.pos = PositionController(self.hover_thrust, self.params.g, settings.hold)
         self._p = self.params.as_array()
         self._work = np.zeros((5, 8))
@@ -183,7 +188,6 @@ class Vehicle:
         u1_max = self.hover_thrust / h
         self.norm = Normalization(u1_max=u1_max, tau_max=self.norm.tau_max)
         self.plant.u1_max = u1_max
-        self.hover_written = throttle
         self.refresh_loops()
 
     @property
@@ -529,7 +533,8 @@ class Vehicle:
             stopped = (n, d, vn if n is not None else None, vd if d is not None else None)
             if stopped != self.pos_target:
                 self.pos_target = stopped
-                self.event(mavlink.MAV_SEVERITY_WARNING, f"Guided: no velocity target for {f.guided_timeout_s:g} s, stop")
+                self.event(mavlink.MAV_SEVERITY_WARNING,
+                           f"Guided: no velocity target for {f.guided_timeout_s:g} s, stop")
         s = self.plant.state
         if kind == "takeoff" and not self.landed and s[2] >= self.takeoff_z - 0.05:
             self.set_mode(self.pers.by_name("AUTO.LOITER"), internal=True)
