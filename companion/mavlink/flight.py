@@ -62,7 +62,7 @@ from companion.telemetry import LoopTiming, TelemetryPublisher
 
 NAN = math.nan
 EXIT_INTERRUPTED = 130  # Ctrl-C or SIGTERM (128 + SIGINT, as shells report it)
-STREAM_GAP_S = 0.5  # setpoints further apart are no stream (PX4 wants more than 2 Hz before OFFBOARD)
+STREAM_GAP_S = 0.5  # setpoints further apart are no stream (PX4 up to 1.13 wanted more than 2 Hz before OFFBOARD)
 
 # The state streams (name, message id, the legacy REQUEST_DATA_STREAM group or None), one per source of
 # companion.mavlink.state.SOURCES; the payload's from a cable sensor or, estimated, from the IMU.
