@@ -7,7 +7,11 @@ offline simulator's (companion.metrics.LOG_COLUMNS) plus the receive-to-send
 latency, the loop period, the age of each state source at the step (autopilot time: the step's event
 minus the sample's timestamp), how far the predictor carried the state (0 without one), and an
 attitude-level controller's pitch setpoint and rate feedforward [rad, rad/s] (its `tau` is NaN: the
-torque is the autopilot's; both NaN for a torque-level one).
+torque is the autopilot's; both NaN for a torque-level one); then issue 11's 3D columns, in the plane:
+the payload's horizontal reference `F_n_d`, `F_e_d` (NED [m]; east 0), the cable angle acted on as the
+asin of the cable vector's north and east components `alpha_n_est`, `alpha_e_est` ([rad], positive with
+the payload north or east of the vehicle: -alpha and 0) and, with the swing estimated from the IMU, its
+1-sigma `alpha_sigma` [rad] (NaN with a cable sensor).
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ import numpy as np
 from companion.metrics import LOG_COLUMNS
 
 FLIGHT_COLUMNS = LOG_COLUMNS + ("latency_s", "loop_period_s", "age_position_s", "age_attitude_s",
-                                "age_payload_s", "horizon_s", "theta_sp", "q_sp")
+                                "age_payload_s", "horizon_s", "theta_sp", "q_sp", "F_n_d", "F_e_d", "alpha_n_est",
+                                "alpha_e_est", "alpha_sigma")
 CHUNK = 8192
 
 

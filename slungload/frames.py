@@ -50,6 +50,12 @@ def mavlink_from_state(s) -> dict:
             "payload_angle": payload_angle_from_alpha(al), "payload_rate": payload_angle_from_alpha(ald)}
 
 
+def alpha_north(alpha: float) -> float:
+    """asin of the cable vector's north component (vehicle to payload, NED) for a paper-frame alpha: positive
+    with the payload north of the vehicle (the cable vector is (-sin alpha, 0, cos alpha))."""
+    return math.asin(-math.sin(alpha))
+
+
 def payload_angle_from_alpha(alpha: float) -> float:
     """The PAYLOAD contract's cable angle (positive: payload toward +North) of a paper-frame alpha (or a rate)."""
     return -alpha

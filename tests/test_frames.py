@@ -40,6 +40,7 @@ def test_payload_angle_sign():
     m = frames.mavlink_from_state([0, 0, 2, 0, 0, 0, 0.05, -0.2])
     assert m["payload_angle"] == -0.05 and m["payload_rate"] == 0.2
     assert frames.payload_angle_from_alpha(0.05) == m["payload_angle"]  # what the swing estimator reports
+    assert frames.alpha_north(0.05) == pytest.approx(-0.05)  # the log's alpha_n_est: the payload south, negative
     # Payload position from the MAVLink angle: north offset l sin(angle) (rotation about +East).
     l, angle = 0.3, m["payload_angle"]
     assert l * math.sin(angle) == pytest.approx(-l * math.sin(0.05))  # = x_p - x = -l sin(alpha)

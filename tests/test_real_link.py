@@ -53,6 +53,7 @@ def test_the_predicted_state_is_the_delayed_truth(tmp_path):
         acting.append([tr[n][row_at[t_act]] for n in names])
         sampled.append([tr[n][row_at[t_act - 10]] for n in names])
     pred, acting, sampled = np.array(pred), np.array(acting), np.array(sampled)
+    assert np.all(np.isnan(log["alpha_sigma"])) and np.all(log["F_e_d"] == 0.0)  # a cable sensor; the plane
     err = np.abs(pred - acting)
     assert np.percentile(err, 99, axis=0).max() < 1e-6, np.percentile(err, 99, axis=0)
     # The newest samples as they are would be 10 ms off: millimetres, and tens of mrad/s.
@@ -127,3 +128,8 @@ def test_the_swing_estimated_from_the_imu_flies_without_a_cable_sensor(tmp_path)
     t_act = log["t"] + s["t0_autopilot_s"] - ages + log["horizon_s"]  # the time the state was carried to
     err = log["alpha"] - np.interp(t_act, tr["t_boot"], tr["alpha"])
     assert np.sqrt(np.mean(err[log["t"] > 2.0] ** 2)) < 2e-3  # issue 11's target: 5e-3 rad
+    # The estimate's own uncertainty is logged, and covers its error.
+    late = log["t"] > 2.0
+    assert np.all(np.isfinite(log["alpha_sigma"])) and np.all(log["alpha_sigma"][late] < 0.02)
+    assert np.median(log["alpha_sigma"][late]) > np.sqrt(np.mean(err[late] ** 2))
+    np.testing.assert_allclose(log["alpha_n_est"], -log["alpha"], atol=1e-12)  # north of the vehicle: positive

@@ -220,10 +220,13 @@ class FlightLoop:
         if self.wall_end is None and t >= self.duration - 0.5 * self.period:
             self.wall_end = t_sent
         e_F = float(out[OUT_EF])
+        swing = self.session.assembler.swing_estimate
         self.log.append((t, *state.tolist(), u1, tau, NAN, NAN, NAN, ref[REF_F] + e_F, ref[REF_F], ref[REF_Z],
                          e_F, float(out[OUT_EZ]), float(out[OUT_S]), float(out[OUT_SIGMA]), latency, period,
                          *(ages[1:] if ages else (NAN, NAN, NAN)), t_act - t_f,
-                         *((float(out[OUT_THETA_SP]), float(out[OUT_Q_SP])) if attitude_level else (NAN, NAN))))
+                         *((float(out[OUT_THETA_SP]), float(out[OUT_Q_SP])) if attitude_level else (NAN, NAN)),
+                         ref[REF_F], 0.0, frames.alpha_north(float(state[6])), 0.0,
+                         swing.sigma_alpha if swing is not None else NAN))
         if self.telemetry is not None:
             self.telemetry.publish_step(t, state, ref, command_from(out), LoopTiming(period, latency, st.overruns))
 
