@@ -171,6 +171,17 @@ def test_link_budget():
     assert budget.check(fit, 57600)["use"] <= 0.8
 
 
+def test_link_plan_counts_a_slower_stream_at_its_rate():
+    from companion.mavlink.flight import link_plan
+
+    plan = link_plan(250, "rates", "sensor", {"LOCAL_POSITION_NED": 50.0, "ATTITUDE": 250.0, "DEBUG_VECT": 250.0})
+    assert plan.per_step_down == ("ATTITUDE", "DEBUG_VECT") and plan.fixed_down["LOCAL_POSITION_NED"] == 50.0
+    full = link_plan(250, "rates", "sensor")
+    saved = full.bytes_per_second()[0] - plan.bytes_per_second()[0]
+    assert saved == pytest.approx(200 * budget.frame_bytes("LOCAL_POSITION_NED"))  # 250 - 50 Hz of 40 B
+    assert link_plan(250, "rates", "imu").per_step_down[-1] == "HIGHRES_IMU"
+
+
 def test_flight_log_keeps_every_row_across_chunks():
     log = FlightLog()
     n = CHUNK + 10

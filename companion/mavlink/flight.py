@@ -379,9 +379,14 @@ def request_streams(session: Session, rates_hz: dict, swing: str = "sensor") -> 
         session.request_data_stream(legacy, rate_hz)
 
 
-def link_plan(rate_hz: float, setpoint: str, swing: str = "sensor") -> budget.Plan:
-    return budget.Plan(rate_hz, tuple(n for n, _, _ in state_streams(swing)), (SETPOINT_MESSAGE[setpoint],),
-                       {"HEARTBEAT": 1, "SYS_STATUS": 1, "TIMESYNC": 1, "STATUSTEXT": 1},
+def link_plan(rate_hz: float, setpoint: str, swing: str = "sensor", rates_hz: dict | None = None) -> budget.Plan:
+    """The link's traffic: the setpoint and the state streams at `rate_hz`, except those `rates_hz` (message
+    name -> Hz) asks at another rate (position at 50 Hz), which count at theirs."""
+    rates_hz = rates_hz or {}
+    names = [n for n, _, _ in state_streams(swing)]
+    slower = {n: rates_hz[n] for n in names if rates_hz.get(n, rate_hz) != rate_hz}
+    return budget.Plan(rate_hz, tuple(n for n in names if n not in slower), (SETPOINT_MESSAGE[setpoint],),
+                       {"HEARTBEAT": 1, "SYS_STATUS": 1, "TIMESYNC": 1, "STATUSTEXT": 1, **slower},
                        {"HEARTBEAT": 1, "TIMESYNC": 1})
 
 
@@ -424,8 +429,8 @@ class Flight:
         self.rate = self.controller.rate_hz
         self.state_rate = self.ms.state_rate_hz or self.rate
         if self.endpoint.kind == "serial":
-            report = budget.check(link_plan(self.state_rate, self.setpoint, scn.settings["estimator"].swing),
-                                  options.baud)
+            report = budget.check(link_plan(self.state_rate, self.setpoint, scn.settings["estimator"].swing,
+                                            self.stream_rates()), options.baud)
             say(f"link budget: {100 * report['use']:.0f} % of {options.baud} baud at {self.state_rate:g} Hz")
         self.out = Path(options.log_dir) if options.log_dir else \
             Path("runs") / f"{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
