@@ -59,3 +59,16 @@ def test_no_horizon_is_the_state_itself():
     s = SCN.initial_state()
     pred.record(0.0, P.hover_thrust, 0.0, 0.0, 0.0)
     assert np.array_equal(pred.predict(s, 1.0, 1.0), s)
+
+
+def test_a_full_history_drops_only_commands_that_have_acted():
+    # A short history, overfilled: the prediction is the one of a history holding every command.
+    cmds = commands(40, seed=3)
+    small = Predictor(P.as_array(), "torque", D, LIM.u1_max, LIM.tau_max, capacity=8)
+    full = Predictor(P.as_array(), "torque", D, LIM.u1_max, LIM.tau_max)
+    for k in range(40):
+        small.record(k * T, *cmds[k])
+        full.record(k * T, *cmds[k])
+    s = SCN.initial_state()
+    np.testing.assert_array_equal(small.predict(s, 40 * T - 0.006, 40 * T + D).copy(),
+                                  full.predict(s, 40 * T - 0.006, 40 * T + D))

@@ -82,8 +82,11 @@ class Predictor:
         """A command sent at autopilot time `t_sent` [s] (the values its kind does not use are ignored)."""
         h = self.hist
         if self.n == h.shape[0]:
-            h[:-1] = h[1:]  # the oldest has long acted: a horizon is far shorter than the history
-            self.n -= 1
+            # The older half has long acted (a horizon is far shorter than the history): dropped at once, so
+            # the control loop moves rows once per half a history, not every step.
+            half = self.n // 2
+            h[:self.n - half] = h[half:self.n]
+            self.n -= half
         h[self.n] = (t_sent, u1, tau, theta_sp, q_sp)
         self.n += 1
 

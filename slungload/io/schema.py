@@ -668,11 +668,11 @@ class LinkDelay(Table):
 
     up_delay_s: float = num(0.0, "s", "companion -> autopilot: every message received is handled this much later "
                             "(lockstep: at the first step at or after it)", ge=0, le=10.0)
-    up_jitter_s: float = num(0.0, "s", "extra uplink delay, uniform in [0, up_jitter_s] per message, order kept",
+    up_jitter_s: float = num(0.0, "s", "extra uplink delay, uniform in [0, up_jitter_s] per entry time, order kept",
                              ge=0, le=10.0)
     down_delay_s: float = num(0.0, "s", "autopilot -> companion: every message sent is written this much later "
                               "(the lockstep tick never)", ge=0, le=10.0)
-    down_jitter_s: float = num(0.0, "s", "extra downlink delay, uniform in [0, down_jitter_s] per message, order "
+    down_jitter_s: float = num(0.0, "s", "extra downlink delay, uniform in [0, down_jitter_s] per entry time, order "
                                "kept", ge=0, le=10.0)
     seed: int = num(0, doc="random seed of the jitter", ge=0)
 
