@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from slungload.frames import body_moment_from_tau, tau_from_body_moment
 
 PAYLOAD_NAME = "PAYLOAD"
+PAYLOAD_RATE_NAME = "PAYLOAD_R"  # 3D: the two angles' rates (docs/mavlink.md)
 
 # The setpoint interfaces a companion can fly an autopilot through (docs/mavlink.md, "Setpoints").
 SETPOINTS = ("actuator", "rates", "attitude")

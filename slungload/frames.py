@@ -217,3 +217,35 @@ def inputs3d_from_planar(u1: float, tau: float, fx: float = 0.0, fz: float = 0.0
     The planar torque and its disturbance act together about body y: tau_y = -(tau + tq).
     """
     return float(u1), (0.0, -(tau + tq), 0.0), (fx, 0.0, -fz)
+
+
+# --- the companion's 3D state from MAVLink ----------------------------------------------------------------------
+
+def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z), body FRD to NED, of ZYX Euler angles (MAVLink's ATTITUDE)."""
+    cr, sr = math.cos(roll / 2.0), math.sin(roll / 2.0)
+    cp, sp = math.cos(pitch / 2.0), math.sin(pitch / 2.0)
+    cy, sy = math.cos(yaw / 2.0), math.sin(yaw / 2.0)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+def quaternion_advanced(q, w, dt: float) -> tuple[float, float, float, float]:
+    """The attitude `q` (FRD to NED) after `dt` at constant body rates `w` (FRD) [rad/s]: q * exp(w dt / 2)."""
+    wx, wy, wz = w
+    n = math.sqrt(wx * wx + wy * wy + wz * wz)
+    half = 0.5 * n * dt
+    k = math.sin(half) / n if n > 0.0 else 0.5 * dt
+    r = (math.cos(half), wx * k, wy * k, wz * k)
+    out = quaternion_multiply(q, r)
+    return tuple(float(v) for v in out)
+
+
+def cable_from_angles(alpha_n: float, alpha_e: float, rate_n: float, rate_e: float) -> tuple[tuple, tuple]:
+    """The unit cable vector c (vehicle to payload, NED) and its rate of the PAYLOAD contract's two angles
+    (alpha_n = asin c_n, alpha_e = asin c_e, the payload below the vehicle) and their rates."""
+    c_n, c_e = math.sin(alpha_n), math.sin(alpha_e)
+    c_d = math.sqrt(max(0.0, 1.0 - c_n * c_n - c_e * c_e))
+    cd_n, cd_e = math.cos(alpha_n) * rate_n, math.cos(alpha_e) * rate_e
+    cd_d = -(c_n * cd_n + c_e * cd_e) / c_d if c_d > 0.0 else 0.0
+    return (c_n, c_e, c_d), (cd_n, cd_e, cd_d)

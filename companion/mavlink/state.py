@@ -8,6 +8,11 @@ Sources (the SITL's documented contract, docs/mavlink.md):
              `[estimator] swing = "imu"`) the swing estimated from HIGHRES_IMU's specific force and the
              attitude (companion/estimation/swing.py): no real autopilot reports a cable angle
 
+In a 3D world (`world3d`) the same sources carry the whole state and `take` fuses the 19-vector of
+`slungload.plant3d`: position LOCAL_POSITION_NED (x, y, z, vx, vy, vz); attitude ATTITUDE_QUATERNION (q, body
+rates) or ATTITUDE (Euler angles, body rates); payload DEBUG_VECT "PAYLOAD" (asin of the cable vector's north and
+east components) with "PAYLOAD_R" (their rates), the contract of slungload/contract.py, or the 3D swing estimator.
+
 Each source keeps its newest sample with its autopilot timestamp [s] and the local receive time (monotonic).
 Real autopilots stream them at different rates and phases (PX4: position from the EKF at 30-100 Hz, attitude
 up to 250 Hz), so nothing here waits for samples that share a timestamp: the state is *fused* from the
@@ -30,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from slungload import frames
-from slungload.contract import PAYLOAD_NAME
+from slungload.contract import PAYLOAD_NAME, PAYLOAD_RATE_NAME
 
 SOURCES = ("position", "attitude", "payload")
 
@@ -53,11 +58,15 @@ class StateAssembler:
     tick: Sample | None = None  # lockstep: the newest SYSTEM_TIME (its time is the autopilot's now)
     swing: object = None  # a companion.estimation.swing.SwingEstimator: the payload from the IMU, not a sensor
     swing_estimate: object = None  # its newest SwingEstimate
+    world3d: bool = False  # fuse the 3D state (19-vector, NED) instead of the paper-frame one
     _used_t: float = -math.inf
+    _payload_rates: tuple = (math.nan, math.nan, -math.inf)  # 3D: the newest PAYLOAD_R (rate n, rate e, time)
 
     def on_message(self, msg, t_rx: float) -> str | None:
         """Take a message if it is a state source (or the lockstep clock); return the source name it updated."""
         mtype = msg.get_type()
+        if self.world3d:
+            return self._on_message3d(msg, mtype, t_rx)
         if mtype == "LOCAL_POSITION_NED":
             vals = (msg.x, msg.vx, msg.z, msg.vz)
             src, t_ap = "position", msg.time_boot_ms * 1e-3
@@ -77,6 +86,51 @@ class StateAssembler:
             src, t_ap = "payload", msg.time_usec * 1e-6
         elif mtype == "HIGHRES_IMU" and self.swing is not None:
             return self._swing_from_imu(msg, t_rx)
+        elif mtype == "SYSTEM_TIME":
+            self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
+            return None
+        else:
+            return None
+        if not all(math.isfinite(v) for v in vals):
+            self.rejected["nonfinite"] += 1
+            return None
+        self.samples[src] = Sample(vals, t_ap, t_rx)
+        return src
+
+    def _on_message3d(self, msg, mtype: str, t_rx: float) -> str | None:
+        if mtype == "LOCAL_POSITION_NED":
+            vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+            src, t_ap = "position", msg.time_boot_ms * 1e-3
+        elif mtype == "ATTITUDE_QUATERNION" or mtype == "ATTITUDE":
+            if mtype == "ATTITUDE":
+                q = frames.quaternion_from_euler(msg.roll, msg.pitch, msg.yaw)
+            else:
+                q = (msg.q1, msg.q2, msg.q3, msg.q4)
+                n = math.sqrt(sum(v * v for v in q)) if all(math.isfinite(v) for v in q) else math.nan
+                if not abs(n - 1.0) < 0.1:
+                    self.rejected["quaternion"] += 1
+                    return None
+                q = tuple(v / n for v in q)
+            vals = (*q, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            src, t_ap = "attitude", msg.time_boot_ms * 1e-3
+        elif mtype == "DEBUG_VECT" and self.swing is None:
+            name = _name(msg.name)
+            t_ap = msg.time_usec * 1e-6
+            if name == PAYLOAD_RATE_NAME:
+                if math.isfinite(msg.x) and math.isfinite(msg.y):
+                    self._payload_rates = (msg.x, msg.y, t_ap)
+                else:
+                    self.rejected["nonfinite"] += 1
+                return None
+            if name != PAYLOAD_NAME:
+                return None
+            rn, re, t_r = self._payload_rates
+            # The rates come in their own message of the same sample time; until one has, the angle alone is no
+            # sample.
+            if t_r != t_ap:
+                return None
+            vals = (msg.x, msg.y, rn, re)
+            src = "payload"
         elif mtype == "SYSTEM_TIME":
             self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
             return None
@@ -127,6 +181,8 @@ class StateAssembler:
         self._used_t = ev.t_ap
         if not self.complete():
             return ev.t_ap, ev.t_rx, None, ()
+        if self.world3d:
+            return self._take3d(ev)
         pos = self.samples["position"]
         att = self.samples["attitude"]
         pay = self.samples["payload"]
@@ -145,6 +201,29 @@ class StateAssembler:
         if dl:
             ang = ang + rate * dl
         state = frames.state_from_mavlink(x, vx, zd, vz, pitch, pitch_rate, ang, rate)
+        ages = (t_f, ev.t_ap - pos.t_ap, ev.t_ap - att.t_ap, ev.t_ap - pay.t_ap)
+        return ev.t_ap, ev.t_rx, state, ages
+
+
+    def _take3d(self, ev: Sample) -> tuple:
+        pos = self.samples["position"]
+        att = self.samples["attitude"]
+        pay = self.samples["payload"]
+        t_f = max(pos.t_ap, att.t_ap, pay.t_ap)
+        x, y, z, vx, vy, vz = pos.values
+        dp = t_f - pos.t_ap
+        if dp:
+            x, y, z = x + vx * dp, y + vy * dp, z + vz * dp
+        qw, qx, qy, qz, wx, wy, wz = att.values
+        da = t_f - att.t_ap
+        if da:
+            qw, qx, qy, qz = frames.quaternion_advanced((qw, qx, qy, qz), (wx, wy, wz), da)
+        an, ae, rn, re = pay.values
+        dl = t_f - pay.t_ap
+        if dl:
+            an, ae = an + rn * dl, ae + re * dl
+        c, cd = frames.cable_from_angles(an, ae, rn, re)
+        state = np.array([x, y, z, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, *c, *cd])
         ages = (t_f, ev.t_ap - pos.t_ap, ev.t_ap - att.t_ap, ev.t_ap - pay.t_ap)
         return ev.t_ap, ev.t_rx, state, ages
 
