@@ -65,43 +65,43 @@ class StateAssembler:
     def on_message(self, msg, t_rx: float) -> str | None:
         """Take a message if it is a state source (or the lockstep clock); return the source name it updated."""
         mtype = msg.get_type()
-        if self.world3d:
-            return self._on_message3d(msg, mtype, t_rx)
-        if mtype == "LOCAL_POSITION_NED":
-            vals = (msg.x, msg.vx, msg.z, msg.vz)
-            src, t_ap = "position", msg.time_boot_ms * 1e-3
-        elif mtype == "ATTITUDE":
-            vals = (msg.pitch, msg.pitchspeed)
-            src, t_ap = "attitude", msg.time_boot_ms * 1e-3
-        elif mtype == "ATTITUDE_QUATERNION":
-            try:
-                pitch = frames.pitch_from_quaternion((msg.q1, msg.q2, msg.q3, msg.q4))
-            except ValueError:
-                self.rejected["quaternion"] += 1
-                return None
-            vals = (pitch, msg.pitchspeed)
-            src, t_ap = "attitude", msg.time_boot_ms * 1e-3
-        elif mtype == "DEBUG_VECT" and _name(msg.name) == PAYLOAD_NAME and self.swing is None:
-            vals = (msg.x, msg.y)
-            src, t_ap = "payload", msg.time_usec * 1e-6
-        elif mtype == "HIGHRES_IMU" and self.swing is not None:
-            return self._swing_from_imu(msg, t_rx)
-        elif mtype == "SYSTEM_TIME":
+        if mtype == "SYSTEM_TIME":
             self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
             return None
-        else:
+        if mtype == "HIGHRES_IMU" and self.swing is not None and not self.world3d:
+            return self._swing_from_imu(msg, t_rx)
+        got = self._sample3d(msg, mtype) if self.world3d else self._sample(msg, mtype)
+        if got is None:
             return None
+        src, vals, t_ap = got
         if not all(math.isfinite(v) for v in vals):
             self.rejected["nonfinite"] += 1
             return None
         self.samples[src] = Sample(vals, t_ap, t_rx)
         return src
 
-    def _on_message3d(self, msg, mtype: str, t_rx: float) -> str | None:
+    def _sample(self, msg, mtype: str) -> tuple | None:
+        """(source, values, autopilot time) of a planar state message, or None."""
         if mtype == "LOCAL_POSITION_NED":
-            vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-            src, t_ap = "position", msg.time_boot_ms * 1e-3
-        elif mtype == "ATTITUDE_QUATERNION" or mtype == "ATTITUDE":
+            return "position", (msg.x, msg.vx, msg.z, msg.vz), msg.time_boot_ms * 1e-3
+        if mtype == "ATTITUDE":
+            return "attitude", (msg.pitch, msg.pitchspeed), msg.time_boot_ms * 1e-3
+        if mtype == "ATTITUDE_QUATERNION":
+            try:
+                pitch = frames.pitch_from_quaternion((msg.q1, msg.q2, msg.q3, msg.q4))
+            except ValueError:
+                self.rejected["quaternion"] += 1
+                return None
+            return "attitude", (pitch, msg.pitchspeed), msg.time_boot_ms * 1e-3
+        if mtype == "DEBUG_VECT" and _name(msg.name) == PAYLOAD_NAME and self.swing is None:
+            return "payload", (msg.x, msg.y), msg.time_usec * 1e-6
+        return None
+
+    def _sample3d(self, msg, mtype: str) -> tuple | None:
+        """(source, values, autopilot time) of a 3D state message, or None."""
+        if mtype == "LOCAL_POSITION_NED":
+            return "position", (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz), msg.time_boot_ms * 1e-3
+        if mtype == "ATTITUDE_QUATERNION" or mtype == "ATTITUDE":
             if mtype == "ATTITUDE":
                 q = frames.quaternion_from_euler(msg.roll, msg.pitch, msg.yaw)
             else:
@@ -111,9 +111,8 @@ class StateAssembler:
                     self.rejected["quaternion"] += 1
                     return None
                 q = tuple(v / n for v in q)
-            vals = (*q, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            src, t_ap = "attitude", msg.time_boot_ms * 1e-3
-        elif mtype == "DEBUG_VECT" and self.swing is None:
+            return "attitude", (*q, msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_boot_ms * 1e-3
+        if mtype == "DEBUG_VECT" and self.swing is None:
             name = _name(msg.name)
             t_ap = msg.time_usec * 1e-6
             if name == PAYLOAD_RATE_NAME:
@@ -122,25 +121,12 @@ class StateAssembler:
                 else:
                     self.rejected["nonfinite"] += 1
                 return None
-            if name != PAYLOAD_NAME:
-                return None
             rn, re, t_r = self._payload_rates
-            # The rates come in their own message of the same sample time; until one has, the angle alone is no
-            # sample.
-            if t_r != t_ap:
+            # The rates come in their own message of the same sample time: until they have, an angle is no sample.
+            if name != PAYLOAD_NAME or t_r != t_ap:
                 return None
-            vals = (msg.x, msg.y, rn, re)
-            src = "payload"
-        elif mtype == "SYSTEM_TIME":
-            self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
-            return None
-        else:
-            return None
-        if not all(math.isfinite(v) for v in vals):
-            self.rejected["nonfinite"] += 1
-            return None
-        self.samples[src] = Sample(vals, t_ap, t_rx)
-        return src
+            return "payload", (msg.x, msg.y, rn, re), t_ap
+        return None
 
     def _swing_from_imu(self, msg, t_rx: float) -> str | None:
         """The payload sample of the swing estimator, updated with an IMU sample (paper frame inside)."""
