@@ -12,6 +12,15 @@ the payload's horizontal reference `F_n_d`, `F_e_d` (NED [m]; east 0), the cable
 asin of the cable vector's north and east components `alpha_n_est`, `alpha_e_est` ([rad], positive with
 the payload north or east of the vehicle: -alpha and 0) and, with the swing estimated from the IMU, its
 1-sigma `alpha_sigma` [rad] (NaN with a cable sensor).
+
+A 3D flight (`[world] model = "3d"`) logs `FLIGHT3D_COLUMNS`: the planar columns hold the North channel
+(x = p_n, z = -p_d, theta = theta_n the thrust's tilt toward North, alpha = alpha_pn = atan2(-c_n, c_d), F the
+North flat output, theta_sp and q_sp its tilt setpoint and rate feedforward; SPEC in docs/mavlink.md), then the
+East channel the same way (`p_e`, `v_e`, `theta_e`, `thetad_e`, `alpha_pe`, `alphad_pe`, `F_e`, `e_Fe`, its tilt
+setpoint `theta_e_sp`), the heading `yaw` and its reference `yaw_d` [rad], the attitude setpoint as Euler angles
+`roll_sp`, `pitch_sp`, `yaw_sp` [rad], the body rates sent or fed forward `p_cmd`, `q_cmd`, `r_cmd` [rad/s], the
+East angle's 1-sigma `alpha_e_sigma` [rad], and the swing estimator's payload mass `m_c_est` [kg] and body
+force `f_n_est`, `f_e_est` [N] (NaN where not estimated).
 """
 
 from __future__ import annotations
@@ -23,6 +32,9 @@ from companion.metrics import LOG_COLUMNS
 FLIGHT_COLUMNS = LOG_COLUMNS + ("latency_s", "loop_period_s", "age_position_s", "age_attitude_s",
                                 "age_payload_s", "horizon_s", "theta_sp", "q_sp", "F_n_d", "F_e_d", "alpha_n_est",
                                 "alpha_e_est", "alpha_sigma")
+FLIGHT3D_COLUMNS = FLIGHT_COLUMNS + ("p_e", "v_e", "theta_e", "thetad_e", "alpha_pe", "alphad_pe", "F_e", "e_Fe",
+                                     "theta_e_sp", "yaw", "yaw_d", "roll_sp", "pitch_sp", "yaw_sp", "p_cmd", "q_cmd",
+                                     "r_cmd", "alpha_e_sigma", "m_c_est", "f_n_est", "f_e_est")
 CHUNK = 8192
 
 
