@@ -65,12 +65,41 @@ def summarize(log: np.ndarray, disturbance_start: float) -> dict:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 
 
+def summarize3d(log: np.ndarray, columns, disturbance_start: float) -> dict:
+    """`summarize` of a 3D flight's log (companion.flightlog.FLIGHT3D_COLUMNS): its planar metrics are the
+    North channel's; the horizontal error e_H = |(e_F, e_Fe)| (both axes together), the East channel, the yaw
+    error and the full tilt and swing are added."""
+    c = {name: i for i, name in enumerate(columns)}
+    out = summarize(log[:, :len(LOG_COLUMNS)], disturbance_start)
+    t = log[:, c["t"]]
+    before = t < disturbance_start
+    e_n, e_e = log[:, c["e_F"]], log[:, c["e_Fe"]]
+    e_h = np.hypot(e_n, e_e)
+    yaw_err = np.angle(np.exp(1j * (log[:, c["yaw"]] - log[:, c["yaw_d"]])))
+    tilt = np.hypot(log[:, c["theta"]], log[:, c["theta_e"]])
+    swing = np.hypot(log[:, c["alpha_n_est"]], log[:, c["alpha_e_est"]])
+    extra = {
+        "e_H_rms_m": _rms(e_h), "e_H_rms_before_m": _rms(e_h[before]), "e_H_rms_after_m": _rms(e_h[~before]),
+        "e_H_max_m": _max_abs(e_h),
+        "e_Fe_rms_m": _rms(e_e), "e_Fe_rms_before_m": _rms(e_e[before]), "e_Fe_rms_after_m": _rms(e_e[~before]),
+        "yaw_error_max_abs_rad": _max_abs(yaw_err), "tilt_max_rad": _max_abs(tilt), "swing_max_rad": _max_abs(swing),
+    }
+    out.update({k: (None if not math.isfinite(v) else v) for k, v in extra.items()})
+    return out
+
+
 def print_key_metrics(s: dict) -> None:
     """The key metrics of a summary, as the demo, simulate and run print them."""
     def mm(k):
         v = s.get(k)
         return "   n/a" if v is None else f"{1e3 * v:8.3f}"
 
+    if "e_H_rms_m" in s:
+        print(f"  e_H rms  before {mm('e_H_rms_before_m')} mm   after {mm('e_H_rms_after_m')} mm   (horizontal, "
+              "both axes)")
+        yaw = s.get("yaw_error_max_abs_rad")
+        print(f"  e_Fe rms before {mm('e_Fe_rms_before_m')} mm   after {mm('e_Fe_rms_after_m')} mm   max |yaw error| "
+              + ("n/a" if yaw is None else f"{yaw:.4f} rad"))
     print(f"  e_F rms  before {mm('e_F_rms_before_m')} mm   after {mm('e_F_rms_after_m')} mm")
     print(f"  e_z rms  before {mm('e_z_rms_before_m')} mm   after {mm('e_z_rms_after_m')} mm")
     if s.get("alpha_max_abs_rad") is not None:

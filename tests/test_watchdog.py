@@ -502,3 +502,19 @@ def test_e2e_actuator_setpoints_against_ardupilot_are_ignored(tmp_path):
     assert r.returncode == Outcome.SETPOINTS_IGNORED.exit_code, r.stderr
     assert s["outcome"]["name"] == "SETPOINTS_IGNORED" and "not supported by ArduPilot" in s["outcome"]["reason"]
     assert s["left_vehicle"] == "switched to BRAKE"  # mission.on_error: ArduPilot holds in BRAKE
+
+
+def test_a_3d_state_is_judged_per_channel_and_on_the_whole_tilt():
+    # Each channel's jumps are judged against its own previous state; the tilt is the thrust's whole tilt.
+    wd, _ = watchdog(tilt_max_rad=0.5)
+    north = np.array([0.0, 0.0, 2.0, 0.0, 0.3, 0.0, 0.0, 0.0])
+    east = np.array([1.0, 0.0, 2.0, 0.0, 0.3, 0.0, 0.0, 0.0])
+    wd.on_state3d(1.0, north, east)
+    wd.on_state3d(1.01, north, east)  # East is 1 m from North, as it was: no jump
+    assert not wd.tripped
+    wd.on_state3d(1.02, north, east * np.array([1, 1, 1, 1, 1.5, 1, 1, 1]))  # 0.3 and 0.45: 0.54 in all
+    assert type(verdict(wd)) is Crashed
+    wd, _ = watchdog()
+    wd.on_state3d(1.0, north, east)
+    wd.on_state3d(1.01, north, east + np.array([0, 0, 0, 0, 0, 0, 0.8, 0]))
+    assert type(verdict(wd)) is ImplausibleState

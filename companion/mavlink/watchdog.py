@@ -101,7 +101,7 @@ class Watchdog:
         self.engaged_mode: str | None = None
         self._ignored: str | None = None  # evidence of ignored setpoints, awaiting a heartbeat in the engaged mode
         self._clock: dict = {}  # source -> [last t_ap, the largest t_ap - t_rx, t_rx when t_ap last advanced]
-        self._prev: tuple | None = None  # (t_ap, state) of the last state judged
+        self._prev: dict = {}  # channel -> (t_ap, state) of the last state judged
         self._response = _Response(settings.response_window_s)
         self._loop = _LoopWindow()
         self.missed_warned = False
@@ -209,8 +209,17 @@ class Watchdog:
             self.trip(ImplausibleState(f"ATTITUDE_QUATERNION norm {norm:.3g} (quaternion_norm_tolerance = "
                                        f"{self.s.quaternion_norm_tolerance:g})"))
 
-    def on_state(self, t_ap: float, state: np.ndarray) -> None:
-        """The paper-frame state the controller is about to act on: the envelope, crashes, jumps."""
+    def on_state3d(self, t_ap: float, north: np.ndarray, east: np.ndarray) -> None:
+        """A 3D state as its two planar channels (slungload.frames.channels_from_state3d): each judged as a planar
+        state, the tilt on the whole tilt."""
+        self.on_state(t_ap, north, "north", tilt=math.hypot(float(north[4]), float(east[4])))
+        if not self.tripped:
+            self.on_state(t_ap, east, "east", tilt=0.0)
+
+    def on_state(self, t_ap: float, state: np.ndarray, channel: str = "north", tilt: float | None = None) -> None:
+        """The paper-frame state the controller is about to act on: the envelope, crashes, jumps.
+
+        `tilt` [rad] is the thrust's tilt from the vertical (default: the planar theta's)."""
         s = self.s
         x, xd, z, zd, th, thd, al, ald = state.tolist()
         bad = None
@@ -222,8 +231,8 @@ class Watchdog:
             bad = f"speed {math.hypot(xd, zd):.3g} m/s (speed_max = {s.speed_max:g})"
         elif max(abs(x), abs(z)) > s.position_max:
             bad = f"position x {x:.3g}, z {z:.3g} m (position_max = {s.position_max:g})"
-        elif self._prev is not None:
-            t0, p = self._prev
+        elif channel in self._prev:
+            t0, p = self._prev[channel]
             dt = t_ap - t0
             jump = max(abs(x - p[0] - 0.5 * (xd + p[1]) * dt), abs(z - p[2] - 0.5 * (zd + p[3]) * dt))
             turn = max(abs(th - p[4] - 0.5 * (thd + p[5]) * dt), abs(al - p[6] - 0.5 * (ald + p[7]) * dt))
@@ -231,12 +240,13 @@ class Watchdog:
                 bad = f"the position jumped {jump:.3g} m in {dt:.3g} s (position_jump_max = {s.position_jump_max:g})"
             elif turn > s.angle_jump_max:
                 bad = f"an angle jumped {turn:.3g} rad in {dt:.3g} s (angle_jump_max = {s.angle_jump_max:g})"
-        self._prev = (t_ap, (x, xd, z, zd, th, thd, al, ald))
+        self._prev[channel] = (t_ap, (x, xd, z, zd, th, thd, al, ald))
         if bad is not None:
             self.trip(ImplausibleState(f"implausible state at {t_ap:.3f} s: {bad}"))
             return
-        if abs(th) > s.tilt_max_rad:
-            self.trip(Crashed(f"tilt {abs(th):.2f} rad beyond tilt_max_rad = {s.tilt_max_rad:g}"))
+        tilt = abs(th) if tilt is None else tilt
+        if tilt > s.tilt_max_rad:
+            self.trip(Crashed(f"tilt {tilt:.2f} rad beyond tilt_max_rad = {s.tilt_max_rad:g}"))
         sink = -zd
         if (z <= 0.0 or z - self.l * math.cos(al) <= 0.0) and sink > s.touchdown_speed_max:
             self.trip(Crashed(f"hit the ground at {sink:.2f} m/s (touchdown_speed_max = {s.touchdown_speed_max:g})"))
