@@ -90,6 +90,7 @@ def test_assembler3d_fuses_the_19_vector_at_the_newest_sample_time():
     t, _, state, ages = a.take()
     assert t == pytest.approx(2.004) and ages == pytest.approx((2.0, 0.004, 0.004, 0.004))
     np.testing.assert_allclose(state, s, atol=2e-6)  # float32 on the wire
+    assert a.vertical() == pytest.approx((s[2], s[5]), abs=1e-6)  # down and its rate, not the North velocity
 
     # A newer position alone: the attitude and the payload are carried to its time along their rates.
     s2 = s.copy()

@@ -322,10 +322,10 @@ def standing(session: Session, ground_altitude: float) -> str | None:
     hb = session.heartbeat
     if session.autopilot == "ardupilot" and hb is not None and hb.system_status == mavlink.MAV_STATE_STANDBY:
         return "ArduPilot reports STANDBY: landed"
-    pos = session.assembler.samples.get("position")
-    if pos is None:
+    vert = session.assembler.vertical()
+    if vert is None:
         return "no position"
-    z = frames.z_from_down(pos.values[2])
+    z = frames.z_from_down(vert[0])
     if z < ground_altitude:
         return f"altitude {z:.2f} m, below {ground_altitude:.2f} m (mission.ground_altitude_m)"
     return None
@@ -333,8 +333,8 @@ def standing(session: Session, ground_altitude: float) -> str | None:
 
 def vehicle_now(session: Session) -> str:
     """Where the vehicle is and what it does, as of now (for a wait that ran out)."""
-    pos = session.assembler.samples.get("position")
-    at = f"altitude {frames.z_from_down(pos.values[2]):.2f} m, climbing {-pos.values[3]:.2f} m/s" if pos else \
+    vert = session.assembler.vertical()
+    at = f"altitude {frames.z_from_down(vert[0]):.2f} m, climbing {-vert[1]:.2f} m/s" if vert else \
         "no position"
     return f"{at}, {session.mode}, {'armed' if session.armed else 'disarmed'}"
 
@@ -722,9 +722,8 @@ class Flight:
         say(f"taking off to {altitude:.2f} m")
 
         def at_altitude():
-            pos = session.assembler.samples.get("position")  # LOCAL_POSITION_NED (x, vx, z, vz)
-            return pos is not None and abs(frames.z_from_down(pos.values[2]) - altitude) < 0.1 \
-                and abs(pos.values[3]) < 0.1
+            vert = session.assembler.vertical()
+            return vert is not None and abs(frames.z_from_down(vert[0]) - altitude) < 0.1 and abs(vert[1]) < 0.1
 
         try:
             sent = session.clock()

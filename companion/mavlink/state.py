@@ -144,6 +144,14 @@ class StateAssembler:
                                           frames.payload_angle_from_alpha(e.alphad)), t, t_rx)
         return "payload"
 
+    def vertical(self) -> tuple[float, float] | None:
+        """(down [m], down velocity [m/s]) of the newest position sample (LOCAL_POSITION_NED), or None."""
+        pos = self.samples.get("position")
+        if pos is None:
+            return None
+        v = pos.values
+        return (v[2], v[5]) if self.world3d else (v[2], v[3])
+
     def complete(self) -> bool:
         return all(s in self.samples for s in SOURCES)
 
