@@ -156,35 +156,69 @@ class FlightLoop:
                 return True
         return self.t >= self.duration - 0.5 * self.period
 
-    def __call__(self, t_ap: float, t_rx: float, state: np.ndarray | None, ages: tuple = ()) -> None:
+    def _admit(self, t_ap: float, state: np.ndarray | None) -> float | None:
+        """The flight time of a step whose state the loop may act on, or None (the loop stops or has stopped)."""
         if self.t0 is None:
             self.t0 = t_ap
             self.wall_start = self.clock()
-        t = t_ap - self.t0
         wd = self.watchdog
         if self.stop_reason is not None or wd.tripped:
-            return  # stopped: no more commands from this loop
+            return None  # stopped: no more commands from this loop
         if not self.lockstep and self.session.assembler.stale_sources(self.clock()):
             self.stats.skipped_stale += 1
             self.stop_reason = "stale state"
-            return
+            return None
         if state is None or not math.isfinite(float(state.sum())):  # a nan or inf makes the sum non-finite
             self.stats.skipped_nonfinite += 1
             self.stop_reason = "non-finite state" if state is not None else "incomplete state"
+            return None
+        return t_ap - self.t0
+
+    def _acting_time(self, t_ap: float, ages: tuple) -> tuple[float, float, float]:
+        """(newest sample time, when the setpoint computed now acts, its flight time): with a predictor the
+        setpoint acts `delay` from now, and the state and the reference are taken then."""
+        t_f = ages[0] if ages else t_ap
+        pred = self.predictor
+        if pred is None:
+            return t_f, t_f, t_ap - self.t0
+        t_act = t_ap + pred.delay_s
+        return t_f, t_act, t_act - self.t0
+
+    def _account(self, t: float, t_rx: float, ages: tuple, horizon: float) -> tuple[float, float]:
+        """The step's timing into the stats and the watchdog: (receive-to-send latency, period) [s]."""
+        t_sent = self.clock()
+        latency = t_sent - t_rx
+        period = t_rx - self.last_rx if self.last_rx is not None else NAN
+        self.last_rx = t_rx
+        st = self.stats
+        st.steps += 1
+        st.latencies.append(latency)
+        if ages:
+            st.ages.append(max(ages[1:]))
+        st.horizons.append(horizon)
+        if latency > self.period:
+            st.overruns += 1
+        missed = int(round(period / self.period)) - 1 if not self.lockstep and period > 1.5 * self.period else 0
+        st.missed += missed > 0
+        self.watchdog.on_step(t_rx, latency, missed)  # the periods without a state set
+        self.t = t
+        if self.wall_end is None and t >= self.duration - 0.5 * self.period:
+            self.wall_end = t_sent
+        return latency, period
+
+    def __call__(self, t_ap: float, t_rx: float, state: np.ndarray | None, ages: tuple = ()) -> None:
+        t = self._admit(t_ap, state)
+        if t is None:
             return
+        wd = self.watchdog
         wd.on_state(t_ap, state)
         if wd.tripped:
             self.stop_reason = str(wd.verdict)
             return
-        t_f = ages[0] if ages else t_ap
+        t_f, t_act, t_ctrl = self._acting_time(t_ap, ages)
         pred = self.predictor
         if pred is not None:
-            # The setpoint computed now acts `delay` from now: the state and the reference then.
-            t_act = t_ap + pred.delay_s
             state = pred.predict(state, t_f, t_act)
-            t_ctrl = t_act - self.t0
-        else:
-            t_act, t_ctrl = t_f, t
         ref = self.reference.sample(t_ctrl)
         out = self.controller.compute(t_ctrl, state, ref)
         attitude_level = self.adapter.attitude_level
@@ -201,24 +235,7 @@ class FlightLoop:
         self.session.send(msg)
         if pred is not None:
             pred.record(t_ap, u1, tau, float(out[OUT_THETA_SP]), float(out[OUT_Q_SP]))
-        t_sent = self.clock()
-        latency = t_sent - t_rx
-        period = t_rx - self.last_rx if self.last_rx is not None else NAN
-        self.last_rx = t_rx
-        st = self.stats
-        st.steps += 1
-        st.latencies.append(latency)
-        if ages:
-            st.ages.append(max(ages[1:]))
-        st.horizons.append(t_act - t_f)
-        if latency > self.period:
-            st.overruns += 1
-        missed = int(round(period / self.period)) - 1 if not self.lockstep and period > 1.5 * self.period else 0
-        st.missed += missed > 0
-        wd.on_step(t_rx, latency, missed)  # the periods without a state set
-        self.t = t
-        if self.wall_end is None and t >= self.duration - 0.5 * self.period:
-            self.wall_end = t_sent
+        latency, period = self._account(t, t_rx, ages, t_act - t_f)
         e_F = float(out[OUT_EF])
         swing = self.session.assembler.swing_estimate
         self.log.append((t, *state.tolist(), u1, tau, NAN, NAN, NAN, ref[REF_F] + e_F, ref[REF_F], ref[REF_Z],
@@ -228,7 +245,8 @@ class FlightLoop:
                          ref[REF_F], 0.0, frames.alpha_north(float(state[6])), 0.0,
                          swing.sigma_alpha if swing is not None else NAN))
         if self.telemetry is not None:
-            self.telemetry.publish_step(t, state, ref, command_from(out), LoopTiming(period, latency, st.overruns))
+            self.telemetry.publish_step(t, state, ref, command_from(out), LoopTiming(period, latency,
+                                                                                     self.stats.overruns))
 
 
 LEVEL = np.zeros(8)  # the state a neutral setpoint assumes before any is known
