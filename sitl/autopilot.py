@@ -23,7 +23,7 @@ from sitl import sensors
 from sitl.commands import Commands
 from sitl.linkdelay import DelayLine
 from sitl.parameters import Parameters, build_table
-from sitl.sensors import Sensors, StateMessages
+from sitl.sensors import PayloadSystem, Sensors, StateMessages
 from sitl.streams import DelayedLink, Session, Streams
 from sitl.vehicle import Vehicle
 from slungload.contract import ACTUATOR_GROUP
@@ -68,12 +68,18 @@ class Autopilot:
         self._said: dict[str, float] = {}
         self._statustext_id = 0
         self.unix_at_boot_us = int(time.time() * 1e6)
-        self.sensors = Sensors(s.noise, self.vehicle.rate_hz)
-        self.state_msgs = StateMessages(self.vehicle.params.g)
+        v = self.vehicle
+        self.sensors = Sensors(s.noise, s.payload_sensor, v.rate_hz, v.params.g)
+        self.state_msgs = StateMessages(v.is_3d, s.payload_sensor.enabled)
+        # The payload's position as a second system ([sitl.payload_position]), None when off.
+        self.payload_system = PayloadSystem(s.payload_position, s.home, v.rate_hz, v.params.l, s.noise.seed) \
+            if s.payload_position.enabled else None
         self.streams = Streams(self.sessions, s.streams, s.streams_at_boot, self.stream_message, lambda: self.t_us,
                                tick=self._tick_message if lockstep else None, phase_s=s.stream_phase,
                                max_rate_hz=s.max_stream_rate_hz if self.px4 else 0.0,
-                               loop_rate_hz=0.0 if self.px4 else s.loop_rate_hz)
+                               loop_rate_hz=0.0 if self.px4 else s.loop_rate_hz,
+                               absent=() if s.payload_sensor.enabled else ("payload",),
+                               others=self._payload_frames if self.payload_system is not None else None)
         self.params = Parameters(
             build_table(s, self.vehicle, self.px4, self.sysid, self.compid, self.counters, self.link_total,
                         self.streams.set_default_rate),
@@ -128,26 +134,39 @@ class Autopilot:
     # --- messages out --------------------------------------------------------------------------------------------
 
     def measure(self) -> None:
-        """Sample the sensors after a step into the state set that the streams send."""
-        xdd, zdd, tension = self.vehicle.sensed()
-        self.state_msgs.fill(self.sensors.sample(self.t_us, self.vehicle.state, xdd, zdd, tension))
+        """Sample the sensors after a step into the state set that the streams send: the 3D state in a 3D world,
+        the paper-frame state in the plane."""
+        v = self.vehicle
+        if v.is_3d:
+            meas = self.sensors.sample3d(self.t_us, v.state3d, v.specific_force_frd(), v.tension)
+        else:
+            xdd, zdd, tension = v.sensed()
+            meas = self.sensors.sample(self.t_us, v.state, xdd, zdd, tension)
+        self.state_msgs.fill(meas)
+
+    def _payload_frames(self) -> list:
+        """The payload system's frames after this step (packed with its own ids)."""
+        v = self.vehicle
+        return self.payload_system.frames(self.t_us, v.state3d, v.home_ned[2])
 
     def heartbeat(self):
         return sensors.heartbeat(self.vehicle, self.pers.autopilot, self.px4)
 
-    def stream_message(self, key: str):
-        """The message of stream `key` as it is now."""
-        msg = self.state_msgs.by_stream.get(key)
-        if msg is not None:
-            return msg
+    def stream_message(self, key: str) -> tuple:
+        """The messages of stream `key` as they are now."""
+        msgs = self.state_msgs.by_stream.get(key)
+        return msgs if msgs is not None else (self._status_message(key),)
+
+    def _status_message(self, key: str):
         v = self.vehicle
         home = self.settings.home
+        sm = self.state_msgs
         if key == "sys_status":
             return sensors.sys_status(v, self.link_total, self.counters["wrong_target"])
         if key == "global_position_int":
-            return sensors.global_position_int(home, self.state_msgs.local_position_ned, v.home_ned[2], v.yaw)
+            return sensors.global_position_int(home, sm.local_position_ned, v.home_ned[2], sm.attitude.yaw)
         if key == "gps_raw_int":
-            return sensors.gps_raw_int(home, self.state_msgs.local_position_ned, v.warmed_up)
+            return sensors.gps_raw_int(home, sm.local_position_ned, v.warmed_up)
         if key == "home_position":
             return sensors.home_position(home, v, self.t_us)
         if key == "extended_sys_state":
@@ -252,6 +271,8 @@ class Autopilot:
         now = self.t_us
         self.streams.rephase()
         self.sensors.restart()
+        if self.payload_system is not None:
+            self.payload_system.restart()
         for sess in self.sessions:
             for line in (sess.up, sess.held.line if sess.held is not None else None):
                 if line is not None:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from sitl import sensors
-from sitl.streams import MSG_STREAM, Session, Streams
+from sitl.streams import Session, Streams
 from slungload.io.dialect import mavlink
 
 # MAV_CMD_COMPONENT_ARM_DISARM param2 = 21196 forces arming or disarming past the checks (common.xml, PX4);
@@ -215,9 +215,13 @@ class Commands:
         key = self.streams.set_message_interval(sess, mid, p[1])
         if key is None:
             self.counters["bad_commands"] += 1
-            self._ack(sess, msg, cmd, mavlink.MAV_RESULT_DENIED)
-            self.say(mavlink.MAV_SEVERITY_WARNING, f"SET_MESSAGE_INTERVAL: message {mid} cannot be streamed",
-                     key="interval")
+            if self.px4:
+                self._ack(sess, msg, cmd, mavlink.MAV_RESULT_DENIED)
+                self.say(mavlink.MAV_SEVERITY_WARNING, f"SET_MESSAGE_INTERVAL: message {mid} cannot be streamed",
+                         key="interval")
+            else:  # GCS_MAVLINK::set_mavlink_message_id_interval's words and result
+                self._ack(sess, msg, cmd, mavlink.MAV_RESULT_FAILED)
+                self.say(mavlink.MAV_SEVERITY_INFO, f"No ap_message for mavlink id ({mid})", key=f"no_ap_message:{mid}")
             return
         self._ack(sess, msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
         self.streams.start(sess, key)
@@ -228,24 +232,27 @@ class Commands:
         sess.link.send(mavlink.MAVLink_message_interval_message(mid, self.streams.message_interval(sess, mid)))
 
     def _one_message(self, mid: int):
-        if mid in MSG_STREAM:
-            return self.streams.message(MSG_STREAM[mid])
+        """What REQUEST_MESSAGE answers: the messages of a stream, or of a message sent on request; None."""
+        key = self.streams.by_id.get(mid)
+        if key is not None:
+            return self.streams.message(key)
         make = self.on_request.get(mid)
-        return None if make is None else make()
+        return None if make is None else (make(),)
 
     def _request_message(self, sess, msg, cmd, p) -> None:
         out = self._one_message(int(p[0]))
         if out is None:
             self.counters["bad_commands"] += 1
-            self._ack(sess, msg, cmd, mavlink.MAV_RESULT_DENIED)
+            # ArduPilot (handle_command_request_message): FAILED for a message it has no ap_message for.
+            self._ack(sess, msg, cmd, mavlink.MAV_RESULT_DENIED if self.px4 else mavlink.MAV_RESULT_FAILED)
             return
         self._ack(sess, msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
-        sess.link.send(out)
+        sess.link.send_all(out)
 
     def _home(self, sess, msg, cmd, p) -> None:
         """MAV_CMD_GET_HOME_POSITION (deprecated for REQUEST_MESSAGE, still sent by clients): HOME_POSITION."""
         self._ack(sess, msg, cmd, mavlink.MAV_RESULT_ACCEPTED)
-        sess.link.send(self.streams.message("home_position"))
+        sess.link.send_all(self.streams.message("home_position"))
 
     def _capabilities(self, sess, msg, cmd, p) -> None:
         self._ack(sess, msg, cmd, mavlink.MAV_RESULT_ACCEPTED)

@@ -1,14 +1,20 @@
 """The SITL's sensor model: from the vehicle's true state to what each MAVLink message reports.  No I/O.
 
-`Sensors` samples the paper-frame state after each step into a `Measurement`
-(noise from ``[sitl.noise]``, then each source's latency: position, attitude,
-payload);
-`StateMessages` writes a measurement into the five state-set messages, every
-sign flip through `slungload.frames`.  The status messages (HEARTBEAT,
+`Sensors` samples the true state after each step into a `Measurement` in
+NED/FRD: the paper-frame state of a planar world (`sample`, today's
+arithmetic: its messages are the same to the bit) or the 3D state
+(`sample3d`), with white noise from ``[sitl.noise]``, the IMU's bias (a
+constant plus a seeded random walk), the payload sensor's own sample rate
+(``[sitl.payload_sensor]``) and each source's latency (position, attitude,
+payload).  `StateMessages` writes a measurement into the state-set messages,
+every sign flip through `slungload.frames`.  `PayloadSystem` is the payload's
+position as a second MAVLink system (``[sitl.payload_position]``, as
+ArduPilot's SITL slung payload).  The status messages (HEARTBEAT,
 SYS_STATUS, SYSTEM_TIME, AUTOPILOT_VERSION) and the status a standard client needs
 (GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION, EXTENDED_SYS_STATE,
 BATTERY_STATUS, FLIGHT_INFORMATION) are built by the functions at the end
-from the vehicle, the measured local position and the autopilot's counters.
+from the vehicle, the measured local position and heading and the autopilot's
+counters.
 docs/mavlink.md has the message contract.
 
 Geodetic positions are the local NED position mapped flat-earth onto
@@ -29,8 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from slungload import frames
-from slungload.contract import PAYLOAD_NAME
+from slungload.contract import PAYLOAD_NAME, PAYLOAD_RATE_NAME
 from slungload.io.dialect import mavlink
+from pymavlink.quaternion import QuaternionBase  # noqa: E402 - after the dialect, which sets MAVLINK20
 
 MAG_NED = (0.21, 0.0, 0.42)  # [gauss] a constant field, rotated into the body for HIGHRES_IMU
 SEA_LEVEL_HPA = 1013.25
@@ -63,69 +70,136 @@ SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_3D_
 
 @dataclass(slots=True)
 class Measurement:
-    """One sample of the sensors: the paper-frame state, accelerations and cable tension, each source at its time.
+    """One sample of the sensors in MAVLink's frames (NED, body FRD), each source at its time.
 
-    Three sources, each with its own latency (``[sitl.noise]`` ``*_delay_s``) and the boot time [us] it was
-    sampled at: position (x, xd, z, zd), attitude (theta, thetad and the IMU's xdd, zdd), payload (alpha,
-    alphad, tension).
+    Three sources, each with its own latency and the boot time [us] it was sampled at: position (`pos`, `vel`
+    and the barometer), attitude (`euler`, `q`, the estimator's `rates` and the IMU's `accel`, `gyro`, `mag`),
+    payload (`payload`: DEBUG_VECT "PAYLOAD" x, y, z; `payload_rate`: "PAYLOAD_R" x, y in a 3D world, else None).
     """
 
     t_pos_us: int  # autopilot boot time [us] of the position sample
     t_att_us: int  # ... of the attitude sample
     t_pay_us: int  # ... of the payload sample
-    x: float  # [m] forward
-    xd: float  # [m/s]
-    z: float  # [m] up
-    zd: float  # [m/s]
-    theta: float  # [rad] pitch, nose down positive
-    thetad: float  # [rad/s]
-    alpha: float  # [rad] cable angle
-    alphad: float  # [rad/s]
-    xdd: float  # [m/s^2] paper-frame acceleration
-    zdd: float  # [m/s^2]
-    tension: float  # [N] cable tension (NaN on the ground)
-
-    def state(self) -> tuple[float, ...]:
-        """The paper-frame state vector (x, xd, z, zd, theta, thetad, alpha, alphad)."""
-        return (self.x, self.xd, self.z, self.zd, self.theta, self.thetad, self.alpha, self.alphad)
+    pos: tuple  # (n, e, d) [m] NED
+    vel: tuple  # (vn, ve, vd) [m/s]
+    euler: tuple  # (roll, pitch, yaw) [rad], ZYX
+    q: tuple  # (w, x, y, z), body FRD to NED
+    rates: tuple  # (p, q, r) [rad/s] FRD, the estimator's (no gyro bias)
+    accel: tuple  # specific force FRD [m/s^2], the IMU's (noise and bias)
+    gyro: tuple  # [rad/s] FRD, the IMU's: rates plus the gyro bias
+    mag: tuple  # [gauss] FRD
+    payload: tuple  # the PAYLOAD contract's (x, y, z): planar angle, rate, tension; 3D asin(c_n), asin(c_e), tension
+    payload_rate: tuple | None  # 3D: PAYLOAD_R's (x, y) = the rates of the two angles [rad/s]; planar None
 
 
 class Sensors:
-    """Noise and per-source latency between the true state and the measurement; `noise` is read at every sample
-    (PARAM_SET)."""
+    """Noise, the IMU's bias and per-source latency between the true state and the measurement; `noise`
+    ([sitl.noise]) and `payload` ([sitl.payload_sensor]) are read at every sample (PARAM_SET).
 
-    def __init__(self, noise, rate_hz: float):
+    `sample` reads a paper-frame state (the planar world: today's arithmetic, so the messages are the same to
+    the bit), `sample3d` the 3D state; both then add the bias, hold the payload sensor's sample between its
+    own sample times and apply the latencies.
+    """
+
+    def __init__(self, noise, payload, rate_hz: float, g: float):
         self.noise = noise
+        self.payload = payload
         self.rate_hz = rate_hz
-        self._rng = np.random.default_rng(noise.seed)
+        self.g = g
         self._history: deque[Measurement] = deque()
+        self.restart()
 
     def restart(self) -> None:
-        """At the world's start: the noise from its seed again and no history, so the flight does not depend on
-        how long the autopilot ran before."""
+        """At the world's start: the noise and the bias walk from their seed again, no history and the payload
+        sensor's first sample now, so the flight does not depend on how long the autopilot ran before."""
         self._rng = np.random.default_rng(self.noise.seed)
+        self._bias_rng = np.random.default_rng([self.noise.seed, 1])  # its own stream: the white noise stays
+        self._walk = np.zeros(6)  # accel (3), gyro (3): the random walk part of the bias
         self._history.clear()
+        self._pay_next_us: int | None = None
+        self._pay_held = None
 
     def sample(self, t_us: int, state, xdd: float, zdd: float, tension: float) -> Measurement:
-        """The measurement the streams report now: the true values at `t_us` plus noise, each source as it was
-        its latency ago (whole periods; before that much history, the oldest sample)."""
+        """The measurement of a paper-frame state, its accelerations `xdd`, `zdd` (z up) and the cable tension:
+        white noise on the paper-frame values, then to NED/FRD through `slungload.frames`."""
         x, xd, z, zd, th, thd, al, ald = state.tolist()
-        m = Measurement(t_us, t_us, t_us, x, xd, z, zd, th, thd, al, ald, xdd, zdd, tension)
-        n = self.noise
-        if n.position or n.velocity or n.attitude or n.rate or n.accel or n.payload_angle or n.payload_rate:
+        n, ps = self.noise, self.payload
+        if n.position or n.velocity or n.attitude or n.rate or n.accel or ps.noise_angle or ps.noise_rate:
             e = self._rng.standard_normal(10)
-            m.x += n.position * e[0]
-            m.z += n.position * e[1]
-            m.xd += n.velocity * e[2]
-            m.zd += n.velocity * e[3]
-            m.theta += n.attitude * e[4]
-            m.thetad += n.rate * e[5]
-            m.alpha += n.payload_angle * e[6]
-            m.alphad += n.payload_rate * e[7]
-            m.xdd += n.accel * e[8]
-            m.zdd += n.accel * e[9]
+            x += n.position * e[0]
+            z += n.position * e[1]
+            xd += n.velocity * e[2]
+            zd += n.velocity * e[3]
+            th += n.attitude * e[4]
+            thd += n.rate * e[5]
+            al += ps.noise_angle * e[6]
+            ald += ps.noise_rate * e[7]
+            xdd += n.accel * e[8]
+            zdd += n.accel * e[9]
+        ned = frames.mavlink_from_state((x, xd, z, zd, th, thd, al, ald))
+        pitch = ned["pitch"]
+        rates = (0.0, ned["pitch_rate"], 0.0)
+        mag_x, mag_z = frames.ned_to_frd(MAG_NED[0], MAG_NED[2], pitch)
+        return self._finish(Measurement(
+            t_us, t_us, t_us, (ned["x"], 0.0, ned["z"]), (ned["vx"], 0.0, ned["vz"]), (0.0, pitch, 0.0),
+            frames.quaternion_from_pitch(pitch), rates, frames.specific_force_frd(xdd, zdd, th, self.g), rates,
+            (mag_x, 0.0, mag_z), (ned["payload_angle"], ned["payload_rate"], tension), None))
+
+    def sample3d(self, t_us: int, s3, f_frd, tension: float) -> Measurement:
+        """The measurement of a 3D state (`slungload.plant3d` layout), the specific force FRD [m/s^2] and the
+        tension: white noise per NED or body axis, the attitude's as a small rotation about the body axes."""
+        s = np.asarray(s3, dtype=np.float64)
+        pos, vel, q, w = s[0:3], s[3:6], s[6:10], s[10:13]
+        c, cd = s[13:16], s[16:19]
+        acc = np.asarray(f_frd, dtype=np.float64)
+        # The PAYLOAD contract: alpha_n = asin(c_n), alpha_e = asin(c_e) and their rates.
+        cn, ce = (max(-1.0, min(1.0, float(v))) for v in c[:2])
+        angles = np.array([math.asin(cn), math.asin(ce)])
+        angle_rates = np.array([float(cd[0]) / math.sqrt(max(1e-12, 1.0 - cn * cn)),
+                                float(cd[1]) / math.sqrt(max(1e-12, 1.0 - ce * ce))])
+        n, ps = self.noise, self.payload
+        if n.position or n.velocity or n.attitude or n.rate or n.accel or ps.noise_angle or ps.noise_rate:
+            e = self._rng.standard_normal(19)
+            pos = pos + n.position * e[0:3]
+            vel = vel + n.velocity * e[3:6]
+            tilt = n.attitude * e[6:9]
+            angle = float(np.linalg.norm(tilt))
+            if angle > 0.0:
+                q = frames.quaternion_multiply(q, frames.quaternion_from_axis_angle(tilt, angle))
+            w = w + n.rate * e[9:12]
+            acc = acc + n.accel * e[12:15]
+            angles = angles + ps.noise_angle * e[15:17]
+            angle_rates = angle_rates + ps.noise_rate * e[17:19]
+        att = QuaternionBase([float(v) for v in q])
+        rates = tuple(w.tolist())
+        return self._finish(Measurement(
+            t_us, t_us, t_us, tuple(pos.tolist()), tuple(vel.tolist()), tuple(float(v) for v in att.euler),
+            tuple(float(v) for v in q), rates, tuple(acc.tolist()), rates,
+            tuple((att.dcm.T @ np.array(MAG_NED)).tolist()), (float(angles[0]), float(angles[1]), tension),
+            (float(angle_rates[0]), float(angle_rates[1]))))
+
+    def _finish(self, m: Measurement) -> Measurement:
+        """The IMU's bias, the payload sensor's own sample rate, then each source as it was its latency ago
+        (whole periods; before that much history, the oldest sample)."""
+        n, ps = self.noise, self.payload
+        if n.accel_bias_walk or n.gyro_bias_walk:
+            self._walk += np.repeat((n.accel_bias_walk, n.gyro_bias_walk), 3) * math.sqrt(1.0 / self.rate_hz) \
+                * self._bias_rng.standard_normal(6)
+        if any(n.accel_bias) or n.accel_bias_walk:
+            m.accel = tuple(a + b + r for a, b, r in zip(m.accel, n.accel_bias, self._walk[:3].tolist()))
+        if any(n.gyro_bias) or n.gyro_bias_walk:
+            m.gyro = tuple(a + b + r for a, b, r in zip(m.gyro, n.gyro_bias, self._walk[3:].tolist()))
+        if ps.rate_hz > 0.0:
+            t = m.t_pay_us
+            if self._pay_next_us is not None and t < self._pay_next_us:
+                m.t_pay_us, m.payload, m.payload_rate = self._pay_held
+            else:
+                iv = int(round(1e6 / ps.rate_hz))
+                nxt = t + iv if self._pay_next_us is None else self._pay_next_us + iv
+                self._pay_next_us = nxt if nxt > t else t + iv
+                self._pay_held = (t, m.payload, m.payload_rate)
         d_pos, d_att, d_pay = (int(round(d * self.rate_hz)) for d in
-                               (n.position_delay_s, n.attitude_delay_s, n.payload_delay_s))
+                               (n.position_delay_s, n.attitude_delay_s, ps.delay_s))
         h = self._history
         if d_pos == d_att == d_pay == 0 and not h:
             return m
@@ -134,16 +208,20 @@ class Sensors:
             h.popleft()
         last = len(h) - 1
         p, a, y = h[max(0, last - d_pos)], h[max(0, last - d_att)], h[max(0, last - d_pay)]
-        return Measurement(p.t_pos_us, a.t_att_us, y.t_pay_us, p.x, p.xd, p.z, p.zd, a.theta, a.thetad, y.alpha,
-                           y.alphad, a.xdd, a.zdd, y.tension)
+        return Measurement(p.t_pos_us, a.t_att_us, y.t_pay_us, p.pos, p.vel, a.euler, a.q, a.rates, a.accel, a.gyro,
+                           a.mag, y.payload, y.payload_rate)
 
 
 class StateMessages:
-    """The state-set messages, built once and refilled from each measurement (the streams send these objects)."""
+    """The state-set messages, built once and refilled from each measurement (the streams send these objects).
 
-    def __init__(self, g: float):
+    `by_stream` maps each state stream key (slungload.io.schema.STATE_STREAMS) to the messages it sends: the
+    payload stream is PAYLOAD_R then PAYLOAD in a 3D world (PAYLOAD last: it completes the set), PAYLOAD in the
+    plane, and absent without the payload sensor.
+    """
+
+    def __init__(self, is_3d: bool = False, payload_sensor: bool = True):
         m = mavlink
-        self.g = g
         self.local_position_ned = m.MAVLink_local_position_ned_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self.attitude = m.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         self.attitude_quaternion = m.MAVLink_attitude_quaternion_message(0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
@@ -151,40 +229,100 @@ class StateMessages:
         self.highres_imu = m.MAVLink_highres_imu_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                                                          SEA_LEVEL_HPA, 0.0, 0.0, 20.0, IMU_UPDATED, 0)
         self.payload = m.MAVLink_debug_vect_message(PAYLOAD_NAME.encode(), 0, 0.0, 0.0, math.nan)
-        # By stream key (slungload.io.schema.STATE_STREAMS).
-        self.by_stream = {"local_position_ned": self.local_position_ned, "attitude": self.attitude,
-                          "attitude_quaternion": self.attitude_quaternion, "highres_imu": self.highres_imu,
-                          "payload": self.payload}
+        self.payload_rate = m.MAVLink_debug_vect_message(PAYLOAD_RATE_NAME.encode(), 0, 0.0, 0.0, math.nan)
+        self.by_stream = {"local_position_ned": (self.local_position_ned,), "attitude": (self.attitude,),
+                          "attitude_quaternion": (self.attitude_quaternion,), "highres_imu": (self.highres_imu,)}
+        if payload_sensor:
+            self.by_stream["payload"] = (self.payload_rate, self.payload) if is_3d else (self.payload,)
 
     def fill(self, meas: Measurement) -> None:
         """Refill the messages; each time field is its source's sample time (PX4: the estimator's timestamp)."""
-        ned = frames.mavlink_from_state(meas.state())
         t_att_us = meas.t_att_us
         t_att_ms = t_att_us // 1000
-        pitch = ned["pitch"]
-        q = ned["pitch_rate"]
         m = self.local_position_ned
         m.time_boot_ms = meas.t_pos_us // 1000
-        m.x, m.y, m.z, m.vx, m.vy, m.vz = ned["x"], 0.0, ned["z"], ned["vx"], 0.0, ned["vz"]
+        (m.x, m.y, m.z), (m.vx, m.vy, m.vz) = meas.pos, meas.vel
         m = self.attitude
         m.time_boot_ms = t_att_ms
-        m.pitch, m.pitchspeed = pitch, q
+        (m.roll, m.pitch, m.yaw), (m.rollspeed, m.pitchspeed, m.yawspeed) = meas.euler, meas.rates
         m = self.attitude_quaternion
         m.time_boot_ms = t_att_ms
-        m.q1, m.q2, m.q3, m.q4 = frames.quaternion_from_pitch(pitch)
-        m.pitchspeed = q
+        (m.q1, m.q2, m.q3, m.q4), (m.rollspeed, m.pitchspeed, m.yawspeed) = meas.q, meas.rates
         m = self.highres_imu
         m.time_usec = t_att_us
-        m.xacc, m.yacc, m.zacc = frames.specific_force_frd(meas.xdd, meas.zdd, meas.theta, self.g)
-        m.ygyro = q
-        m.xmag, m.zmag = frames.ned_to_frd(MAG_NED[0], MAG_NED[2], pitch)
-        m.pressure_alt = meas.z  # altitude is up, as the paper's z
-        m.abs_pressure = SEA_LEVEL_HPA * (1.0 - 2.25577e-5 * meas.z) ** 5.25588  # standard atmosphere
+        m.xacc, m.yacc, m.zacc = meas.accel
+        m.xgyro, m.ygyro, m.zgyro = meas.gyro
+        m.xmag, m.ymag, m.zmag = meas.mag
+        alt = -meas.pos[2]  # the barometer's altitude is up
+        m.pressure_alt = alt
+        m.abs_pressure = SEA_LEVEL_HPA * (1.0 - 2.25577e-5 * alt) ** 5.25588  # standard atmosphere
         m = self.payload
         m.time_usec = meas.t_pay_us
-        m.x = ned["payload_angle"]
-        m.y = ned["payload_rate"]
-        m.z = meas.tension
+        m.x, m.y, m.z = meas.payload
+        if meas.payload_rate is not None:
+            m = self.payload_rate
+            m.time_usec = meas.t_pay_us
+            m.x, m.y = meas.payload_rate
+
+
+class PayloadSystem:
+    """The payload's position as its own MAVLink system, as ArduPilot's SITL slung payload sends it
+    (libraries/SITL/SIM_SlungPayload.cpp, `send_report`): at each report ([sitl.payload_position] rate_hz,
+    ArduPilot 5 Hz) a HEARTBEAT if a second has passed since the last one (MAV_TYPE_AIRSHIP,
+    MAV_AUTOPILOT_INVALID, all else 0), GLOBAL_POSITION_INT of the payload (hdg 0) and an ATTITUDE of zeros, from
+    system `system_id`, component MAV_COMP_ID_USER11, with its own sequence numbers; ArduPilot routes them to
+    every link.  The position is the vehicle's plus l c (the 3D state's cable vector), its velocity v + l c',
+    sampled every period, `delay_s` old (time_boot_ms: the sample time), with white noise `noise` [m] per axis.
+    """
+
+    def __init__(self, settings, home, rate_hz: float, l: float, seed: int):
+        self.settings = settings
+        self.home = home
+        self.rate_hz = rate_hz
+        self.l = l
+        self.seed = seed
+        self.mav = mavlink.MAVLink(None, srcSystem=settings.system_id, srcComponent=mavlink.MAV_COMP_ID_USER11)
+        self.mav.seq = 0
+        self._history: deque = deque()
+        self.restart()
+
+    def restart(self) -> None:
+        """At the world's start: a report (with a heartbeat) at once, the noise from its seed."""
+        self._rng = np.random.default_rng([self.seed, 2])
+        self._history.clear()
+        self._next_us = None
+        self._heartbeat_us = None
+
+    def _pack(self, msg) -> bytes:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        return buf
+
+    def frames(self, t_us: int, s3, home_d: float) -> list:
+        """The packed frames the payload sends after the step that ended at `t_us` (none when no report is
+        due); `s3` the true 3D state, `home_d` home's down coordinate (relative_alt)."""
+        cfg = self.settings
+        s = np.asarray(s3, dtype=np.float64)
+        self._history.append((t_us, s[0:3] + self.l * s[13:16], s[3:6] + self.l * s[16:19]))
+        delay = int(round(cfg.delay_s * self.rate_hz))
+        while len(self._history) > delay + 1:
+            self._history.popleft()
+        if self._next_us is not None and t_us < self._next_us:
+            return []
+        iv = int(round(1e6 / cfg.rate_hz))
+        nxt = t_us + iv if self._next_us is None else self._next_us + iv
+        self._next_us = nxt if nxt > t_us else t_us + iv
+        t_sample, pos, vel = self._history[0]
+        if cfg.noise:
+            pos = pos + cfg.noise * self._rng.standard_normal(3)
+        out = []
+        if self._heartbeat_us is None or t_us - self._heartbeat_us >= 1_000_000:
+            self._heartbeat_us = t_us
+            out.append(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_AIRSHIP, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                         0, 0))
+        out.append(global_position(self.home, t_sample // 1000, pos.tolist(), vel.tolist(), home_d, 0.0))
+        out.append(mavlink.MAVLink_attitude_message((t_us // 1000) & 0xFFFFFFFF, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        return [self._pack(m) for m in out]
 
 
 def heartbeat(vehicle, autopilot: int, px4: bool):
@@ -255,13 +393,20 @@ def _heading_cdeg(yaw: float) -> int:
     return int(round(math.degrees(yaw) * 100.0)) % 36000
 
 
-def global_position_int(home, lpos, home_d: float, yaw: float):
-    """GLOBAL_POSITION_INT of the measured local position `lpos` (a LOCAL_POSITION_NED, its sample time);
-    relative_alt above home, whose down coordinate is `home_d`."""
-    lat, lon, alt = geodetic(home, lpos.x, lpos.y, lpos.z)
+def global_position(home, t_ms: int, pos, vel, home_d: float, yaw: float):
+    """GLOBAL_POSITION_INT of the local NED position `pos` [m] and velocity `vel` [m/s] at boot time `t_ms`;
+    relative_alt above home, whose down coordinate is `home_d`; hdg the heading `yaw` [rad]."""
+    lat, lon, alt = geodetic(home, *pos)
     return mavlink.MAVLink_global_position_int_message(
-        lpos.time_boot_ms, _e7(lat), _e7(lon), int(round(alt * 1000)), int(round((home_d - lpos.z) * 1000)),
-        int(round(lpos.vx * 100)), int(round(lpos.vy * 100)), int(round(lpos.vz * 100)), _heading_cdeg(yaw))
+        t_ms, _e7(lat), _e7(lon), int(round(alt * 1000)), int(round((home_d - pos[2]) * 1000)),
+        int(round(vel[0] * 100)), int(round(vel[1] * 100)), int(round(vel[2] * 100)), _heading_cdeg(yaw))
+
+
+def global_position_int(home, lpos, home_d: float, yaw: float):
+    """GLOBAL_POSITION_INT of the measured local position `lpos` (a LOCAL_POSITION_NED, its sample time) and the
+    measured heading `yaw` (ATTITUDE's)."""
+    return global_position(home, lpos.time_boot_ms, (lpos.x, lpos.y, lpos.z), (lpos.vx, lpos.vy, lpos.vz), home_d,
+                           yaw)
 
 
 def gps_raw_int(home, lpos, fix: bool):

@@ -4,7 +4,9 @@ Each link (`Session`) keeps its own intervals, as PX4 and ArduPilot keep them
 per telemetry port.  `Streams` holds the rates at boot (``[sitl.streams]``,
 sent at boot only if ``streams_at_boot``), answers SET_MESSAGE_INTERVAL,
 GET_MESSAGE_INTERVAL and ArduPilot's REQUEST_DATA_STREAM, and after each step
-sends what is due: status first, the state set last, ending with PAYLOAD.
+sends what is due: another system's frames first (the payload's position), then status, the state set last,
+ending with PAYLOAD.  A stream's message is a tuple (the payload stream is PAYLOAD_R and PAYLOAD in a 3D
+world); a stream the autopilot lacks (the payload without its sensor) is answered as a message it has not.
 
 In lockstep every step ends with SYSTEM_TIME on every link, due or not (`tick`): it is the lockstep clock,
 the message a companion answers with its one setpoint of that period.  The streams may then come at any
@@ -41,7 +43,6 @@ STREAM_MSG = {"local_position_ned": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
               "home_position": mavlink.MAVLINK_MSG_ID_HOME_POSITION,
               "extended_sys_state": mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
               "battery_status": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS}
-MSG_STREAM = {v: k for k, v in STREAM_MSG.items()}
 # The status streams (not part of the state set a lockstep client waits for).
 STATUS_STREAMS = ("sys_status", "system_time", "extended_sys_state", "battery_status", "home_position",
                   "gps_raw_int", "global_position_int")
@@ -84,6 +85,12 @@ class DelayedLink:
         for m in msgs:
             self.line.push(t, self.link.pack(m))
 
+    def send_frames(self, frames) -> None:
+        """Frames packed by another system (its own ids and sequence), held like the rest."""
+        t = self.now_us()
+        for f in frames:
+            self.line.push(t, f)
+
     def _write(self, frames: list, tail) -> None:
         frames.extend(self.link.pack(m) for m in tail)
         if frames:
@@ -121,26 +128,32 @@ def interval_us(rate_hz: float) -> int:
 class Streams:
     """The stream intervals of every session and the sending of what is due.
 
-    `message(key)` gives the message of a stream as it is now; `now_us()` the autopilot clock [us].
+    `message(key)` gives the messages (a tuple) of a stream as they are now; `now_us()` the autopilot clock [us].
     `phase_s` ([sitl.stream_phase]) offsets each stream's due times; `max_rate_hz` (PX4) caps every stream,
-    `loop_rate_hz` (ArduPilot's SCHED_LOOP_RATE) limits them as ArduPilot does; 0: no limit.
+    `loop_rate_hz` (ArduPilot's SCHED_LOOP_RATE) limits them as ArduPilot does; 0: no limit.  `absent`: stream
+    keys this autopilot does not have (never sent, no message id); `others()`: frames packed by other systems
+    (the payload's position) to send first after a step.
     """
 
     def __init__(self, sessions: list[Session], rates_hz: dict, at_boot: bool, message: Callable,
                  now_us: Callable[[], int], tick: Callable | None = None, phase_s=None, max_rate_hz: float = 0.0,
-                 loop_rate_hz: float = 0.0):
+                 loop_rate_hz: float = 0.0, absent: tuple = (), others: Callable | None = None):
         self.sessions = sessions
         self.tick = tick  # lockstep: the message that ends every step (SYSTEM_TIME); None in real time
         self.rates_hz = rates_hz  # [sitl.streams], the rate a stream returns to on "default" (interval 0)
         self.message = message
         self.now_us = now_us
+        self.absent = frozenset(absent)
+        self.others = others
+        self.by_id = {v: k for k, v in STREAM_MSG.items() if k not in self.absent}  # message id -> stream
         self.phase_us = {k: int(round(getattr(phase_s, k, 0.0) * 1e6)) for k in STREAM_ORDER}
         self.min_interval_us = interval_us(max_rate_hz)
         # ArduPilot's scheduler period (AP_Scheduler::get_loop_period_us, integer us).
         self.loop_period_us = int(1_000_000 // loop_rate_hz) if loop_rate_hz > 0 else 0
         for sess in sessions:
             for k in STREAM_ORDER:
-                sess.interval_us[k] = self._interval_of_rate(rates_hz[k] if at_boot else 0.0)
+                sess.interval_us[k] = self._interval_of_rate(rates_hz[k] if at_boot and k not in self.absent
+                                                             else 0.0)
                 sess.next_due_us[k] = self.phase_us[k]
 
     def rephase(self) -> None:
@@ -167,7 +180,7 @@ class Streams:
     def too_fast(self, msg_id: int, us: float) -> str | None:
         """ArduPilot's refusal of a SET_MESSAGE_INTERVAL (`us` finite, >= -1) faster than SCHED_LOOP_RATE allows:
         its STATUSTEXT, or None (accepted; also always on PX4 and without a loop rate)."""
-        key = MSG_STREAM.get(msg_id)
+        key = self.by_id.get(msg_id)
         if not self.loop_period_us or key is None or us < 0:
             return None
         # GCS_MAVLINK::set_message_interval: the interval in whole ms (0: the default rate's).
@@ -182,13 +195,15 @@ class Streams:
         self.rates_hz[key] = hz
         now = self.now_us()
         for sess in self.sessions:
-            sess.interval_us[key] = self._interval_of_rate(hz)
+            sess.interval_us[key] = self._interval_of_rate(hz) if key not in self.absent else 0
             sess.next_due_us[key] = now + self.phase_us[key]
 
     def send_due(self) -> None:
-        """After a step: every stream due in autopilot time, status first, the state set last (PAYLOAD ends it)."""
+        """After a step: other systems' frames, then every stream due in autopilot time, status first, the state
+        set last (PAYLOAD ends it)."""
         t = self.now_us()
         tick = self.tick() if self.tick is not None else None
+        others = self.others() if self.others is not None else []
         for sess in self.sessions:
             due = []
             iv = sess.interval_us
@@ -200,15 +215,20 @@ class Streams:
                     nd[k] = n if n > t else t + i
                     if tick is not None and k == "system_time":
                         continue  # the tick below is this stream's message
-                    due.append(self.message(k))
+                    due.extend(self.message(k))
             held = sess.held
             if held is not None:
+                held.send_frames(others)
                 held.send_all(due)
                 held.release(() if tick is None else (tick,))
                 continue
             if tick is not None:
                 due.append(tick)
-            if due:
+            if others:
+                link = sess.link
+                frames = others + [link.pack(m) for m in due]
+                link.write(frames, len(frames))
+            elif due:
                 sess.link.send_all(due)
 
     def release(self) -> None:
@@ -221,7 +241,7 @@ class Streams:
         """The current state set of every streamed state message (the lockstep keep-alive), whether due or not,
         after everything a downlink delay still holds (autopilot time stands still meanwhile)."""
         for sess in self.sessions:
-            msgs = [state_msgs[k] for k in STATE_STREAMS if sess.interval_us[k]]
+            msgs = [m for k in STATE_STREAMS if sess.interval_us[k] for m in state_msgs[k]]
             if self.tick is not None:
                 msgs.append(self.tick())
             if sess.held is not None:
@@ -235,7 +255,7 @@ class Streams:
         `us` (finite: the caller checked it) 0 restores the default rate, < 0 stops the stream.  The caller acks,
         then calls `start`.
         """
-        key = MSG_STREAM.get(msg_id)
+        key = self.by_id.get(msg_id)
         if key is None:
             return None
         if us == 0:
@@ -252,14 +272,14 @@ class Streams:
         (shifted by its phase)."""
         iv = sess.interval_us[key]
         if iv:
-            sess.link.send(self.message(key))
+            sess.link.send_all(self.message(key))
             sess.next_due_us[key] = self.now_us() + iv + self.phase_us[key]
 
     def message_interval(self, sess: Session, msg_id: int) -> int:
         """MAV_CMD_GET_MESSAGE_INTERVAL: the interval [us] MESSAGE_INTERVAL reports (0: no such stream, -1: off)."""
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             return HEARTBEAT_INTERVAL_US
-        key = MSG_STREAM.get(msg_id)
+        key = self.by_id.get(msg_id)
         return 0 if key is None else (sess.interval_us[key] or -1)
 
     def request_data_stream(self, sess: Session, msg) -> None:
@@ -271,6 +291,7 @@ class Streams:
         sid = msg.req_stream_id
         keys = [k for g in DATA_STREAMS.values() for k in g] if sid == mavlink.MAV_DATA_STREAM_ALL \
             else DATA_STREAMS.get(sid, ())
+        keys = [k for k in keys if k not in self.absent]
         rate = msg.req_message_rate if msg.start_stop else 0
         if self.loop_period_us:
             ms = 1000 // rate if rate > 0 else 0
@@ -283,7 +304,7 @@ class Streams:
             sess.interval_us[k] = iv
             sess.next_due_us[k] = now + iv + self.phase_us[k]
             if iv:
-                out.append(self.message(k))
+                out.extend(self.message(k))
         if out:
             sess.link.send_all(out)
 

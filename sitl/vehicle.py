@@ -201,6 +201,24 @@ class Vehicle:
         """Heading [rad] (planar: north)."""
         return 0.0
 
+    # The 3D world's interface (docs/sitl.md), here the planar state seen in 3D through slungload.frames.
+    is_3d = False  # the world is 3D ([world] model = "3d"): the sensors read state3d, not the paper-frame state
+
+    @property
+    def state3d(self) -> np.ndarray:
+        """The 19-vector of `slungload.plant3d` (NED, body FRD to NED quaternion, FRD rates, cable vector)."""
+        return frames.state3d_from_planar(self.plant.state)
+
+    def specific_force_frd(self) -> tuple[float, float, float]:
+        """What the IMU feels now, FRD [m/s^2] (on the ground: gravity's reaction only)."""
+        xdd, zdd, _ = self.sensed()
+        return frames.specific_force_frd(xdd, zdd, float(self.plant.state[4]), self.params.g)
+
+    @property
+    def tension(self) -> float:
+        """The cable tension now [N] (NaN on the ground)."""
+        return self.sensed()[2]
+
     @property
     def t_boot(self) -> float:
         return self.boot_ticks * self.dt

@@ -2,12 +2,22 @@
 
 Documented in docs/mavlink.md.  Two parts:
 
-* **Payload angle.** No standard message carries a slung-load angle.  The
-  vehicle (SITL, or a real payload-angle sensor) sends ``DEBUG_VECT`` with
-  ``name = "PAYLOAD"``, ``time_usec`` the sample time, ``x`` the cable angle
-  [rad] (rotation of the cable from +Down about +East, NED: positive when the
-  payload is toward +North), ``y`` its rate [rad/s], ``z`` the cable tension
-  [N] or NaN when unknown.
+* **Payload angle.**  No standard message carries a slung-load angle.  The
+  vehicle (SITL, or a real payload-angle sensor) sends ``DEBUG_VECT``
+  ``name = "PAYLOAD"``, ``time_usec`` the sample time, ``z`` the cable
+  tension [N] or NaN when unknown, and, by the world:
+
+  - planar: ``x`` the cable angle [rad] (rotation of the cable from +Down
+    about +East, NED: positive when the payload is toward +North), ``y`` its
+    rate [rad/s];
+  - 3D: ``x = alpha_n = asin(c_n)``, ``y = alpha_e = asin(c_e)`` [rad] (c the
+    unit cable vector vehicle to payload, NED: positive with the payload north
+    or east of the vehicle), and a second ``DEBUG_VECT`` ``name =
+    "PAYLOAD_R"`` (sent just before PAYLOAD, the same ``time_usec``) with ``x,
+    y`` their rates [rad/s], ``z`` NaN.
+
+  Without the sensor (``[sitl.payload_sensor] enabled = false``, and every
+  real autopilot) neither is sent.
 * **Setpoint normalization.** Thrust is normalized linearly (PX4 with
   THR_MDL_FAC = 0; ArduPilot with GUID_OPTIONS thrust): ``throttle = u1 /
   u1_max`` in [0, 1], where ``u1_max = hover_thrust / hover_throttle`` (PX4
@@ -23,6 +33,7 @@ from dataclasses import dataclass
 from slungload.frames import body_moment_from_tau, tau_from_body_moment
 
 PAYLOAD_NAME = "PAYLOAD"
+PAYLOAD_RATE_NAME = "PAYLOAD_R"  # 3D: the rates of the two angles
 
 # The setpoint interfaces a companion can fly an autopilot through (docs/mavlink.md, "Setpoints").
 SETPOINTS = ("actuator", "rates", "attitude")

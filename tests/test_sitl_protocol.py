@@ -414,14 +414,18 @@ def announced(gcs):
 def test_state_messages_report_the_measurement_in_ned_and_frd():
     import numpy as np
 
-    from sitl.sensors import Measurement, StateMessages
+    import dataclasses
+
+    from sitl.sensors import Sensors, StateMessages
     from slungload import frames
+    from slungload.io.schema import Noise, PayloadSensor
 
     state = (1.5, 0.4, 2.0, -0.3, 0.1, -0.2, 0.05, 0.3)  # paper frame: 2 m up, sinking, nose down, payload behind
-    msgs = StateMessages(g=9.81)
-    msgs.fill(Measurement(1_000_000, 1_234_567, 1_100_000, *state, xdd=9.81 * math.tan(0.1), zdd=0.0, tension=4.2))
-    lp, att, attq, imu, pv = (msgs.by_stream[k] for k in ("local_position_ned", "attitude", "attitude_quaternion",
-                                                           "highres_imu", "payload"))
+    msgs = StateMessages()
+    meas = Sensors(Noise(), PayloadSensor(), 500.0, 9.81).sample(0, np.array(state), 9.81 * math.tan(0.1), 0.0, 4.2)
+    msgs.fill(dataclasses.replace(meas, t_pos_us=1_000_000, t_att_us=1_234_567, t_pay_us=1_100_000))
+    lp, att, attq, imu, pv = (msgs.by_stream[k][0] for k in ("local_position_ned", "attitude", "attitude_quaternion",
+                                                              "highres_imu", "payload"))
     # Each message carries its source's sample time.
     assert (lp.time_boot_ms, att.time_boot_ms, attq.time_boot_ms, imu.time_usec, pv.time_usec) == \
         (1000, 1234, 1234, 1_234_567, 1_100_000)
@@ -438,23 +442,25 @@ def test_state_messages_report_the_measurement_in_ned_and_frd():
 def test_sensors_add_seeded_noise_and_delay_whole_periods():
     import numpy as np
 
-    from slungload.io.schema import Noise
+    from slungload.io.schema import Noise, PayloadSensor
     from sitl.sensors import Sensors
 
-    def run(noise, n=6):
-        s = Sensors(noise, rate_hz=500.0)
+    def run(noise, n=6, payload=PayloadSensor()):
+        s = Sensors(noise, payload, rate_hz=500.0, g=9.81)
         return [s.sample(k * 2000, np.full(8, float(k)), 10.0 * k, 0.0, 1.0) for k in range(n)]
 
     clean = run(Noise())
-    assert [m.t_att_us for m in clean] == [k * 2000 for k in range(6)] and clean[3].state() == (3.0,) * 8
+    assert [m.t_att_us for m in clean] == [k * 2000 for k in range(6)]
+    assert (clean[3].pos, clean[3].vel) == ((3.0, 0.0, -3.0), (3.0, 0.0, -3.0))  # NED: z down = -z
     assert [m.t_pos_us for m in clean] == [m.t_pay_us for m in clean] == [m.t_att_us for m in clean]
     # Each source its own latency, in whole periods at 500 Hz; the first samples repeat the oldest one.
-    late = run(Noise(position_delay_s=0.004, attitude_delay_s=0.002, payload_delay_s=0.006))
+    late = run(Noise(position_delay_s=0.004, attitude_delay_s=0.002), payload=PayloadSensor(delay_s=0.006))
     assert [m.t_pos_us for m in late] == [0, 0, 0, 2000, 4000, 6000]
     assert [m.t_att_us for m in late] == [0, 0, 2000, 4000, 6000, 8000]
     assert [m.t_pay_us for m in late] == [0, 0, 0, 0, 2000, 4000]
-    assert (late[5].x, late[5].zd) == (3.0, 3.0) and (late[5].theta, late[5].thetad, late[5].xdd) == (4.0, 4.0, 40.0)
-    assert (late[5].alpha, late[5].alphad) == (2.0, 2.0)
+    # NED: x north = 3, vz down = -zd; pitch = -theta; the payload angle = -alpha.
+    assert (late[5].pos[0], late[5].vel[2]) == (3.0, -3.0) and (late[5].euler[1], late[5].rates[1]) == (-4.0, -4.0)
+    assert late[5].payload[:2] == (-2.0, -2.0)
     noisy, again = run(Noise(seed=3, position=0.1)), run(Noise(seed=3, position=0.1))
-    assert [m.x for m in noisy] == [m.x for m in again] != [m.x for m in clean]  # seeded
-    assert [(m.xd, m.theta, m.xdd) for m in noisy] == [(m.xd, m.theta, m.xdd) for m in clean]  # position only
+    assert [m.pos for m in noisy] == [m.pos for m in again] != [m.pos for m in clean]  # seeded
+    assert [(m.vel, m.euler, m.accel) for m in noisy] == [(m.vel, m.euler, m.accel) for m in clean]  # position only

@@ -753,24 +753,71 @@ class Battery(Table):
         return self
 
 
+Vector3 = list[Annotated[float, Field(ge=-100.0, le=100.0)]]
+# [sitl.noise] keys that moved to [sitl.payload_sensor] (the payload sensor is one device with one section).
+_MOVED_TO_PAYLOAD_SENSOR = {"payload_angle": "noise_angle", "payload_rate": "noise_rate",
+                            "payload_delay_s": "delay_s"}
+
+
 class Noise(Table):
-    """[sitl.noise]: standard deviations of white noise added to what is sent, and each source's latency."""
+    """[sitl.noise]: standard deviations of white noise added to what is sent, each source's latency, and the IMU's
+    bias (HIGHRES_IMU only: the estimator's ATTITUDE rates are bias-free)."""
 
     seed: int = num(0, doc="random seed", ge=0)
     position: float = num(0.0, "m", "position noise", ge=0, le=100.0)
     velocity: float = num(0.0, "m/s", "velocity noise", ge=0, le=100.0)
-    attitude: float = num(0.0, "rad", "attitude noise", ge=0, le=100.0)
+    attitude: float = num(0.0, "rad", "attitude noise (3D: a small rotation about each body axis)", ge=0, le=100.0)
     rate: float = num(0.0, "rad/s", "rate noise", ge=0, le=100.0)
-    accel: float = num(0.0, "m/s^2", "acceleration noise", ge=0, le=100.0)
-    payload_angle: float = num(0.0, "rad", "cable angle noise", ge=0, le=100.0)
-    payload_rate: float = num(0.0, "rad/s", "cable rate noise", ge=0, le=100.0)
+    accel: float = num(0.0, "m/s^2", "acceleration noise (3D: per body axis)", ge=0, le=100.0)
+    accel_bias: Vector3 = num([0.0, 0.0, 0.0], "m/s^2", "the accelerometer's constant bias, FRD (HIGHRES_IMU x/y/zacc)",
+                              min_length=3, max_length=3)
+    accel_bias_walk: float = num(0.0, "m/s^2/sqrt(s)", "random walk of the accelerometer bias per axis (seeded): "
+                                 "each period adds walk * sqrt(period) * N(0, 1)", ge=0, le=10.0)
+    gyro_bias: Vector3 = num([0.0, 0.0, 0.0], "rad/s", "the gyro's constant bias, FRD (HIGHRES_IMU x/y/zgyro)",
+                             min_length=3, max_length=3)
+    gyro_bias_walk: float = num(0.0, "rad/s/sqrt(s)", "random walk of the gyro bias per axis (seeded)", ge=0,
+                                le=10.0)
     position_delay_s: float = num(0.0, "s", "estimator latency of position and velocity (LOCAL_POSITION_NED, the "
                                   "barometer of HIGHRES_IMU); its time field is the sample time", ge=0, le=1.0)
     attitude_delay_s: float = num(0.0, "s", "estimator latency of attitude, rate and acceleration (ATTITUDE, "
                                   "ATTITUDE_QUATERNION, HIGHRES_IMU); time fields are the sample time", ge=0,
                                   le=1.0)
-    payload_delay_s: float = num(0.0, "s", "latency of the cable angle and rate (DEBUG_VECT PAYLOAD); its time "
-                                 "field is the sample time", ge=0, le=1.0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved(cls, data):
+        for old, new in _MOVED_TO_PAYLOAD_SENSOR.items():
+            if isinstance(data, dict) and old in data:
+                raise FieldError(old, f"moved: use sitl.payload_sensor.{new}")
+        return data
+
+
+class PayloadSensor(Table):
+    """[sitl.payload_sensor]: the cable-angle sensor behind DEBUG_VECT "PAYLOAD" (slungload.contract; planar: the
+    angle and its rate, 3D: PAYLOAD and PAYLOAD_R, two angles and their rates).  No real autopilot has one."""
+
+    enabled: bool = num(True, doc="false: no DEBUG_VECT at all, and a request for it refused as the autopilot "
+                        "refuses a message it does not have")
+    rate_hz: float = num(0.0, "Hz", "the sensor's sample rate (the stream repeats the last sample between); 0 = a "
+                         "sample every period", ge=0, le=10000.0)
+    noise_angle: float = num(0.0, "rad", "cable angle noise (1 sigma)", ge=0, le=100.0)
+    noise_rate: float = num(0.0, "rad/s", "cable angle rate noise (1 sigma)", ge=0, le=100.0)
+    delay_s: float = num(0.0, "s", "latency of the sample (whole periods); its time_usec is the sample time", ge=0,
+                         le=1.0)
+
+
+class PayloadPosition(Table):
+    """[sitl.payload_position]: the payload's position as a second MAVLink system, as ArduPilot's SITL slung
+    payload (SIM_SlungPayload.cpp) reports it: HEARTBEAT at 1 Hz, GLOBAL_POSITION_INT and a zero ATTITUDE at
+    its rate, from component MAV_COMP_ID_USER11."""
+
+    enabled: bool = num(False, doc="send the payload's position")
+    rate_hz: float = num(5.0, "Hz", "GLOBAL_POSITION_INT rate (ArduPilot: a 200 ms reporting period)", gt=0,
+                         le=1000.0)
+    system_id: int = num(2, doc="its MAVLink system id (ArduPilot SIM_SLUP_SYSID, default 2)", ge=1, le=255)
+    noise: float = num(0.0, "m", "position noise per axis (1 sigma)", ge=0, le=100.0)
+    delay_s: float = num(0.0, "s", "latency of the position (whole periods); time_boot_ms is the sample time", ge=0,
+                         le=1.0)
 
 
 class CrashLimits(Table):
@@ -809,6 +856,9 @@ class SitlSettings(Table):
     motors: Motors = num(default_factory=Motors, doc="motor lag and thrust curve")
     hold: HoldSettings = num(default_factory=HoldSettings, doc="position hold, takeoff, landing")
     noise: Noise = num(default_factory=Noise, doc="sensor noise")
+    payload_sensor: PayloadSensor = num(default_factory=PayloadSensor, doc="the cable-angle sensor (DEBUG_VECT)")
+    payload_position: PayloadPosition = num(default_factory=PayloadPosition, doc="the payload's position as a "
+                                            "second system")
     home: Home = num(default_factory=Home, doc="the geodetic origin (GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION)")
     battery: Battery = num(default_factory=Battery, doc="the battery (BATTERY_STATUS, SYS_STATUS)")
     limits: CrashLimits = num(default_factory=CrashLimits, doc="crash limits")
