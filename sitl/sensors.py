@@ -1,8 +1,8 @@
 """The SITL's sensor model: from the vehicle's true state to what each MAVLink message reports.  No I/O.
 
 `Sensors` samples the true state after each step into a `Measurement` in
-NED/FRD: the paper-frame state of a planar world (`sample`, today's
-arithmetic: its messages are the same to the bit) or the 3D state
+NED/FRD: the paper-frame state of a planar world (`sample`, the
+planar SITL's arithmetic: its messages are the same floats as before the 3D world) or the 3D state
 (`sample3d`), with white noise from ``[sitl.noise]``, the IMU's bias (a
 constant plus a seeded random walk), the payload sensor's own sample rate
 (``[sitl.payload_sensor]``) and each source's latency (position, attitude,
@@ -37,7 +37,7 @@ import numpy as np
 from slungload import frames
 from slungload.contract import PAYLOAD_NAME, PAYLOAD_RATE_NAME
 from slungload.io.dialect import mavlink
-from pymavlink.quaternion import QuaternionBase  # noqa: E402 - after the dialect, which sets MAVLINK20
+from pymavlink.quaternion import QuaternionBase  # after the dialect, which sets MAVLINK20 for pymavlink
 
 MAG_NED = (0.21, 0.0, 0.42)  # [gauss] a constant field, rotated into the body for HIGHRES_IMU
 SEA_LEVEL_HPA = 1013.25
@@ -96,8 +96,8 @@ class Sensors:
     """Noise, the IMU's bias and per-source latency between the true state and the measurement; `noise`
     ([sitl.noise]) and `payload` ([sitl.payload_sensor]) are read at every sample (PARAM_SET).
 
-    `sample` reads a paper-frame state (the planar world: today's arithmetic, so the messages are the same to
-    the bit), `sample3d` the 3D state; both then add the bias, hold the payload sensor's sample between its
+    `sample` reads a paper-frame state (the planar world, with the planar SITL's arithmetic: the messages are
+    the same floats as before the 3D world), `sample3d` the 3D state; both then add the bias, hold the payload sensor's sample between its
     own sample times and apply the latencies.
     """
 
@@ -282,7 +282,6 @@ class PayloadSystem:
         self.l = l
         self.seed = seed
         self.mav = mavlink.MAVLink(None, srcSystem=settings.system_id, srcComponent=mavlink.MAV_COMP_ID_USER11)
-        self.mav.seq = 0
         self._history: deque = deque()
         self.restart()
 
