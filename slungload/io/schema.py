@@ -469,12 +469,55 @@ class Estimator(Table):
     """[estimator]: where the companion's cable angle comes from (docs/mavlink.md, "State")."""
 
     swing: Literal["sensor", "imu"] = num("sensor", doc="sensor: the PAYLOAD DEBUG_VECT of a cable sensor | imu: "
-                                          "estimated from HIGHRES_IMU's specific force (companion/estimation/swing.py)")
+                                          "estimated from HIGHRES_IMU's specific force (companion/estimation/swing.py; "
+                                          "with world.model = \"3d\" companion/estimation/swing3d.py, which also "
+                                          "fuses the payload sensor and the payload's position when they come; "
+                                          "docs/estimation.md)")
     accel_noise: float = num(0.02, "m/s^2", "the accelerometer's 1-sigma noise", gt=0, le=10.0)
     process_noise: float = num(0.1, "rad/s^2/sqrt(Hz)", "unmodelled angular acceleration of the cable (a force "
                                "on the payload)", gt=0, le=100.0)
     bias_noise: float = num(0.05, "m/s^2/sqrt(s)", "how fast a force on the body (over M) may change", gt=0,
                             le=100.0)
+    # The 3D estimator's (companion/estimation/swing3d.py); the planar one reads none of these.
+    force_gate: float = num(4.0, "sigma", "3d: a reading across the thrust axis this far from its prediction is a "
+                            "new force on the body (a gust): its uncertainty grows by the excess; 0: off", ge=0,
+                            le=100.0)
+    use_thrust: bool = num(True, doc="3d: fuse the commanded thrust (the reading along the thrust axis), which "
+                           "finds the payload mass at once; without it the mass is learned only from the swing, "
+                           "slowly, or from the payload sensor or positions")
+    thrust_noise: float = num(0.05, "N", "3d: 1-sigma of the thrust produced about the one commanded", gt=0,
+                              le=100.0)
+    mass_noise: float = num(1e-3, "kg/sqrt(s)", "3d: how fast the payload mass may change (a random walk)", gt=0,
+                            le=10.0)
+    mass_sigma: float = num(0.05, "kg", "3d: 1-sigma of the configured payload mass (vehicle.m_c), the start", gt=0,
+                            le=100.0)
+    accel_bias_noise: float = num(1e-3, "m/s^2/sqrt(s)", "3d: how fast the accelerometer's bias may change", gt=0,
+                                  le=10.0)
+    accel_bias_sigma: float = num(0.1, "m/s^2", "3d: 1-sigma of the accelerometer's bias at the start", gt=0,
+                                  le=10.0)
+    velocity_noise: float = num(0.05, "m/s", "3d: 1-sigma of the autopilot's velocity (LOCAL_POSITION_NED), which "
+                                "finds the accelerometer's bias", gt=0, le=10.0)
+    fuse_sensor: bool = num(True, doc="3d: fuse the payload sensor's DEBUG_VECT PAYLOAD (and PAYLOAD_R) when it "
+                            "streams")
+    sensor_noise: float = num(0.002, "rad", "3d: 1-sigma of the payload sensor's angles", gt=0, le=1.0)
+    sensor_rate_noise: float = num(0.02, "rad/s", "3d: 1-sigma of the payload sensor's rates", gt=0, le=10.0)
+    sensor_delay_s: float = num(0.0, "s", "3d: the payload sensor's latency that its time_usec does not show",
+                                ge=0, le=1.0)
+    fuse_position: bool = num(True, doc="3d: fuse the payload's position reports (the second system) when they "
+                              "come")
+    position_noise: float = num(0.01, "m", "3d: 1-sigma of the payload's position relative to the vehicle", gt=0,
+                                le=10.0)
+    position_delay_s: float = num(0.0, "s", "3d: the payload position reports' latency that their time stamp does "
+                                  "not show", ge=0, le=1.0)
+    history_s: float = num(0.5, "s", "3d: how late a measurement may be and still be fused (the estimator replays "
+                           "the IMU steps since)", gt=0, le=5.0)
+
+    @model_validator(mode="after")
+    def _history_covers_the_delays(self):
+        for key in ("sensor_delay_s", "position_delay_s"):
+            if getattr(self, key) >= self.history_s:
+                raise FieldError(key, f"must be shorter than history_s ({self.history_s:g} s)")
+        return self
 
 
 class MavlinkSettings(Table):
