@@ -17,8 +17,8 @@ forward axis, b3 its thrust axis, c the unit cable vector (vehicle to payload) a
 
 The thrust need not be known. `SwingEstimator` is an extended Kalman filter on (alpha, alphad, b): the
 pendulum propagated with the measured specific force, the cross-axis reading as the measurement, b a random
-walk; the pitch theta from the attitude; one update per IMU sample. Without b a steady force on the body
-would read as cable pull (hovering against a force tilts the vehicle, its accelerometer then reads
+walk; the pitch theta from the attitude; one update per IMU sample, into arrays made once. Without b a
+steady force on the body would read as cable pull (hovering against a force tilts the vehicle, its accelerometer then reads
 -g sin(theta) across the thrust axis while the payload hangs still). Linearized at hover an accelerometer
 noise of s m/s^2 is an angle noise of ``M s / (m_c g)`` per sample, which the pendulum model filters. What
 spoils it (de Angelis and Giulietti, Drones 2023, 7(11), 654): a force on the payload (its drag in wind),
@@ -63,6 +63,12 @@ class SwingEstimator:
         self.t = None
         self.x = np.zeros(3)
         self.P = np.zeros((3, 3))
+        # Scratch, so that an update allocates no array: the transition, the noise, the products, the Jacobian.
+        self._F = np.eye(3)
+        self._Q = np.zeros((3, 3))
+        self._FP = np.zeros((3, 3))
+        self._KPH = np.zeros((3, 3))
+        self._H, self._PH, self._K, self._xe = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
 
     def acceleration(self, alpha: float, theta: float, f_b1: float, f_b3: float) -> float:
         d = theta - alpha
@@ -96,27 +102,33 @@ class SwingEstimator:
         accm = self.acceleration(am, theta, f_b1, f_b3)
         x[0], x[1] = a + dt * adm, ad + dt * accm
         da = -(f_b3 * math.cos(theta - am) - f_b1 * math.sin(theta - am)) / self.l  # d alphadd / d alpha
-        F = np.array([[1.0 + 0.5 * dt * dt * da, dt, 0.0], [dt * da, 1.0 + 0.5 * dt * dt * da, 0.0],
-                      [0.0, 0.0, 1.0]])
-        G = np.array([0.5 * dt * dt, dt])
+        F, Q = self._F, self._Q
+        F[0, 0] = F[1, 1] = 1.0 + 0.5 * dt * dt * da
+        F[0, 1], F[1, 0] = dt, dt * da
         # Unmodelled angular acceleration (white, density q) and the accelerometer's noise, which drives the
-        # pendulum too (held over the sample, through 1 / l).
-        Q = np.zeros((3, 3))
-        Q[:2, :2] = np.outer(G, G) * (self.q / dt + (self.sf / self.l) ** 2)
+        # pendulum too (held over the sample, through 1 / l): G G^T times that, G = (dt^2 / 2, dt).
+        g0, g1 = 0.5 * dt * dt, dt
+        w = self.q / dt + (self.sf / self.l) ** 2
+        Q[0, 0], Q[0, 1], Q[1, 0], Q[1, 1] = g0 * g0 * w, g0 * g1 * w, g1 * g0 * w, g1 * g1 * w
         Q[2, 2] = self.qb * dt
-        P[:] = F @ P @ F.T + Q
+        np.matmul(F, P, out=self._FP)
+        np.matmul(self._FP, F.T, out=P)
+        P += Q
         # Update on the cross-axis reading.
         h0 = self.measurement(x, theta, f_b3)
-        H = np.empty(3)
+        H, xe, PH, K = self._H, self._xe, self._PH, self._K
         for i, e in enumerate((1e-7, 1e-6, 1e-6)):
-            xe = x.copy()
+            xe[:] = x
             xe[i] += e
             H[i] = (self.measurement(xe, theta, f_b3) - h0) / e
-        PH = P @ H
+        np.matmul(P, H, out=PH)
         S = H @ PH + self.sf * self.sf
-        K = PH / S
-        x += K * (f_b1 - h0)
-        P[:] = P - np.outer(K, PH)
+        np.divide(PH, S, out=K)
+        innovation = f_b1 - h0
+        x[0] += K[0] * innovation
+        x[1] += K[1] * innovation
+        x[2] += K[2] * innovation
+        P -= np.outer(K, PH, out=self._KPH)
         return self.estimate()
 
     def estimate(self) -> SwingEstimate:
