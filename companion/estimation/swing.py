@@ -20,10 +20,10 @@ pendulum propagated with the measured specific force, the cross-axis reading as 
 walk; the pitch theta from the attitude; one update per IMU sample, into arrays made once. Without b a
 steady force on the body would read as cable pull (hovering against a force tilts the vehicle, its
 accelerometer then reads -g sin(theta) across the thrust axis while the payload hangs still). Linearized at
-hover an accelerometer noise of s m/s^2 is an angle noise of ``M s / (m_c g)`` per sample, which the pendulum model filters. What
-spoils it (de Angelis and Giulietti, Drones 2023, 7(11), 654): a force on the payload (its drag in wind),
-which the model does not know; `process_noise` is what the filter allows for it. Pure math: the companion
-feeds it HIGHRES_IMU (companion/mavlink/state.py).
+hover an accelerometer noise of s m/s^2 is an angle noise of ``M s / (m_c g)`` per sample, which the
+pendulum model filters. What spoils it (de Angelis and Giulietti, Drones 2023, 7(11), 654): a force on the
+payload (its drag in wind), which the model does not know; `process_noise` is what the filter allows for it.
+Pure math: the companion feeds it HIGHRES_IMU (companion/mavlink/state.py).
 """
 
 from __future__ import annotations
