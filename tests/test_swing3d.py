@@ -35,9 +35,10 @@ def random_hanging_state(rng):
     return s
 
 
-def state_of(s, f_ext=(0.0, 0.0), m_c=P3.m_c):
-    """The filter's state of a plant state (no accelerometer bias)."""
+def state_of(s, f_ext=(0.0, 0.0), m_c=P3.m_c, f_L=(0.0, 0.0)):
+    """The filter's state of a plant state (no accelerometer bias), forces on the body and payload."""
     x = np.zeros(s3.N_X)
+    x[s3.X_LN], x[s3.X_LE] = f_L[0] / m_c, f_L[1] / m_c
     x[s3.X_CN], x[s3.X_CE], x[s3.X_CDN], x[s3.X_CDE] = s[13], s[14], s[16], s[17]
     x[s3.X_MC], x[s3.X_BN], x[s3.X_BE] = m_c, f_ext[0] / P3.M, f_ext[1] / P3.M
     x[s3.X_VN:s3.X_VD + 1] = s[3:6]
@@ -49,23 +50,25 @@ def test_the_equations_are_the_3d_plants():
     d, f, h = np.zeros(plant3d.N_STATE), np.zeros(3), np.zeros(3)
     for _ in range(300):
         s = random_hanging_state(rng)
-        fn, fe = rng.uniform(-1.0, 1.0, 2)
-        u = plant3d.inputs(rng.uniform(3.0, 15.0), rng.uniform(-0.2, 0.2, 3), (fn, fe, 0.0))
+        fn, fe, ln, le = rng.uniform(-1.0, 1.0, 4)
+        f_L = (ln, le) if rng.uniform() < 0.5 else (0.0, 0.0)
+        u = plant3d.inputs(rng.uniform(3.0, 15.0), rng.uniform(-0.2, 0.2, 3), (fn, fe, 0.0), (*f_L, 0.0))
         plant3d.derivatives(s, u, P3A, d)
         plant3d.specific_force(s, u, P3A, f)
         R = frames.dcm_from_quaternion(s[6:10])
-        # The pendulum under the measured specific force, whatever pushes the vehicle.
-        acc = s3.cable_acceleration(s[13], s[14], s[16], s[17], *(R @ f), P3.l)
+        # The pendulum under the measured specific force, whatever pushes the vehicle, less the force on the
+        # payload over m_c.
+        acc = s3.cable_acceleration(s[13], s[14], s[16], s[17], *(R @ f - np.array([*f_L, 0.0]) / P3.m_c), P3.l)
         assert acc == pytest.approx(d[16:18], abs=1e-11)
         # What the accelerometer reads: across the thrust axis with the measured f_z in the tension, and all three
         # from the thrust.
-        x = state_of(s, (fn, fe))
+        x = state_of(s, (fn, fe), f_L=f_L)
         s3.imu_measurement(x, R, f[2], math.nan, P3.M, P3.l, h)
         assert h == pytest.approx(f, abs=1e-11)
         s3.imu_measurement(x, R, math.nan, u[plant3d.U_THRUST], P3.M, P3.l, h)
         assert h == pytest.approx(f, abs=1e-11)
         # The accelerometer's bias adds to the reading.
-        x[s3.X_AX:] = BIAS
+        x[s3.X_AX:s3.X_AZ + 1] = BIAS
         s3.imu_measurement(x, R, f[2] + BIAS[2], math.nan, P3.M, P3.l, h)
         assert h[:2] == pytest.approx(f[:2] + BIAS[:2], abs=1e-11)
 
@@ -104,7 +107,7 @@ def attitude(theta_n, theta_e, yaw):
 
 
 def fly(T=12.0, force=(0.0, 0.0), force_walk=0.0, step_at=math.inf, thrust=True, m_c=P3.m_c, sensor=False,
-        positions=False, seed=0, **noises):
+        positions=False, wind=(0.0, 0.0, 0.0), cd_L=0.0, seed=0, **noises):
     """A 3D closed loop with an ideal attitude (set before every plant step): tilts that swing the payload in both
     axes over a slow position hold, a turning heading, altitude held by the thrust. The estimator gets a 250 Hz IMU
     (0.02 m/s^2 of noise and `BIAS`, 1 mrad of attitude noise), the velocity at 50 Hz (20 ms late, 0.02 m/s), the
@@ -119,7 +122,8 @@ def fly(T=12.0, force=(0.0, 0.0), force_walk=0.0, step_at=math.inf, thrust=True,
     mp = PA.copy()
     mp[1] = m_c  # the payload mass the companion believes at the start
     est = s3.Swing3DEstimator(mp, **{**NOISES, **noises}, position_delay_s=0.05)
-    plant = plant3d.Plant3D(P3, 1000.0, plant3d.hanging_at_rest(p_d=-2.0))
+    world = PhysicalParams3D.from_planar(TABLE_I, cd_L=cd_L)
+    plant = plant3d.Plant3D(world, 1000.0, plant3d.hanging_at_rest(p_d=-2.0))
     f, walk, late, rows = np.zeros(3), np.zeros(2), [], []
     for k in range(int(T * 1000)):
         t, s = k * 1e-3, plant.state
@@ -131,9 +135,9 @@ def fly(T=12.0, force=(0.0, 0.0), force_walk=0.0, step_at=math.inf, thrust=True,
         walk += rng.normal(0.0, force_walk * math.sqrt(1e-3), 2)
         on = t >= step_at
         fb = (on * force[0] + walk[0], on * force[1] + walk[1])
-        u = plant3d.inputs(u1, f_ext=(*fb, 0.0))
+        u = plant3d.inputs(u1, f_ext=(*fb, 0.0), wind=wind)
         if k % 4 == 0:
-            plant3d.specific_force(s, u, P3A, f)
+            plant3d.specific_force(s, u, plant._p, f)
             qm = (Rotation.from_quat(q, scalar_first=True)
                   * Rotation.from_rotvec(rng.normal(0.0, 1e-3, 3))).as_quat(scalar_first=True)
             o = est.update(t, qm, f + BIAS + rng.normal(0.0, 0.02, 3), u1 if thrust else math.nan)
@@ -237,6 +241,26 @@ def test_the_payload_sensor_brings_the_error_below_its_noise():
     assert rms(e_n) < 0.5 * rms(errors(imu, after=1.0)[0])
     assert time_within(fused, 0.1) < 0.5
     assert np.mean(r[:, 5]) < 1e-3  # it knows
+
+
+def test_a_payload_in_the_wind_is_seen_only_by_the_sensor_or_the_positions():
+    # 2 m/s North, 1 m/s East on a payload with 0.02 kg/m of drag: it trails by the drag angle D / (m_c g).
+    wind, cd_L = (2.0, 1.0, 0.0), 0.02
+    drag_angle = cd_L * math.hypot(2.0, 1.0) * np.array([2.0, 1.0]) / (P3.m_c * P3.g)  # 46, 23 mrad
+    # The IMU alone reads it as a force on the body with the payload below the vehicle: off by the drag angle.
+    _, rows = fly(wind=wind, cd_L=cd_L)
+    e_n, e_e, _ = errors(rows, after=4.0)
+    assert np.mean(e_n) == pytest.approx(-drag_angle[0], rel=0.2)
+    assert np.mean(e_e) == pytest.approx(-drag_angle[1], rel=0.2)
+    # The sensor, with a state for the force on the payload, finds the drag and the angles.
+    est, rows = fly(wind=wind, cd_L=cd_L, sensor=True, payload_force_noise=0.02)
+    e_n, e_e, _ = errors(rows, after=4.0)
+    assert rms(e_n) < 1.5e-3 and rms(e_e) < 1.5e-3
+    assert est.out[s3.E_PFORCE_N] > 0.07 and est.out[s3.E_PFORCE_E] > 0.03  # downwind
+    # So do the 10 Hz positions, less sharply.
+    _, rows = fly(wind=wind, cd_L=cd_L, positions=True, payload_force_noise=0.02)
+    e_n, e_e, _ = errors(rows, after=4.0)
+    assert rms(e_n) < 4e-3 and rms(e_e) < 4e-3
 
 
 def test_a_measurement_older_than_the_history_is_dropped():

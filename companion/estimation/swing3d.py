@@ -10,10 +10,11 @@ the cable (`slungload.plant3d`, (3D-3)):
     T   = m_c (l abs(cd)^2 - f . c)                              the tension
     M f = -u1 R e3 + M b + T c                                   the vehicle, b a force on the body over M
 
-`Swing3DEstimator` is an extended Kalman filter on 13 states (layout `X_*`): the cable vector's North and East
+`Swing3DEstimator` is an extended Kalman filter on 15 states (layout `X_*`): the cable vector's North and East
 components and their rates (c_d = +sqrt(1 - c_n^2 - c_e^2): the payload below the vehicle, singular only with
 a horizontal cable), the payload mass m_c (a random walk), the body force b over M (North and East, random
-walks), the vehicle's velocity (NED) and the accelerometer's bias (FRD, random walks). Each IMU sample
+walks), the vehicle's velocity (NED), the accelerometer's bias (FRD, random walks) and a force on the payload
+over m_c (North and East, a random walk, off by default: only the payload sensor or positions see it). Each IMU sample
 propagates the pendulum and the velocity with the measured specific force (midpoint rule) and updates on the
 reading across the thrust axis (and along it when the commanded thrust is known: that is what makes m_c
 observable). The vehicle's velocity (the autopilot's), the payload sensor's two angles (asin(c_n),
@@ -36,22 +37,22 @@ from slungload.jit import njit
 from slungload.params import P_G, P_L, P_M, P_MC
 
 # State layout.
-N_X = 13
-X_CN, X_CE, X_CDN, X_CDE, X_MC, X_BN, X_BE, X_VN, X_VE, X_VD, X_AX, X_AY, X_AZ = range(N_X)
+N_X = 15
+X_CN, X_CE, X_CDN, X_CDE, X_MC, X_BN, X_BE, X_VN, X_VE, X_VD, X_AX, X_AY, X_AZ, X_LN, X_LE = range(N_X)
 # A step's inputs: time [s], attitude (w, x, y, z, FRD -> NED), specific force FRD [m/s^2], thrust [N] or NaN,
 N_U = 10
 U_T, U_Q, U_F, U_THRUST, U_DT = 0, 1, 5, 8, 9  # U_DT: time since the previous step, 0 at a start
 # Late measurements attached to a step: each slot is (values..., time offset from the step [s], present flag).
 N_ZV, N_ZA, N_ZP = 5, 6, 5  # velocity (3), angles (2) and rates (2, NaN if absent), relative position (3)
 # Filter parameters (`_par`): the model, the noises (1-sigma; densities per sqrt(s)) and the initial sigmas.
-N_PAR = 17
+N_PAR = 18
 (Q_M, Q_MC, Q_L, Q_G, Q_SF, Q_Q, Q_QM, Q_QB, Q_QA, Q_SV, Q_SANG, Q_SRATE, Q_SP, Q_SU, Q_SMC0, Q_SA0,
- Q_GATE) = range(N_PAR)
+ Q_GATE, Q_QL) = range(N_PAR)
 # Outputs (`Swing3DEstimator.out`).
-N_E = 24
+N_E = 26
 (E_ALPHA_N, E_ALPHA_E, E_ALPHAD_N, E_ALPHAD_E, E_ALPHA_PN, E_ALPHA_PE, E_ALPHAD_PN, E_ALPHAD_PE, E_MC, E_FORCE_N,
  E_FORCE_E, E_SIG_ALPHA_N, E_SIG_ALPHA_E, E_SIG_ALPHAD_N, E_SIG_ALPHAD_E, E_SIG_ALPHA_PN, E_SIG_ALPHA_PE,
- E_SIG_MC, E_SIG_FORCE_N, E_SIG_FORCE_E, E_BIAS_X, E_BIAS_Y, E_BIAS_Z, E_T) = range(N_E)
+ E_SIG_MC, E_SIG_FORCE_N, E_SIG_FORCE_E, E_BIAS_X, E_BIAS_Y, E_BIAS_Z, E_T, E_PFORCE_N, E_PFORCE_E) = range(N_E)
 # The cable is kept this far from horizontal (c_n^2 + c_e^2 <= C_MAX^2), where the coordinates are singular.
 C_MAX = 0.97
 
@@ -104,7 +105,7 @@ def imu_measurement(x, R, f_z, thrust, M, l, out):
     with the measured `f_z` in the tension; with a finite `thrust` [N] all three from the thrust instead.
 
     f_true = f - bias; along body axis i, M f_true_i = -u1 [i = z] + M b_i + T c_i with T = m_c s,
-    s = l abs(cd)^2 - f_true . c, solved for s.
+    s = l abs(cd)^2 - f_true . c + a_L . c (a_L the force on the payload over m_c), solved for s.
     """
     c_n, c_e, cd_n, cd_e = x[X_CN], x[X_CE], x[X_CDN], x[X_CDE]
     c_d = down(c_n, c_e)
@@ -118,11 +119,12 @@ def imu_measurement(x, R, f_z, thrust, M, l, out):
     b2 = R[0, 1] * x[X_BN] + R[1, 1] * x[X_BE]
     b3 = R[0, 2] * x[X_BN] + R[1, 2] * x[X_BE]
     k = x[X_MC] / M
+    pull = l * r2 + x[X_LN] * c_n + x[X_LE] * c_e  # the tension over m_c but for f: the swing and the payload force
     if math.isnan(thrust):
-        s = (l * r2 - (f_z - x[X_AZ]) * c3 - b1 * c1 - b2 * c2) / (1.0 + k * (c1 * c1 + c2 * c2))
+        s = (pull - (f_z - x[X_AZ]) * c3 - b1 * c1 - b2 * c2) / (1.0 + k * (c1 * c1 + c2 * c2))
         out[2] = f_z
     else:
-        s = (l * r2 - b1 * c1 - b2 * c2 - b3 * c3 + thrust * c3 / M) / (1.0 + k)
+        s = (pull - b1 * c1 - b2 * c2 - b3 * c3 + thrust * c3 / M) / (1.0 + k)
         out[2] = x[X_AZ] + b3 - thrust / M + k * s * c3
     out[0] = x[X_AX] + b1 + k * s * c1
     out[1] = x[X_AY] + b2 + k * s * c2
@@ -192,7 +194,9 @@ def _predict(u, par, x, P, R, F, FP):
     f_e = R[1, 0] * f1 + R[1, 1] * f2 + R[1, 2] * f3
     f_d = R[2, 0] * f1 + R[2, 1] * f2 + R[2, 2] * f3
     x0, x1, x2, x3 = x[X_CN], x[X_CE], x[X_CDN], x[X_CDE]
-    n0, n1, n2, n3 = _pendulum_step(x0, x1, x2, x3, f_n, f_e, f_d, l, dt)
+    # The pendulum feels the specific force less the payload's own (over m_c).
+    p_n, p_e = f_n - x[X_LN], f_e - x[X_LE]
+    n0, n1, n2, n3 = _pendulum_step(x0, x1, x2, x3, p_n, p_e, f_d, l, dt)
     for i in range(N_X):
         for j in range(N_X):
             F[i, j] = 0.0
@@ -203,15 +207,20 @@ def _predict(u, par, x, P, R, F, FP):
     for j in range(4):
         y0, y1, y2, y3 = _pendulum_step(x0 + (eps if j == 0 else 0.0), x1 + (eps if j == 1 else 0.0),
                                         x2 + (eps if j == 2 else 0.0), x3 + (eps if j == 3 else 0.0),
-                                        f_n, f_e, f_d, l, dt)
+                                        p_n, p_e, f_d, l, dt)
         F[0, j], F[1, j], F[2, j], F[3, j] = (y0 - n0) / eps, (y1 - n1) / eps, (y2 - n2) / eps, (y3 - n3) / eps
     for j in range(3):
-        y0, y1, y2, y3 = _pendulum_step(x0, x1, x2, x3, f_n - eps * R[0, j], f_e - eps * R[1, j],
+        y0, y1, y2, y3 = _pendulum_step(x0, x1, x2, x3, p_n - eps * R[0, j], p_e - eps * R[1, j],
                                         f_d - eps * R[2, j], l, dt)
         F[0, X_AX + j], F[1, X_AX + j] = (y0 - n0) / eps, (y1 - n1) / eps
         F[2, X_AX + j], F[3, X_AX + j] = (y2 - n2) / eps, (y3 - n3) / eps
         for i in range(3):
             F[X_VN + i, X_AX + j] = -dt * R[i, j]
+    for j in range(2):
+        y0, y1, y2, y3 = _pendulum_step(x0, x1, x2, x3, p_n - (eps if j == 0 else 0.0),
+                                        p_e - (eps if j == 1 else 0.0), f_d, l, dt)
+        F[0, X_LN + j], F[1, X_LN + j] = (y0 - n0) / eps, (y1 - n1) / eps
+        F[2, X_LN + j], F[3, X_LN + j] = (y2 - n2) / eps, (y3 - n3) / eps
     x[X_CN], x[X_CE], x[X_CDN], x[X_CDE] = n0, n1, n2, n3
     x[X_VN] += dt * f_n
     x[X_VE] += dt * f_e
@@ -251,6 +260,8 @@ def _predict(u, par, x, P, R, F, FP):
         P[X_BN + a, X_BN + a] += par[Q_QB] * par[Q_QB] * dt
     for a in range(3):
         P[X_AX + a, X_AX + a] += par[Q_QA] * par[Q_QA] * dt
+    for a in range(2):
+        P[X_LN + a, X_LN + a] += par[Q_QL] * par[Q_QL] * dt
 
 
 @njit(refcount=False)
@@ -442,6 +453,8 @@ def _outputs(x, P, par, t, out):
     for a in range(3):
         out[E_BIAS_X + a] = x[X_AX + a]
     out[E_T] = t
+    out[E_PFORCE_N] = x[X_MC] * x[X_LN]
+    out[E_PFORCE_E] = x[X_MC] * x[X_LE]
 
 
 @dataclass
@@ -470,6 +483,8 @@ class Swing3DEstimate:
     sigma_force_n: float
     sigma_force_e: float
     accel_bias: tuple  # the accelerometer's bias, FRD [m/s^2]
+    payload_force_n: float  # the force on the payload but gravity and the cable (its drag), NED [N]
+    payload_force_e: float
 
 
 class Swing3DEstimator:
@@ -488,7 +503,8 @@ class Swing3DEstimator:
     def __init__(self, model_p, *, accel_noise: float, process_noise: float, bias_noise: float,
                  mass_noise: float, mass_sigma: float, accel_bias_noise: float, accel_bias_sigma: float,
                  velocity_noise: float, sensor_noise: float, sensor_rate_noise: float, position_noise: float,
-                 thrust_noise: float, force_gate: float = 4.0, use_thrust: bool = True, fuse_sensor: bool = True,
+                 thrust_noise: float, payload_force_noise: float = 0.0, force_gate: float = 4.0,
+                 use_thrust: bool = True, fuse_sensor: bool = True,
                  fuse_position: bool = True, sensor_delay_s: float = 0.0,
                  position_delay_s: float = 0.0, history_s: float = 0.5, max_rate_hz: float = 1000.0,
                  max_dt: float = 0.1):
@@ -499,6 +515,7 @@ class Swing3DEstimator:
         p[Q_SV], p[Q_SANG], p[Q_SRATE], p[Q_SP], p[Q_SU] = (velocity_noise, sensor_noise, sensor_rate_noise,
                                                             position_noise, thrust_noise)
         p[Q_SMC0], p[Q_SA0], p[Q_GATE] = mass_sigma, accel_bias_sigma, force_gate
+        p[Q_QL] = payload_force_noise / p[Q_MC]  # the state is over m_c
         self._par = p
         self.sensor_delay_s, self.position_delay_s, self.max_dt = sensor_delay_s, position_delay_s, max_dt
         self.use_thrust, self.fuse_sensor, self.fuse_position = use_thrust, fuse_sensor, fuse_position
@@ -530,7 +547,8 @@ class Swing3DEstimator:
                    accel_bias_noise=est.accel_bias_noise, accel_bias_sigma=est.accel_bias_sigma,
                    velocity_noise=est.velocity_noise, sensor_noise=est.sensor_noise,
                    sensor_rate_noise=est.sensor_rate_noise, position_noise=est.position_noise,
-                   thrust_noise=est.thrust_noise, force_gate=est.force_gate, use_thrust=est.use_thrust,
+                   thrust_noise=est.thrust_noise, payload_force_noise=est.payload_force_noise,
+                   force_gate=est.force_gate, use_thrust=est.use_thrust,
                    fuse_sensor=est.fuse_sensor, fuse_position=est.fuse_position, sensor_delay_s=est.sensor_delay_s,
                    position_delay_s=est.position_delay_s, history_s=est.history_s)
 
@@ -600,5 +618,5 @@ class Swing3DEstimator:
 
     def estimate(self) -> Swing3DEstimate:
         o = self.out
-        return Swing3DEstimate(*(float(v) for v in (o[E_T], *o[:E_BIAS_X])), tuple(float(v) for v in
-                                                                                  o[E_BIAS_X:E_T]))
+        return Swing3DEstimate(*(float(v) for v in (o[E_T], *o[:E_BIAS_X])),
+                               tuple(float(v) for v in o[E_BIAS_X:E_T]), float(o[E_PFORCE_N]), float(o[E_PFORCE_E]))

@@ -479,6 +479,10 @@ class Estimator(Table):
     bias_noise: float = num(0.05, "m/s^2/sqrt(s)", "how fast a force on the body (over M) may change", gt=0,
                             le=100.0)
     # The 3D estimator's (companion/estimation/swing3d.py); the planar one reads none of these.
+    payload_force_noise: float = num(0.0, "N/sqrt(s)", "3d: how fast a force on the payload (its drag in wind) may "
+                                     "change, a random walk from 0; only the payload sensor or positions see it, "
+                                     "without them it only widens the angles' sigma; 0: no such state", ge=0,
+                                     le=100.0)
     force_gate: float = num(4.0, "sigma", "3d: a reading across the thrust axis this far from its prediction is a "
                             "new force on the body (a gust): its uncertainty grows by the excess; 0: off", ge=0,
                             le=100.0)
