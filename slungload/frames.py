@@ -36,6 +36,8 @@ import math
 
 import numpy as np
 
+from slungload.jit import njit
+
 
 def state_from_mavlink(x_n: float, vx_n: float, z_d: float, vz_d: float, pitch: float, pitch_rate: float,
                        payload_angle: float, payload_rate: float) -> np.ndarray:
@@ -217,3 +219,183 @@ def inputs3d_from_planar(u1: float, tau: float, fx: float = 0.0, fz: float = 0.0
     The planar torque and its disturbance act together about body y: tau_y = -(tau + tq).
     """
     return float(u1), (0.0, -(tau + tq), 0.0), (fx, 0.0, -fz)
+
+
+# ------------------------------------------------------------------------------ 3D: tilts, attitude, channels
+#
+# The thrust direction t = R(q) (0, 0, -1) (NED) is described per horizontal axis by its tilts
+#
+#     theta_n = atan2(t_n, -t_d)   (toward North: the planar theta)
+#     theta_e = atan2(t_e, -t_d)   (toward East: +roll at yaw 0)
+#
+# so t is along (tan theta_n, tan theta_e, -1): the horizontal thrust on each axis is the vertical thrust times
+# the tangent of that axis' tilt, the planar law's structure on each axis.  The attitude of a thrust direction
+# and a heading is the ZYX one (yaw, then pitch, then roll; PX4's and ArduPilot's setpoint convention): the
+# Euler yaw is the heading of the body x axis' horizontal projection.  With w = Rz(-yaw) (-t) scaled to
+# w_d = 1, i.e. w = (-u, -v, 1) with
+#
+#     u = cos(yaw) tan theta_n + sin(yaw) tan theta_e      v = cos(yaw) tan theta_e - sin(yaw) tan theta_n
+#
+# the body z axis Ry(pitch) Rx(roll) e3 = (cos roll sin pitch, -sin roll, cos roll cos pitch) gives
+#
+#     pitch = -atan(u)      roll = atan(v / sqrt(1 + u^2))
+#
+# and in the plane (theta_e = 0, yaw = 0) pitch = -theta_n, roll = 0.  The body rates follow from the Euler
+# rates (ZYX kinematics) with roll' and pitch' by the chain rule through u, v (`body_rates_from_tilt`).
+# The scalar functions are numba-compiled for the controller kernels.
+
+@njit
+def euler_from_tilt(theta_n, theta_e, yaw):
+    """(roll, pitch) [rad] of the ZYX attitude whose thrust tilts are (theta_n, theta_e) at Euler yaw `yaw`."""
+    a = math.tan(theta_n)
+    b = math.tan(theta_e)
+    cy = math.cos(yaw)
+    sy = math.sin(yaw)
+    u = cy * a + sy * b
+    v = cy * b - sy * a
+    return math.atan(v / math.sqrt(1.0 + u * u)), -math.atan(u)
+
+
+@njit
+def quaternion_from_euler(roll, pitch, yaw):
+    """(w, x, y, z) of the ZYX Euler angles (body FRD to NED: R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+@njit
+def euler_from_quaternion(qw, qx, qy, qz):
+    """(roll, pitch, yaw) [rad], ZYX, of a (w, x, y, z) body-to-NED quaternion (normalized first)."""
+    n2 = qw * qw + qx * qx + qy * qy + qz * qz
+    roll = math.atan2(2.0 * (qw * qx + qy * qz), n2 - 2.0 * (qx * qx + qy * qy))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (qw * qy - qz * qx) / n2)))
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), n2 - 2.0 * (qy * qy + qz * qz))
+    return roll, pitch, yaw
+
+
+@njit
+def attitude_from_tilt_q(theta_n, theta_e, yaw):
+    """(w, x, y, z) of the attitude with thrust tilts (theta_n, theta_e) and heading `yaw` (see above)."""
+    roll, pitch = euler_from_tilt(theta_n, theta_e, yaw)
+    return quaternion_from_euler(roll, pitch, yaw)
+
+
+def attitude_from_tilt(theta_n: float, theta_e: float, yaw: float) -> np.ndarray:
+    """The body-to-NED quaternion (w, x, y, z) whose body -z is along (tan theta_n, tan theta_e, -1), heading `yaw`."""
+    return np.array(attitude_from_tilt_q(float(theta_n), float(theta_e), float(yaw)))
+
+
+@njit
+def body_rates_from_tilt(theta_n, theta_e, yaw, thetad_n, thetad_e, yawd):
+    """FRD body rates (p, q, r) [rad/s] of `attitude_from_tilt` moving with the tilts' and yaw's rates.
+
+    Exact: u' and v' by the chain rule (tan' = 1 + tan^2), then pitch' = -u' / (1 + u^2), roll' of
+    atan(v / h) with h = sqrt(1 + u^2), then the ZYX kinematics
+    p = roll' - yaw' sin pitch, q = pitch' cos roll + yaw' sin roll cos pitch,
+    r = -pitch' sin roll + yaw' cos roll cos pitch.
+    """
+    a = math.tan(theta_n)
+    b = math.tan(theta_e)
+    ad = thetad_n * (1.0 + a * a)
+    bd = thetad_e * (1.0 + b * b)
+    cy = math.cos(yaw)
+    sy = math.sin(yaw)
+    u = cy * a + sy * b
+    v = cy * b - sy * a
+    ud = cy * ad + sy * bd + yawd * v
+    vd = cy * bd - sy * ad - yawd * u
+    h = math.sqrt(1.0 + u * u)
+    hd = u * ud / h
+    roll = math.atan(v / h)
+    pitch = -math.atan(u)
+    rolld = (vd * h - v * hd) / (h * h + v * v)
+    pitchd = -ud / (1.0 + u * u)
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    return (rolld - yawd * sp, pitchd * cr + yawd * sr * cp, -pitchd * sr + yawd * cr * cp)
+
+
+@njit
+def tilts_from_quaternion(qw, qx, qy, qz, wx, wy, wz):
+    """(theta_n, theta_e, thetad_n, thetad_e) of an attitude and its FRD body rates.
+
+    t = R (0, 0, -1) moves as t' = R (w x (0, 0, -1)) = R (-wy, wx, 0); each tilt is an atan2 of two of its
+    components, differentiated.
+    """
+    n2 = qw * qw + qx * qx + qy * qy + qz * qz
+    # Minus the third column of R, and R's first two columns (the body x and y axes in NED).
+    tn = -2.0 * (qx * qz + qw * qy) / n2
+    te = -2.0 * (qy * qz - qw * qx) / n2
+    td = -(qw * qw - qx * qx - qy * qy + qz * qz) / n2
+    xn = (n2 - 2.0 * (qy * qy + qz * qz)) / n2
+    xe = 2.0 * (qx * qy + qw * qz) / n2
+    xd = 2.0 * (qx * qz - qw * qy) / n2
+    yn = 2.0 * (qx * qy - qw * qz) / n2
+    ye = (n2 - 2.0 * (qx * qx + qz * qz)) / n2
+    yd = 2.0 * (qy * qz + qw * qx) / n2
+    dn = -wy * xn + wx * yn
+    de = -wy * xe + wx * ye
+    dd = -wy * xd + wx * yd
+    return (math.atan2(tn, -td), math.atan2(te, -td),
+            (-td * dn + tn * dd) / (tn * tn + td * td), (-td * de + te * dd) / (te * te + td * td))
+
+
+@njit
+def yaw_rate_from_body(roll, pitch, wy, wz):
+    """d/dt of the ZYX yaw [rad/s] from the FRD body rates: (q sin roll + r cos roll) / cos pitch."""
+    return (wy * math.sin(roll) + wz * math.cos(roll)) / math.cos(pitch)
+
+
+@njit
+def channels_into(s3, north, east):
+    """Write the North and East planar channels of the 3D state `s3` into `north`, `east` (8 each);
+    return (yaw, yawd).  Layout of a channel: [p, v, z, zd, theta, thetad, alpha, alphad] (`channels_from_state3d`).
+    """
+    qw, qx, qy, qz = s3[6], s3[7], s3[8], s3[9]
+    th_n, th_e, thd_n, thd_e = tilts_from_quaternion(qw, qx, qy, qz, s3[10], s3[11], s3[12])
+    c_n, c_e, c_d = s3[13], s3[14], s3[15]
+    cd_n, cd_e, cd_d = s3[16], s3[17], s3[18]
+    north[0], north[1], north[2], north[3] = s3[0], s3[3], -s3[2], -s3[5]
+    east[0], east[1], east[2], east[3] = s3[1], s3[4], -s3[2], -s3[5]
+    north[4], north[5], east[4], east[5] = th_n, thd_n, th_e, thd_e
+    # alpha_p = atan2(-c_h, c_d): its rate is (c_h c_d' - c_h' c_d) / (c_h^2 + c_d^2).
+    north[6] = math.atan2(-c_n, c_d)
+    north[7] = (c_n * cd_d - cd_n * c_d) / (c_n * c_n + c_d * c_d)
+    east[6] = math.atan2(-c_e, c_d)
+    east[7] = (c_e * cd_d - cd_e * c_d) / (c_e * c_e + c_d * c_d)
+    roll, pitch, yaw = euler_from_quaternion(qw, qx, qy, qz)
+    return yaw, yaw_rate_from_body(roll, pitch, s3[11], s3[12])
+
+
+def channels_from_state3d(s3) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(north8, east8, yaw, yawd) of a 3D state: each horizontal axis as a planar state (SPEC3D).
+
+    north8 = [p_n, v_n, -p_d, -v_d, theta_n, theta_n', alpha_pn, alpha_pn'] with alpha_pn = atan2(-c_n, c_d), east8
+    the same with e; yaw the ZYX yaw, yawd its rate.  In the North-Down plane north8 is `planar_from_state3d`.
+    """
+    north, east = np.zeros(8), np.zeros(8)
+    yaw, yawd = channels_into(np.asarray(s3, dtype=np.float64), north, east)
+    return north, east, float(yaw), float(yawd)
+
+
+def state3d_from_channels(north8, east8, yaw: float, yawd: float) -> np.ndarray:
+    """The 3D state of two planar channels and a yaw (the inverse of `channels_from_state3d`).
+
+    The altitude is the North channel's (the channels are consistent when both carry the same z, zd).  The
+    cable is along (-tan alpha_pn, -tan alpha_pe, 1), its rate that unit vector's derivative; the attitude is
+    `attitude_from_tilt`, the body rates `body_rates_from_tilt`.
+    """
+    pn, vn, z, zd, th_n, thd_n, al_n, ald_n = (float(v) for v in north8)
+    pe, ve, _, _, th_e, thd_e, al_e, ald_e = (float(v) for v in east8)
+    q = attitude_from_tilt_q(th_n, th_e, yaw)
+    w = body_rates_from_tilt(th_n, th_e, yaw, thd_n, thd_e, yawd)
+    a, b = math.tan(al_n), math.tan(al_e)
+    cable = np.array([-a, -b, 1.0])
+    norm = math.sqrt(1.0 + a * a + b * b)
+    c = cable / norm
+    dcable = np.array([-ald_n * (1.0 + a * a), -ald_e * (1.0 + b * b), 0.0])
+    cd = (dcable - c * (c @ dcable)) / norm
+    return np.array([pn, pe, -z, vn, ve, -zd, *q, *w, *c, *cd])

@@ -144,3 +144,117 @@ def test_the_rate_maps_are_the_tangent_of_the_state_map():
         np.testing.assert_allclose(frames.rate3d_from_planar(s, ds), numeric, atol=1e-8)
         back = frames.planar_rate_from_3d(frames.state3d_from_planar(s), frames.rate3d_from_planar(s, ds))
         np.testing.assert_allclose(back, ds, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------ 3D: tilts, attitude, channels
+
+def random_state3d(rng) -> np.ndarray:
+    """A 3D state with the thrust up (tilts within 0.8 rad), the payload below, every entry exercised."""
+    s3 = np.zeros(19)
+    s3[0:6] = rng.uniform(-3.0, 3.0, 6)
+    s3[6:10] = frames.attitude_from_tilt(*rng.uniform(-0.8, 0.8, 2), rng.uniform(-3.0, 3.0))
+    s3[10:13] = rng.uniform(-2.0, 2.0, 3)
+    c = np.array([*rng.uniform(-0.7, 0.7, 2), 1.0])
+    s3[13:16] = c / np.linalg.norm(c)
+    cd = rng.uniform(-2.0, 2.0, 3)
+    s3[16:19] = cd - s3[13:16] * (s3[13:16] @ cd)
+    return s3
+
+
+def body_rates_of(q, dq) -> np.ndarray:
+    """FRD body rates of an attitude q moving at q': (0, w) = 2 conj(q) (x) q'."""
+    return 2.0 * frames.quaternion_multiply(np.asarray(q) * [1, -1, -1, -1], dq)[1:]
+
+
+def test_the_attitude_of_a_tilt_points_the_thrust_and_keeps_the_heading():
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        th_n, th_e = rng.uniform(-1.2, 1.2, 2)
+        yaw = rng.uniform(-math.pi, math.pi)
+        q = frames.attitude_from_tilt(th_n, th_e, yaw)
+        thrust = frames.dcm_from_quaternion(q) @ [0, 0, -1]
+        want = np.array([math.tan(th_n), math.tan(th_e), -1.0])
+        np.testing.assert_allclose(thrust, want / np.linalg.norm(want), atol=1e-14)
+        roll, pitch, yaw_back = frames.euler_from_quaternion(*q)
+        assert yaw_back == pytest.approx(yaw, abs=1e-13)
+        # The heading is the body x axis' horizontal direction.
+        x_axis = frames.dcm_from_quaternion(q)[:, 0]
+        assert math.atan2(x_axis[1], x_axis[0]) == pytest.approx(yaw, abs=1e-13)
+        np.testing.assert_allclose(frames.quaternion_from_euler(roll, pitch, yaw_back), q, atol=1e-14)
+        np.testing.assert_allclose(frames.tilts_from_quaternion(*q, 0.0, 0.0, 0.0), [th_n, th_e, 0.0, 0.0],
+                                   atol=1e-13)
+
+
+def test_tilts_by_hand():
+    # Roll right by 0.1 at yaw 0: the thrust leans East, theta_e = +roll.
+    q = frames.quaternion_from_euler(0.1, 0.0, 0.0)
+    assert frames.tilts_from_quaternion(*q, 0.0, 0.0, 0.0)[:2] == pytest.approx((0.0, 0.1), abs=1e-15)
+    # Facing East (yaw pi/2), nose down by 0.1: the thrust leans East.
+    q = frames.quaternion_from_euler(0.0, -0.1, math.pi / 2)
+    assert frames.tilts_from_quaternion(*q, 0.0, 0.0, 0.0)[:2] == pytest.approx((0.0, 0.1), abs=1e-15)
+
+
+def test_in_the_plane_the_attitude_is_the_pitch_and_the_rate_the_pitch_rate():
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        th, thd = rng.uniform(-1.2, 1.2), rng.uniform(-3.0, 3.0)
+        np.testing.assert_allclose(frames.attitude_from_tilt(th, 0.0, 0.0),
+                                   frames.quaternion_from_pitch(frames.pitch_from_theta(th)), atol=2e-16)
+        p, q, r = frames.body_rates_from_tilt(th, 0.0, 0.0, thd, 0.0, 0.0)
+        assert (p, r) == (0.0, 0.0)
+        assert q == pytest.approx(frames.body_rate_from_thetad(thd), rel=1e-15, abs=1e-15)
+
+
+def test_the_body_rates_of_a_tilt_are_the_attitude_derivative():
+    rng = np.random.default_rng(4)
+    h = 1e-6
+    for _ in range(100):
+        x = np.array([*rng.uniform(-1.0, 1.0, 2), rng.uniform(-3.0, 3.0)])
+        dx = rng.uniform(-2.0, 2.0, 3)
+        q = frames.attitude_from_tilt(*x)
+        dq = (frames.attitude_from_tilt(*(x + h * dx)) - frames.attitude_from_tilt(*(x - h * dx))) / (2 * h)
+        np.testing.assert_allclose(frames.body_rates_from_tilt(*x, *dx), body_rates_of(q, dq), atol=1e-7)
+
+
+def test_the_channels_of_a_3d_state_round_trip():
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        s3 = random_state3d(rng)
+        north, east, yaw, yawd = frames.channels_from_state3d(s3)
+        assert (north[2], north[3]) == (east[2], east[3]) == (-s3[2], -s3[5])
+        np.testing.assert_allclose(frames.state3d_from_channels(north, east, yaw, yawd), s3, atol=1e-12)
+        back = frames.channels_from_state3d(frames.state3d_from_channels(north, east, yaw, yawd))
+        np.testing.assert_allclose(np.concatenate((back[0], back[1], back[2:])),
+                                   np.concatenate((north, east, [yaw, yawd])), atol=1e-12)
+
+
+def test_the_channels_rates_are_the_derivatives_of_their_angles():
+    rng = np.random.default_rng(6)
+    h = 1e-6
+    for _ in range(100):
+        s3 = random_state3d(rng)
+        # The state's own motion: q' = q (x) (0, w) / 2, c' = cd (positions move with the velocities).
+        ds3 = np.zeros(19)
+        ds3[0:3] = s3[3:6]
+        ds3[6:10] = 0.5 * frames.quaternion_multiply(s3[6:10], [0.0, *s3[10:13]])
+        ds3[13:16] = s3[16:19]
+        north, east, yaw, yawd = frames.channels_from_state3d(s3)
+        plus, minus = frames.channels_from_state3d(s3 + h * ds3), frames.channels_from_state3d(s3 - h * ds3)
+        for i in (0, 1):
+            numeric = (plus[i] - minus[i]) / (2 * h)
+            assert numeric[0] == pytest.approx((north, east)[i][1], abs=1e-7)  # position -> velocity
+            np.testing.assert_allclose(numeric[[4, 6]], (north, east)[i][[5, 7]], atol=1e-7)  # tilt, cable angle
+        assert (plus[2] - minus[2]) / (2 * h) == pytest.approx(yawd, abs=1e-7)
+
+
+def test_in_the_plane_the_channels_are_the_planar_state():
+    rng = np.random.default_rng(7)
+    for _ in range(100):
+        s = rng.uniform(-1.2, 1.2, 8)
+        north, east, yaw, yawd = frames.channels_from_state3d(frames.state3d_from_planar(s))
+        np.testing.assert_allclose(north, s, atol=1e-15, rtol=1e-15)
+        np.testing.assert_array_equal(east[[0, 1, 4, 5, 6, 7]], 0.0)
+        assert (yaw, yawd) == (0.0, 0.0)
+        rest = np.array([0.0, 0.0, s[2], s[3], 0.0, 0.0, 0.0, 0.0])
+        np.testing.assert_allclose(frames.state3d_from_channels(s, rest, 0.0, 0.0), frames.state3d_from_planar(s),
+                                   atol=1e-15, rtol=1e-15)
