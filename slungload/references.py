@@ -7,6 +7,16 @@ A reference sample is a float64 array of length ``REF_SIZE``::
 (the flat output needs its 6th derivative, the altitude law its 2nd).  Signals
 are evaluated exactly, vectorized over time, so the simulator can tabulate a
 whole run before its loop starts.
+
+The 3D world's reference (`Reference3D`) has a flat output per horizontal axis
+(F_n, the planar F, and F_e), the altitude and the yaw; its sample, length
+``REF3_SIZE``, carries what the 3D cascade uses::
+
+    [F_n .. F_n^(5),  F_e .. F_e^(5),  z_d, z_d', z_d'',  yaw_d, yaw_d']
+
+A rest-to-rest transport in any direction is a `Transport` on F_n and one on
+F_e with the same `t_start` and `duration`: both follow the same smoothstep, so
+the payload moves on the straight line between the two points.
 """
 
 from __future__ import annotations
@@ -23,6 +33,14 @@ Z_ORDER = 3  # highest derivative of z_d a reference carries
 REF_F = 0  # index of F_d in a sample; F_d^(k) is at REF_F + k
 REF_Z = F_ORDER + 1  # index of z_d in a sample; z_d^(k) is at REF_Z + k
 REF_SIZE = REF_Z + Z_ORDER + 1
+
+# The 3D sample (`Reference3D`): first index of each signal; each carries its derivatives after it.
+F3_ORDER, Z3_ORDER, YAW3_ORDER = 5, 2, 1
+REF3_FN = 0
+REF3_FE = REF3_FN + F3_ORDER + 1
+REF3_Z = REF3_FE + F3_ORDER + 1
+REF3_YAW = REF3_Z + Z3_ORDER + 1
+REF3_SIZE = REF3_YAW + YAW3_ORDER + 1
 
 
 class Signal(Protocol):
@@ -106,17 +124,53 @@ class Reference:
     F: Signal
     z: Signal
 
+    def layout(self) -> tuple:
+        """(first index, signal, highest derivative) of each signal in a sample."""
+        return (REF_F, self.F, F_ORDER), (REF_Z, self.z, Z_ORDER)
+
     def table(self, t) -> np.ndarray:
         """Samples at the times `t` (1-D), shape (len(t), REF_SIZE)."""
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        out = np.empty((t.size, REF_SIZE))
-        out[:, REF_F:REF_F + F_ORDER + 1] = self.F.derivatives(t, F_ORDER).T
-        out[:, REF_Z:REF_Z + Z_ORDER + 1] = self.z.derivatives(t, Z_ORDER).T
-        return out
+        return _tabulate(self.layout(), REF_SIZE, t)
 
     def sample(self, t: float) -> np.ndarray:
         """One sample at time `t`, shape (REF_SIZE,)."""
         return self.table([t])[0]
+
+
+def _tabulate(layout, size: int, t) -> np.ndarray:
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    out = np.empty((t.size, size))
+    for first, signal, order in layout:
+        out[:, first:first + order + 1] = signal.derivatives(t, order).T
+    return out
+
+
+@dataclass(frozen=True)
+class Reference3D:
+    """References of the 3D world: the flat outputs F_n (North, the planar F) and F_e (East) [m], the altitude z
+    (up) [m] and the yaw [rad] (ZYX, of the body x axis from North)."""
+
+    F_n: Signal
+    F_e: Signal
+    z: Signal
+    yaw: Signal
+
+    def layout(self) -> tuple:
+        """(first index, signal, highest derivative) of each signal in a sample."""
+        return ((REF3_FN, self.F_n, F3_ORDER), (REF3_FE, self.F_e, F3_ORDER), (REF3_Z, self.z, Z3_ORDER),
+                (REF3_YAW, self.yaw, YAW3_ORDER))
+
+    def table(self, t) -> np.ndarray:
+        """Samples at the times `t` (1-D), shape (len(t), REF3_SIZE)."""
+        return _tabulate(self.layout(), REF3_SIZE, t)
+
+    def sample(self, t: float) -> np.ndarray:
+        """One sample at time `t`, shape (REF3_SIZE,)."""
+        return self.table([t])[0]
+
+    def planar(self) -> Reference:
+        """The North channel's reference: F = F_n and z (what the planar world flies)."""
+        return Reference(F=self.F_n, z=self.z)
 
 
 class GridReference:
@@ -126,7 +180,7 @@ class GridReference:
     an optimisation, never an approximation.
     """
 
-    def __init__(self, reference: Reference, rate_hz: float, duration: float):
+    def __init__(self, reference: Reference | Reference3D, rate_hz: float, duration: float):
         self.reference = reference
         self.rate_hz = float(rate_hz)
         n = int(math.ceil(duration * rate_hz)) + 2

@@ -15,9 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from slungload import flatness
+from slungload import flatness, frames
 from slungload.params import PhysicalParams
-from slungload.references import REF_F, REF_Z, Reference
+from slungload.references import (
+    F3_ORDER, REF3_FE, REF3_FN, REF3_YAW, REF3_Z, REF_F, REF_Z, Reference, Reference3D,
+)
 
 
 @dataclass(frozen=True)
@@ -53,11 +55,16 @@ class World:
     plant: PhysicalParams
     plant_limits: Limits
     plant_rate_hz: float
-    reference: Reference
+    reference3d: Reference3D  # F_n (the planar F), F_e, z, yaw; F_e and yaw hold 0 in a planar world
     initial_mode: str  # on_reference | state
     initial_state_given: np.ndarray | None
     disturbances: list[Disturbance] = field(default_factory=list)
     duration: float = 100.0
+
+    @property
+    def reference(self) -> Reference:
+        """The planar reference: F (= F_n) and z."""
+        return self.reference3d.planar()
 
     @property
     def disturbance_start(self) -> float:
@@ -69,6 +76,18 @@ class World:
             return np.array(self.initial_state_given, dtype=float)
         r = self.reference.sample(0.0)
         return flatness.state(r[REF_F:REF_F + 6], r[REF_Z], r[REF_Z + 1], self.plant)
+
+    def initial_state3d(self) -> np.ndarray:
+        """The 3D state (`slungload.plant3d` layout) the world starts in: the configured planar state in the
+        North-Down plane, or the one consistent with the 3D reference at t = 0, each horizontal axis through its
+        flat map (`slungload.flatness`, the world's parameters) and the yaw at its reference."""
+        if self.initial_mode == "state":
+            return frames.state3d_from_planar(self.initial_state_given)
+        r = self.reference3d.sample(0.0)
+        z, zd = r[REF3_Z], r[REF3_Z + 1]
+        north = flatness.state(r[REF3_FN:REF3_FN + F3_ORDER + 1], z, zd, self.plant)
+        east = flatness.state(r[REF3_FE:REF3_FE + F3_ORDER + 1], z, zd, self.plant)
+        return frames.state3d_from_channels(north, east, r[REF3_YAW], r[REF3_YAW + 1])
 
     def disturbance_table(self, t: np.ndarray) -> np.ndarray:
         """Physical disturbance inputs [fx N, fz N, tau N m] at the times `t`, held until the next time."""

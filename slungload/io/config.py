@@ -294,7 +294,7 @@ def world(resolved: Resolved):
     import numpy as np
 
     from slungload.params import PhysicalParams
-    from slungload.references import Hold, Reference, Sinusoid, Transport
+    from slungload.references import Hold, Reference3D, Sinusoid, Transport
     from slungload.scenario import Disturbance, Limits, World
 
     cfg = resolved.config
@@ -315,7 +315,8 @@ def world(resolved: Resolved):
     given = np.array(cfg.initial.state) if cfg.initial.mode == "state" else None
     return World(path=resolved.path, name=cfg.name, model=model, limits=limits, plant=plant,
                  plant_limits=plant_limits, plant_rate_hz=p.rate_hz,
-                 reference=Reference(F=signal(cfg.reference.F), z=signal(cfg.reference.z)),
+                 reference3d=Reference3D(F_n=signal(cfg.reference.F), F_e=signal(cfg.reference.F_e),
+                                         z=signal(cfg.reference.z), yaw=signal(cfg.reference.yaw)),
                  initial_mode=cfg.initial.mode, initial_state_given=given, disturbances=disturbances,
                  duration=cfg.simulation.duration)
 

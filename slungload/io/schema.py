@@ -162,11 +162,20 @@ class Transport(Table):
 Signal = Annotated[Union[Sinusoid, Hold, Transport], Field(discriminator="kind")]
 
 
-class ReferenceTables(Table):
-    """[reference]: the flat output F = x - l alpha [m] and the altitude z (up) [m]."""
+def _hold_zero() -> Hold:
+    return Hold(kind="hold", value=0.0)
 
-    F: Signal = num(doc="flat output F = x - l alpha [m]")
+
+class ReferenceTables(Table):
+    """[reference]: the flat output F = x - l alpha [m] and the altitude z (up) [m]; in the 3D world also the
+    East flat output F_e [m] and the yaw [rad] (F is then the North one)."""
+
+    F: Signal = num(doc="flat output F = x - l alpha [m] (North in the 3D world)")
     z: Signal = num(doc="altitude, z up [m]")
+    F_e: Signal = num(default_factory=_hold_zero, doc="East flat output F_e = p_e - l alpha_pe [m] (world.model = "
+                      "\"3d\" only); a transport with F's t_start and duration moves the payload in a straight line")
+    yaw: Signal = num(default_factory=_hold_zero, doc="yaw, ZYX, of the body x axis from North [rad: the signal's "
+                      "values are in rad] (world.model = \"3d\" only)")
 
 
 class Initial(Table):
@@ -842,6 +851,15 @@ class ScenarioConfig(Table):
     estimator: Estimator = num(default_factory=Estimator, doc="the companion's swing estimate")
     telemetry: Telemetry = num(default_factory=Telemetry, doc="zenoh telemetry")
     sitl: SitlSettings = num(default_factory=SitlSettings, doc="the SITL")
+
+    @model_validator(mode="after")
+    def _reference_in_the_plane(self):
+        if self.world.model == "planar":
+            for key in ("F_e", "yaw"):
+                if getattr(self.reference, key) != _hold_zero():
+                    raise FieldError(f"reference.{key}", "the planar world has no East axis and no yaw: only with "
+                                                         "world.model = \"3d\" (or leave it at its default, hold 0)")
+        return self
 
     @model_validator(mode="after")
     def _rates(self):
