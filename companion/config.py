@@ -20,8 +20,8 @@ from slungload.io import config as scenario_files
 from slungload.scenario import World
 
 from companion.controllers import (
-    CascadeController, CascadeSettings, Channel, Controller, LqrController, LqrSettings, SlidingModeController,
-    SlidingModeSettings, paper_settings,
+    Cascade3DController, Cascade3DSettings, CascadeController, CascadeSettings, Channel, Controller, LqrController,
+    LqrSettings, SlidingModeController, SlidingModeSettings, paper_settings,
 )
 from companion.controllers.gains import surface_coefficients
 
@@ -33,6 +33,7 @@ class ControllerSpec:
     sliding: SlidingModeSettings | None = None
     lqr: LqrSettings | None = None
     cascade: CascadeSettings | None = None
+    cascade3d: Cascade3DSettings | None = None
 
 
 @dataclass
@@ -52,6 +53,15 @@ class Scenario(World):
             return CascadeController(c.cascade, self.model, c.rate_hz, self.limits.u1_max, self.limits.tau_max)
         return SlidingModeController(c.sliding, self.model, c.rate_hz, self.limits.u1_max, self.limits.tau_max,
                                      name=c.type)
+
+    def build_controller3d(self) -> Cascade3DController:
+        """The 3D world's controller: the cascade on both horizontal axes, the altitude and the yaw."""
+        c = self.controller
+        if self.config.world.model != "3d":
+            raise ConfigError("world.model", f"the 3D controller flies the 3D world, not {self.config.world.model!r}")
+        if c.type != "cascade":
+            raise ConfigError("controller.type", f"the 3D world is flown by the cascade, not {c.type!r}")
+        return Cascade3DController(c.cascade3d, self.model, c.rate_hz, self.limits.u1_max)
 
 
 def _surface(table, gains: str, poles: str, order: int, key: str):
@@ -75,9 +85,10 @@ def _design(ctype: str, table) -> dict:
         return {"sliding": SlidingModeSettings(altitude=_channel(table.altitude, 1, f"{key}.altitude"),
                                                flat=_channel(table.flat, 5, f"{key}.flat"))}
     if ctype == "cascade":
-        return {"cascade": CascadeSettings(
-            flat=tuple(_surface(table, "gains", "poles", 5, key)),
-            altitude=tuple(_surface(table, "altitude_gains", "altitude_poles", 3, key)), tilt_max=table.tilt_max)}
+        cascade = CascadeSettings(flat=tuple(_surface(table, "gains", "poles", 5, key)),
+                                  altitude=tuple(_surface(table, "altitude_gains", "altitude_poles", 3, key)),
+                                  tilt_max=table.tilt_max)
+        return {"cascade": cascade, "cascade3d": Cascade3DSettings(cascade, yaw_hold=table.yaw == "hold")}
     return {"lqr": LqrSettings(q=tuple(table.q), r=tuple(table.r))}
 
 

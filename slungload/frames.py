@@ -319,6 +319,14 @@ def body_rates_from_tilt(theta_n, theta_e, yaw, thetad_n, thetad_e, yawd):
 
 
 @njit
+def thrust_direction(qw, qx, qy, qz):
+    """t = R(q) (0, 0, -1), NED: minus the third column of R(q / |q|)."""
+    n2 = qw * qw + qx * qx + qy * qy + qz * qz
+    return (-2.0 * (qx * qz + qw * qy) / n2, -2.0 * (qy * qz - qw * qx) / n2,
+            -(qw * qw - qx * qx - qy * qy + qz * qz) / n2)
+
+
+@njit
 def tilts_from_quaternion(qw, qx, qy, qz, wx, wy, wz):
     """(theta_n, theta_e, thetad_n, thetad_e) of an attitude and its FRD body rates.
 
@@ -326,10 +334,8 @@ def tilts_from_quaternion(qw, qx, qy, qz, wx, wy, wz):
     components, differentiated.
     """
     n2 = qw * qw + qx * qx + qy * qy + qz * qz
-    # Minus the third column of R, and R's first two columns (the body x and y axes in NED).
-    tn = -2.0 * (qx * qz + qw * qy) / n2
-    te = -2.0 * (qy * qz - qw * qx) / n2
-    td = -(qw * qw - qx * qx - qy * qy + qz * qz) / n2
+    tn, te, td = thrust_direction(qw, qx, qy, qz)
+    # R's first two columns: the body x and y axes in NED.
     xn = (n2 - 2.0 * (qy * qy + qz * qz)) / n2
     xe = 2.0 * (qx * qy + qw * qz) / n2
     xd = 2.0 * (qx * qz - qw * qy) / n2

@@ -14,6 +14,9 @@ the autopilot's loops, ``tau = I w_r (w_a (theta_sp - theta) + q_ff - thetad)``.
 command's.  Disturbances are unknown and taken as zero.  The integration is
 `slungload.plant`'s RK4 (the same model the controller is designed on, with the controller's parameters),
 in equal steps of at most `dt_max`.
+
+In the 3D world `Predictor3D` runs it on each horizontal channel (North with the pitch commands, East with
+the roll ones); its docstring says what that leaves out.
 """
 
 from __future__ import annotations
@@ -22,9 +25,14 @@ import math
 
 import numpy as np
 
+from slungload import frames
 from slungload.jit import njit
 from slungload.params import P_I
 from slungload.plant import clamp_inputs, rk4_steps
+
+from companion.controllers.cascade3d import (
+    OUT3_THETA_E_SP, OUT3_THETA_N_SP, OUT3_THETAD_E_FF, OUT3_THETAD_N_FF, OUT3_U1,
+)
 
 KIND_TORQUE, KIND_ATTITUDE = 0, 1
 KINDS = {"torque": KIND_TORQUE, "attitude": KIND_ATTITUDE}
@@ -97,3 +105,40 @@ class Predictor:
         propagate(s, t_from, t_to, self.hist, self.n, self.delay_s, self.kind, self.w_a, self.w_r, self.p[P_I],
                   self.u1_max, self.tau_max, self.p, self.dt_max, self._work)
         return s
+
+
+class Predictor3D:
+    """The 3D world's predictor: the planar one on each horizontal channel (`slungload.frames.channels_from_state3d`).
+
+    North flies the pitch-channel commands (theta_n_sp, thetad_n_ff), East the roll-channel ones (theta_e_sp,
+    thetad_e_ff), both with the thrust u1, through the nominal attitude loops of gains `w_a` = (roll, pitch)
+    and the rate loop `w_r`, on the planar model (its pitch inertia for both axes).  The approximation: each
+    channel is the planar plant, so the other axis' tilt is left out of its horizontal thrust (second order in
+    that tilt) and of its vertical dynamics; the altitude is the North channel's; the yaw is carried at its
+    rate.  In the plane (East at rest, yaw 0) it is the planar predictor exactly.
+    """
+
+    def __init__(self, model_p: np.ndarray, delay_s: float, u1_max: float, tau_max: float, *,
+                 w_a: tuple[float, float], w_r: float, dt_max: float = 1e-3, capacity: int = 128):
+        roll, pitch = w_a
+        common = dict(dt_max=dt_max, capacity=capacity, w_r=w_r)
+        self.north = Predictor(model_p, "attitude", delay_s, u1_max, tau_max, w_a=pitch, **common)
+        self.east = Predictor(model_p, "attitude", delay_s, u1_max, tau_max, w_a=roll, **common)
+
+    def reset(self) -> None:
+        self.north.reset()
+        self.east.reset()
+
+    def record(self, t_sent: float, out3: np.ndarray) -> None:
+        """The 3D cascade's output (`companion.controllers.cascade3d`, OUT3_*) sent at autopilot time `t_sent`."""
+        u1 = float(out3[OUT3_U1])
+        self.north.record(t_sent, u1, 0.0, float(out3[OUT3_THETA_N_SP]), float(out3[OUT3_THETAD_N_FF]))
+        self.east.record(t_sent, u1, 0.0, float(out3[OUT3_THETA_E_SP]), float(out3[OUT3_THETAD_E_FF]))
+
+    def predict(self, s3: np.ndarray, t_from: float, t_to: float) -> np.ndarray:
+        """The 3D state at `t_to` from `s3` at `t_from` (a new array)."""
+        north, east, yaw, yawd = frames.channels_from_state3d(s3)
+        pn = self.north.predict(north, t_from, t_to).copy()
+        pe = self.east.predict(east, t_from, t_to).copy()
+        pe[2:4] = pn[2:4]
+        return frames.state3d_from_channels(pn, pe, yaw + yawd * max(t_to - t_from, 0.0), yawd)

@@ -22,6 +22,14 @@ Attitude-level commands are sent as they are, nothing inverted: ``attitude`` sen
 its rate feedforward; ``rates`` closes the attitude loop the autopilot would have closed, ``q_cmd = w_a
 (theta_sp - theta) + q_ff`` with the autopilot's own attitude gain ``w_a``.
 
+In the 3D world the cascade's output (`companion.controllers.cascade3d`, OUT3_*) goes out the same two ways
+(`SetpointAdapter.target3d`, `build3d`): ``attitude`` sends the attitude setpoint q_sp with its body-rate
+feedforward; ``rates`` closes the attitude loop per axis as the autopilot would, on the quaternion error,
+``w_cmd = P (.) rotvec(conj(q) (x) q_sp) + w_ff`` with the autopilot's attitude gains P = (roll, pitch, yaw)
+(PX4 MC_ROLL_P/MC_PITCH_P/MC_YAW_P, ArduPilot ATC_ANG_RLL_P/PIT_P/YAW_P: `ATTITUDE_GAIN_PARAMS_3D`).  The
+error is the rotation vector (ArduPilot's; PX4's 2 sign(w) (x, y, z) equals it to second order), so in the
+plane the pitch rate is the planar ``w_a (theta_sp - theta) + q_ff`` exactly.
+
 Every adapter refuses to build a setpoint from non-finite or out-of-range values
 (`SetpointError`): the loop then sends nothing rather than something wrong
 (ArduCopter 4.7.0 treats a NaN thrust as zero: the vehicle falls).
@@ -32,17 +40,23 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from slungload import frames
 from slungload.io.dialect import mavlink
 from slungload.contract import ACTUATOR_GROUP, CH_PITCH, CH_THROTTLE, Normalization
 
 from companion.controllers.base import OUT_Q_SP, OUT_TAU, OUT_THETA_SP, OUT_U1
+from companion.controllers.cascade3d import OUT3_Q_SP, OUT3_RATE_FF, OUT3_U1
 
 # SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK).
 IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE = 1, 2, 4
 IGNORE_THROTTLE, IGNORE_ATTITUDE = 64, 128
 MAX_RATE = 10.0  # rad/s: beyond this a rate command is a bug, not a manoeuvre
 MAX_TILT = math.radians(60.0)
+# The autopilots' attitude P gains (roll, pitch, yaw) [1/s], which the 3D rates adapter closes the loop with.
+ATTITUDE_GAIN_PARAMS_3D = {"px4": ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P"),
+                           "ardupilot": ("ATC_ANG_RLL_P", "ATC_ANG_PIT_P", "ATC_ANG_YAW_P")}
 
 
 class SetpointError(ValueError):
@@ -56,6 +70,31 @@ class InnerLoopModel:
     I_theta: float  # pitch inertia [kg m^2]
     rate_bandwidth: float  # w_r [rad/s]: tau = I_theta w_r (q_cmd - q)
     attitude_bandwidth: float  # w_a [rad/s]: q_cmd = w_a (theta_cmd - theta) + q_ff
+    attitude_gains: tuple[float, float, float] | None = None  # 3D: (roll, pitch, yaw) P [1/s] (rates adapter)
+
+
+@dataclass(frozen=True)
+class AttitudeTarget:
+    """The fields of a 3D SET_ATTITUDE_TARGET: attitude (w, x, y, z), body FRD to NED; FRD body rates [rad/s];
+    normalized thrust; which of them the autopilot ignores."""
+
+    q: tuple[float, float, float, float]
+    body_roll_rate: float
+    body_pitch_rate: float
+    body_yaw_rate: float
+    thrust: float
+    type_mask: int
+
+
+def attitude_error(q, q_sp) -> np.ndarray:
+    """The rotation vector (FRD, [rad]) that turns the attitude `q` into `q_sp`, the shorter way round:
+    of the body-frame error conj(q) (x) q_sp."""
+    e = frames.quaternion_multiply(np.asarray(q, dtype=np.float64) * (1.0, -1.0, -1.0, -1.0), q_sp)
+    if e[0] < 0.0:
+        e = -e
+    v = e[1:4]
+    n = float(np.linalg.norm(v))
+    return 2.0 * math.atan2(n, e[0]) / n * v if n > 0.0 else np.zeros(3)
 
 
 def _check(name: str, value: float, lo: float, hi: float) -> float:
@@ -98,6 +137,28 @@ class SetpointAdapter:
     def build_attitude(self, t_boot_ms: int, u1: float, theta_sp: float, q_ff: float, state):
         """Thrust `u1` [N], pitch setpoint `theta_sp` [rad] and its rate feedforward `q_ff` [rad/s]."""
         raise NotImplementedError
+
+    def target3d(self, out3, s3) -> AttitudeTarget:
+        """The SET_ATTITUDE_TARGET fields of the 3D cascade's output `out3` (OUT3_*) at the 3D state `s3`."""
+        raise ValueError(f"the {self.name} setpoint carries torque, not an attitude")
+
+    def build3d(self, t_boot_ms: int, out3, s3):
+        """The SET_ATTITUDE_TARGET message of `target3d`."""
+        f = self.target3d(out3, s3)
+        return self.mav.set_attitude_target_encode(int(t_boot_ms), self.target_system, self.target_component,
+                                                   f.type_mask, list(f.q), f.body_roll_rate, f.body_pitch_rate,
+                                                   f.body_yaw_rate, f.thrust)
+
+    def _setpoint3d(self, out3) -> tuple[np.ndarray, np.ndarray]:
+        """(q_sp, body-rate feedforward) of `out3`, checked: finite, q_sp within MAX_TILT, rates within MAX_RATE."""
+        q_sp = np.asarray(out3[OUT3_Q_SP:OUT3_Q_SP + 4], dtype=np.float64)
+        w_ff = np.asarray(out3[OUT3_RATE_FF:OUT3_RATE_FF + 3], dtype=np.float64)
+        if not np.all(np.isfinite(q_sp)):
+            raise SetpointError(f"attitude setpoint is not finite ({q_sp})")
+        _check("attitude setpoint tilt", math.acos(min(1.0, -frames.thrust_direction(*q_sp)[2])), 0.0, MAX_TILT)
+        for axis, w in zip(("roll", "pitch", "yaw"), w_ff):
+            _check(f"{axis} rate feedforward", float(w), -MAX_RATE, MAX_RATE)
+        return q_sp, w_ff
 
     def _throttle(self, u1: float) -> float:
         # The controller's thrust limit is its model's; the autopilot's full scale (its hover throttle through
@@ -146,8 +207,25 @@ class RatesAdapter(SetpointAdapter):
                                                    self._throttle(u1))
 
 
+    def target3d(self, out3, s3):
+        q_sp, w_ff = self._setpoint3d(out3)
+        gains = self.inner.attitude_gains if self.inner is not None else None
+        if gains is None:
+            raise ValueError("the 3D rates setpoint needs the autopilot's attitude gains "
+                             "(InnerLoopModel.attitude_gains)")
+        w = np.asarray(gains, dtype=np.float64) * attitude_error(s3[6:10], q_sp) + w_ff
+        p, q, r = (_check(f"{axis} rate command", float(v), -MAX_RATE, MAX_RATE)
+                   for axis, v in zip(("roll", "pitch", "yaw"), w))
+        return AttitudeTarget((1.0, 0.0, 0.0, 0.0), p, q, r, self._throttle(float(out3[OUT3_U1])), IGNORE_ATTITUDE)
+
+
 class AttitudeAdapter(SetpointAdapter):
     name = "attitude"
+
+    def target3d(self, out3, s3):
+        q_sp, w_ff = self._setpoint3d(out3)
+        return AttitudeTarget(tuple(float(v) for v in q_sp), *(float(v) for v in w_ff),
+                              self._throttle(float(out3[OUT3_U1])), 0)
 
     def attitude_command(self, tau: float, theta: float, thetad: float, thetad_ff: float) -> float:
         """Paper-frame pitch command: with rate feedforward `thetad_ff`, the cascade asks for `tau`."""

@@ -434,7 +434,10 @@ class Cascade(Table):
     altitude_gains: list[float] | None = num(None, "1/s^k", "altitude PID [k0, k1, k2]: s^3 + k0 s^2 + k1 s + "
                                              "k2 (or altitude_poles)")
     altitude_poles: list[Any] | None = num(None, "1/s", "the 3 poles of the altitude PID (or altitude_gains)")
-    tilt_max: float = num(0.6, "rad", "limit of the pitch setpoint", gt=0, le=1.4)
+    tilt_max: float = num(0.6, "rad", "limit of the pitch setpoint (3D world: of the whole tilt of the thrust)",
+                          gt=0, le=1.4)
+    yaw: Literal["reference", "hold"] = num("reference", doc="3D world: reference: fly [reference] yaw | hold: "
+                                            "hold the yaw the vehicle has when the controller starts")
 
     _poles = field_validator("poles", "altitude_poles")(_check_poles)
 
