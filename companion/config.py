@@ -87,7 +87,7 @@ def _design(ctype: str, table) -> dict:
     if ctype == "cascade":
         cascade = CascadeSettings(flat=tuple(_surface(table, "gains", "poles", 5, key)),
                                   altitude=tuple(_surface(table, "altitude_gains", "altitude_poles", 3, key)),
-                                  tilt_max=table.tilt_max)
+                                  tilt_max=table.tilt_max, observer=table.observer)
         return {"cascade": cascade, "cascade3d": Cascade3DSettings(cascade, yaw_hold=table.yaw == "hold")}
     return {"lqr": LqrSettings(q=tuple(table.q), r=tuple(table.r))}
 

@@ -98,7 +98,8 @@ def test_the_3d_reference_from_the_config_and_the_planar_world_refusing_it():
     # Defaults hold 0, so the planar world's 3D reference is its planar one.
     planar = config.load("paper")
     assert planar.reference3d.F_e == Hold(0.0) and planar.reference3d.yaw == Hold(0.0)
-    assert config.load("paper", overrides={"reference.yaw": {"kind": "hold", "value": 0.0}}).reference3d.yaw == Hold(0.0)
+    default = config.load("paper", overrides={"reference.yaw": {"kind": "hold", "value": 0.0}})
+    assert default.reference3d.yaw == Hold(0.0)
     for key in ("F_e", "yaw"):
         with pytest.raises(ConfigError, match=rf"^reference\.{key}: .*world\.model = \"3d\""):
             config.load("paper", overrides={f"reference.{key}": {"kind": "hold", "value": 0.1}})

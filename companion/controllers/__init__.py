@@ -14,6 +14,7 @@ from companion.controllers.lqr import LqrController, LqrSettings
 from companion.controllers.sliding import Channel, SlidingModeController, SlidingModeSettings, paper_settings
 
 __all__ = [
-    "Cascade3DController", "Cascade3DSettings", "CascadeController", "CascadeSettings", "Channel", "Command", "Controller", "LqrController", "LqrSettings",
+    "Cascade3DController", "Cascade3DSettings", "CascadeController", "CascadeSettings",
+    "Channel", "Command", "Controller", "LqrController", "LqrSettings",
     "SlidingModeController", "SlidingModeSettings", "paper_settings",
 ]

@@ -12,7 +12,12 @@ Flat output (linear flag map, `slungload.flatness`; K_U = g U / (M l) is K at th
     theta_sp = alpha + v4 / K_U                                             F^(4) = K_U (theta - alpha)
     q_ff  = alphad + v5 / K_U,  v5 = F_d^(5) - c0 e^(4) - c1 e''' - ... - c4 e     d/dt theta_sp
 
-With an ideal attitude loop F^(4) = v4, so the error obeys s^5 + c0 s^4 + ... + c4 (the `poles`). The
+With an ideal attitude loop F^(4) = v4, so the error obeys s^5 + c0 s^4 + ... + c4 (the `poles`).
+
+A force on the body enters at F^(4) (alpha'' = U (theta - alpha) / (M l) + d): the integral takes out a steady
+one only slowly (a 0.2 N step moves the payload by 0.16 m at these poles). With `observer` > 0 a second-order
+observer of alphad estimates d (as `improved`'s swing observer does), F^(4) = K_U (theta - alpha) + g d is used in
+e4, and the setpoint asks for v4 - g d. The
 rate feedforward q_ff is the exact derivative of theta_sp under the linear model: with PX4's
 q_sp = P (theta_sp - theta) + q_ff the attitude error then decays at P whatever P is, which is why an
 attitude loop of 50 % more or less bandwidth barely changes the outer loop.
@@ -43,16 +48,49 @@ from slungload.references import REF_F, REF_Z
 from companion.controllers.base import (
     MEM_SIZE, OUT_EF, OUT_EZ, OUT_Q_SP, OUT_S, OUT_SIGMA, OUT_THETA_SP, OUT_U1, Controller,
 )
-from companion.controllers.kernels import free_inputs, integrate, saturate_output, step_dt
+from companion.controllers.kernels import disturbance_observer, free_inputs, integrate, saturate_output, step_dt
 
 # Layout of the parameter array.
 CC_F = 0  # c0 .. c4 of the flat chain at 0 .. 4
 CC_Z = 5  # k0 .. k2 of the altitude PID at 5 .. 7
-C_U1_MAX, C_TILT_MAX, C_MAX_DT = 8, 9, 10
-CP_SIZE = 11
+C_U1_MAX, C_TILT_MAX, C_MAX_DT, C_OBS = 8, 9, 10, 11
+CP_SIZE = 12
 
-MEM_INT_F, MEM_INT_Z, MEM_TILT_SAT = 3, 4, 5
-assert MEM_TILT_SAT < MEM_SIZE
+MEM_INT_F, MEM_INT_Z, MEM_TILT_SAT, MEM_OBS = 3, 4, 5, 6  # the observer at 6 .. 8
+assert MEM_OBS + 2 < MEM_SIZE
+
+
+@njit(refcount=False)
+def flat_axis(cp, p, mem, int_slot, sat_slot, obs_slot, wo, s, ref, first, u1, dt, flag):
+    """(theta_sp, q_ff, e_F) of the flat law on the channel `s` (planar layout) with its reference at `first`.
+
+    The integral `mem[int_slot]` holds while the tilt limit held the previous step (`mem[sat_slot]`); with
+    `wo` > 0 the swing disturbance observer runs in `mem[obs_slot .. obs_slot + 2]`.
+    """
+    flag_from_state(s, p, flag)
+    e0 = flag[0] - ref[first]
+    e1 = flag[1] - ref[first + 1]
+    e2 = flag[2] - ref[first + 2]
+    e3 = flag[3] - ref[first + 3]
+    M = p[P_M]
+    l = p[P_L]
+    g = p[P_G]
+    K_U = g * max(u1, 1e-3) / (M * l)
+    F4 = K_U * (s[4] - s[6])
+    d4 = 0.0
+    if wo > 0.0:
+        # alpha'' = U (theta - alpha) / (M l) + d: d is what the linear chain does not see (forces on the body,
+        # the sine, the other axis), and F^(4) = g alpha''.
+        d4 = g * disturbance_observer(wo, mem, obs_slot, s[7], F4 / g, dt)
+        F4 += d4
+    e4 = F4 - ref[first + 4]
+    c = cp[CC_F:CC_F + 5]
+    integrate(mem, int_slot, e0, dt, mem[sat_slot] == 0.0)
+    v4 = ref[first + 4] - (c[0] * e3 + c[1] * e2 + c[2] * e1 + c[3] * e0 + c[4] * mem[int_slot])
+    v5 = ref[first + 5] - (c[0] * e4 + c[1] * e3 + c[2] * e2 + c[3] * e1 + c[4] * e0)
+    if wo > 0.0:
+        v4 -= d4
+    return s[6] + v4 / K_U, s[7] + v5 / K_U, e0
 
 
 @njit(refcount=False)
@@ -69,19 +107,8 @@ def cascade_kernel(cp, p, mem, t, s, ref, work, out):
     u1 = (az - f_z(s[6], s[7], p)) / gz if gz > 1e-6 else cp[C_U1_MAX]
     saturate_output(u1, 0.0, cp[C_U1_MAX], 1.0, mem, out)  # the torque is the autopilot's: only u1 is clipped
     # Flat output, down to F^(4) <-> pitch.
-    flag_from_state(s, p, work)
-    e0 = work[0] - ref[REF_F]
-    e1 = work[1] - ref[REF_F + 1]
-    e2 = work[2] - ref[REF_F + 2]
-    e3 = work[3] - ref[REF_F + 3]
-    K_U = p[P_G] * max(out[OUT_U1], 1e-3) / (p[P_M] * p[P_L])
-    e4 = K_U * (s[4] - s[6]) - ref[REF_F + 4]
-    c = cp[CC_F:CC_F + 5]
-    integrate(mem, MEM_INT_F, e0, dt, mem[MEM_TILT_SAT] == 0.0)
-    v4 = ref[REF_F + 4] - (c[0] * e3 + c[1] * e2 + c[2] * e1 + c[3] * e0 + c[4] * mem[MEM_INT_F])
-    v5 = ref[REF_F + 5] - (c[0] * e4 + c[1] * e3 + c[2] * e2 + c[3] * e1 + c[4] * e0)
-    theta_sp = s[6] + v4 / K_U
-    q_ff = s[7] + v5 / K_U
+    theta_sp, q_ff, e0 = flat_axis(cp, p, mem, MEM_INT_F, MEM_TILT_SAT, MEM_OBS, cp[C_OBS], s, ref, REF_F,
+                                   out[OUT_U1], dt, work)
     tilt = cp[C_TILT_MAX]
     mem[MEM_TILT_SAT] = 0.0
     if not math.isfinite(theta_sp) or abs(theta_sp) > tilt:
@@ -102,6 +129,7 @@ class CascadeSettings:
     flat: tuple[float, ...]  # c0 .. c4: s^5 + c0 s^4 + ... + c4 of the flat error with an ideal attitude loop
     altitude: tuple[float, float, float]  # k0 .. k2: s^3 + k0 s^2 + k1 s + k2 of the altitude error
     tilt_max: float  # |theta_sp| limit [rad]
+    observer: float = 0.0  # bandwidth of the swing disturbance observer [rad/s], 0 = off
 
 
 class CascadeController(Controller):
@@ -116,5 +144,6 @@ class CascadeController(Controller):
         cp[CC_Z:CC_Z + 3] = settings.altitude
         cp[C_U1_MAX], cp[C_TILT_MAX] = u1_max, settings.tilt_max
         cp[C_MAX_DT] = 10.0 / rate_hz  # integrate across a few missed periods, not across a pause
+        cp[C_OBS] = settings.observer
         super().__init__(cascade_kernel, cp, model, rate_hz, u1_max, tau_max)
         self.settings = settings

@@ -7,6 +7,9 @@ own flat output, gains and integral) asks for a tilt with its rate feedforward::
 
     theta_h_sp = alpha_ph + v4_h / K_U        thetad_h_ff = alphad_ph + v5_h / K_U        h = n, e
 
+(`cascade.flat_axis`, the same code), with each axis' swing disturbance observer when `observer` > 0: it
+takes up forces on the body and what the per-axis linear chain leaves out of the 3D dynamics.
+
 The thrust direction is along (tan theta_n, tan theta_e, -1): each axis' horizontal thrust is the vertical
 thrust times the tangent of its tilt, which is the planar structure (u1 sin theta = u1 cos theta tan theta)
 on each axis, so the per-axis flat chains are the planar one to first order and exactly it in the plane.
@@ -41,14 +44,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slungload.flatness import flag_from_state
 from slungload.frames import attitude_from_tilt_q, body_rates_from_tilt, channels_into, thrust_direction
 from slungload.jit import njit
 from slungload.params import P_G, P_L, P_M, P_MC, PhysicalParams
 from slungload.references import REF3_FE, REF3_FN, REF3_YAW, REF3_Z
 
-from companion.controllers.base import MEM_SAT, MEM_SIZE
-from companion.controllers.cascade import CascadeSettings
+from companion.controllers.base import MEM_SAT
+from companion.controllers.cascade import CascadeSettings, flat_axis
 from companion.controllers.kernels import SAT_U1, free_inputs, integrate, step_dt
 
 # Layout of the output array.
@@ -64,11 +66,14 @@ OUT3_SIZE = 19
 # Layout of the parameter array.
 C3_F = 0  # c0 .. c4 of the flat chains (both axes) at 0 .. 4
 C3_Z = 5  # k0 .. k2 of the altitude PID at 5 .. 7
-C3_U1_MAX, C3_TILT_MAX, C3_MAX_DT, C3_YAW_HOLD = 8, 9, 10, 11
-CP3_SIZE = 12
+C3_U1_MAX, C3_TILT_MAX, C3_MAX_DT, C3_YAW_HOLD, C3_OBS = 8, 9, 10, 11, 12
+CP3_SIZE = 13
 
+# Memory: the shared slots (`companion.controllers.base`), then the integrals, the tilt-limit flags, the held yaw,
+# and each axis' swing observer (three slots each).
 MEM_INT_FN, MEM_INT_FE, MEM_INT_Z, MEM_SAT_N, MEM_SAT_E, MEM_YAW_INIT, MEM_YAW = 3, 4, 5, 6, 7, 8, 9
-assert MEM_YAW < MEM_SIZE
+MEM_OBS_N, MEM_OBS_E = 10, 13
+MEM3_SIZE = 16
 # Scratch: the North and East channels, then a flag.
 W_NORTH, W_EAST, W_FLAG = 0, 8, 16
 WORK3_SIZE = 22
@@ -89,25 +94,6 @@ def f_z3(c_d, rate2, p):
     """The free term of z'' [m/s^2]: gravity and the swing's centripetal pull, rate2 = |c'|^2 [1/s^2]."""
     mc = p[P_MC]
     return -p[P_G] - mc * p[P_L] * rate2 * c_d / (p[P_M] + mc)
-
-
-@njit(refcount=False)
-def flat_axis(cp, p, mem, slot, sat_slot, s, ref, first, K_U, dt, flag):
-    """(theta_sp, thetad_ff, e_F) of the planar cascade's flat law on one channel `s` (8, planar layout).
-
-    The integral `mem[slot]` holds while that axis was at the tilt limit at the previous step (`mem[sat_slot]`).
-    """
-    flag_from_state(s, p, flag)
-    e0 = flag[0] - ref[first]
-    e1 = flag[1] - ref[first + 1]
-    e2 = flag[2] - ref[first + 2]
-    e3 = flag[3] - ref[first + 3]
-    e4 = K_U * (s[4] - s[6]) - ref[first + 4]
-    c = cp[C3_F:C3_F + 5]
-    integrate(mem, slot, e0, dt, mem[sat_slot] == 0.0)
-    v4 = ref[first + 4] - (c[0] * e3 + c[1] * e2 + c[2] * e1 + c[3] * e0 + c[4] * mem[slot])
-    v5 = ref[first + 5] - (c[0] * e4 + c[1] * e3 + c[2] * e2 + c[3] * e1 + c[4] * e0)
-    return s[6] + v4 / K_U, s[7] + v5 / K_U, e0
 
 
 @njit(refcount=False)
@@ -136,10 +122,10 @@ def cascade3d_kernel(cp, p, mem, t, s3, ref, work, out):
         sat_u1 = 1.0
     mem[MEM_SAT] = sat_u1 * SAT_U1  # the torque is the autopilot's: only u1 is clipped
     # Each horizontal axis, the planar flat law.
-    K_U = p[P_G] * max(u1, 1e-3) / (p[P_M] * p[P_L])
     flag = work[W_FLAG:W_FLAG + 6]
-    th_n, thd_n, e_n = flat_axis(cp, p, mem, MEM_INT_FN, MEM_SAT_N, north, ref, REF3_FN, K_U, dt, flag)
-    th_e, thd_e, e_e = flat_axis(cp, p, mem, MEM_INT_FE, MEM_SAT_E, east, ref, REF3_FE, K_U, dt, flag)
+    wo = cp[C3_OBS]
+    th_n, thd_n, e_n = flat_axis(cp, p, mem, MEM_INT_FN, MEM_SAT_N, MEM_OBS_N, wo, north, ref, REF3_FN, u1, dt, flag)
+    th_e, thd_e, e_e = flat_axis(cp, p, mem, MEM_INT_FE, MEM_SAT_E, MEM_OBS_E, wo, east, ref, REF3_FE, u1, dt, flag)
     # The tilt limit on the whole tilt; a non-finite axis asks for level on that axis.
     sat_n = 0.0
     sat_e = 0.0
@@ -219,6 +205,7 @@ class Cascade3DController:
         cp[C3_U1_MAX], cp[C3_TILT_MAX] = u1_max, c.tilt_max
         cp[C3_MAX_DT] = 10.0 / rate_hz  # integrate across a few missed periods, not across a pause
         cp[C3_YAW_HOLD] = float(settings.yaw_hold)
+        cp[C3_OBS] = c.observer
         self.kernel = cascade3d_kernel
         self.cp = cp
         self.settings = settings
@@ -226,7 +213,7 @@ class Cascade3DController:
         self.p = model.as_array()
         self.rate_hz = float(rate_hz)
         self.u1_max = float(u1_max)
-        self.mem = np.zeros(MEM_SIZE)
+        self.mem = np.zeros(MEM3_SIZE)
         self._work = np.zeros(WORK3_SIZE)
         self._out = np.zeros(OUT3_SIZE)
 

@@ -26,6 +26,21 @@ def integrate(mem, slot, rate, dt, enabled):
 
 
 @njit
+def disturbance_observer(wo, mem, slot, rate, accel_model, dt):
+    """The observed disturbance d of ``rate' = accel_model + d`` from the measured `rate`: a second-order observer
+    of bandwidth `wo` [rad/s] in `mem[slot]` (started), `mem[slot + 1]` (the rate's estimate), `mem[slot + 2]` (d).
+    """
+    if mem[slot] == 0.0:
+        mem[slot + 1] = rate
+        mem[slot] = 1.0
+    elif dt > 0.0:
+        innov = rate - mem[slot + 1]
+        mem[slot + 2] += wo * wo * innov * dt
+        mem[slot + 1] += (accel_model + mem[slot + 2] + 2.0 * wo * innov) * dt
+    return mem[slot + 2]
+
+
+@njit
 def step_dt(mem, t, max_dt):
     """Time since the previous update (0 on the first, and after a gap longer than `max_dt`)."""
     dt = 0.0

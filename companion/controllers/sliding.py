@@ -48,7 +48,9 @@ from slungload.params import P_G, P_I, P_L, P_M, P_MC, PhysicalParams
 from companion.controllers.base import (
     MEM_SIZE, OUT_EF, OUT_EZ, OUT_S, OUT_SIGMA, OUT_U1, Controller,
 )
-from companion.controllers.kernels import free_inputs, integrate, saturate_output, sign, step_dt
+from companion.controllers.kernels import (
+    disturbance_observer, free_inputs, integrate, saturate_output, sign, step_dt,
+)
 from slungload.flatness import flag_from_state
 from slungload.model import f_z, g_z
 from slungload.references import REF_F, REF_Z
@@ -65,7 +67,7 @@ CP_SIZE = 26
 
 # Slots of `mem` after the shared ones.
 MEM_INT_Z, MEM_INT_F, MEM_V_Z, MEM_V_F, MEM_U1, MEM_INIT_U = 3, 4, 5, 6, 7, 8
-MEM_OBS_INIT, MEM_OBS_W, MEM_OBS_D = 9, 10, 11
+MEM_OBS_INIT, MEM_OBS_W, MEM_OBS_D = 9, 10, 11  # the swing observer's slots (`disturbance_observer`)
 assert MEM_OBS_D < MEM_SIZE
 
 
@@ -123,14 +125,8 @@ def swing_observer(wo, p, mem, s, dt):
     th = s[4]
     al = s[6]
     alpha_dd = U * math.sin(th - al) / (M * l)
-    if mem[MEM_OBS_INIT] == 0.0:
-        mem[MEM_OBS_W] = s[7]
-        mem[MEM_OBS_INIT] = 1.0
-    elif dt > 0.0:
-        innov = s[7] - mem[MEM_OBS_W]
-        mem[MEM_OBS_D] += wo * wo * innov * dt
-        mem[MEM_OBS_W] += (alpha_dd + mem[MEM_OBS_D] + 2.0 * wo * innov) * dt
-    F4 = g * (alpha_dd + mem[MEM_OBS_D])
+    d = disturbance_observer(wo, mem, MEM_OBS_INIT, s[7], alpha_dd, dt)
+    F4 = g * (alpha_dd + d)
     F5 = g * U * math.cos(th - al) * (s[5] - s[7]) / (M * l)
     return F4, F5, U
 

@@ -107,6 +107,8 @@ class Loop:
     def __init__(self, scn, delay_steps: int, bandwidth_scale: float = 1.0, setpoint: str | None = None):
         self.ctrl = scn.build_controller()
         self.slots = MEM_STATES[self.ctrl.kernel]
+        if self.ctrl.kernel is cascade.cascade_kernel and self.ctrl.cp[cascade.C_OBS] > 0.0:
+            self.slots += (cascade.MEM_OBS + 1, cascade.MEM_OBS + 2)  # the swing observer's estimates
         self.attitude_level = self.ctrl.kernel is cascade.cascade_kernel
         self.setpoint = setpoint or default_setpoint(scn)
         self.attitude = self.setpoint != "actuator"  # through the autopilot's loops

@@ -438,6 +438,8 @@ class Cascade(Table):
                           gt=0, le=1.4)
     yaw: Literal["reference", "hold"] = num("reference", doc="3D world: reference: fly [reference] yaw | hold: "
                                             "hold the yaw the vehicle has when the controller starts")
+    observer: float = num(0.0, "rad/s", "bandwidth of the swing disturbance observer on each horizontal axis "
+                          "(forces on the body at F^(4)); 0 = off", ge=0, le=1000.0)
 
     _poles = field_validator("poles", "altitude_poles")(_check_poles)
 
