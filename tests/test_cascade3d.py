@@ -12,6 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion import config
+from companion.studies import analyze
 from companion.controllers.base import OUT_Q_SP, OUT_THETA_SP, OUT_U1
 from companion.controllers.cascade3d import (
     OUT3_EFE, OUT3_EFN, OUT3_EZ, OUT3_Q_SP, OUT3_RATE_FF, OUT3_SAT_U1, OUT3_SIZE, OUT3_THETA_E_SP, OUT3_THETA_N_SP,
@@ -329,3 +330,14 @@ def test_the_3d_predictor_is_the_planar_one_on_each_channel(axis):
     assert north[2] == east[2] and north[3] == east[3]
     np.testing.assert_allclose((east if axis == "north" else north)[[0, 1, 4, 5, 6, 7]], 0.0, atol=1e-15)
     assert (yaw, yawd) == (0.0, 0.0)
+
+
+def test_the_swing_observer_takes_the_wind_out_and_keeps_the_margins():
+    # Without it the integral alone answers the steady wind, slowly; the planar cascade's linearized loop keeps
+    # its largest command delay with it (companion analyze: the observer's states are in the loop).
+    rms = {}
+    for wo in (0.0, 30.0):
+        _, err, _ = fly(scenario(**{"controller.cascade.observer": wo}), 40.0, "ideal")
+        rms[wo] = report(f"ideal attitude loop, observer {wo:g} rad/s", err, np.zeros(1))
+    assert rms[0.0] > 0.02 and rms[30.0] < 0.2 * rms[0.0]
+    assert analyze.largest_delay(config.load("cascade", overrides={"controller.cascade.observer": 30.0})) >= 0.045

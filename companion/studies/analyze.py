@@ -135,6 +135,8 @@ class Loop:
         mem[MEM_INIT] = 1.0
         if self.ctrl.kernel is sliding.sliding_mode_kernel:
             mem[sliding.MEM_U1], mem[sliding.MEM_INIT_U], mem[sliding.MEM_OBS_INIT] = hover, 1.0, 1.0
+        if self.ctrl.kernel is cascade.cascade_kernel:
+            mem[cascade.MEM_OBS] = 1.0  # the swing observer started
         self.mem0 = mem
         self.ap0 = np.zeros(ap.AM_SIZE)
         self.ap0[ap.AM_INIT], self.ap0[ap.AM_U1] = 1.0, hover
