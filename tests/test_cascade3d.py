@@ -2,8 +2,11 @@
 limit on the whole tilt, the yaw; closed loops on slungload.plant3d flying issue 11's demo3d reference; the 3D
 setpoint arithmetic of the adapters; the 3D predictor."""
 
+import json
 import math
 import os
+import subprocess
+import sys
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -29,6 +32,7 @@ from slungload.params import PhysicalParams3D
 from slungload.references import REF3_FE, REF3_FN, REF3_SIZE, REF3_YAW, REF3_Z, REF_F, REF_SIZE, REF_Z
 from tests.test_frames import random_state3d
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEMO3D = {"world.model": "3d", "disturbance": [],
           "reference.F_e": {"kind": "sinusoid", "amplitude": 0.5, "period": 14.0}}
 PX4_GAINS = (6.5, 6.5, 2.8)  # MC_ROLL_P, MC_PITCH_P, MC_YAW_P defaults [1/s]
@@ -93,6 +97,31 @@ def test_in_the_plane_the_3d_cascade_is_the_planar_one(axis, observer):
             np.testing.assert_allclose(o3[OUT3_RATE_FF:OUT3_RATE_FF + 3],
                                        [0.0, frames.body_rate_from_thetad(o2[OUT_Q_SP]), 0.0], atol=1e-12)
     assert saturated > 100  # the limits and their anti-windup were exercised
+
+
+SNIPPET = """
+import json, numpy as np
+from companion import config
+from tests.test_frames import random_state3d
+scn = config.load("cascade", overrides={"world.model": "3d", "controller.cascade.observer": 30.0})
+c3, rng, out = scn.build_controller3d(), np.random.default_rng(3), []
+for k in range(200):
+    s3, r3 = random_state3d(rng), rng.uniform(-1.0, 1.0, 17)
+    s3[2] -= 2.0
+    out.append(c3.compute(k * 1e-3, s3, r3).tolist())
+print(json.dumps(out))
+"""
+
+
+def test_the_kernel_compiled_equals_plain_python():
+    runs = []
+    for jit in ("1", "0"):
+        env = dict(os.environ, SLUNGLOAD_JIT=jit)
+        out = subprocess.run([sys.executable, "-c", SNIPPET], cwd=ROOT, env=env, capture_output=True, text=True,
+                             check=True, timeout=300)
+        runs.append(np.array(json.loads(out.stdout)))
+    assert runs[0].shape == (200, OUT3_SIZE)
+    np.testing.assert_allclose(runs[0], runs[1], rtol=1e-9, atol=1e-12)
 
 
 def test_the_thrust_gain_is_the_3d_plants_vertical_acceleration():

@@ -50,7 +50,7 @@ from slungload.params import P_G, P_L, P_M, P_MC, PhysicalParams
 from slungload.references import REF3_FE, REF3_FN, REF3_YAW, REF3_Z
 
 from companion.controllers.base import MEM_SAT
-from companion.controllers.cascade import CascadeSettings, flat_axis
+from companion.controllers.cascade import CC_F, CascadeSettings, flat_axis
 from companion.controllers.kernels import SAT_U1, free_inputs, integrate, step_dt
 
 # Layout of the output array.
@@ -64,7 +64,7 @@ OUT3_SAT_U1, OUT3_TILT_SAT = 17, 18  # thrust clipped; the tilt limit acted
 OUT3_SIZE = 19
 
 # Layout of the parameter array.
-C3_F = 0  # c0 .. c4 of the flat chains (both axes) at 0 .. 4
+C3_F = CC_F  # c0 .. c4 of the flat chains (both axes) at 0 .. 4, where `flat_axis` reads them
 C3_Z = 5  # k0 .. k2 of the altitude PID at 5 .. 7
 C3_U1_MAX, C3_TILT_MAX, C3_MAX_DT, C3_YAW_HOLD, C3_OBS = 8, 9, 10, 11, 12
 CP3_SIZE = 13
