@@ -107,6 +107,8 @@ class Loop:
     def __init__(self, scn, delay_steps: int, bandwidth_scale: float = 1.0, setpoint: str | None = None):
         self.ctrl = scn.build_controller()
         self.slots = MEM_STATES[self.ctrl.kernel]
+        if self.ctrl.kernel is cascade.cascade_kernel and self.ctrl.cp[cascade.C_OBS] > 0.0:
+            self.slots += (cascade.MEM_OBS + 1, cascade.MEM_OBS + 2)  # the swing observer's estimates
         self.attitude_level = self.ctrl.kernel is cascade.cascade_kernel
         self.setpoint = setpoint or default_setpoint(scn)
         self.attitude = self.setpoint != "actuator"  # through the autopilot's loops
@@ -133,6 +135,8 @@ class Loop:
         mem[MEM_INIT] = 1.0
         if self.ctrl.kernel is sliding.sliding_mode_kernel:
             mem[sliding.MEM_U1], mem[sliding.MEM_INIT_U], mem[sliding.MEM_OBS_INIT] = hover, 1.0, 1.0
+        if self.ctrl.kernel is cascade.cascade_kernel:
+            mem[cascade.MEM_OBS] = 1.0  # the swing observer started
         self.mem0 = mem
         self.ap0 = np.zeros(ap.AM_SIZE)
         self.ap0[ap.AM_INIT], self.ap0[ap.AM_U1] = 1.0, hover
