@@ -144,7 +144,10 @@ class SetpointAdapter:
 
     def build3d(self, t_boot_ms: int, out3, s3):
         """The SET_ATTITUDE_TARGET message of `target3d`."""
-        f = self.target3d(out3, s3)
+        return self.encode3d(t_boot_ms, self.target3d(out3, s3))
+
+    def encode3d(self, t_boot_ms: int, f: AttitudeTarget):
+        """The SET_ATTITUDE_TARGET message of the fields `f`."""
         return self.mav.set_attitude_target_encode(int(t_boot_ms), self.target_system, self.target_component,
                                                    f.type_mask, list(f.q), f.body_roll_rate, f.body_pitch_rate,
                                                    f.body_yaw_rate, f.thrust)

@@ -40,23 +40,27 @@ from slungload.io.dialect import GUID_OPTIONS_THRUST, mavlink, telemetry_severit
 from slungload.io.endpoints import parse_mavlink_endpoint
 from slungload.io.link import open_link
 from slungload.io.tlog import TlogWriter
-from slungload.references import REF_F, REF_Z, GridReference
+from slungload.references import REF3_FE, REF3_FN, REF3_YAW, REF3_Z, REF_F, REF_Z, GridReference
 
+from companion.controllers.cascade3d import (
+    OUT3_EFE, OUT3_EFN, OUT3_EZ, OUT3_Q_SP, OUT3_SIZE, OUT3_THETA_E_SP, OUT3_THETA_N_SP, OUT3_THETAD_N_FF, OUT3_U1,
+)
 from companion.controllers.base import (
     OUT_EF, OUT_EZ, OUT_Q_SP, OUT_S, OUT_SIGMA, OUT_SIZE, OUT_TAU, OUT_THETA_SP, OUT_U1, Controller, command_from,
 )
-from companion.flightlog import FLIGHT_COLUMNS, FlightLog
+from companion.flightlog import FLIGHT3D_COLUMNS, FLIGHT_COLUMNS, FlightLog
 from companion.mavlink import budget
-from companion.estimation.predictor import Predictor
+from companion.estimation.predictor import Predictor, Predictor3D
 from companion.estimation.swing import SwingEstimator
+from companion.estimation.swing3d import Swing3DEstimator
 from companion.mavlink.adapters import (
-    ADAPTERS, IGNORE_ATTITUDE, IGNORE_THROTTLE, InnerLoopModel, SetpointAdapter, SetpointError,
+    ADAPTERS, ATTITUDE_GAIN_PARAMS_3D, IGNORE_ATTITUDE, IGNORE_THROTTLE, InnerLoopModel, SetpointAdapter, SetpointError,
 )
 from companion.mavlink.session import ACK_NAMES, MODES, LinkLost, Refused, Session, SessionError, Timeout
 from companion.mavlink.state import SOURCES
 from companion.mavlink.watchdog import Crashed, TakenOver, Verdict, Watchdog
 from companion.outcome import Outcome
-from companion.metrics import LOG_COLUMNS, summarize
+from companion.metrics import LOG_COLUMNS, summarize, summarize3d
 from companion.runlog import params_dict, write_log, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
 
@@ -72,14 +76,17 @@ PAYLOAD = {"sensor": ("DEBUG_VECT", mavlink.MAVLINK_MSG_ID_DEBUG_VECT, None),
            "imu": ("HIGHRES_IMU", mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAV_DATA_STREAM_RAW_SENSORS)}
 
 
-def state_streams(swing: str) -> tuple:
-    return POSITION, ATTITUDE, PAYLOAD[swing]
+# In the 3D world the attitude comes as a quaternion (no gimbal lock, the whole attitude in one message).
+ATTITUDE_Q = ("ATTITUDE_QUATERNION", mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAV_DATA_STREAM_EXTRA1)
 
 
-def unused_streams(swing: str) -> tuple:
+def state_streams(swing: str, world3d: bool = False) -> tuple:
+    return POSITION, ATTITUDE_Q if world3d else ATTITUDE, PAYLOAD[swing]
+
+
+def unused_streams(swing: str, world3d: bool = False) -> tuple:
     """Streams a companion does not need at the control rate; turned off so neither side spends time on them."""
-    return (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-            PAYLOAD["sensor" if swing == "imu" else "imu"][1])
+    return ((ATTITUDE if world3d else ATTITUDE_Q)[1], PAYLOAD["sensor" if swing == "imu" else "imu"][1])
 SETPOINT_MESSAGE = {"actuator": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATTITUDE_TARGET",
                     "attitude": "SET_ATTITUDE_TARGET"}
 # Attitude-loop gain parameters [1/s]: for a P attitude loop this is its bandwidth.
@@ -249,6 +256,71 @@ class FlightLoop:
                                                                                      self.stats.overruns))
 
 
+class FlightLoop3D(FlightLoop):
+    """The control step in the 3D world: the 19-vector state -> the 3D cascade -> a 3D attitude setpoint.
+
+    The same admission, acting time and accounting as the planar loop; the watchdog judges the state as its
+    two planar channels, and the log has `FLIGHT3D_COLUMNS` (the North channel in the planar columns)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._north = np.zeros(8)
+        self._east = np.zeros(8)
+
+    def __call__(self, t_ap: float, t_rx: float, state: np.ndarray | None, ages: tuple = ()) -> None:
+        t = self._admit(t_ap, state)
+        if t is None:
+            return
+        wd = self.watchdog
+        north, east = self._north, self._east
+        frames.channels_into(state, north, east)
+        wd.on_state3d(t_ap, north, east)
+        if wd.tripped:
+            self.stop_reason = str(wd.verdict)
+            return
+        t_f, t_act, t_ctrl = self._acting_time(t_ap, ages)
+        pred = self.predictor
+        if pred is not None:
+            state = pred.predict(state, t_f, t_act)
+            frames.channels_into(state, north, east)
+        ref = self.reference.sample(t_ctrl)
+        out = self.controller.compute(t_ctrl, state, ref)
+        try:
+            target = self.adapter.target3d(out, state)
+        except SetpointError as exc:
+            self.stats.refused_setpoints += 1
+            self.stop_reason = f"setpoint refused: {exc}"
+            return
+        self.session.send(self.adapter.encode3d(int(round(t_ap * 1000)), target))
+        self.session.assembler.thrust = float(out[OUT3_U1])
+        if pred is not None:
+            pred.record(t_ap, out)
+        latency, period = self._account(t, t_rx, ages, t_act - t_f)
+        self._log(t, state, ref, out, target, latency, period, ages, t_act - t_f)
+
+    def _log(self, t, state, ref, out, target, latency, period, ages, horizon) -> None:
+        north, east = self._north, self._east
+        e_n, e_e, e_z = float(out[OUT3_EFN]), float(out[OUT3_EFE]), float(out[OUT3_EZ])
+        F_n_d, F_e_d, z_d = ref[REF3_FN], ref[REF3_FE], ref[REF3_Z]
+        est = self.session.assembler.swing_estimate
+        yaw = frames.euler_from_quaternion(*state[6:10])[2]
+        roll_sp, pitch_sp, yaw_sp = frames.euler_from_quaternion(*out[OUT3_Q_SP:OUT3_Q_SP + 4])
+        c_n, c_e = float(state[13]), float(state[14])
+        self.log.append((t, *north.tolist(), float(out[OUT3_U1]), NAN, NAN, NAN, NAN, F_n_d + e_n, F_n_d, z_d,
+                         e_n, e_z, NAN, NAN, latency, period, *(ages[1:] if ages else (NAN, NAN, NAN)), horizon,
+                         float(out[OUT3_THETA_N_SP]), float(out[OUT3_THETAD_N_FF]), F_n_d, F_e_d,
+                         math.asin(max(-1.0, min(1.0, c_n))), math.asin(max(-1.0, min(1.0, c_e))),
+                         est.sigma_alpha_n if est is not None else NAN,
+                         east[0], east[1], east[4], east[5], east[6], east[7], F_e_d + e_e, e_e,
+                         float(out[OUT3_THETA_E_SP]), yaw, ref[REF3_YAW], roll_sp, pitch_sp, yaw_sp,
+                         target.body_roll_rate, target.body_pitch_rate, target.body_yaw_rate,
+                         *((est.sigma_alpha_e, est.m_c, est.force_n, est.force_e) if est is not None else
+                           (NAN, NAN, NAN, NAN))))
+        if self.telemetry is not None:
+            self.telemetry.publish_step3d(t, state, ref, out, target, LoopTiming(period, latency, self.stats.overruns),
+                                          est)
+
+
 LEVEL = np.zeros(8)  # the state a neutral setpoint assumes before any is known
 
 
@@ -279,6 +351,9 @@ class Neutral:
             msg = self.adapter.build(int(round(t_ap * 1000)), self._out, state)
         except SetpointError:
             return
+        self._sent(msg, t_ap)
+
+    def _sent(self, msg, t_ap: float) -> None:
         self.session.send(msg)
         self.sent += 1
         now = t_ap if self.lockstep else self.session.clock()
@@ -286,12 +361,44 @@ class Neutral:
             self.first = now
         self.last = now
 
+    @property
+    def output(self) -> np.ndarray:
+        """The controller output it sends (the OUT_* or, in 3D, OUT3_* layout)."""
+        return self._out
+
     def restart(self) -> None:
         """Count the stream from the next setpoint on."""
         self.first = None
 
     def streamed_for(self) -> float:
         return 0.0 if self.first is None else self.last - self.first
+
+
+LEVEL3D = np.zeros(19)
+LEVEL3D[6] = LEVEL3D[15] = 1.0  # level, heading North, the payload straight below
+
+
+class Neutral3D(Neutral):
+    """`Neutral` in the 3D world: hover thrust and level at the heading the vehicle has, no rate."""
+
+    def __init__(self, session: Session, adapter: SetpointAdapter, hover_thrust: float, lockstep: bool):
+        super().__init__(session, adapter, hover_thrust, lockstep)
+        self._out = np.zeros(OUT3_SIZE)
+        self._out[OUT3_U1] = hover_thrust
+
+    def __call__(self, t_ap, t_rx, state, ages=()):
+        if state is None:
+            state = LEVEL3D
+        if not math.isfinite(float(state.sum())):
+            return
+        yaw = frames.euler_from_quaternion(*state[6:10])[2]
+        self._out[OUT3_Q_SP:OUT3_Q_SP + 4] = frames.quaternion_from_euler(0.0, 0.0, yaw)
+        try:
+            msg = self.adapter.build3d(int(round(t_ap * 1000)), self._out, state)
+        except SetpointError:
+            return
+        self._sent(msg, t_ap)
+        self.session.assembler.thrust = float(self._out[OUT3_U1])
 
 
 def normalization(session: Session, hover_thrust: float, tau_max: float, hover_throttle: float) -> tuple:
@@ -309,10 +416,12 @@ def normalization(session: Session, hover_thrust: float, tau_max: float, hover_t
 def state_missing(session: Session) -> str:
     """What a complete state still lacks, and what did arrive, as of now."""
     a, counts = session.assembler, session.counts
-    names = {src: name for src, (name, _, _) in zip(SOURCES, state_streams("imu" if a.swing else "sensor"))}
+    names = {src: name for src, (name, _, _) in zip(SOURCES, state_streams("imu" if a.swing else "sensor",
+                                                                             a.world3d))}
     missing = [f"{src} ({names[src]}{' named PAYLOAD' if names[src] == 'DEBUG_VECT' else ''})" for src in SOURCES
                if src not in a.samples]
-    arrived = [f"{name} x{counts[name]}" for name in (*names.values(), "ATTITUDE_QUATERNION") if counts[name]]
+    arrived = [f"{name} x{counts[name]}" for name in dict.fromkeys((*names.values(), "ATTITUDE", "ATTITUDE_QUATERNION"))
+               if counts[name]]
     refused = [f"{n} {kind}" for kind, n in a.rejected.items() if n]
     return (f"a complete state: missing {', '.join(missing)}; received {', '.join(arrived) or 'no state message'}"
             + (f"; samples refused: {', '.join(refused)}" if refused else ""))
@@ -381,14 +490,22 @@ def inner_loop_model(session: Session, scn, ms, need_rate: bool) -> InnerLoopMod
         raise SessionError("torque-level laws through rates/attitude setpoints (and the predictor) model the "
                            "autopilot's rate loop: set mavlink.rate_loop_bandwidth [rad/s], measured on the vehicle "
                            "(no autopilot reports one)")
-    return InnerLoopModel(I_theta=scn.model.I_theta, rate_bandwidth=rate, attitude_bandwidth=att)
+    gains3d = None
+    if scn.config.world.model == "3d":
+        names = ATTITUDE_GAIN_PARAMS_3D.get(session.autopilot, ())
+        gains3d = tuple(session.read_param(n) for n in names)
+        if len(gains3d) != 3 or not all(g is not None and g > 0 for g in gains3d):
+            raise SessionError(f"the 3D attitude setpoints need the autopilot's attitude gains {', '.join(names)}: "
+                               f"read {gains3d}")
+    return InnerLoopModel(I_theta=scn.model.I_theta, rate_bandwidth=rate, attitude_bandwidth=att,
+                          attitude_gains=gains3d)
 
 
-def request_streams(session: Session, rates_hz: dict, swing: str = "sensor") -> None:
+def request_streams(session: Session, rates_hz: dict, swing: str = "sensor", world3d: bool = False) -> None:
     """The state streams at their rates (`rates_hz`: message name -> Hz), the unused ones off."""
-    for msg_id in unused_streams(swing):
+    for msg_id in unused_streams(swing, world3d):
         session.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)  # a refusal changes nothing
-    for name, msg_id, legacy in state_streams(swing):
+    for name, msg_id, legacy in state_streams(swing, world3d):
         rate_hz = rates_hz[name]
         if session.request_message_interval(msg_id, rate_hz):
             continue
@@ -443,7 +560,9 @@ class Flight:
             raise ConfigError("mavlink.setpoint", "the cascade outputs an attitude, which SET_ACTUATOR_CONTROL_TARGET "
                                                   "cannot carry: use rates or attitude (or --setpoint)")
         self.endpoint = parse_mavlink_endpoint(options.connect)
-        self.controller = scn.build_controller()
+        self.world3d = scn.config.world.model == "3d"
+        self.controller = scn.build_controller3d() if self.world3d else scn.build_controller()
+        self.columns = FLIGHT3D_COLUMNS if self.world3d else FLIGHT_COLUMNS
         self.rate = self.controller.rate_hz
         self.state_rate = self.ms.state_rate_hz or self.rate
         if self.endpoint.kind == "serial":
@@ -512,7 +631,8 @@ class Flight:
                 self.tele.close()
                 link.close()
                 raise ConfigError("--pin-cpu", f"cannot run on CPU {o.pin_cpu}: {exc}") from None
-        self.log = FlightLog(FLIGHT_COLUMNS)
+        self.log = FlightLog(self.columns)
+        self.session.assembler.world3d = self.world3d
         old_term = signal.signal(signal.SIGTERM, _on_signal)
         old_int = signal.signal(signal.SIGINT, _on_signal)
         try:
@@ -640,15 +760,19 @@ class Flight:
                                                controller_u1_max=scn.limits.u1_max)
         est = scn.settings["estimator"]
         if est.swing == "imu":
-            session.assembler.swing = SwingEstimator(scn.model.as_array(), est.accel_noise, est.process_noise,
-                                                     est.bias_noise)
-        request_streams(session, self.stream_rates(), est.swing)
+            session.assembler.swing = Swing3DEstimator.from_config(scn.model.as_array(), est) if self.world3d else \
+                SwingEstimator(scn.model.as_array(), est.accel_noise, est.process_noise, est.bias_noise)
+        request_streams(session, self.stream_rates(), est.swing, self.world3d)
         wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
         # leave the state stale in real time.
-        self.controller.compute(0.0, scn.initial_state(), scn.reference.sample(0.0))
+        if self.world3d:
+            self.controller.compute(0.0, scn.initial_state3d(), scn.reference3d.sample(0.0))
+        else:
+            self.controller.compute(0.0, scn.initial_state(), scn.reference.sample(0.0))
         self.controller.reset()
-        self.neutral = Neutral(session, self.adapter, scn.model.hover_thrust, self.options.lockstep)
+        self.neutral = (Neutral3D if self.world3d else Neutral)(session, self.adapter, scn.model.hover_thrust,
+                                                                self.options.lockstep)
         self.idle = self.neutral
         if session.autopilot == "ardupilot":
             # GUIDED flies any attitude target, also on the ground and instead of its takeoff: there the lockstep
@@ -662,8 +786,8 @@ class Flight:
     def stream_rates(self) -> dict:
         """The rate [Hz] to ask for each state stream: position and payload may be slower than the attitude."""
         ms, r = self.ms, self.state_rate
-        return {"LOCAL_POSITION_NED": ms.position_rate_hz or r, "ATTITUDE": r, "DEBUG_VECT": ms.payload_rate_hz or r,
-                "HIGHRES_IMU": r}
+        return {"LOCAL_POSITION_NED": ms.position_rate_hz or r, "ATTITUDE": r, "ATTITUDE_QUATERNION": r,
+                "DEBUG_VECT": ms.payload_rate_hz or r, "HIGHRES_IMU": r}
 
     def _predictor(self) -> Predictor | None:
         """The predictor of this flight, its setpoint delay fixed now: configured, or half the TIMESYNC round trip."""
@@ -679,6 +803,11 @@ class Flight:
             delay, source = 0.5 * rtt * 1e-9, f"half the TIMESYNC round trip of {rtt * 1e-6:.1f} ms"
         inner = self.inner
         say(f"predictor: setpoint delay {1e3 * delay:.1f} ms ({source})")
+        if self.world3d:
+            pred = Predictor3D(self.scn.model.as_array(), delay, self.norm.u1_max, self.norm.tau_max,
+                               w_a=inner.attitude_gains[:2], w_r=inner.rate_bandwidth, dt_max=pc.dt_max)
+            pred.record(-math.inf, self.neutral.output)  # the pre-roll's: hover thrust, level, no rate
+            return pred
         pred = Predictor(self.scn.model.as_array(), "attitude" if self.attitude_level else "torque", delay,
                          self.norm.u1_max, self.norm.tau_max, dt_max=pc.dt_max,
                          w_a=inner.attitude_bandwidth if inner else 0.0, w_r=inner.rate_bandwidth if inner else 0.0)
@@ -778,10 +907,11 @@ class Flight:
     def _new_loop(self) -> FlightLoop:
         """A fresh control loop, log and controller state: t = 0 at the first state after the mode request."""
         self.controller.reset()
-        self.log = FlightLog(FLIGHT_COLUMNS)
-        reference = GridReference(self.scn.reference, self.rate, self.duration + 5.0)
+        self.log = FlightLog(self.columns)
+        reference = GridReference(self.scn.reference3d if self.world3d else self.scn.reference, self.rate,
+                                  self.duration + 5.0)
         # Telemetry off: the loop builds no samples at all for it.
-        loop = FlightLoop(self.session, self.controller, reference, self.adapter, self.scn.model.as_array(),
+        loop = (FlightLoop3D if self.world3d else FlightLoop)(self.session, self.controller, reference, self.adapter, self.scn.model.as_array(),
                           self.options.lockstep, self.log,
                           telemetry=self.tele if self.telemetry_config.enabled else None,
                           predictor=self._predictor())
@@ -852,10 +982,15 @@ class Flight:
         loop, session, scn = self.loop, self.session, self.scn
         wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
         arr = self.log.array()
-        write_log(self.out / "log.csv", arr, FLIGHT_COLUMNS)
+        write_log(self.out / "log.csv", arr, self.columns)
         # Metrics over the mission (the log goes on while the mode change after it is pending).
         flown = arr[arr[:, 0] <= self.duration + 1e-9] if len(arr) else arr
-        summary = summarize(flown[:, : len(LOG_COLUMNS)], scn.disturbance_start) if len(flown) > 1 else {}
+        if len(flown) < 2:
+            summary = {}
+        elif self.world3d:
+            summary = summarize3d(flown, self.columns, scn.disturbance_start)
+        else:
+            summary = summarize(flown[:, : len(LOG_COLUMNS)], scn.disturbance_start)
         summary.update({
             "name": scn.name, "config": scn.path, "controller": scn.controller.type,
             "controller_rate_hz": scn.controller.rate_hz, "setpoint": self.setpoint, "autopilot": session.autopilot,

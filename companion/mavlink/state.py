@@ -61,6 +61,7 @@ class StateAssembler:
     world3d: bool = False  # fuse the 3D state (19-vector, NED) instead of the paper-frame one
     _used_t: float = -math.inf
     _payload_rates: tuple = (math.nan, math.nan, -math.inf)  # 3D: the newest PAYLOAD_R (rate n, rate e, time)
+    thrust: float = math.nan  # 3D: the thrust last commanded [N], the swing estimator's input (NaN: unknown)
 
     def on_message(self, msg, t_rx: float) -> str | None:
         """Take a message if it is a state source (or the lockstep clock); return the source name it updated."""
@@ -68,8 +69,8 @@ class StateAssembler:
         if mtype == "SYSTEM_TIME":
             self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
             return None
-        if mtype == "HIGHRES_IMU" and self.swing is not None and not self.world3d:
-            return self._swing_from_imu(msg, t_rx)
+        if mtype == "HIGHRES_IMU" and self.swing is not None:
+            return self._swing3d_from_imu(msg, t_rx) if self.world3d else self._swing_from_imu(msg, t_rx)
         got = self._sample3d(msg, mtype) if self.world3d else self._sample(msg, mtype)
         if got is None:
             return None
@@ -100,7 +101,10 @@ class StateAssembler:
     def _sample3d(self, msg, mtype: str) -> tuple | None:
         """(source, values, autopilot time) of a 3D state message, or None."""
         if mtype == "LOCAL_POSITION_NED":
-            return "position", (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz), msg.time_boot_ms * 1e-3
+            t_ap = msg.time_boot_ms * 1e-3
+            if self.swing is not None and all(math.isfinite(v) for v in (msg.vx, msg.vy, msg.vz)):
+                self.swing.fuse_velocity(t_ap, (msg.vx, msg.vy, msg.vz))  # the IMU's bias shows in the velocity
+            return "position", (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz), t_ap
         if mtype == "ATTITUDE_QUATERNION" or mtype == "ATTITUDE":
             if mtype == "ATTITUDE":
                 q = frames.quaternion_from_euler(msg.roll, msg.pitch, msg.yaw)
@@ -112,7 +116,7 @@ class StateAssembler:
                     return None
                 q = tuple(v / n for v in q)
             return "attitude", (*q, msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_boot_ms * 1e-3
-        if mtype == "DEBUG_VECT" and self.swing is None:
+        if mtype == "DEBUG_VECT":
             name = _name(msg.name)
             t_ap = msg.time_usec * 1e-6
             if name == PAYLOAD_RATE_NAME:
@@ -125,8 +129,28 @@ class StateAssembler:
             # The rates come in their own message of the same sample time: until they have, an angle is no sample.
             if name != PAYLOAD_NAME or t_r != t_ap:
                 return None
+            if self.swing is not None:  # a cable sensor besides the estimator: fused into it
+                if math.isfinite(msg.x) and math.isfinite(msg.y):
+                    self.swing.fuse_angles(t_ap, msg.x, msg.y, rn, re)
+                return None
             return "payload", (msg.x, msg.y, rn, re), t_ap
         return None
+
+    def _swing3d_from_imu(self, msg, t_rx: float) -> str | None:
+        """The payload sample of the 3D swing estimator (companion/estimation/swing3d.py), updated with an IMU
+        sample, the attitude carried to its time, and the thrust last commanded."""
+        att = self.samples.get("attitude")
+        f = (msg.xacc, msg.yacc, msg.zacc)
+        if att is None or not all(math.isfinite(v) for v in f):
+            if att is not None:
+                self.rejected["nonfinite"] += 1
+            return None
+        t = msg.time_usec * 1e-6
+        q = frames.quaternion_advanced(att.values[:4], att.values[4:7], t - att.t_ap)
+        self.swing.update(t, q, f, self.thrust)
+        e = self.swing_estimate = self.swing.estimate()
+        self.samples["payload"] = Sample((e.alpha_n, e.alpha_e, e.alphad_n, e.alphad_e), t, t_rx)
+        return "payload"
 
     def _swing_from_imu(self, msg, t_rx: float) -> str | None:
         """The payload sample of the swing estimator, updated with an IMU sample (paper frame inside)."""
