@@ -3,7 +3,8 @@
 ``render(run_dir)`` reads ``run_dir/log.csv`` (the columns of
 `companion.metrics.LOG_COLUMNS`; flown runs add more, which are ignored) and
 ``summary.json`` when present, and writes ``figures/fig02_*.png`` ...
-``fig11_*.png`` and ``animation.gif``.  A flown run's disturbances (Fig. 11)
+``fig11_*.png`` and ``animation.gif``; a 3D flight's log (it has ``p_e``) gets the 3D figures of
+`companion.ground.report3d` instead.  A flown run's disturbances (Fig. 11)
 come from the SITL's truth log beside it when there is one.  Given a telemetry recording instead
 of a directory, it renders the run directories converted from it.
 """
@@ -63,6 +64,12 @@ def disturbances(run_dir: Path, log: dict[str, np.ndarray], summary: dict) -> tu
     """
     if all(np.isfinite(log[c]).any() for c in DIST_COLUMNS):
         return log["t"], {c: log[c] for c in DIST_COLUMNS}
+    return truth_series(run_dir, log, summary, DIST_COLUMNS)
+
+
+def truth_series(run_dir: Path, log: dict[str, np.ndarray], summary: dict, columns) -> tuple | None:
+    """(t, {column: values}) of the SITL truth's `columns` beside a flown run, on the log's time axis (truth
+    ``t_boot`` = the summary's ``t0_autopilot_s`` + the log's ``t``), over the log's span; None without them."""
     t0 = summary.get("t0_autopilot_s")
     if t0 is None or not (run_dir / TRUTH).exists():
         return None
@@ -71,13 +78,13 @@ def disturbances(run_dir: Path, log: dict[str, np.ndarray], summary: dict) -> tu
     except ValueError:
         return None  # a truth log cut short (the SITL killed mid-write): nothing to show from it
     col = {name: i for i, name in enumerate(header)}
-    if rows.size == 0 or not {"t_boot", *DIST_COLUMNS} <= set(col):
+    if rows.size == 0 or not {"t_boot", *columns} <= set(col):
         return None
     t = rows[:, col["t_boot"]] - t0
     span = (t >= log["t"][0] - 1e-9) & (t <= log["t"][-1] + 1e-9)
     if not span.any():
         return None
-    return t[span], {c: rows[span, col[c]] for c in DIST_COLUMNS}
+    return t[span], {c: rows[span, col[c]] for c in columns}
 
 
 def disturbance_figure(plt, t: np.ndarray, dist: tuple | None, plant: dict, name: str):
@@ -173,6 +180,10 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
         plt.close(fig)
         written.append(p)
 
+    from companion.ground.report3d import is_3d, render3d  # here: report3d builds on this module
+
+    if is_3d(log):
+        return written + render3d(plt, run_dir, log, summary, name, save, animation)
     panels = [
         ("fig02_flat_output.png", "Fig. 2: flat output F and reference F_d", "F [m]", [("F", "F"), ("F_d", "F_d")]),
         ("fig03_x.png", "Fig. 3: horizontal position x", "x [m]", [("x", "x")]),
