@@ -15,7 +15,7 @@ from PIL import Image
 
 from companion.flightlog import FLIGHT3D_COLUMNS, FLIGHT_COLUMNS
 from companion.ground.report import pyplot, read_log, render
-from companion.ground.report3d import FIGURES_3D, INK3D, cable_vectors, figures3d
+from companion.ground.report3d import FIGURES_3D, INK3D, cable_length, cable_vectors, figures3d
 from companion.runlog import write_log
 
 L = 0.3
@@ -211,3 +211,45 @@ def test_the_cable_vector_of_the_paper_angles_is_the_spec_s(tmp_path):
     np.testing.assert_allclose(np.arctan2(-v[:, 0], v[:, 2]), c["alpha"], atol=1e-12)
     np.testing.assert_allclose(np.arctan2(-v[:, 1], v[:, 2]), c["alpha_pe"], atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-12)
+
+
+def test_a_recording_of_a_3d_flight_converts_to_a_3d_log_that_renders_in_3d(tmp_path):
+    from companion.ground.recording import convert, header_line
+    from companion.telemetry import control3d_body, reference3d_body, state3d_body
+    from slungload import frames
+    from slungload.io.telemetry import encode
+
+    c = motion(np.arange(0.0, 8.0, 0.02))
+    lines = [header_line("slungload/*/*", ["tcp/127.0.0.1:7447"])]
+    for k, t in enumerate(c["t"]):
+        at = {name: float(v[k]) for name, v in c.items() if name != "_cable"}
+        cable = c["_cable"][k]
+        s3 = [at["x"], at["p_e"], -at["z"], at["xd"], at["v_e"], -at["zd"],
+              *frames.quaternion_from_euler(0.0, 0.0, at["yaw"]), 0.0, 0.0, 0.0, *cable, 0.0, 0.0, 0.0]
+        north = (at["x"], at["xd"], at["z"], at["zd"], at["theta"], 0.0, at["alpha"], 0.0)
+        east = (at["p_e"], at["v_e"], at["z"], at["zd"], at["theta_e"], 0.0, at["alpha_pe"], 0.0)
+        bodies = {
+            "state": state3d_body(s3, north, east, at["yaw"], 0.0, {"alpha_n": at["alpha_n_est"],
+                                                                    "alpha_n_sigma": at["alpha_sigma"]}),
+            "reference": reference3d_body({"F_n": at["F_n_d"], "F_e": at["F_e_d"], "z": at["z_d"],
+                                           "yaw": at["yaw_d"]}),
+            "control": control3d_body({"thrust": at["u1"], "rates": (at["p_cmd"], at["q_cmd"], at["r_cmd"]),
+                                       "theta_n_sp": at["theta_sp"], "theta_e_sp": at["theta_e_sp"]},
+                                      {"e_Fn": at["e_F"], "e_Fe": at["e_Fe"], "e_z": at["e_z"]})}
+        lines += [encode("uav1", topic, "companion", "r3", k, float(t), 1.7e9 + t, body).decode()
+                  for topic, body in bodies.items()]
+    rec = tmp_path / "flight3d.jsonl"
+    rec.write_text("\n".join(lines) + "\n")
+    (run_dir,) = convert(rec)
+    log = read_log(run_dir / "log.csv")
+    assert tuple(open(run_dir / "log.csv").readline().strip().split(","))[:len(FLIGHT3D_COLUMNS)] == \
+        FLIGHT3D_COLUMNS
+    for column in ("x", "p_e", "z", "alpha", "alpha_pe", "theta_e", "F", "F_e", "F_n_d", "F_e_d", "e_Fe", "yaw",
+                   "theta_sp", "theta_e_sp", "q_cmd", "alpha_sigma"):
+        np.testing.assert_allclose(log[column], c[column], atol=1e-8, err_msg=column)
+    np.testing.assert_allclose(log["alpha_n_est"], np.arcsin(c["_cable"][:, 0]), atol=1e-9)  # the angle acted on
+    assert np.isnan(log["latency_s"]).all() and np.isnan(log["alpha_e_sigma"]).all()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert "plant" not in summary and cable_length(log, summary) == pytest.approx(L, rel=1e-6)  # from F - x
+    written = render(rec, animation=False)  # companion report FILE
+    assert sorted(p.name for p in written) == sorted(FIGURES_3D)

@@ -18,6 +18,7 @@ from companion.ground.board import Board
 from companion.ground.recording import convert, header_line
 from companion.ground.screen import Style, bar, render, sparkline
 from companion.telemetry import LoopTiming, TelemetryPublisher
+from slungload import frames
 from slungload.io.config import read_document, validate
 from slungload.errors import ConfigError
 from slungload.references import REF_SIZE
@@ -193,6 +194,80 @@ def test_every_topic_round_trips_through_the_schema():
     assert d["text"] == "takeoff" and d["origin"] == "autopilot"
     # Every documented field of every topic is checked by decode.
     assert set(SCHEMA) == {"state", "reference", "control", "timing", "status", "events", "truth"}
+
+
+# A 3D step (publish_step3d): roll 0.05, pitch -0.1, yaw 0.3; the payload north-east of the vehicle.
+ROLL, PITCH, YAW, ALPHA_N, ALPHA_E = 0.05, -0.1, 0.3, 0.04, -0.02
+NORTH8 = (0.5, 0.1, 2.0, 0.0, 0.1, 0.0, -0.04, 0.01)
+EAST8 = (-0.3, 0.2, 2.0, 0.0, 0.05, 0.0, 0.02, -0.01)
+REF3D = {"F_n": np.arange(6.0), "F_e": (0.5, 0.1), "z": (2.0, 0.0, 0.0), "yaw": 0.25}
+CMD3D = {"thrust": 6.9, "q_sp": frames.quaternion_from_euler(0.01, -0.02, 0.25), "rates": np.array([0.1, 0.2, 0.3]),
+         "theta_n_sp": 0.02, "theta_e_sp": -0.01, "sat_thrust": False, "sat_tilt": True}
+ERR3D = {"e_Fn": 3e-3, "e_Fe": -4e-3, "e_z": 1e-4}
+EST3D = {"alpha_n": 0.041, "alpha_e": -0.021, "alpha_n_sigma": 0.002, "alpha_e_sigma": 0.003, "m_c": 0.21,
+         "f_n": 0.1, "f_e": -0.2}
+
+
+def state3d():
+    """The 19-vector of a 3D step (slungload.plant3d layout)."""
+    (c_n, c_e, c_d), cd = frames.cable_from_angles(ALPHA_N, ALPHA_E, 0.1, -0.1)
+    return np.array([0.5, -0.3, -2.0, 0.1, 0.2, 0.0, *frames.quaternion_from_euler(ROLL, PITCH, YAW),
+                     0.01, 0.02, 0.03, c_n, c_e, c_d, *cd])
+
+
+def check_3d_samples(state, reference, control):
+    """The decoded 3D samples of (state3d(), NORTH8, EAST8, YAW, yawd 0.01, EST3D, REF3D, CMD3D, ERR3D)."""
+    s3 = state3d()
+    assert [state[f] for f in ("x", "xd", "z", "zd", "theta", "thetad", "alpha", "alphad")] == list(NORTH8)
+    assert [state[f] for f in ("p_n", "p_e", "p_d", "v_n", "v_e", "v_d")] == s3[:6].tolist()
+    assert state["q"] == s3[6:10].tolist() and state["w"] == s3[10:13].tolist() and state["c"] == s3[13:16].tolist()
+    assert (state["roll"], state["pitch"], state["yaw"]) == pytest.approx((ROLL, PITCH, YAW), abs=1e-12)
+    assert (state["alpha_n"], state["alpha_e"]) == pytest.approx((ALPHA_N, ALPHA_E), abs=1e-12)
+    assert state["east"] == list(EAST8) and state["yawd"] == 0.01
+    assert {k: state[k] for k in ("alpha_n_est", "alpha_e_est", "alpha_n_sigma", "alpha_e_sigma", "m_c_est",
+                                  "f_n_est", "f_e_est")} == \
+        {"alpha_n_est": 0.041, "alpha_e_est": -0.021, "alpha_n_sigma": 0.002, "alpha_e_sigma": 0.003,
+         "m_c_est": 0.21, "f_n_est": 0.1, "f_e_est": -0.2}
+    assert reference["F_d"] == [0, 1, 2, 3, 4, 5, None] and reference["F_e_d"] == [0.5, 0.1] + [None] * 5
+    assert reference["z_d"] == [2.0, 0.0, 0.0, None] and reference["yaw_d"] == [0.25, None]
+    assert (control["u1"], control["tau"], control["s"], control["sigma"]) == (6.9, None, None, None)
+    assert (control["e_F"], control["e_Fe"], control["e_z"]) == (3e-3, -4e-3, 1e-4)
+    assert control["e_h"] == pytest.approx(5e-3, abs=1e-15)
+    assert (control["roll_sp"], control["pitch_sp"], control["yaw_sp"]) == pytest.approx((0.01, -0.02, 0.25),
+                                                                                           abs=1e-12)
+    assert control["rates_sp"] == [0.1, 0.2, 0.3] and control["q_sp"] == list(CMD3D["q_sp"])
+    assert (control["theta_n_sp"], control["theta_e_sp"]) == (0.02, -0.01)
+    assert (control["sat_u1"], control["sat_tau"], control["sat_tilt"]) == (False, False, True)
+
+
+def test_a_3d_step_round_trips_through_the_schema_and_planar_payloads_lack_its_fields():
+    from companion.telemetry import control3d_body, reference3d_body, state3d_body
+
+    state = roundtrip("state", state3d_body(state3d().tolist(), NORTH8, EAST8, YAW, 0.01, EST3D))
+    reference = roundtrip("reference", reference3d_body(REF3D))
+    control = roundtrip("control", control3d_body(CMD3D, ERR3D))
+    check_3d_samples(state, reference, control)
+    # No estimator: its fields are null; a planar payload decodes with every 3D field null.
+    assert roundtrip("state", state3d_body(state3d().tolist(), NORTH8, EAST8, YAW, 0.0, None))["m_c_est"] is None
+    planar = roundtrip("state", state_body(STATE.tolist()))
+    assert planar["p_e"] is None and planar["q"] is None and planar["x"] == 0.1
+    assert "p_e" not in json.loads(encode("uav1", "state", "companion", "r", 0, 0.0, 1.0, state_body(STATE.tolist())))
+    assert roundtrip("control", control_body(CMD))["e_Fe"] is None
+
+
+@pytest.mark.parametrize("call, words", [
+    (lambda b: b.reference3d_body({"F_n": 0.0, "Fe": 1.0}), "reference: unknown key(s) Fe"),
+    (lambda b: b.reference3d_body({"yaw": (0.0, 0.1, 0.2)}), "reference yaw: at most 2 values"),
+    (lambda b: b.control3d_body({"thrust": 1.0, "q_sp": (1.0, 0.0, 0.0)}, None), "q_sp has 4 values"),
+    (lambda b: b.control3d_body({"thrust": 1.0}, {"e_F": 0.0}), "errors: unknown key(s) e_F"),
+    (lambda b: b.state3d_body(state3d().tolist(), NORTH8, EAST8, 0.0, 0.0, {"alpha": 0.0}), "estimate: unknown"),
+    (lambda b: b.state3d_body(state3d().tolist()[:13], NORTH8, EAST8, 0.0, 0.0, None), "19 values"),
+])
+def test_a_3d_step_with_a_wrong_key_or_length_is_refused_naming_it(call, words):
+    import companion.telemetry as b
+
+    with pytest.raises(ValueError, match=re.escape(words)):
+        call(b)
 
 
 def good(topic="state", **over):
@@ -416,6 +491,38 @@ def test_render_shows_values_rates_staleness_and_works_without_a_terminal():
     ansi = render(b, 5.41, "x", True, Style(color=True, unicode=True), 200)
     assert "\x1b[32;1mLIVE" in ansi
     assert "waiting for telemetry" in render(Board(), 0.0, "x", False, Style(False, False))
+
+
+def test_the_dashboard_shows_a_3d_flight_and_a_planar_one_as_before():
+    from companion.telemetry import control3d_body, reference3d_body, state3d_body
+
+    b = Board()
+    bodies = {"state": state3d_body(state3d().tolist(), NORTH8, EAST8, YAW, 0.01, EST3D),
+              "reference": reference3d_body(REF3D), "control": control3d_body(CMD3D, ERR3D)}
+    for seq in range(3):
+        for topic, body in bodies.items():
+            b.ingest(f"slungload/uav1/{topic}", encode("uav1", topic, "companion", "r3", seq, seq * 0.004, 1.7e9, body),
+                     now=1.0 + 0.004 * seq)
+        b.sample_history()
+    text = render(b, 1.05, "x", True, Style(False, False), 200)
+    lines = {line.split()[0]: line for line in text.splitlines() if line.strip()}
+    assert lines["pos"].split() == "pos N +0.500 E -0.300 D -2.000 m v N +0.100 E +0.200 D +0.000 m/s".split()
+    assert lines["yaw"].split()[:4] == ["yaw", "+0.3000", "rad", "ref"] and "+0.2500" in lines["yaw"]
+    assert lines["e_Fe"].split()[:3] == ["e_Fe", "-4.000", "mm"]
+    assert lines["e_h"].split()[:3] == ["e_h", "5.000", "mm"]
+    assert lines["alpha_n"].split()[:6] == ["alpha_n", "+0.0400", "rad", "est", "+0.0410", "+/-"]
+    assert lines["alpha_e"].split()[:7] == ["alpha_e", "-0.0200", "rad", "est", "-0.0210", "+/-", "0.0030"]
+    assert lines["theta_e"].split()[:2] == ["theta_e", "+0.0500"]
+    assert "m_c 0.210 kg" in lines["estimate"] and "E -0.200 N" in lines["estimate"]
+    assert lines["e_F"].split()[:2] == ["e_F", "+3.000"]  # the North channel in the planar rows
+    # A planar flight: none of it.
+    p = Board()
+    for topic, body in (("state", state_body(STATE.tolist())), ("control", control_body(CMD))):
+        p.ingest(f"slungload/uav1/{topic}", encode("uav1", topic, "companion", "r", 0, 0.0, 1.7e9, body), now=1.0)
+    p.sample_history()
+    plain = render(p, 1.05, "x", True, Style(False, False), 200)
+    assert not {line.split()[0] for line in plain.splitlines() if line.strip()} & \
+        {"pos", "yaw", "e_Fe", "e_h", "alpha_n", "alpha_e", "theta_e", "estimate"}
 
 
 def test_sparklines_and_bars():

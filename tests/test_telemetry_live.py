@@ -176,6 +176,35 @@ def test_a_monitor_that_joins_late_sees_the_data_and_the_repeated_status():
             pub.close()
 
 
+def test_a_3d_step_reaches_the_monitor_with_every_field_and_the_dashboard_shows_it():
+    from tests.test_telemetry import CMD3D, EAST8, ERR3D, EST3D, NORTH8, REF3D, YAW, check_3d_samples, state3d
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with router(ep), listeners(ep) as ((board,), _):
+        pub = TelemetryPublisher(cfg(ep), "uav3d")
+        try:
+            s3, k = state3d(), [0]
+
+            def step():
+                for _ in range(5):
+                    pub.publish_step3d(k[0] * DT, s3, (np.array(NORTH8), np.array(EAST8), YAW, 0.01), REF3D, CMD3D,
+                                       ERR3D, EST3D, LoopTiming(DT, 1e-4, 0))
+                    k[0] += 1
+                time.sleep(DT)
+                v = board.vehicles.get("uav3d")
+                return v is not None and all(v.latest(t) for t in ("state", "reference", "control"))
+
+            wait_until(step, 15, "the 3D samples")
+            v = board.vehicles["uav3d"]
+            check_3d_samples(v.latest("state"), v.latest("reference"), v.latest("control"))
+            assert board.malformed == 0 and pub.stats()["dropped"] == 0
+            board.sample_history()
+            text = render(board, time.monotonic(), ep, True, Style(False, False), 200)
+            assert "pos    N +0.500  E -0.300  D -2.000 m" in text
+        finally:
+            pub.close()
+
+
 def test_a_monitor_that_joins_after_the_status_and_events_were_sent_still_shows_them():
     # The status repeat is made too rare to arrive during the test (once every 1000 s), and the publisher
     # sends nothing after the monitor joins: only its queryable can tell the monitor the mode and the events.

@@ -256,5 +256,9 @@ class Board:
 
 def _tracked(v: VehicleView) -> dict:
     st, ctl, tr = v.latest("state") or {}, v.latest("control") or {}, v.latest("truth") or {}
+    east = st.get("east") or (None,) * 8
     return {"e_F": ctl.get("e_F"), "e_z": ctl.get("e_z"), "alpha": st.get("alpha", tr.get("alpha")),
-            "theta": st.get("theta", tr.get("theta")), "u1": ctl.get("u1"), "tau": ctl.get("tau")}
+            "theta": st.get("theta", tr.get("theta")), "u1": ctl.get("u1"), "tau": ctl.get("tau"),
+            # a 3D flight's (None in a planar one: no sparkline)
+            "yaw": st.get("yaw"), "e_Fe": ctl.get("e_Fe"), "e_h": ctl.get("e_h"), "alpha_n": st.get("alpha_n"),
+            "alpha_e": st.get("alpha_e"), "theta_e": east[4]}

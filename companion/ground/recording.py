@@ -10,7 +10,8 @@ interpolated onto them, exact where the times coincide, as they do at the
 default rates), ``summary.json``, and ``truth.csv`` when the SITL published
 its true state (the SITL run that overlaps the companion run in time; none when two SITL runs do, as
 when two of them publish under one vehicle id).  Disturbances are unknown to the companion: those columns
-are nan.
+are nan.  A 3D flight's run (its state carries ``p_e``) gets a 3D log.csv (`companion.flightlog`'s
+`FLIGHT3D_COLUMNS`, then ``sat_u1``, ``sat_tau``), which `companion report` renders in 3D.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 
 from slungload.errors import CompanionError
 from slungload.io.telemetry import DIST_FIELDS, STATE_FIELDS, PayloadError, decode, key_expr
+from companion.flightlog import FLIGHT3D_COLUMNS
 from companion.metrics import LOG_COLUMNS, summarize
 from companion.runlog import write_log, write_summary
 
@@ -97,7 +99,9 @@ def read(path: str | Path) -> tuple[dict, int]:
 def _series(samples: list[dict], name: str, index: int | None = None) -> np.ndarray:
     out = np.empty(len(samples))
     for i, d in enumerate(samples):
-        v = d[name] if index is None else d[name][index]
+        v = d[name]
+        if index is not None and v is not None:
+            v = v[index]
         out[i] = math.nan if v is None else float(v)
     return out
 
@@ -110,7 +114,8 @@ def _interp(t: np.ndarray, samples: list[dict], name: str, index: int | None = N
 
 
 def log_rows(topics: dict) -> tuple[np.ndarray, tuple[str, ...]]:
-    """The log.csv rows of one companion run: LOG_COLUMNS + EXTRA_COLUMNS, one row per state sample."""
+    """The log.csv rows of one companion run: LOG_COLUMNS + EXTRA_COLUMNS (a 3D flight: FLIGHT3D_COLUMNS +
+    EXTRA_COLUMNS), one row per state sample."""
     by_t = lambda key: sorted((d for d in topics.get(key, ()) if d["t"] is not None), key=lambda d: d["t"])  # noqa: E731
     state, control, ref = by_t("state"), by_t("control"), by_t("reference")
     if not state or not control:
@@ -131,7 +136,39 @@ def log_rows(topics: dict) -> tuple[np.ndarray, tuple[str, ...]]:
     cols["z_d"] = _interp(t, ref, "z_d", 0)
     cols["F"] = cols["F_d"] + cols["e_F"]  # e_F = F - F_d
     names = LOG_COLUMNS + EXTRA_COLUMNS
-    return np.column_stack([cols[c] for c in names]), names
+    if any(d["p_e"] is not None for d in state):  # a 3D flight (publish_step3d)
+        cols.update(_columns3d(t, state, control, ref, cols))
+        names = FLIGHT3D_COLUMNS + EXTRA_COLUMNS
+    return np.column_stack([cols.get(c, np.full(t.size, math.nan)) for c in names]), names
+
+
+# The 3D log's columns (companion.flightlog) and the telemetry fields they come from: (topic, field, index).
+_FROM_3D = {
+    "p_e": ("state", "p_e", None), "v_e": ("state", "v_e", None), "theta_e": ("state", "east", 4),
+    "thetad_e": ("state", "east", 5), "alpha_pe": ("state", "east", 6), "alphad_pe": ("state", "east", 7),
+    "yaw": ("state", "yaw", None), "alpha_n_est": ("state", "alpha_n", None),
+    "alpha_e_est": ("state", "alpha_e", None), "alpha_sigma": ("state", "alpha_n_sigma", None),
+    "alpha_e_sigma": ("state", "alpha_e_sigma", None), "m_c_est": ("state", "m_c_est", None),
+    "f_n_est": ("state", "f_n_est", None), "f_e_est": ("state", "f_e_est", None),
+    "F_e_d": ("reference", "F_e_d", 0), "yaw_d": ("reference", "yaw_d", 0), "e_Fe": ("control", "e_Fe", None),
+    "theta_sp": ("control", "theta_n_sp", None), "theta_e_sp": ("control", "theta_e_sp", None),
+    "roll_sp": ("control", "roll_sp", None), "pitch_sp": ("control", "pitch_sp", None),
+    "yaw_sp": ("control", "yaw_sp", None), "p_cmd": ("control", "rates_sp", 0),
+    "q_cmd": ("control", "rates_sp", 1), "r_cmd": ("control", "rates_sp", 2),
+}
+
+
+def _columns3d(t: np.ndarray, state: list, control: list, ref: list, cols: dict) -> dict:
+    """A 3D flight's FLIGHT3D_COLUMNS beyond LOG_COLUMNS: the state's own on its times, the others interpolated
+    (the columns telemetry does not carry, such as the loop's latency per step, are left out: nan)."""
+    topics = {"state": state, "control": control, "reference": ref}
+    out = {}
+    for column, (topic, field, index) in _FROM_3D.items():
+        out[column] = (_series(state, field, index) if topic == "state"
+                       else _interp(t, topics[topic], field, index))
+    out["F_n_d"] = cols["F_d"]
+    out["F_e"] = out["F_e_d"] + out["e_Fe"]
+    return out
 
 
 def _lost(samples: list[dict]) -> int:

@@ -2,7 +2,8 @@
 
 `render(board, now, ...)` draws every vehicle of a `companion.ground.board.Board`: each source LIVE or
 STALE with its run, a conflict when two runs of one source publish as one vehicle, the status, per-topic
-rates, ages and losses, the loop's timing, the errors and angles with sparklines, the commands with bars,
+rates, ages and losses, the loop's timing, the errors and angles with sparklines (a 3D flight's position,
+yaw, East and horizontal errors and both cable angles with the swing estimate too), the commands with bars,
 and the last events, each with who said it and in which run.
 """
 
@@ -158,6 +159,8 @@ def render_vehicle(v: VehicleView, now: float, stale_after: float, style: Style)
     if ctl:
         lines.append(row("e_F", ctl.get("e_F"), "mm", "+.3f", 1e3))
         lines.append(row("e_z", ctl.get("e_z"), "mm", "+.3f", 1e3))
+    if st.get("p_n") is not None:
+        lines.extend(_lines3d(v, st, ctl, row, u))
     if st or tr:
         lines.append(row("alpha", st.get("alpha", tr.get("alpha")), "rad", "+.4f",
                          truth_key="alpha" if st else None))
@@ -183,6 +186,31 @@ def render_vehicle(v: VehicleView, now: float, stale_after: float, style: Style)
         lines.append(f"  estimate - truth   x {_fmt(dx, '+.2f', 1e3)} mm   z {_fmt(dz, '+.2f', 1e3)} mm")
     lines.extend(render_event(ev, style) for ev in v.events[-EVENTS_SHOWN:])
     return lines
+
+
+def _lines3d(v: VehicleView, st: dict, ctl: dict, row, unicode: bool) -> list[str]:
+    """A 3D flight's lines: position NED, yaw and its reference, the East and horizontal errors, both cable
+    angles with the swing estimate and its 1-sigma (the planar rows below show the North channel)."""
+    ref = v.latest("reference") or {}
+    yaw_d = (ref.get("yaw_d") or [None])[0]
+    east = st.get("east") or [None] * 8
+    out = [f"  pos    N {_fmt(st.get('p_n'), '+.3f')}  E {_fmt(st.get('p_e'), '+.3f')}  "
+           f"D {_fmt(st.get('p_d'), '+.3f')} m   v N {_fmt(st.get('v_n'), '+.3f')}  E {_fmt(st.get('v_e'), '+.3f')}  "
+           f"D {_fmt(st.get('v_d'), '+.3f')} m/s",
+           row("yaw", st.get("yaw"), "rad", "+.4f", extra=f" ref {_fmt(yaw_d, '+.4f')}")]
+    if ctl:
+        out.append(row("e_Fe", ctl.get("e_Fe"), "mm", "+.3f", 1e3))
+        out.append(row("e_h", ctl.get("e_h"), "mm", ".3f", 1e3))
+    for axis in ("n", "e"):
+        est, sigma = st.get(f"alpha_{axis}_est"), st.get(f"alpha_{axis}_sigma")
+        pm = "±" if unicode else "+/-"
+        extra = f" est {_fmt(est, '+.4f')} {pm} {_fmt(sigma, '.4f')}" if est is not None or sigma is not None else ""
+        out.append(row(f"alpha_{axis}", st.get(f"alpha_{axis}"), "rad", "+.4f", extra=extra))
+    out.append(row("theta_e", east[4], "rad", "+.4f"))
+    if st.get("m_c_est") is not None or st.get("f_n_est") is not None:
+        out.append(f"  estimate  m_c {_fmt(st.get('m_c_est'), '.3f')} kg   force on the body N "
+                   f"{_fmt(st.get('f_n_est'), '+.3f')}  E {_fmt(st.get('f_e_est'), '+.3f')} N")
+    return out
 
 
 def render(board: Board, now: float, where: str, connected: bool, style: Style, width: int = 120) -> str:

@@ -86,6 +86,53 @@ STATE_MEANINGS = ("position, forward", "velocity, forward", "altitude, up", "cli
                   "pitch rate", "cable (payload) angle", "cable angle rate")
 DIST_FIELDS = ("dist_fx", "dist_fz", "dist_tau")
 
+# A 3D flight's fields (`[world] model = "3d"`, companion.telemetry's `publish_step3d`): optional, so planar
+# publishers and readers are as they were; in 3D the planar fields carry the North channel (as in log.csv).
+STATE3D = (
+    Field("p_n", NUMBER, "m", "position, North (NED)", optional=True),
+    Field("p_e", NUMBER, "m", "position, East", optional=True),
+    Field("p_d", NUMBER, "m", "position, Down", optional=True),
+    Field("v_n", NUMBER, "m/s", "velocity, North", optional=True),
+    Field("v_e", NUMBER, "m/s", "velocity, East", optional=True),
+    Field("v_d", NUMBER, "m/s", "velocity, Down", optional=True),
+    Field("q", NUMBER, "", "attitude quaternion (w, x, y, z), body FRD to NED", length=4, optional=True),
+    Field("roll", NUMBER, "rad", "roll (ZYX Euler angles of q)", optional=True),
+    Field("pitch", NUMBER, "rad", "pitch", optional=True),
+    Field("yaw", NUMBER, "rad", "yaw (heading)", optional=True),
+    Field("yawd", NUMBER, "rad/s", "yaw rate", optional=True),
+    Field("w", NUMBER, "rad/s", "body rates (p, q, r), FRD", length=3, optional=True),
+    Field("c", NUMBER, "", "unit cable vector, vehicle to payload (NED)", length=3, optional=True),
+    Field("alpha_n", NUMBER, "rad", "cable angle asin c_n (positive: payload north of the vehicle)", optional=True),
+    Field("alpha_e", NUMBER, "rad", "cable angle asin c_e (positive: payload east of the vehicle)", optional=True),
+    Field("east", NUMBER, "m, m/s, m, m/s, rad, rad/s, rad, rad/s",
+          "the East channel as a planar state (p_e, v_e, z, zd, theta_e, thetad_e, alpha_pe, alphad_pe)",
+          length=8, optional=True),
+    Field("alpha_n_est", NUMBER, "rad", "swing estimator: asin c_n (null without an estimator)", optional=True),
+    Field("alpha_e_est", NUMBER, "rad", "swing estimator: asin c_e", optional=True),
+    Field("alpha_n_sigma", NUMBER, "rad", "swing estimator: 1-sigma of alpha_n_est", optional=True),
+    Field("alpha_e_sigma", NUMBER, "rad", "swing estimator: 1-sigma of alpha_e_est", optional=True),
+    Field("m_c_est", NUMBER, "kg", "swing estimator: payload mass", optional=True),
+    Field("f_n_est", NUMBER, "N", "swing estimator: force on the body, North", optional=True),
+    Field("f_e_est", NUMBER, "N", "swing estimator: force on the body, East", optional=True),
+)
+REFERENCE3D = (
+    Field("F_e_d", NUMBER, "m, m/s, ..., m/s^6", "East flat-output reference and its derivatives 1..6 (null where "
+                                                   "not given)", length=F_ORDER + 1, optional=True),
+    Field("yaw_d", NUMBER, "rad, rad/s", "yaw reference and its rate", length=2, optional=True),
+)
+CONTROL3D = (
+    Field("e_Fe", NUMBER, "m", "East flat-output error F_e - F_e_d", optional=True),
+    Field("e_h", NUMBER, "m", "horizontal flat-output error, sqrt(e_F^2 + e_Fe^2)", optional=True),
+    Field("theta_n_sp", NUMBER, "rad", "thrust tilt setpoint toward North", optional=True),
+    Field("theta_e_sp", NUMBER, "rad", "thrust tilt setpoint toward East", optional=True),
+    Field("q_sp", NUMBER, "", "attitude setpoint quaternion (w, x, y, z), body FRD to NED", length=4, optional=True),
+    Field("roll_sp", NUMBER, "rad", "attitude setpoint: roll (ZYX Euler angles of q_sp)", optional=True),
+    Field("pitch_sp", NUMBER, "rad", "attitude setpoint: pitch", optional=True),
+    Field("yaw_sp", NUMBER, "rad", "attitude setpoint: yaw", optional=True),
+    Field("rates_sp", NUMBER, "rad/s", "body rates sent or fed forward (p, q, r), FRD", length=3, optional=True),
+    Field("sat_tilt", BOOL, "", "tilt clipped to its limit", optional=True),
+)
+
 HEADER = (
     Field("v", INTEGER, "", f"schema version, {SCHEMA_VERSION}"),
     Field("vehicle", STRING, "", "vehicle id (the <vehicle> of the key expression)"),
@@ -98,13 +145,13 @@ HEADER = (
     Field("wall", NUMBER, "s", "Unix time when the publisher handed the sample over"),
 )
 SCHEMA = {
-    "state": tuple(Field(f, NUMBER, u, m) for f, u, m in zip(STATE_FIELDS, STATE_UNITS, STATE_MEANINGS)),
+    "state": tuple(Field(f, NUMBER, u, m) for f, u, m in zip(STATE_FIELDS, STATE_UNITS, STATE_MEANINGS)) + STATE3D,
     "reference": (
         Field("F_d", NUMBER, "m, m/s, ..., m/s^6", "flat-output reference F_d and its derivatives 1..6",
               length=F_ORDER + 1),
         Field("z_d", NUMBER, "m, m/s, m/s^2, m/s^3", "altitude reference z_d and its derivatives 1..3",
               length=Z_ORDER + 1),
-    ),
+    ) + REFERENCE3D,
     "control": (
         Field("u1", NUMBER, "N", "total thrust command"),
         Field("tau", NUMBER, "N m", "pitch torque command"),
@@ -114,7 +161,7 @@ SCHEMA = {
         Field("e_z", NUMBER, "m", "altitude error z - z_d"),
         Field("sat_u1", BOOL, "", "thrust clipped to its limits"),
         Field("sat_tau", BOOL, "", "torque clipped to its limits"),
-    ),
+    ) + CONTROL3D,
     "timing": (
         Field("period", NUMBER, "s", "time since the previous step began (last step)"),
         Field("period_max", NUMBER, "s", "largest period since the previous timing sample"),
