@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 from companion.flightlog import FLIGHT3D_COLUMNS, FLIGHT_COLUMNS
-from companion.ground.report import pyplot, read_log, render
+from companion.ground.report import pyplot, read_log, render, truth_series
 from companion.ground.report3d import FIGURES_3D, INK3D, cable_length, cable_vectors, figures3d
 from companion.runlog import write_log
 
@@ -64,9 +64,13 @@ def write_run3d(run_dir, duration: float = 20.0, dt: float = 0.02, truth: bool =
     if truth:
         (run_dir / "sitl").mkdir()
         cable = c["_cable"]
+        wind = np.where(c["t"] >= 10.0, 0.2, 0.0)  # on the body from t = 10 s, both horizontal axes
+        zero = 0 * c["t"]
         write_log(run_dir / "sitl" / "truth.csv",
-                  np.column_stack([c["t"], c["x"], c["p_e"], -c["z"], cable, c["t"] + t0]),
-                  ("t", "p_n", "p_e", "p_d", "c_n", "c_e", "c_d", "t_boot"))
+                  np.column_stack([c["t"], c["x"], c["p_e"], -c["z"], cable, wind, -wind, zero, zero, zero, zero,
+                                   c["t"] + t0]),
+                  ("t", "p_n", "p_e", "p_d", "c_n", "c_e", "c_d", "fext_n", "fext_e", "fext_d", "fL_n", "fL_e", "fL_d",
+                   "t_boot"))
     return c
 
 
@@ -102,8 +106,9 @@ def figures(tmp_path):
     c = write_run3d(tmp_path)
     plt = pyplot()
     figs = {}
-    figures3d(plt, tmp_path, read_log(tmp_path / "log.csv"), json.loads((tmp_path / "summary.json").read_text()),
-              "x", lambda fig, fname: figs.setdefault(fname, fig))
+    log, summary = read_log(tmp_path / "log.csv"), json.loads((tmp_path / "summary.json").read_text())
+    figures3d(plt, log, summary, "x", lambda fig, fname: figs.setdefault(fname, fig),
+              lambda columns: truth_series(tmp_path, log, summary, columns))
     yield figs, c
     for fig in figs.values():
         plt.close(fig)
@@ -156,12 +161,25 @@ def test_the_cable_angles_show_their_band_where_the_sigma_is_known_and_the_truth
     assert [ln.get_label() for ln in tilts[1].get_lines()] == ["theta_e (toward East)", "theta_e_sp"]
 
 
-def test_no_truth_beside_the_log_no_truth_line(tmp_path):
+def test_the_forces_come_from_the_truth_on_the_logs_clock(figures):
+    figs, c = figures
+    vehicle, payload = figs["fig3d_10_disturbances.png"].axes
+    t, f_e = _line(vehicle, "fext_e")
+    np.testing.assert_allclose(t, c["t"], atol=1e-9)
+    np.testing.assert_array_equal(f_e, np.where(c["t"] >= 10.0, -0.2, 0.0))
+    assert [ln.get_label() for ln in payload.get_lines()] == ["fL_n", "fL_e", "fL_d"]
+
+
+def test_no_truth_beside_the_log_no_truth_line_and_no_disturbance_data(tmp_path):
     write_run3d(tmp_path, truth=False)
     figs = {}
-    figures3d(pyplot(), tmp_path, read_log(tmp_path / "log.csv"), {"plant": {"l": L}}, "x",
-              lambda fig, fname: figs.setdefault(fname, fig))
+    log, summary = read_log(tmp_path / "log.csv"), {"plant": {"l": L}, "t0_autopilot_s": 1.5}
+    figures3d(pyplot(), log, summary, "x", lambda fig, fname: figs.setdefault(fname, fig),
+              lambda columns: truth_series(tmp_path, log, summary, columns))
     assert "truth" not in figs["fig3d_09_cable.png"].axes[0].get_legend_handles_labels()[1]
+    forces = figs["fig3d_10_disturbances.png"].axes
+    assert [x.get_text() for ax in forces for x in ax.texts] == ["no disturbance data"] * 2
+    assert not any(ax.lines for ax in forces)
 
 
 def _ink_pixels(frame: Image.Image) -> dict:

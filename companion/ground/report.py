@@ -20,9 +20,10 @@ import numpy as np
 from slungload.errors import CompanionError, MissingExtraError
 from slungload.flatness import flat_gains
 from slungload.params import PhysicalParams
+from companion.ground.plotting import plot_series, with_ink
+from companion.ground.report3d import is_3d, render3d
 from companion.metrics import LOG_COLUMNS
 
-MAX_POINTS = 4000  # per plotted line; longer logs are shown as a min/max envelope
 GIF_FRAMES = 120
 GIF_FPS = 12
 
@@ -110,20 +111,6 @@ def disturbance_figure(plt, t: np.ndarray, dist: tuple | None, plant: dict, name
     return fig
 
 
-def plot_series(ax, t, y, label=None, **kw):
-    """Plot y(t); a long series becomes its min/max envelope so chattering stays visible and honest."""
-    n = t.size
-    if n <= MAX_POINTS:
-        return ax.plot(t, y, label=label, lw=1.0, **kw)
-    b = int(math.ceil(n / MAX_POINTS))
-    m = (n // b) * b
-    tb = t[:m].reshape(-1, b)[:, 0]
-    yb = y[:m].reshape(-1, b)
-    lines = ax.plot(tb, yb.mean(axis=1), label=label, lw=1.0, **kw)
-    ax.fill_between(tb, yb.min(axis=1), yb.max(axis=1), color=lines[0].get_color(), alpha=0.3, lw=0)
-    return lines
-
-
 def _figure(plt, title, ylabel):
     fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
     ax.set_title(title, fontsize=10)
@@ -180,10 +167,9 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
         plt.close(fig)
         written.append(p)
 
-    from companion.ground.report3d import is_3d, render3d  # here: report3d builds on this module
-
     if is_3d(log):
-        return written + render3d(plt, run_dir, log, summary, name, save, animation)
+        return written + render3d(plt, run_dir, log, summary, name, save, animation,
+                                  lambda columns: truth_series(run_dir, log, summary, columns))
     panels = [
         ("fig02_flat_output.png", "Fig. 2: flat output F and reference F_d", "F [m]", [("F", "F"), ("F_d", "F_d")]),
         ("fig03_x.png", "Fig. 3: horizontal position x", "x [m]", [("x", "x")]),
@@ -212,24 +198,9 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
     return written
 
 
-GIF_COLORS = 64
 # The moving parts of Fig. 12, in RGB: they get palette entries of their own.
 GIF_INK = {"trace": (255, 160, 60), "body": (31, 119, 180), "cable": (70, 70, 70), "payload": (255, 127, 14),
            "text": (0, 0, 0)}
-
-
-def _with_ink(image, ink: dict):
-    """`image` (RGB) as a palette image of GIF_COLORS colours, the last len(ink) of them `ink`'s; and the
-    palette index of each ink."""
-    base = image.quantize(colors=GIF_COLORS - len(ink))
-    palette = base.getpalette()[: 3 * (GIF_COLORS - len(ink))]
-    n = len(palette) // 3
-    index = {}
-    for i, (key, rgb) in enumerate(ink.items()):
-        index[key] = n + i
-        palette += list(rgb)
-    base.putpalette(palette)
-    return base, index
 
 
 def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float | None, name: str) -> Path:
@@ -267,7 +238,7 @@ def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float
     ax.legend(fontsize=7, loc="lower right")
     fig.canvas.draw()
     background = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
-    background, ink = _with_ink(background, GIF_INK)
+    background, ink = with_ink(background, GIF_INK)
     height = background.height
     to_px = ax.transData.transform
     text_at = (float(ax.bbox.x0) + 6, float(height - ax.bbox.y1) + 6)

@@ -13,7 +13,9 @@ when it has the `p_e` column.  ``render3d`` writes ``figures/fig3d_*.png`` and `
 - ``fig3d_08_commands.png``: the thrust u1 and the body rates sent or fed forward;
 - ``fig3d_09_cable.png``: the cable angles the controller acted on, alpha_n_est and alpha_e_est (asin of the
   cable vector's north and east components) with their 1-sigma bands where finite, and the SITL's truth
-  (``sitl/truth.csv``: asin c_n, asin c_e) when it is beside the log.
+  (``sitl/truth.csv``: asin c_n, asin c_e) when it is beside the log;
+- ``fig3d_10_disturbances.png``: the external forces on the vehicle and on the payload (NED) from that truth
+  (``fext_*``, ``fL_*``), or "no disturbance data".
 
 The payload's position is the vehicle's plus l c, c the unit cable vector of the per-axis paper angles
 (alpha_pn = atan2(-c_n, c_d) is the log's `alpha`, alpha_pe its `alpha_pe`: c is parallel to
@@ -27,15 +29,18 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.ground.report import GIF_FPS, GIF_FRAMES, _with_ink, plot_series, truth_series
+from companion.ground.plotting import plot_series, with_ink
 
 FIGURES_3D = ("fig3d_01_top.png", "fig3d_02_side_north.png", "fig3d_03_side_east.png", "fig3d_04_errors.png",
               "fig3d_05_altitude.png", "fig3d_06_yaw.png", "fig3d_07_tilts.png", "fig3d_08_commands.png",
-              "fig3d_09_cable.png")
+              "fig3d_09_cable.png", "fig3d_10_disturbances.png")
+FORCES = (("fext_n", "fext_e", "fext_d"), ("fL_n", "fL_e", "fL_d"))  # the SITL truth's, on vehicle and payload
 # The moving parts of the 3D animation, in RGB: each gets a palette entry of its own, and the legend says which.
 INK3D = {"vehicle": (31, 119, 180), "cable": (70, 70, 70), "payload": (255, 127, 14), "reference": (44, 160, 44),
          "trace": (255, 190, 120), "text": (0, 0, 0)}
 ARM = 0.2  # drawn arm length [m] (centre to rotor)
+GIF_FRAMES = 120  # as the planar animation's
+GIF_FPS = 12
 
 
 def is_3d(log: dict) -> bool:
@@ -68,9 +73,9 @@ def paths(log: dict, l: float) -> dict:
     return {"vehicle": (n, e, up), "payload": (n + l * c[:, 0], e + l * c[:, 1], up - l * c[:, 2])}
 
 
-def truth_angles(run_dir: Path, log: dict, summary: dict) -> tuple | None:
-    """(t, asin c_n, asin c_e) of the SITL's truth beside a flown run (`truth_series`), or None."""
-    got = truth_series(run_dir, log, summary, ("c_n", "c_e"))
+def truth_angles(truth) -> tuple | None:
+    """(t, asin c_n, asin c_e) of the SITL's truth (`truth(columns)`, see `figures3d`), or None."""
+    got = truth(("c_n", "c_e"))
     if got is None:
         return None
     t, c = got
@@ -115,8 +120,10 @@ def _rgb(key: str) -> tuple:
     return tuple(c / 255 for c in INK3D[key])
 
 
-def figures3d(plt, run_dir: Path, log: dict, summary: dict, name: str, save) -> None:
-    """Draw the FIGURES_3D; `save(fig, filename)` writes and closes each."""
+def figures3d(plt, log: dict, summary: dict, name: str, save, truth) -> None:
+    """Draw the FIGURES_3D; `save(fig, filename)` writes and closes each.  `truth(columns)` is the SITL's truth
+    beside a flown run, ``(t, {column: values})`` on the log's time axis, or None
+    (`companion.ground.report.truth_series`)."""
     t = log["t"]
     l = cable_length(log, summary)
     p = paths(log, l)
@@ -161,7 +168,7 @@ def figures3d(plt, run_dir: Path, log: dict, summary: dict, name: str, save) -> 
            "rate [rad/s]")
     save(fig, FIGURES_3D[7])
 
-    truth = truth_angles(run_dir, log, summary)
+    angles = truth_angles(truth)
     fig, axes = _panels(plt, 2, f"Cable angles acted on (asin c), 1-sigma band where known ({name})")
     for k, (ax, col, sig, axis) in enumerate(zip(axes, ("alpha_n_est", "alpha_e_est"), ("alpha_sigma",
                                                                                           "alpha_e_sigma"),
@@ -172,18 +179,31 @@ def figures3d(plt, run_dir: Path, log: dict, summary: dict, name: str, save) -> 
             ok = np.isfinite(s) & np.isfinite(log[col])
             ax.fill_between(t, np.where(ok, log[col] - s, np.nan), np.where(ok, log[col] + s, np.nan),
                             color=lines[0].get_color(), alpha=0.25, lw=0, label="1 sigma")
-        if truth is not None:
-            plot_series(ax, truth[0], truth[1 + k], label="truth", color="k", ls=":")
+        if angles is not None:
+            plot_series(ax, angles[0], angles[1 + k], label="truth", color="k", ls=":")
         ax.set_ylabel(f"alpha_{axis[0].lower()} [rad]")
         if len(ax.get_legend_handles_labels()[0]) > 1:
             ax.legend(fontsize=8)
     save(fig, FIGURES_3D[8])
 
+    fig, axes = _panels(plt, 2, f"External forces, NED, from the SITL's truth ({name})")
+    for ax, cols, what in zip(axes, FORCES, ("vehicle", "payload")):
+        got = truth(cols)
+        if got is None:
+            ax.text(0.5, 0.5, "no disturbance data", transform=ax.transAxes, ha="center", va="center")
+            ax.set_yticks([])
+        else:
+            for col in cols:
+                plot_series(ax, got[0], got[1][col], label=col)
+            ax.legend(fontsize=8)
+        ax.set_ylabel(f"on the {what} [N]")
+    save(fig, FIGURES_3D[9])
 
-def render3d(plt, run_dir: Path, log: dict, summary: dict, name: str, save, animation: bool) -> list[Path]:
-    """Draw the 3D figures of the run in `run_dir` (`save(fig, filename)` writes each) and write the animation;
-    return [the animation's path] (or [])."""
-    figures3d(plt, run_dir, log, summary, name, save)
+
+def render3d(plt, run_dir: Path, log: dict, summary: dict, name: str, save, animation: bool, truth) -> list[Path]:
+    """Draw the 3D figures of the run in `run_dir` (`figures3d`) and write the animation; return [the
+    animation's path] (or [])."""
+    figures3d(plt, log, summary, name, save, truth)
     if not animation:
         return []
     return [render_animation3d(plt, log, run_dir / "animation.gif", cable_length(log, summary), name)]
@@ -199,7 +219,7 @@ def render_animation3d(plt, log: dict, path: Path, l: float, name: str) -> Path:
     """The vehicle, its cable, the payload and the reference seen from above (North-East) and from the side
     (North-up), side by side, as a GIF.
 
-    As for the planar animation (`companion.ground.report.render_animation`), matplotlib draws the axes, the
+    As for the planar animation (companion.ground.report's `render_animation`), matplotlib draws the axes, the
     reference path and the legend once and Pillow draws the moving parts on copies of that background, in
     palette entries of their own (`INK3D`).  The vehicle is drawn as its two arms, turned by the yaw in the top
     view and tilted by theta_n in the side view.
@@ -246,7 +266,7 @@ def render_animation3d(plt, log: dict, path: Path, l: float, name: str) -> Path:
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
     fig.canvas.draw()
     background = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
-    background, ink = _with_ink(background, INK3D)
+    background, ink = with_ink(background, INK3D)
     height = background.height
     to_top, to_side = top.transData.transform, side.transData.transform
     text_at = (float(top.bbox.x0) + 6, float(height - top.bbox.y1) + 6)

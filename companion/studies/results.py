@@ -30,7 +30,8 @@ def _mm(v):
 
 
 def _fig(runs: dict, title: str, path: Path) -> None:
-    from companion.ground.report import plot_series, pyplot
+    from companion.ground.plotting import plot_series
+    from companion.ground.report import pyplot
     from companion.metrics import COL
 
     plt = pyplot()
