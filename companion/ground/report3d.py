@@ -102,15 +102,14 @@ def _lines(ax, t, log, series, ylabel):
         ax.legend(fontsize=8)
 
 
-def _view(plt, title, xlabel, ylabel, traces, equal=True):
+def _view(plt, title, xlabel, ylabel, traces):
     fig, ax = plt.subplots(figsize=(6.5, 5.5), dpi=100)
     for (h, v), label, kw in traces:
         ax.plot(h, v, label=label, lw=1.0, **kw)
     ax.set_title(title, fontsize=10)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    if equal:
-        ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     return fig
