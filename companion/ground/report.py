@@ -3,7 +3,8 @@
 ``render(run_dir)`` reads ``run_dir/log.csv`` (the columns of
 `companion.metrics.LOG_COLUMNS`; flown runs add more, which are ignored) and
 ``summary.json`` when present, and writes ``figures/fig02_*.png`` ...
-``fig11_*.png`` and ``animation.gif``.  A flown run's disturbances (Fig. 11)
+``fig11_*.png`` and ``animation.gif``; a 3D flight's log (it has ``p_e``) gets the 3D figures of
+`companion.ground.report3d` instead.  A flown run's disturbances (Fig. 11)
 come from the SITL's truth log beside it when there is one.  Given a telemetry recording instead
 of a directory, it renders the run directories converted from it.
 """
@@ -19,9 +20,10 @@ import numpy as np
 from slungload.errors import CompanionError, MissingExtraError
 from slungload.flatness import flat_gains
 from slungload.params import PhysicalParams
+from companion.ground.plotting import plot_series, with_ink
+from companion.ground.report3d import is_3d, render3d
 from companion.metrics import LOG_COLUMNS
 
-MAX_POINTS = 4000  # per plotted line; longer logs are shown as a min/max envelope
 GIF_FRAMES = 120
 GIF_FPS = 12
 
@@ -63,6 +65,12 @@ def disturbances(run_dir: Path, log: dict[str, np.ndarray], summary: dict) -> tu
     """
     if all(np.isfinite(log[c]).any() for c in DIST_COLUMNS):
         return log["t"], {c: log[c] for c in DIST_COLUMNS}
+    return truth_series(run_dir, log, summary, DIST_COLUMNS)
+
+
+def truth_series(run_dir: Path, log: dict[str, np.ndarray], summary: dict, columns) -> tuple | None:
+    """(t, {column: values}) of the SITL truth's `columns` beside a flown run, on the log's time axis (truth
+    ``t_boot`` = the summary's ``t0_autopilot_s`` + the log's ``t``), over the log's span; None without them."""
     t0 = summary.get("t0_autopilot_s")
     if t0 is None or not (run_dir / TRUTH).exists():
         return None
@@ -71,13 +79,13 @@ def disturbances(run_dir: Path, log: dict[str, np.ndarray], summary: dict) -> tu
     except ValueError:
         return None  # a truth log cut short (the SITL killed mid-write): nothing to show from it
     col = {name: i for i, name in enumerate(header)}
-    if rows.size == 0 or not {"t_boot", *DIST_COLUMNS} <= set(col):
+    if rows.size == 0 or not {"t_boot", *columns} <= set(col):
         return None
     t = rows[:, col["t_boot"]] - t0
     span = (t >= log["t"][0] - 1e-9) & (t <= log["t"][-1] + 1e-9)
     if not span.any():
         return None
-    return t[span], {c: rows[span, col[c]] for c in DIST_COLUMNS}
+    return t[span], {c: rows[span, col[c]] for c in columns}
 
 
 def disturbance_figure(plt, t: np.ndarray, dist: tuple | None, plant: dict, name: str):
@@ -101,20 +109,6 @@ def disturbance_figure(plt, t: np.ndarray, dist: tuple | None, plant: dict, name
     axes[0].set_title(f"Fig. 11: external disturbances on the body ({name})", fontsize=10)
     axes[-1].set_xlabel("t [s]")
     return fig
-
-
-def plot_series(ax, t, y, label=None, **kw):
-    """Plot y(t); a long series becomes its min/max envelope so chattering stays visible and honest."""
-    n = t.size
-    if n <= MAX_POINTS:
-        return ax.plot(t, y, label=label, lw=1.0, **kw)
-    b = int(math.ceil(n / MAX_POINTS))
-    m = (n // b) * b
-    tb = t[:m].reshape(-1, b)[:, 0]
-    yb = y[:m].reshape(-1, b)
-    lines = ax.plot(tb, yb.mean(axis=1), label=label, lw=1.0, **kw)
-    ax.fill_between(tb, yb.min(axis=1), yb.max(axis=1), color=lines[0].get_color(), alpha=0.3, lw=0)
-    return lines
 
 
 def _figure(plt, title, ylabel):
@@ -173,6 +167,9 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
         plt.close(fig)
         written.append(p)
 
+    if is_3d(log):
+        return written + render3d(plt, run_dir, log, summary, name, save, animation,
+                                  lambda columns: truth_series(run_dir, log, summary, columns))
     panels = [
         ("fig02_flat_output.png", "Fig. 2: flat output F and reference F_d", "F [m]", [("F", "F"), ("F_d", "F_d")]),
         ("fig03_x.png", "Fig. 3: horizontal position x", "x [m]", [("x", "x")]),
@@ -201,24 +198,9 @@ def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
     return written
 
 
-GIF_COLORS = 64
 # The moving parts of Fig. 12, in RGB: they get palette entries of their own.
 GIF_INK = {"trace": (255, 160, 60), "body": (31, 119, 180), "cable": (70, 70, 70), "payload": (255, 127, 14),
            "text": (0, 0, 0)}
-
-
-def _with_ink(image, ink: dict):
-    """`image` (RGB) as a palette image of GIF_COLORS colours, the last len(ink) of them `ink`'s; and the
-    palette index of each ink."""
-    base = image.quantize(colors=GIF_COLORS - len(ink))
-    palette = base.getpalette()[: 3 * (GIF_COLORS - len(ink))]
-    n = len(palette) // 3
-    index = {}
-    for i, (key, rgb) in enumerate(ink.items()):
-        index[key] = n + i
-        palette += list(rgb)
-    base.putpalette(palette)
-    return base, index
 
 
 def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float | None, name: str) -> Path:
@@ -256,7 +238,7 @@ def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float
     ax.legend(fontsize=7, loc="lower right")
     fig.canvas.draw()
     background = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
-    background, ink = _with_ink(background, GIF_INK)
+    background, ink = with_ink(background, GIF_INK)
     height = background.height
     to_px = ax.transData.transform
     text_at = (float(ax.bbox.x0) + 6, float(height - ax.bbox.y1) + 6)
