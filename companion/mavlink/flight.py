@@ -43,7 +43,8 @@ from slungload.io.tlog import TlogWriter
 from slungload.references import REF3_FE, REF3_FN, REF3_YAW, REF3_Z, REF_F, REF_Z, GridReference
 
 from companion.controllers.cascade3d import (
-    OUT3_EFE, OUT3_EFN, OUT3_EZ, OUT3_Q_SP, OUT3_SIZE, OUT3_THETA_E_SP, OUT3_THETA_N_SP, OUT3_THETAD_N_FF, OUT3_U1,
+    OUT3_EFE, OUT3_EFN, OUT3_EZ, OUT3_Q_SP, OUT3_SAT_U1, OUT3_SIZE, OUT3_THETA_E_SP, OUT3_THETA_N_SP,
+    OUT3_THETAD_N_FF, OUT3_TILT_SAT, OUT3_U1,
 )
 from companion.controllers.base import (
     OUT_EF, OUT_EZ, OUT_Q_SP, OUT_S, OUT_SIGMA, OUT_SIZE, OUT_TAU, OUT_THETA_SP, OUT_U1, Controller, command_from,
@@ -317,8 +318,21 @@ class FlightLoop3D(FlightLoop):
                          *((est.sigma_alpha_e, est.m_c, est.force_n, est.force_e) if est is not None else
                            (NAN, NAN, NAN, NAN))))
         if self.telemetry is not None:
-            self.telemetry.publish_step3d(t, state, ref, out, target, LoopTiming(period, latency, self.stats.overruns),
-                                          est)
+            self._publish(t, state, ref, out, target, LoopTiming(period, latency, self.stats.overruns), est)
+
+    def _publish(self, t, state, ref, out, target, timing, est) -> None:
+        errors = {"e_Fn": float(out[OUT3_EFN]), "e_Fe": float(out[OUT3_EFE]), "e_z": float(out[OUT3_EZ])}
+        command = {"thrust": float(out[OUT3_U1]), "q_sp": out[OUT3_Q_SP:OUT3_Q_SP + 4],
+                   "rates": (target.body_roll_rate, target.body_pitch_rate, target.body_yaw_rate),
+                   "theta_n_sp": float(out[OUT3_THETA_N_SP]), "theta_e_sp": float(out[OUT3_THETA_E_SP]),
+                   "sat_thrust": bool(out[OUT3_SAT_U1]), "sat_tilt": bool(out[OUT3_TILT_SAT])}
+        reference = {"F_n": ref[REF3_FN:REF3_FN + 6], "F_e": ref[REF3_FE:REF3_FE + 6], "z": ref[REF3_Z:REF3_Z + 3],
+                     "yaw": ref[REF3_YAW:REF3_YAW + 2]}
+        estimate = None if est is None else {
+            "alpha_n": est.alpha_n, "alpha_e": est.alpha_e, "alpha_n_sigma": est.sigma_alpha_n,
+            "alpha_e_sigma": est.sigma_alpha_e, "m_c": est.m_c, "f_n": est.force_n, "f_e": est.force_e}
+        self.telemetry.publish_step3d(t, state, frames.channels_from_state3d(state), reference=reference,
+                                      command=command, errors=errors, estimate=estimate, timing=timing)
 
 
 LEVEL = np.zeros(8)  # the state a neutral setpoint assumes before any is known
