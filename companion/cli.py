@@ -29,6 +29,7 @@ COMMANDS = {
     "bench": ("companion.studies.bench", "benchmarks and target checks (docs/performance.md)"),
     "results": ("companion.studies.results", "regenerate docs/results.md: paper vs improved vs lqr"),
     "analyze": ("companion.studies.analyze", "margins, and the delay and inner-loop bandwidth a controller tolerates"),
+    "keygen": ("companion.keygen", "write a fresh MAVLink 2 signing key file (mode 0600)"),
 }
 
 

@@ -17,7 +17,7 @@ vehicle is left safe first).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -51,6 +51,8 @@ class RunOptions:
     telemetry: TelemetryConfig | None = None  # None: the scenario's `[telemetry]`
     # Called with the `Flight` on every pump while the scenario is flown (companion.progress.FlightProgress).
     progress: Callable[[Flight], None] | None = None
+    # MAVLink 2 signing key (slungload.io.keyfile): every frame signed, an autopilot that does not sign refused.
+    signing_key: bytes | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -106,14 +108,16 @@ def cmd_run(args) -> int:
     """`companion run`: the arguments as `RunOptions`, flown."""
     from companion.config import load as load_scenario
     from companion.progress import FlightProgress
-    from slungload.io import telemetry
+    from slungload.io import keyfile, telemetry
 
+    key = keyfile.key_from_arguments(args)
     scn = load_scenario(args.config, overrides=args.overrides)
     progress = FlightProgress("run", args.progress)
     options = RunOptions(connect=args.connect, scenario=scn, setpoint=args.setpoint, autopilot=args.autopilot,
                          arm=args.arm, duration=args.duration, log_dir=Path(args.log) if args.log else None,
                          lockstep=args.lockstep, busy_poll=args.busy_poll, pin_cpu=args.pin_cpu, baud=args.baud,
-                         telemetry=telemetry.apply_arguments(scn.settings["telemetry"], args), progress=progress)
+                         telemetry=telemetry.apply_arguments(scn.settings["telemetry"], args), progress=progress,
+                         signing_key=key)
     try:
         flown = fly(options)
     finally:
@@ -144,7 +148,7 @@ def add_parser(sub) -> None:
     from companion import progress
     from companion.argtypes import positive_seconds
     from slungload.contract import SETPOINTS
-    from slungload.io import affinity, telemetry
+    from slungload.io import affinity, keyfile, telemetry
     from slungload.io.config import add_set_argument
 
     r = sub.add_parser("run", help="fly a scenario over MAVLink (the SITL or a real autopilot)")
@@ -160,6 +164,7 @@ def add_parser(sub) -> None:
     r.add_argument("--log", help="run directory (default runs/NAME-TIMESTAMP)")
     r.add_argument("--lockstep", action="store_true",
                    help="the autopilot is the SITL in lockstep: keep its clock running during every wait")
+    keyfile.add_arguments(r, "the companion")
     affinity.add_arguments(r, "control thread", "the next state set")
     progress.add_argument(r)
     telemetry.add_arguments(r)

@@ -24,6 +24,7 @@ from sitl.commands import Commands
 from sitl.linkdelay import DelayLine
 from sitl.parameters import Parameters, build_table
 from sitl.sensors import Sensors, StateMessages
+from sitl.signing import refuse_setup_without_key
 from sitl.streams import DelayedLink, Session, Streams
 from sitl.vehicle import Vehicle
 from slungload.contract import ACTUATOR_GROUP
@@ -98,8 +99,10 @@ class Autopilot:
             "MISSION_REQUEST_LIST": (COMPONENT, self._on_mission_list),
             "RC_CHANNELS_OVERRIDE": (COMPONENT, self._on_rc_override),
             "TIMESYNC": (ANY, self._on_timesync),
+            "SETUP_SIGNING": (COMPONENT, self._on_setup_signing),
             "HEARTBEAT": (ANY, _ignore), "SYSTEM_TIME": (ANY, _ignore), "PING": (ANY, _ignore),
         }
+        self.signing = None  # a sitl.signing.SitlSigning when the SITL has a key (set by the server)
         self.steps = 0
         self._epoch_started = False
         self.measure()
@@ -282,6 +285,8 @@ class Autopilot:
         for another vehicle is not ours to apply, nor a tick of our clock).  A message
         this code mishandles is reported and counted, never allowed to stop the vehicle.
         """
+        if self.signing is not None and not self.signing.admit(msg):
+            return False
         entry = self._handlers.get(msg.get_type())
         if entry is None:
             self.counters["ignored_messages"] += 1
@@ -339,6 +344,11 @@ class Autopilot:
             # tc1: our clock [ns] (the autopilot's boot clock); ts1 echoed so the peer can match its request.
             sess.link.send(mavlink.MAVLink_timesync_message(self.t_us * 1000, msg.ts1))
         return False
+
+    def _on_setup_signing(self, sess, msg) -> bool:
+        if self.signing is None:
+            return refuse_setup_without_key(self)
+        return self.signing.on_setup_signing(sess, msg)
 
     def _on_rc_override(self, sess, msg) -> bool:
         self.vehicle.rc_override(msg.chan3_raw)  # the throttle stick, for the arming check

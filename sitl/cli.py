@@ -2,7 +2,7 @@
 
     sitl --config paper|path/to/scenario.toml --mavlink udpout:127.0.0.1:14540 [--mavlink tcpin:127.0.0.1:5760 ...]
          [--set KEY=VALUE ...] [--baud N] [--personality px4|ardupilot] [--clock lockstep|realtime] [--speed X]
-         [--rate HZ] [--sysid N] [--log DIR] [--allow-remote]
+         [--rate HZ] [--sysid N] [--log DIR] [--allow-remote] [--signing-key FILE | --signing-passphrase-file FILE]
 
 Expected failures (bad config, bad endpoint, port in use) print one line and
 exit non-zero (2 for bad input, 1 for the rest); never a traceback.
@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from slungload.io import affinity, telemetry
+from slungload.io import affinity, keyfile, telemetry
 from slungload.io.config import add_set_argument
 from slungload.errors import CompanionError, ConfigError
 
@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--log", metavar="DIR", help="write truth.csv, link<i>.tlog, events.txt, status.json")
     ap.add_argument("--allow-remote", action="store_true",
                     help="allow endpoints beyond loopback (off: only 127.0.0.0/8 and localhost)")
+    keyfile.add_arguments(ap, "the SITL")
     affinity.add_arguments(ap, "simulation thread", "the next setpoint")
     telemetry.add_arguments(ap)
     return ap
@@ -86,9 +87,10 @@ def _run(args) -> int:
     if args.baud <= 0:
         raise ConfigError("--baud", f"must be positive, got {args.baud}")
     tele = telemetry.apply_arguments(cfg.telemetry, args)
+    key = keyfile.key_from_arguments(args)
     server = Server(cfg, args.mavlink, baud=args.baud, clock=args.clock, speed=args.speed or 1.0, rate_hz=rate,
                     log_dir=args.log, allow_remote=args.allow_remote, telemetry=tele,
-                    busy_poll=args.busy_poll)
+                    busy_poll=args.busy_poll, signing_key=key)
     if args.pin_cpu is not None:
         try:
             affinity.pin_this_thread(args.pin_cpu)  # after the Server: its telemetry thread keeps the other CPUs

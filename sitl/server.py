@@ -35,6 +35,7 @@ from pathlib import Path
 
 from sitl.autopilot import Autopilot
 from sitl.log import TruthLog
+from sitl.signing import SitlSigning
 from slungload.io.dialect import mavlink
 from slungload.io.endpoints import parse_mavlink_endpoint
 from slungload.io.link import Link, open_link
@@ -76,7 +77,7 @@ class Server:
 
     def __init__(self, cfg, endpoints: list[str], *, baud: int = 115200, clock: str = "lockstep", speed: float = 1.0,
                  rate_hz: float, log_dir: str | None = None, allow_remote: bool = False, telemetry=None,
-                 busy_poll: bool = False, monotonic=time.monotonic):
+                 busy_poll: bool = False, monotonic=time.monotonic, signing_key: bytes | None = None):
         self.cfg = cfg
         self.monotonic = monotonic
         # Lockstep on a CPU of its own: spin briefly for the companion's setpoint instead of sleeping.
@@ -110,6 +111,8 @@ class Server:
                 self.truth_pub = TruthPublisher(telemetry, pace=telemetry.resolved_pace(clock == "lockstep"))
             self.ap = Autopilot(cfg, rate_hz, self.links, lockstep=(clock == "lockstep"), truth_log=self.truth,
                                 event_log=self.events, truth_pub=self.truth_pub, monotonic=monotonic)
+            if signing_key is not None:  # before anything is sent: every frame is signed
+                self.ap.signing = SitlSigning(signing_key, self.ap, self.links, cfg.settings.signing)
         except BaseException:
             self.close()
             raise
@@ -204,7 +207,8 @@ class Server:
                 "landed": v.landed, "crashed": v.crashed, "crash_reason": v.crash_reason,
                 "state": [float(x) for x in v.state], "vehicle": dict(v.counters), "autopilot": dict(ap.counters),
                 "links": [{"endpoint": lk.endpoint.text, **lk.stats.as_dict(), "peer_left": lk.peer_left}
-                          for lk in self.links]}
+                          for lk in self.links],
+                **({"signing": ap.signing.status()} if ap.signing is not None else {})}
 
     def close(self) -> None:
         if getattr(self, "ap", None) is not None and self.log_dir is not None:

@@ -39,6 +39,7 @@ from slungload.io import affinity
 from slungload.io.dialect import GUID_OPTIONS_THRUST, mavlink, telemetry_severity
 from slungload.io.endpoints import parse_mavlink_endpoint
 from slungload.io.link import open_link
+from slungload.io.signing import Signing
 from slungload.io.tlog import TlogWriter
 from slungload.references import REF_F, REF_Z, GridReference
 
@@ -471,6 +472,10 @@ class Flight:
         link = open_link(self.endpoint, source_system=self.ms.system_id, source_component=self.ms.component_id,
                          baud=o.baud)
         link.tlog = self.tlog  # in memory during the flight, written at the end
+        signing = None
+        if o.signing_key is not None:
+            signing = Signing(o.signing_key)
+            signing.attach(link, link_id=0)
         # In lockstep the loop runs several times faster than real time: rates on the wall clock keep live
         # consumers at the configured rate without the publishing thread taking the loop's time (every step is
         # in the flight log anyway).
@@ -480,6 +485,7 @@ class Flight:
                             setpoint_message=SETPOINT_MESSAGE[self.setpoint])
         self.session = Session(link, self.ms, on_event=self._on_event, busy_poll=o.busy_poll, watchdog=watchdog,
                                lockstep=o.lockstep)
+        self.session.signing = signing
         if o.lockstep:
             # The SITL steps once per setpoint and ends each step with its clock: every tick is answered, from
             # before the connection on (with delays injected, even its replies wait for its clock to run).

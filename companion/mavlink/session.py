@@ -89,6 +89,7 @@ class Session:
         self.statustext: deque = deque(maxlen=64)  # (receive time, severity, whole text)
         self._chunks: dict[int, tuple] = {}  # STATUSTEXT id -> (first receive time, severity, {chunk_seq: text})
         self.watchdog = watchdog  # a companion.mavlink.watchdog.Watchdog, fed by the reader; None: nothing judged
+        self.signing = None  # a slungload.io.signing.Signing on the link: connect() refuses an autopilot that does not sign
         self.timesync = TimeSync()
         self.counts: Counter = Counter()
         self._next_heartbeat = -math.inf
@@ -268,6 +269,8 @@ class Session:
             nonlocal next_ask
             if self.heartbeat is not None:
                 return True
+            if self.signing is not None:
+                self._check_signed()
             now = self.clock()
             if now >= next_ask:
                 next_ask = now + HEARTBEAT_ASK_S
@@ -277,6 +280,13 @@ class Session:
 
         self.wait(heard, self.settings.heartbeat_timeout_s, "the autopilot's heartbeat")
         return self.autopilot
+
+    def _check_signed(self) -> None:
+        why = self.signing.refused_by_message.get(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+        if why is not None:
+            what = {"unsigned": "unsigned", "bad_signature": "signed with another key"}.get(why, "replayed")
+            raise Refused(f"the autopilot's heartbeat is {what}: with --signing-key the companion flies only an "
+                          "autopilot that signs with the same key (docs/security.md); nothing was commanded")
 
     @property
     def armed(self) -> bool:

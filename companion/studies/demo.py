@@ -35,11 +35,14 @@ from slungload.errors import ConfigError
 
 
 @contextmanager
-def sitl_child(config: Path, port: int, realtime: bool, log_dir: Path, placement, telemetry: bool = True):
-    """The SITL on udpin:127.0.0.1:`port`, its stderr in sitl.stderr.txt next to `log_dir`; stopped on every exit."""
+def sitl_child(config: Path, port: int, realtime: bool, log_dir: Path, placement, telemetry: bool = True,
+               signing: tuple = ()):
+    """The SITL on udpin:127.0.0.1:`port`, its stderr in sitl.stderr.txt next to `log_dir`; stopped on every exit.
+    `signing`: its signing arguments (the key file's flag and path)."""
     from slungload.io.processes import running, sitl_command
 
     extra = ([] if telemetry else ["--no-telemetry"]) + (placement.sitl_args() if placement is not None else [])
+    extra += list(signing)
     cmd = sitl_command(config, f"udpin:127.0.0.1:{port}", clock="realtime" if realtime else "lockstep",
                        log_dir=log_dir, extra=extra)
     with open(log_dir.parent / "sitl.stderr.txt", "w") as err, running(cmd, stdout=subprocess.DEVNULL, stderr=err):
@@ -116,11 +119,17 @@ def _run(args, out: Path) -> int:
     from companion.mission import Outcome, RunOptions, fly, print_flight_end
     from companion.progress import FlightProgress, flight_warnings
     from companion.studies import simulate
+    from slungload.io import keyfile
     from slungload.io.config import write_resolved
     from slungload.io.ports import free_udp_port
     from slungload.io.processes import lockstep_placement
     from slungload.io.telemetry import DEFAULT_ENDPOINT
 
+    key = keyfile.key_from_arguments(args)  # a bad key file fails before anything starts
+    # The SITL reads the same file: the key is never on a command line.
+    signing = (("--signing-key", str(Path(args.signing_key).resolve())) if args.signing_key else
+               ("--signing-passphrase-file", str(Path(args.signing_passphrase_file).resolve()))
+               if args.signing_passphrase_file else ())
     config = write_resolved(args.config or "demo", args.overrides, out / "scenario.toml")  # both sides fly it
     scn = load_scenario(str(config))  # fail on a bad config before starting anything
     (out / "sitl").mkdir(exist_ok=True)
@@ -135,10 +144,12 @@ def _run(args, out: Path) -> int:
     options = RunOptions(connect=f"udpout:127.0.0.1:{port}", scenario=scn, duration=args.duration, log_dir=out,
                          lockstep=not args.realtime, pin_cpu=placement.control_cpu if placement else None,
                          busy_poll=placement.busy_poll if placement else False,
-                         telemetry=replace(tele, enabled=False) if args.no_telemetry else None, progress=progress)
+                         telemetry=replace(tele, enabled=False) if args.no_telemetry else None, progress=progress,
+                         signing_key=key)
     router = None if args.no_telemetry else host_router(tele.connect[0] if tele.connect else DEFAULT_ENDPOINT)
     try:
-        with sitl_child(config, port, args.realtime, out / "sitl", placement, telemetry=not args.no_telemetry):
+        with sitl_child(config, port, args.realtime, out / "sitl", placement, telemetry=not args.no_telemetry,
+                        signing=signing):
             try:
                 flown = fly(options)
             finally:
@@ -177,6 +188,7 @@ def _run(args, out: Path) -> int:
 def add_parser(sub) -> None:
     from companion import progress
     from companion.argtypes import positive_seconds
+    from slungload.io import keyfile
     from slungload.io.config import add_set_argument
 
     d = sub.add_parser("demo", help="start the SITL, fly the paper scenario over MAVLink, write the report")
@@ -184,6 +196,7 @@ def add_parser(sub) -> None:
     d.add_argument("--realtime", action="store_true", help="real time instead of lockstep")
     d.add_argument("--duration", type=positive_seconds, help="flight length [s] (default: the scenario's, 100 s)")
     d.add_argument("--no-telemetry", action="store_true", help="no zenoh router, no telemetry")
+    keyfile.add_arguments(d, "the SITL and the companion")
     progress.add_argument(d)
     d.add_argument("--config", help=argparse.SUPPRESS)  # another scenario, for development
     add_set_argument(d)

@@ -241,7 +241,7 @@ class Link:
                 else:
                     st.bad_frames += 1
                 continue
-            if tlog is not None:
+            if tlog is not None and kind != "SETUP_SIGNING":  # its payload is a signing key: never logged
                 tlog.write(bytes(m.get_msgbuf()), usec)
             if kind.startswith("UNKNOWN_"):
                 st.unknown_messages += 1

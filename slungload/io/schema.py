@@ -783,6 +783,14 @@ class CrashLimits(Table):
                              le=1000.0)
 
 
+class SigningPolicy(Table):
+    """[sitl.signing]: what a SITL started with a signing key accepts unsigned (docs/security.md)."""
+
+    allow_unsigned_read: bool = num(False, doc="accept unsigned heartbeats, parameter reads, TIMESYNC, PING and the "
+                                    "commands that only request messages, as ArduPilot can; never a command, "
+                                    "parameter write, mode change or setpoint")
+
+
 class SitlSettings(Table):
     """[sitl]: the autopilot stand-in (docs/sitl.md); mutable, so a PARAM_SET changes the running SITL."""
 
@@ -812,6 +820,7 @@ class SitlSettings(Table):
     home: Home = num(default_factory=Home, doc="the geodetic origin (GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION)")
     battery: Battery = num(default_factory=Battery, doc="the battery (BATTERY_STATUS, SYS_STATUS)")
     limits: CrashLimits = num(default_factory=CrashLimits, doc="crash limits")
+    signing: SigningPolicy = num(default_factory=SigningPolicy, doc="MAVLink 2 signing policy (with --signing-key)")
 
     @model_validator(mode="after")
     def _personality_defaults(self):
