@@ -23,7 +23,7 @@ from __future__ import annotations
 import time
 
 from slungload.io.dialect import mavlink
-from slungload.io.signing import RADIO_MESSAGES, Signing, message_name, signing_timestamp
+from slungload.io.signing import RADIO_MESSAGES, Signing, signing_timestamp
 
 # Accepted unsigned with allow_unsigned_read: they make the SITL send, never change what it does.
 READ_MESSAGES = frozenset((
@@ -55,9 +55,11 @@ class SitlSigning:
         return self.allow_read and (msg_id in READ_MESSAGES or msg_id in COMMAND_MESSAGES)
 
     def _refused(self, reason: str, msg_id: int) -> None:
+        # By message id, not name: a client reads a STATUSTEXT naming its setpoint message as about its own
+        # stream (the companion's watchdog does), and a forgery in its name is not.
         total = sum(self.signing.refused.values())
-        self.ap.say(mavlink.MAV_SEVERITY_WARNING, f"signing: refused {REASON_TEXT[reason]} "
-                    f"{message_name(msg_id)} ({total} refused)", key="signing")
+        self.ap.say(mavlink.MAV_SEVERITY_WARNING, f"signing: refused {REASON_TEXT[reason]} msg {msg_id} "
+                    f"({total} in all)", key="signing")
 
     def admit(self, msg) -> bool:
         """Whether a message that came unsigned (allowed by `allow_unsigned_read`) may be handled."""

@@ -33,7 +33,7 @@ from functools import partial
 from slungload.io.dialect import mavlink
 from slungload.io.keyfile import KEY_BYTES
 
-__all__ = ["REASONS", "Signing", "message_name", "signing_timestamp"]
+__all__ = ["REASONS", "Signing", "signing_timestamp"]
 
 SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01 00:00:00 UTC, the origin of signing timestamps
 UNITS_PER_S = 100_000  # signing timestamps count 10 us
@@ -152,8 +152,3 @@ class Signing:
             self.on_refused(reason, msg_id)
         return False
 
-
-def message_name(msg_id: int) -> str:
-    """The dialect's name of a message id (its number if the dialect lacks it)."""
-    cls = mavlink.mavlink_map.get(msg_id)
-    return cls.msgname if cls is not None else f"message {msg_id}"
