@@ -93,6 +93,38 @@ def attacked(config: str, work: Path, duration: float, forged: int, seed: int = 
             "legit_accepted": link["rx_messages"], "e_F": r["summary"]["e_F_rms_before_m"]}
 
 
+def frame_cost(n: int = 20000) -> dict:
+    """Microseconds to pack and to check one setpoint frame, unsigned and signed (`Signing` on both ends)."""
+    import time
+
+    from sitl.harness import memory_link
+    from slungload.io.dialect import mavlink
+    from slungload.io.signing import Signing
+
+    key = os.urandom(32)
+    out = {}
+    for signed in (False, True):
+        frames = []
+        tx, _ = memory_link(1, 191, frames.append)
+        rx, transport = memory_link(1, 1, lambda data: None)
+        if signed:
+            Signing(key).attach(tx, 0)
+            Signing(key).attach(rx, 0)
+        msg = mavlink.MAVLink_set_actuator_control_target_message(0, 0, 1, 1, [0.0, 0.01, 0.0, 0.34, 0, 0, 0, 0])
+        t0 = time.perf_counter()
+        for _ in range(n):
+            tx.send(msg)
+        t1 = time.perf_counter()
+        got = 0
+        for f in frames:
+            transport.incoming.append(f)
+            got += len(rx.poll())
+        t2 = time.perf_counter()
+        assert got == n
+        out["signed" if signed else "unsigned"] = (1e6 * (t1 - t0) / n, 1e6 * (t2 - t1) / n)
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--forged", type=int, default=10_000, help="frames the attacker sends (default 10000)")
@@ -100,6 +132,8 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="improved", help="scenario (default improved)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
+    for what, (pack_us, check_us) in frame_cost().items():
+        print(f"{what:8s} setpoint frame: send {pack_us:.1f} us, receive {check_us:.1f} us (this process)")
     config = str(ROOT / "configs" / f"{args.config}.toml") if "/" not in args.config else args.config
     with tempfile.TemporaryDirectory(prefix="signing-bench-") as tmp:
         work = Path(tmp)

@@ -163,6 +163,27 @@ def test_the_links_of_one_program_share_their_streams():
     assert signing.refused["replay"] == 1
 
 
+def test_the_companion_refuses_only_its_autopilots_unsigned_heartbeat():
+    from companion.mavlink.session import Refused, Session
+    from slungload.io.schema import MavlinkSettings
+
+    now = [0.0]
+    signing = Signing(KEY)
+    link, transport = memory_link(1, 191, lambda data: None)
+    signing.attach(link, 0)
+    session = Session(link, MavlinkSettings(link_lost_s=1e9, heartbeat_timeout_s=1.0), clock=lambda: now[0])
+    session.signing = signing
+    gcs = m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    transport.incoming.append(gcs.pack(sender(None, 255, 190)))  # an unsigned ground station on the same link
+    session.pump()
+    assert signing.last_refused[m.MAVLINK_MSG_ID_HEARTBEAT] == ("unsigned", 255, 190)
+    px4 = m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 0, 0, 0, 3)
+    transport.incoming.append(px4.pack(sender(OTHER, 1, 1)))
+    with pytest.raises(Refused, match="heartbeat is signed with another key"):
+        session.connect()
+    assert session.heartbeat is None
+
+
 # --- the SITL's policy, in lockstep ----------------------------------------------------------------------------
 
 class Pilot:

@@ -282,8 +282,9 @@ class Session:
         return self.autopilot
 
     def _check_signed(self) -> None:
-        why = self.signing.refused_by_message.get(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
-        if why is not None:
+        """Raise if a heartbeat from the autopilot (our target, its component) was refused by the signing."""
+        why, sysid, compid = self.signing.last_refused.get(mavlink.MAVLINK_MSG_ID_HEARTBEAT, (None, 0, 0))
+        if why is not None and compid == self.target_component and self.target_system in (0, sysid):
             what = {"unsigned": "unsigned", "bad_signature": "signed with another key"}.get(why, "replayed")
             raise Refused(f"the autopilot's heartbeat is {what}: with --signing-key the companion flies only an "
                           "autopilot that signs with the same key (docs/security.md); nothing was commanded")

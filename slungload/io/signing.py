@@ -92,9 +92,11 @@ class Signing:
         self.streams: dict = {}  # (link id, system, component) -> last timestamp: shared by every link
         self.refused = dict.fromkeys(REASONS, 0)
         self.accepted_unsigned = 0
-        self.refused_by_message: dict[int, str] = {}  # message id -> the reason its latest refusal had
+        # message id -> (reason, source system, source component) of its latest refusal
+        self.last_refused: dict[int, tuple[str, int, int]] = {}
         self._mavs: list = []
         self._pending: str | None = None  # why the frame being decoded failed its check (None: it had no signature)
+        self._source = (0, 0)  # the source ids of the frame being decoded
 
     def __repr__(self) -> str:
         return f"Signing(links={len(self._mavs)}, refused={self.refused})"
@@ -111,8 +113,10 @@ class Signing:
         s.sign_outgoing = True
         s.allow_unsigned_callback = self._accept_unsigned
         s.stream_timestamps = self.streams
-        # pymavlink calls check_signature through the object: checked here in the safe order (see the module).
+        # pymavlink calls check_signature and decode through the object: the signature is checked here in the safe
+        # order (see the module), and decode is seen first for the frame's source ids (the callback lacks them).
         mav.check_signature = partial(self._check, mav)
+        mav.decode = partial(self._decode, mav)
         self._mavs.append(mav)
 
     def rekey(self, key: bytes | None) -> None:
@@ -128,6 +132,11 @@ class Signing:
         """Stamp from at least `timestamp` on (SETUP_SIGNING's initial timestamp)."""
         for mav in self._mavs:
             mav.signing.timestamp = max(mav.signing.timestamp, timestamp)
+
+    def _decode(self, mav, msgbuf):
+        v2 = msgbuf[0] == mavlink.PROTOCOL_MARKER_V2
+        self._source = (msgbuf[5], msgbuf[6]) if v2 else (msgbuf[3], msgbuf[4])
+        return mavlink.MAVLink.decode(mav, msgbuf)
 
     def _check(self, mav, msgbuf, src_system: int, src_component: int) -> bool:
         digest = hashlib.sha256(self._key + bytes(msgbuf[:-SIGNATURE_BYTES])).digest()[:SIGNATURE_BYTES]
@@ -147,7 +156,7 @@ class Signing:
             self.accepted_unsigned += 1
             return True
         self.refused[reason] += 1
-        self.refused_by_message[msg_id] = reason
+        self.last_refused[msg_id] = (reason, *self._source)
         if self.on_refused is not None:
             self.on_refused(reason, msg_id)
         return False
