@@ -14,7 +14,8 @@ reaches the program.  What pymavlink leaves out is filled here:
 
 - It moves a stream's timestamp before checking the signature: a frame forged with a timestamp far ahead
   would make every later frame of that stream (link id, system, component) look old, a denial of service
-  without the key.  Here the signature is checked first; only a good frame moves its stream's timestamp.
+  without the key, and every forged stream an entry in its table.  Here the signature is checked first;
+  only a good frame moves its stream's timestamp or adds a stream.
 - It counts a replay (a timestamp that does not move forward, or a new stream more than a minute behind our
   clock) as a bad signature: refusals are counted here by reason.
 - Its stream table belongs to one MAVLink object, one link: a frame captured on one link would be a new
