@@ -145,7 +145,8 @@ def main(argv=None) -> int:
           f"by reason {a['refused']} (expected {a['expected']})")
     print(f"legit frames accepted: {a['legit_accepted']} of {a['legit_frames']} passed on "
           f"({100.0 * a['legit_accepted'] / max(1, a['legit_frames']):.2f} %)")
-    print(f"e_F rms: signed under attack {1e3 * a['e_F']:.6f} mm, unsigned {1e3 * plain['summary']['e_F_rms_before_m']:.6f} mm; "
+    e_plain = plain["summary"]["e_F_rms_before_m"]
+    print(f"e_F rms: signed under attack {1e3 * a['e_F']:.6f} mm, unsigned {1e3 * e_plain:.6f} mm; "
           f"outcome {a['summary']['outcome']['name']}")
     return 0
 

@@ -96,6 +96,17 @@ def test_the_sitl_refuses_a_readable_key_file_in_one_line(tmp_path):
                                                  f"must be private to its owner (chmod 600 {f})")
 
 
+def test_run_and_demo_read_the_key_before_starting_anything(tmp_path):
+    f = private(tmp_path / "pass", "a passphrase\n", 0o604)
+    run = ("run", "--connect", "udpout:127.0.0.1:9", "--config", "paper")
+    for args in (run, ("demo", "--out", str(tmp_path / "d"))):
+        r = companion(*args, "--signing-passphrase-file", str(f), timeout=120)
+        assert r.returncode == 2 and "Traceback" not in r.stderr
+        assert r.stderr.strip().splitlines()[-1].endswith(f"--signing-passphrase-file: {f} has mode 0604: a signing "
+                                                          f"secret must be private to its owner (chmod 600 {f})")
+    assert not (tmp_path / "d" / "sitl").exists()  # the demo started no SITL
+
+
 # --- pymavlink's check and the gaps filled ---------------------------------------------------------------------
 
 def sender(key, sysid=255, compid=190, timestamp=None, link_id=0):

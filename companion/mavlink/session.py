@@ -89,7 +89,7 @@ class Session:
         self.statustext: deque = deque(maxlen=64)  # (receive time, severity, whole text)
         self._chunks: dict[int, tuple] = {}  # STATUSTEXT id -> (first receive time, severity, {chunk_seq: text})
         self.watchdog = watchdog  # a companion.mavlink.watchdog.Watchdog, fed by the reader; None: nothing judged
-        self.signing = None  # a slungload.io.signing.Signing on the link: connect() refuses an autopilot that does not sign
+        self.signing = None  # the link's slungload.io.signing.Signing: connect() refuses an unsigned autopilot
         self.timesync = TimeSync()
         self.counts: Counter = Counter()
         self._next_heartbeat = -math.inf
