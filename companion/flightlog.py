@@ -1,8 +1,11 @@
-"""The flight log of a companion run: rows appended in the control loop, written after it.
+"""The flight log of a companion run: rows appended in the control loop, streamed to log.csv as it flies.
 
 The loop only appends floats into preallocated chunks (no file I/O, no
-logging calls, no allocation but one chunk every `CHUNK` rows); everything is
-written to disk when the run ends, on every exit path.  Columns are the
+logging calls, no allocation but one chunk every `CHUNK` rows) and queues the
+row for a background writer (`companion.runlog.log_writer`): the file holds
+every row but those of the last flush interval, so a SIGKILL loses at most
+that; `close` writes the rest and fsyncs.  The chunks stay in memory for the
+summary's metrics, at full precision.  Columns are the
 offline simulator's (companion.metrics.LOG_COLUMNS) plus the receive-to-send
 latency, the loop period, the age of each state source at the step (autopilot time: the step's event
 minus the sample's timestamp), how far the predictor carried the state (0 without one), and an
@@ -19,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from companion.metrics import LOG_COLUMNS
+from companion.runlog import log_writer
 
 FLIGHT_COLUMNS = LOG_COLUMNS + ("latency_s", "loop_period_s", "age_position_s", "age_attitude_s",
                                 "age_payload_s", "horizon_s", "theta_sp", "q_sp", "F_n_d", "F_e_d", "alpha_n_est",
@@ -27,10 +31,13 @@ CHUNK = 8192
 
 
 class FlightLog:
-    def __init__(self, columns=FLIGHT_COLUMNS):
+    """The rows in memory and, given `path`, in that CSV (a new file) as they come; `close` ends the file."""
+
+    def __init__(self, columns=FLIGHT_COLUMNS, path=None):
         self.columns = tuple(columns)
         self._chunks = [np.full((CHUNK, len(self.columns)), np.nan)]
         self._row = 0
+        self.out = log_writer(path, self.columns) if path is not None else None
 
     def append(self, values) -> None:
         """One row, in column order (a tuple of floats)."""
@@ -39,6 +46,13 @@ class FlightLog:
             self._row = 0
         self._chunks[-1][self._row] = values
         self._row += 1
+        if self.out is not None:
+            self.out.put(values)
+
+    def close(self) -> None:
+        """The file: the rest written, fsync, closed (idempotent)."""
+        if self.out is not None:
+            self.out.close()
 
     def __len__(self) -> int:
         return (len(self._chunks) - 1) * CHUNK + self._row

@@ -1,4 +1,8 @@
-"""Writing a run directory: log.csv, summary.json (and, through `companion.ground.report`, the figures)."""
+"""Writing a run directory: log.csv, summary.json (and, through `companion.ground.report`, the figures).
+
+log.csv is one format whether written at once (`write_log`, the offline simulator) or streamed during a
+flight (`LogWriter`): a header row, then every value as ``%.10g`` (10 significant digits; ``nan`` for nan).
+"""
 
 from __future__ import annotations
 
@@ -9,18 +13,31 @@ from pathlib import Path
 
 import numpy as np
 
+from slungload.io.durable import DurableWriter, row_format
+
 from companion.metrics import LOG_COLUMNS
+
+LOG_FORMAT = "%.10g"
+LOG_CAPACITY = 4096  # rows queued at most (about 4 MB): seconds at 500 Hz, the writer drains 5 times a second
+
+
+def _header(columns) -> str:
+    return ",".join(columns) + "\n"
 
 
 def write_log(path: Path, log: np.ndarray, columns=LOG_COLUMNS) -> None:
-    """CSV with a header row, every value as ``%.10g`` (10 significant digits; ``nan`` for nan).
-
-    The metrics in summary.json are computed from the arrays in memory, at full precision.
-    """
+    """The whole log at once.  The metrics in summary.json are computed from the arrays in memory, at full
+    precision."""
     with open(path, "w") as fh:
-        fh.write(",".join(columns) + "\n")
+        fh.write(_header(columns))
         if log.size:
-            np.savetxt(fh, log, delimiter=",", fmt="%.10g")
+            np.savetxt(fh, log, delimiter=",", fmt=LOG_FORMAT)
+
+
+def log_writer(path: Path, columns) -> DurableWriter:
+    """log.csv streamed row by row (a new file, header first) by a background writer: `put(row)` never blocks."""
+    return DurableWriter(path, row_format(len(columns), LOG_FORMAT), header=_header(columns).encode(),
+                         capacity=LOG_CAPACITY)
 
 
 def _clean(value):

@@ -204,7 +204,9 @@ class Server:
                 "landed": v.landed, "crashed": v.crashed, "crash_reason": v.crash_reason,
                 "state": [float(x) for x in v.state], "vehicle": dict(v.counters), "autopilot": dict(ap.counters),
                 "links": [{"endpoint": lk.endpoint.text, **lk.stats.as_dict(), "peer_left": lk.peer_left}
-                          for lk in self.links]}
+                          for lk in self.links],
+                # rows and frames written, dropped (queue full), lost (write failed): slungload.io.durable
+                "logs": [w.stats() for w in [self.truth, *(lk.tlog for lk in self.links)] if w is not None]}
 
     def close(self) -> None:
         if getattr(self, "ap", None) is not None and self.log_dir is not None:

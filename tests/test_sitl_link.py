@@ -134,8 +134,10 @@ def test_tlog_holds_sent_and_received_and_pymavlink_replays_it(tmp_path):
     assert types == [("HEARTBEAT", 255), ("SYSTEM_TIME", 1)]
 
 
-def test_an_in_memory_tlog_is_saved_once_and_pymavlink_replays_it(tmp_path):
-    tlog = TlogWriter()  # the companion's: nothing is written until the flight ends
+def test_a_given_tlog_writer_starts_a_new_file_and_pymavlink_replays_it(tmp_path):
+    path = tmp_path / "session.tlog"
+    path.write_bytes(b"an older session")
+    tlog = TlogWriter(path)  # the companion's: a new file, streamed during the flight
     server = open_link("udpin:127.0.0.1:0", source_system=1, source_component=1, tlog=tlog)
     client = open_link(f"udpout:127.0.0.1:{server.local_address()[1]}", source_system=255, source_component=190)
     try:
@@ -144,20 +146,13 @@ def test_an_in_memory_tlog_is_saved_once_and_pymavlink_replays_it(tmp_path):
         server.send(mavlink.MAVLink_ping_message(3, 4, 0, 0))
     finally:
         client.close()
-        server.close()  # closing the link keeps an in-memory log's records
-    path = tmp_path / "session.tlog"
-    assert tlog.save(path) == path.stat().st_size > 0
+        server.close()  # closes its tlog: the rest written, fsync
+    assert tlog.stats()["written"] == 3 and tlog.stats()["dropped"] == 0
     log = mavutil.mavlink_connection(str(path))
     types = []
     while (m := log.recv_match()) is not None:
         types.append(m.get_type())
     assert types == ["HEARTBEAT", "SYSTEM_TIME", "PING"]
-    on_file = TlogWriter(tmp_path / "file.tlog")
-    try:
-        with pytest.raises(ValueError):
-            on_file.save(tmp_path / "other.tlog")  # a file-backed log is written as it goes
-    finally:
-        on_file.close()
 
 
 def test_open_errors_are_clean(tmp_path):

@@ -14,8 +14,8 @@ offboard vehicle never starves.
 The control loop is `FlightLoop.__call__`, run by `Session.pump` on each new
 complete state set: the same code in lockstep (one step per state set the SITL
 sends after each setpoint) and in real time (one step per state set the
-autopilot streams).  Its hot path appends to an in-memory log and a telemetry
-queue and hands the state, the command and its timing to the flight watchdog
+autopilot streams).  Its hot path appends to the flight log (in memory, and queued for
+its background writer) and a telemetry queue and hands the state, the command and its timing to the flight watchdog
 (companion.mavlink.watchdog), whose verdict ends the flight with its outcome;
 nothing else.
 """
@@ -57,7 +57,7 @@ from companion.mavlink.state import SOURCES
 from companion.mavlink.watchdog import Crashed, TakenOver, Verdict, Watchdog
 from companion.outcome import Outcome
 from companion.metrics import LOG_COLUMNS, summarize
-from companion.runlog import params_dict, write_log, write_summary
+from companion.runlog import params_dict, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
 
 NAN = math.nan
@@ -467,10 +467,13 @@ class Flight:
         and `outcome`); anything else propagates after the teardown.
         """
         o = self.options
-        self.tlog = TlogWriter()  # in memory
-        link = open_link(self.endpoint, source_system=self.ms.system_id, source_component=self.ms.component_id,
-                         baud=o.baud)
-        link.tlog = self.tlog  # in memory during the flight, written at the end
+        self.tlog = TlogWriter(self.out / "session.tlog")  # streamed to disk during the flight
+        try:
+            link = open_link(self.endpoint, source_system=self.ms.system_id, source_component=self.ms.component_id,
+                             baud=o.baud, tlog=self.tlog)
+        except BaseException:
+            self.tlog.close()
+            raise
         # In lockstep the loop runs several times faster than real time: rates on the wall clock keep live
         # consumers at the configured rate without the publishing thread taking the loop's time (every step is
         # in the flight log anyway).
@@ -494,7 +497,7 @@ class Flight:
                 self.tele.close()
                 link.close()
                 raise ConfigError("--pin-cpu", f"cannot run on CPU {o.pin_cpu}: {exc}") from None
-        self.log = FlightLog(FLIGHT_COLUMNS)
+        self.log = FlightLog(FLIGHT_COLUMNS, self.out / "log.csv")
         old_term = signal.signal(signal.SIGTERM, _on_signal)
         old_int = signal.signal(signal.SIGINT, _on_signal)
         try:
@@ -761,7 +764,8 @@ class Flight:
     def _new_loop(self) -> FlightLoop:
         """A fresh control loop, log and controller state: t = 0 at the first state after the mode request."""
         self.controller.reset()
-        self.log = FlightLog(FLIGHT_COLUMNS)
+        self.log.close()  # a new attempt's log replaces the last one's
+        self.log = FlightLog(FLIGHT_COLUMNS, self.out / "log.csv")
         reference = GridReference(self.scn.reference, self.rate, self.duration + 5.0)
         # Telemetry off: the loop builds no samples at all for it.
         loop = FlightLoop(self.session, self.controller, reference, self.adapter, self.scn.model.as_array(),
@@ -831,11 +835,11 @@ class Flight:
 
     # --- the run directory -------------------------------------------------------------------------------------
     def _write(self) -> dict:
-        """log.csv, summary.json and session.tlog in `out`; return the summary."""
+        """summary.json in `out`, log.csv and session.tlog (streamed during the flight) closed; return the summary."""
         loop, session, scn = self.loop, self.session, self.scn
         wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
+        self.log.close()
         arr = self.log.array()
-        write_log(self.out / "log.csv", arr, FLIGHT_COLUMNS)
         # Metrics over the mission (the log goes on while the mode change after it is pending).
         flown = arr[arr[:, 0] <= self.duration + 1e-9] if len(arr) else arr
         summary = summarize(flown[:, : len(LOG_COLUMNS)], scn.disturbance_start) if len(flown) > 1 else {}
@@ -853,7 +857,7 @@ class Flight:
             "flight_s": float(flown[-1, 0]) if len(flown) else 0.0,
             "wall_time_s": wall,
             "real_time_factor": (float(flown[-1, 0]) / wall) if wall and len(flown) else None,
+            "logs": [self.log.out.stats(), self.tlog.stats()],  # rows and frames written, dropped, lost
         })
         write_summary(self.out / "summary.json", summary)
-        self.tlog.save(self.out / "session.tlog")
         return summary

@@ -19,7 +19,7 @@ malformed, bytes between frames) are counted in `stats` and dropped.
 Waiting for input on several links: `slungload.io.waiter.InputWaiter`.
 
 Logging: with ``tlog`` every message sent and received is appended to a
-.tlog (`slungload.io.tlog`).
+.tlog (`slungload.io.tlog`), streamed to disk by a background writer: logging never blocks.
 """
 
 from __future__ import annotations
@@ -293,7 +293,7 @@ def open_link(endpoint: str | MavlinkEndpoint, *, source_system: int, source_com
               allow_remote: bool = False, tlog=None) -> Link:
     """Open a MAVLink 2 link; raise EndpointError for a bad endpoint, LinkError if it cannot be opened.
 
-    `tlog` is a path (appended to) or a TlogWriter (shared by several links), or None.
+    `tlog` is a path (appended to) or a TlogWriter (shared by several links of one thread), or None.
     """
     ep = endpoint if isinstance(endpoint, MavlinkEndpoint) else parse_mavlink_endpoint(endpoint, allow_remote)
     if not (1 <= source_system <= 255 and 0 <= source_component <= 255):
@@ -321,5 +321,5 @@ def open_link(endpoint: str | MavlinkEndpoint, *, source_system: int, source_com
         raise LinkError(f"cannot open {ep.text}: {exc.strerror or exc}") from None
     except Exception as exc:  # pyserial's SerialException and the like
         raise LinkError(f"cannot open {ep.text}: {exc}") from None
-    writer = tlog if isinstance(tlog, TlogWriter) or tlog is None else TlogWriter(tlog)
+    writer = tlog if isinstance(tlog, TlogWriter) or tlog is None else TlogWriter(tlog, append=True)
     return Link(ep, conn, writer)

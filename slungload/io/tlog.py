@@ -1,19 +1,26 @@
 """Writing .tlog files, pymavlink's log format: per frame an 8-byte big-endian microsecond wall-clock
 timestamp, then the raw frame; `mavutil.mavlink_connection(path)` replays one.
 
-`TlogWriter(path)` appends to a file as frames come (the SITL's per-link logs); `TlogWriter()` keeps them
-in memory and `save(path)` writes them once (the companion's flight: no file I/O in the control loop).
-A `Link` takes either.
+`TlogWriter(path)` streams the frames to the file as they come, through a background writer
+(`slungload.io.durable`): the caller (the control loop, the SITL's step) only queues them, and a SIGKILL
+loses at most the last flush interval.  A `Link` takes one; several links may share it only from one thread.
+
+`tlog_end(path)` says where a .tlog ends (a killed writer's last record may be incomplete).
 """
 
 from __future__ import annotations
 
-import io
 import struct
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+from slungload.io.dialect import mavlink
+from slungload.io.durable import DurableWriter
+
 _STAMP = struct.Struct(">Q").pack
+_UNSTAMP = struct.Struct(">Q").unpack_from
+CAPACITY = 1 << 15  # frames queued at most (a few MB): seconds of a 500 Hz link at the writer's pace
 
 
 def wall_usec() -> int:
@@ -21,37 +28,74 @@ def wall_usec() -> int:
     return int(time.time() * 1.0e6)
 
 
-class TlogWriter:
-    """Append .tlog records to the file `path`, or to memory when `path` is None (then `save` writes them)."""
+def _record(item) -> bytes:
+    usec, frame = item
+    return _STAMP(usec) + frame
 
-    def __init__(self, path: str | Path | None = None):
-        self.path = path
-        self._fh = io.BytesIO() if path is None else open(path, "ab")
+
+class TlogWriter:
+    """Stream .tlog records to the file `path`: a new file, or appended to an existing one with `append`."""
+
+    def __init__(self, path: str | Path, append: bool = False):
+        self.path = Path(path)
+        self._out = DurableWriter(path, _record, mode="ab" if append else "wb", capacity=CAPACITY)
 
     def write(self, frame: bytes, usec: int | None = None) -> None:
         """One frame, stamped `usec` (default: now)."""
-        self._fh.write(_STAMP(wall_usec() if usec is None else usec))
-        self._fh.write(frame)
+        self._out.put((wall_usec() if usec is None else usec, frame))
 
     def write_all(self, frames, usec: int | None = None) -> None:
         """Several frames with one stamp (default: now)."""
-        stamp = _STAMP(wall_usec() if usec is None else usec)
+        stamp = wall_usec() if usec is None else usec
+        put = self._out.put
         for frame in frames:
-            self._fh.write(stamp)
-            self._fh.write(frame)
-
-    def flush(self) -> None:
-        self._fh.flush()
+            put((stamp, frame))
 
     def close(self) -> None:
-        """Close the file; an in-memory log keeps its records for `save`."""
-        if self.path is not None:
-            self._fh.close()
+        """Write what is queued, fsync, close."""
+        self._out.close()
 
-    def save(self, path: str | Path) -> int:
-        """Write an in-memory log to `path`; return its size in bytes."""
-        if self.path is not None:
-            raise ValueError(f"this .tlog is written to {self.path} as it goes; only an in-memory one is saved")
-        data = self._fh.getvalue()
-        Path(path).write_bytes(data)
-        return len(data)
+    def stats(self) -> dict:
+        """Frames written, dropped (queue full), lost (write failed): `DurableWriter.stats`."""
+        return self._out.stats()
+
+
+@dataclass(frozen=True)
+class TlogEnd:
+    """Where a .tlog ends: its complete records, their first and last wall-clock stamps [s], and the bytes
+    after the last complete record (0 for a log written to its end)."""
+
+    messages: int
+    first_s: float | None
+    last_s: float | None
+    cut_bytes: int
+
+
+def tlog_end(path: str | Path) -> TlogEnd:
+    """Read the end of the .tlog at `path` (OSError if it cannot be read).
+
+    It walks the records by the lengths in their MAVLink headers, as pymavlink's `mavmmaplog` indexes a log;
+    that one cannot be used here: it raises on an incomplete record of a type not seen before (its
+    `add_message` gets None), and `mavlogfile` decodes every message (seconds per minute of flight).
+    """
+    data = Path(path).read_bytes()
+    size, ofs, n, last = len(data), 0, 0, 0
+    while ofs + 8 + 2 <= size:  # a stamp, a marker and a length
+        marker, payload = data[ofs + 8], data[ofs + 9]
+        if marker == mavlink.PROTOCOL_MARKER_V2:
+            if ofs + 8 + 3 > size:
+                break
+            length = 10 + payload + 2 + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+                                         if data[ofs + 10] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+        elif marker == mavlink.PROTOCOL_MARKER_V1:
+            length = 6 + payload + 2
+        else:
+            break  # not a record: what follows is no log
+        if ofs + 8 + length > size:
+            break
+        last = ofs
+        ofs += 8 + length
+        n += 1
+    if not n:
+        return TlogEnd(0, None, None, size)
+    return TlogEnd(n, _UNSTAMP(data, 0)[0] * 1e-6, _UNSTAMP(data, last)[0] * 1e-6, size - ofs)
