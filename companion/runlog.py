@@ -18,7 +18,7 @@ from slungload.io.durable import DurableWriter, row_format
 from companion.metrics import LOG_COLUMNS
 
 LOG_FORMAT = "%.10g"
-LOG_CAPACITY = 4096  # rows queued at most (about 4 MB): seconds at 500 Hz, the writer drains 5 times a second
+LOG_CAPACITY = 4096  # rows queued at most (about 4 MB): seconds at 500 Hz, the writer drains 10 times a second
 
 
 def _header(columns) -> str:

@@ -6,18 +6,24 @@
 ``fig11_*.png`` and ``animation.gif``.  A flown run's disturbances (Fig. 11)
 come from the SITL's truth log beside it when there is one.  Given a telemetry recording instead
 of a directory, it renders the run directories converted from it.
+
+A run that did not finish (the companion killed: no summary.json) is rendered from what its logs hold: a
+last row cut short is left out, and `render`'s notes say where log.csv and session.tlog end.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from slungload.errors import CompanionError, MissingExtraError
 from slungload.flatness import flat_gains
+from slungload.io.tlog import tlog_end
 from slungload.params import PhysicalParams
 from companion.metrics import LOG_COLUMNS
 
@@ -26,17 +32,26 @@ GIF_FRAMES = 120
 GIF_FPS = 12
 
 
-def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
-    """The header and the rows of a CSV of numbers (FileNotFoundError, ValueError as numpy raises them)."""
+def read_csv(path: Path) -> tuple[list[str], np.ndarray, bool]:
+    """The header, the rows of a CSV of numbers, and whether its last row was cut short (no newline at its
+    end: a log whose writer was killed); that row is left out.  FileNotFoundError, ValueError as numpy raises
+    them."""
     with open(path) as fh:
         header = fh.readline().strip().split(",")
-        return header, np.loadtxt(fh, delimiter=",", ndmin=2)
+        text = fh.read()
+    whole = text.rfind("\n") + 1
+    return header, np.loadtxt(io.StringIO(text[:whole]), delimiter=",", ndmin=2), whole < len(text)
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
     """Columns of a log.csv by name."""
+    return load_log(path)[0]
+
+
+def load_log(path: Path) -> tuple[dict[str, np.ndarray], bool]:
+    """Columns of a log.csv by name, and whether its last row was cut short (and left out)."""
     try:
-        header, rows = read_csv(path)
+        header, rows, cut = read_csv(path)
     except FileNotFoundError:
         raise CompanionError(f"no log at {path}") from None
     except ValueError as exc:
@@ -45,8 +60,28 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
     if missing:
         raise CompanionError(f"{path} lacks the columns {', '.join(missing)}")
     if rows.size == 0:
-        raise CompanionError(f"{path} has no rows")
-    return {name: rows[:, i] for i, name in enumerate(header)}
+        raise CompanionError(f"{path} has no {'complete ' if cut else ''}rows")
+    return {name: rows[:, i] for i, name in enumerate(header)}, cut
+
+
+def log_ends(run_dir: Path, log: dict[str, np.ndarray], cut: bool, finished: bool) -> list[str]:
+    """Where an unfinished run's logs end (nothing for a run that finished, with its summary.json)."""
+    if finished and not cut:
+        return []
+    notes = [f"log ends at t = {log['t'][-1]:.2f} s, " +
+             ("truncated: last row incomplete (left out)" if cut else "its last row complete")]
+    if not finished:
+        notes.append("no summary.json: the run did not finish (killed?)")
+    tlog = run_dir / "session.tlog"
+    if tlog.exists():
+        end = tlog_end(tlog)
+        if end.messages:
+            span = f"{end.messages} messages over {end.last_s - end.first_s:.2f} s"
+        else:
+            span = "no complete message"
+        notes.append(f"session.tlog: {span}, " + (f"truncated: last record incomplete ({end.cut_bytes} bytes "
+                                                  f"left out)" if end.cut_bytes else "its last record complete"))
+    return notes
 
 
 DIST_COLUMNS = ("dist_fx", "dist_fz", "dist_tau")
@@ -67,9 +102,9 @@ def disturbances(run_dir: Path, log: dict[str, np.ndarray], summary: dict) -> tu
     if t0 is None or not (run_dir / TRUTH).exists():
         return None
     try:
-        header, rows = read_csv(run_dir / TRUTH)
+        header, rows, _ = read_csv(run_dir / TRUTH)  # a last row cut short (the SITL killed) is left out
     except ValueError:
-        return None  # a truth log cut short (the SITL killed mid-write): nothing to show from it
+        return None  # not a truth log: nothing to show from it
     col = {name: i for i, name in enumerate(header)}
     if rows.size == 0 or not {"t_boot", *DIST_COLUMNS} <= set(col):
         return None
@@ -146,20 +181,24 @@ def render_recording(path: str | Path, animation: bool = True) -> list[Path]:
     return [p for run_dir in convert(path) for p in render(run_dir, animation)]
 
 
-def render(run_dir: str | Path, animation: bool = True) -> list[Path]:
-    """Write the figures (and the animation) of the run in `run_dir`; return the paths written."""
+def render(run_dir: str | Path, animation: bool = True, notes: list | None = None) -> list[Path]:
+    """Write the figures (and the animation) of the run in `run_dir`; return the paths written.  Where an
+    unfinished run's logs end (`log_ends`) is added to `notes`."""
     if Path(run_dir).is_file():
         return render_recording(run_dir, animation)
     plt = pyplot()
 
     run_dir = Path(run_dir)
-    log = read_log(run_dir / "log.csv")
+    log, cut = load_log(run_dir / "log.csv")
     summary = {}
-    if (run_dir / "summary.json").exists():
+    finished = (run_dir / "summary.json").exists()
+    if finished:
         try:
             summary = json.loads((run_dir / "summary.json").read_text())
         except json.JSONDecodeError:
             summary = {}
+    if notes is not None:
+        notes.extend(log_ends(run_dir, log, cut, finished))
     fig_dir = run_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     t = log["t"]
@@ -286,8 +325,15 @@ def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float
 
 
 def cmd_report(args) -> int:
-    """`companion report`: re-render the figures and animation of a run directory or recording."""
-    paths = render(args.dir, animation=not args.no_animation)
+    """`companion report`: re-render the figures and animation of a run directory or recording.
+
+    An unfinished run (logs cut short by a kill) is rendered as far as its logs go, with a warning that says
+    where they end; that is a success (exit 0): the report is what the logs hold.
+    """
+    notes: list[str] = []
+    paths = render(args.dir, animation=not args.no_animation, notes=notes)
+    for note in notes:
+        print(f"warning: {note}", file=sys.stderr)
     print(f"wrote {len(paths)} files under {args.dir}")
     return 0
 

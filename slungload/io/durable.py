@@ -31,7 +31,7 @@ import os
 import threading
 from pathlib import Path
 
-FLUSH_INTERVAL_S = 0.2  # wall clock between two drains: the most a kill loses (the guarantee is 1 s)
+FLUSH_INTERVAL_S = 0.1  # wall clock between two drains: about the most a kill loses (the promise is 1 s)
 WRITE_CHUNK = 1 << 16  # bytes per os.write: the longest the writer holds the GIL between two releases
 
 
