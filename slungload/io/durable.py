@@ -32,7 +32,7 @@ import threading
 from pathlib import Path
 
 FLUSH_INTERVAL_S = 0.1  # wall clock between two drains: about the most a kill loses (the promise is 1 s)
-WRITE_CHUNK = 1 << 16  # bytes per os.write: the longest the writer holds the GIL between two releases
+WRITE_CHUNK = 4096  # bytes per os.write, which releases the GIL: formatting 4 kB of rows holds it about 0.1-0.2 ms
 
 
 def row_format(columns: int, spec: str):
