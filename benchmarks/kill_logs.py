@@ -117,7 +117,7 @@ def report_reads(run_dir: Path) -> str | None:
     return None
 
 
-def _wait_rows(proc, log_csv: Path, timeout: float) -> None:
+def wait_rows(proc, log_csv: Path, timeout: float) -> None:
     """Until log.csv holds a row: the control loop flies (its first rows reach the file within a flush)."""
     deadline = time.monotonic() + timeout
     while not (log_csv.exists() and log_csv.read_bytes().count(b"\n") >= 2):
@@ -140,7 +140,7 @@ def fly_and_kill(config: str, run_dir: Path, kill_after: float) -> None:
     with running(sitl, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL):
         comp = subprocess.Popen(comp_cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            _wait_rows(comp, run_dir / "log.csv", 120)
+            wait_rows(comp, run_dir / "log.csv", 120)
             time.sleep(kill_after)
             comp.send_signal(signal.SIGKILL)
             comp.wait(30)

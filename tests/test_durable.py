@@ -1,6 +1,6 @@
 """Durable logs (issue 12): the background writer (slungload.io.durable), log.csv, truth.csv and .tlog
 streamed through it byte for byte as before, where a cut .tlog ends, `companion report` on a run cut short,
-and companions SIGKILLed mid-flight (benchmarks/kill_logs.py, bounded)."""
+companions SIGKILLed mid-flight (benchmarks/kill_logs.py, bounded) and a SIGKILLed SITL."""
 
 import os
 import threading
@@ -11,14 +11,17 @@ import pytest
 
 from benchmarks import kill_logs
 from companion.flightlog import FLIGHT_COLUMNS, FlightLog
+from companion.paths import shipped_config
 from companion.ground import report
 from companion.runlog import write_log
 from sitl.log import TRUTH_COLUMNS, TruthLog
 from slungload.io import durable
 from slungload.io.dialect import mavlink
+from slungload.io.ports import free_udp_port
+from slungload.io.processes import stop
 from slungload.io.durable import FLUSH_INTERVAL_S, DurableWriter
 from slungload.io.tlog import TlogEnd, TlogWriter, tlog_end
-from tests.procs import companion
+from tests.procs import companion, sitl
 
 
 def lines(item) -> bytes:
@@ -235,3 +238,27 @@ def test_sigkilled_companions_keep_logs_that_report_reads(tmp_path, capsys):
         log, _ = report.load_log(tmp_path / f"flight{i:02d}" / "log.csv")
         assert np.isfinite(log["x"]).all()
         assert tlog_end(tmp_path / f"flight{i:02d}" / "session.tlog").messages > 1000
+
+
+def test_a_sigkilled_sitl_keeps_its_truth_and_tlog(tmp_path):
+    """The SITL's logs are streamed too: SIGKILLed mid-flight (lockstep), its truth.csv and link0.tlog hold
+    the flight up to about the kill, and the companion's run still ends with its logs and summary."""
+    port = free_udp_port()
+    with sitl(shipped_config("demo"), f"udpin:127.0.0.1:{port}", log_dir=tmp_path / "sitl") as proc:
+        comp = companion("run", "--connect", f"udpout:127.0.0.1:{port}", "--config", "demo", "--log", str(tmp_path),
+                         "--lockstep", "--duration", "1000", "--quiet", background=True)
+        try:
+            kill_logs.wait_rows(comp, tmp_path / "log.csv", 120)
+            time.sleep(1.0)
+            proc.kill()  # SIGKILL: no exit path of the SITL runs
+            proc.wait(30)
+            comp.communicate(timeout=120)
+        finally:
+            stop(comp)
+    header, rows, _ = report.read_csv(tmp_path / "sitl" / "truth.csv")
+    assert header == list(TRUTH_COLUMNS) and len(rows) > 100  # rows on disk, not only at exit
+    assert tlog_end(tmp_path / "sitl" / "link0.tlog").messages > 1000
+    assert not (tmp_path / "sitl" / "status.json").exists()  # written at exit: it really was killed
+    assert comp.returncode != 0 and (tmp_path / "summary.json").exists()
+    log, cut = report.load_log(tmp_path / "log.csv")
+    assert not cut and len(log["t"]) > 100
