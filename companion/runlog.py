@@ -1,7 +1,7 @@
 """Writing a run directory: log.csv, summary.json (and, through `companion.ground.report`, the figures).
 
 log.csv is one format whether written at once (`write_log`, the offline simulator) or streamed during a
-flight (`LogWriter`): a header row, then every value as ``%.10g`` (10 significant digits; ``nan`` for nan).
+flight (`log_writer`): a header row, then every value as ``%.10g`` (10 significant digits; ``nan`` for nan).
 """
 
 from __future__ import annotations

@@ -38,6 +38,7 @@ class TruthLog:
         self.rows += 1
 
     def stats(self) -> dict:
+        """Rows written, dropped, lost: `DurableWriter.stats`."""
         return self._out.stats()
 
     def close(self) -> None:

@@ -40,7 +40,8 @@ def read_csv(path: Path) -> tuple[list[str], np.ndarray, bool]:
         header = fh.readline().strip().split(",")
         text = fh.read()
     whole = text.rfind("\n") + 1
-    return header, np.loadtxt(io.StringIO(text[:whole]), delimiter=",", ndmin=2), whole < len(text)
+    rows = np.loadtxt(io.StringIO(text[:whole]), delimiter=",", ndmin=2) if whole else np.zeros((0, len(header)))
+    return header, rows, whole < len(text)
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:

@@ -66,14 +66,18 @@ class DurableWriter:
         self._closing = False
         self._lock = threading.Lock()  # one drain at a time: the thread's, or close()'s last one
         flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if mode == "ab" else os.O_TRUNC)
-        self._fd = os.open(self.path, flags, 0o644)
+        self._fd = os.open(self.path, flags, 0o666)  # less the umask, as open() does
         self.written = 0  # items that reached the kernel
         self.dropped = 0  # items refused because the queue was full (or the writer closed)
         self.lost = 0  # items a failed write could not store
         self.max_pending = 0  # the most items queued at a drain
         self.error: str | None = None
         if header:
-            self._write(header)
+            try:
+                self._write(header)
+            except OSError:
+                os.close(self._fd)
+                raise
         self._thread = threading.Thread(target=self._run, name=f"durable:{self.path.name}", daemon=True)
         self._thread.start()
 
