@@ -73,6 +73,7 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(tmp_path, monkeypatch):
     assert out.written == 9 and out.stats()["dropped"] == 12 and out.stats()["lost"] == 0
     assert (tmp_path / "a.log").read_bytes() == b"".join(lines(i) for i in range(9))
     assert not out.put(99) and out.dropped == 13  # closed: refused, counted
+    assert out.problem() == "a.log: 13 dropped (queue full), 0 lost"
 
 
 def test_close_writes_the_rest_and_fsyncs(tmp_path, monkeypatch):
@@ -102,6 +103,7 @@ def test_a_failing_disk_is_reported_not_raised(tmp_path, monkeypatch):
     out.close()
     assert out.stats()["error"] == "write: No space left on device"
     assert out.lost == 5 and out.written == 0
+    assert out.problem() == "a.log: 0 dropped (queue full), 5 lost (write: No space left on device)"
 
 
 def odd_rows(n: int, columns: int) -> np.ndarray:
@@ -119,7 +121,7 @@ def test_a_streamed_flight_log_is_byte_identical_to_one_written_at_the_end(tmp_p
     log.close()
     write_log(tmp_path / "at_once.csv", log.array(), FLIGHT_COLUMNS)
     assert (tmp_path / "streamed.csv").read_bytes() == (tmp_path / "at_once.csv").read_bytes()
-    assert log.out.stats()["written"] == 300
+    assert log.out.stats()["written"] == 300 and log.out.problem() is None
     np.testing.assert_array_equal(log.array(), rows)  # the summary's copy, at full precision
 
 

@@ -839,6 +839,9 @@ class Flight:
         loop, session, scn = self.loop, self.session, self.scn
         wall = (loop.wall_end or time.monotonic()) - loop.wall_start if loop is not None and loop.wall_start else None
         self.log.close()
+        for log in (self.log.out, self.tlog):
+            if log.problem():
+                say(f"warning: {log.problem()}")
         arr = self.log.array()
         # Metrics over the mission (the log goes on while the mode change after it is pending).
         flown = arr[arr[:, 0] <= self.duration + 1e-9] if len(arr) else arr

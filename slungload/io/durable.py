@@ -114,6 +114,13 @@ class DurableWriter:
         return {"path": self.path.name, "written": self.written, "dropped": self.dropped, "lost": self.lost,
                 "max_pending": self.max_pending, "capacity": self.capacity, "error": self.error}
 
+    def problem(self) -> str | None:
+        """What this log is missing, in a line for the user (None when nothing is)."""
+        if not (self.dropped or self.lost or self.error):
+            return None
+        return f"{self.path.name}: {self.dropped} dropped (queue full), {self.lost} lost" + \
+            (f" ({self.error})" if self.error else "")
+
     # --- the writer thread -------------------------------------------------------------------------------------
 
     def _run(self) -> None:

@@ -59,6 +59,10 @@ class TlogWriter:
         """Frames written, dropped (queue full), lost (write failed): `DurableWriter.stats`."""
         return self._out.stats()
 
+    def problem(self) -> str | None:
+        """`DurableWriter.problem`: what the log is missing, or None."""
+        return self._out.problem()
+
 
 @dataclass(frozen=True)
 class TlogEnd:
