@@ -11,6 +11,7 @@ modules.
 With ``[sitl.link]`` delays a link's messages pass through `sitl.linkdelay.DelayLine`s in autopilot time:
 what arrives is held (`hold`) and handled when due, at the start of the first step at or after it; what is
 sent is held by the session's `sitl.streams.DelayedLink`.  With no delay on a direction nothing is held.
+``[sitl.faults]`` makes those lines `sitl.faults.FaultLine`s (an uplink's in a `sitl.faults.Uplink`).
 """
 
 from __future__ import annotations
@@ -19,9 +20,8 @@ import math
 import time
 import traceback
 
-from sitl import sensors
+from sitl import faults, sensors
 from sitl.commands import Commands
-from sitl.linkdelay import DelayLine
 from sitl.parameters import Parameters, build_table
 from sitl.sensors import Sensors, StateMessages
 from sitl.streams import DelayedLink, Session, Streams
@@ -58,7 +58,7 @@ class Autopilot:
         self.event_log = event_log
         self.truth_pub = truth_pub  # slungload.io.telemetry.TruthPublisher: the true state for monitors
         self.monotonic = monotonic
-        self.sessions = [self._session(i, link, s.link) for i, link in enumerate(links)]
+        self.sessions = [self._session(i, link, s) for i, link in enumerate(links)]
         self._uplink_held = any(sess.up is not None for sess in self.sessions)
         self._downlink_held = any(sess.held is not None for sess in self.sessions)
         r = self.vehicle.rate_hz
@@ -104,14 +104,13 @@ class Autopilot:
         self._epoch_started = False
         self.measure()
 
-    def _session(self, i: int, link: Link, lk) -> Session:
-        """The session of the i-th link, with a delay line on each direction `lk` ([sitl.link]) delays."""
-        sess = Session(link)
-        if lk.up_delay_s or lk.up_jitter_s:
-            sess.up = DelayLine(lk.up_delay_s, lk.up_jitter_s, f"{lk.seed}/{i}/up")
-        if lk.down_delay_s or lk.down_jitter_s:
-            sess.held = sess.link = DelayedLink(link, DelayLine(lk.down_delay_s, lk.down_jitter_s,
-                                                                f"{lk.seed}/{i}/down"), lambda: self.t_us)
+    def _session(self, i: int, link: Link, s) -> Session:
+        """The session of the i-th link, with a line on each direction that [sitl.link] delays or [sitl.faults]
+        disturbs (`sitl.faults.lines`)."""
+        up, down = faults.lines(i, s, int(round(1e6 / self.vehicle.rate_hz)))
+        sess = Session(link, up=up)
+        if down is not None:
+            sess.held = sess.link = DelayedLink(link, down, lambda: self.t_us)
         return sess
 
     def link_total(self, name: str) -> int:
@@ -255,7 +254,7 @@ class Autopilot:
         for sess in self.sessions:
             for line in (sess.up, sess.held.line if sess.held is not None else None):
                 if line is not None:
-                    line.epoch_us = now
+                    line.start(now)
 
     # --- messages in ---------------------------------------------------------------------------------------------
 

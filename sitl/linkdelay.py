@@ -8,6 +8,7 @@ decides (a heartbeat on the wall clock, in lockstep) changes the delay of no oth
 same for the same seed.  The order is kept, as on a serial link (a message is never due before the one
 pushed before it).  The SITL holds its uplink and downlink in these
 (`sitl.streams.DelayedLink`, `sitl.autopilot.Autopilot.hold`): docs/sitl.md, "Link delay and stream timing".
+`sitl.faults.FaultLine` adds the faults of [sitl.faults] to it.
 """
 
 from __future__ import annotations
@@ -27,6 +28,10 @@ class DelayLine:
         self._jitter_at = (None, 0)  # (time, its extra delay): one draw per time
         self._queue: deque = deque()
         self._last_due = None
+
+    def start(self, epoch_us: int) -> None:
+        """The world starts at `epoch_us`: the draws count from it."""
+        self.epoch_us = epoch_us
 
     def jitter(self, t_us: int) -> int:
         """The extra delay [us] of what enters the link at `t_us`."""

@@ -24,6 +24,7 @@ the first step at or after it is due (in lockstep a setpoint still ticks the
 clock when it arrives); what is sent on a delayed downlink is written at the
 first step (real time: loop pass) at or after it is due.  In lockstep the
 keep-alive delivers whatever is still held, since no setpoint means no time.
+Faults (``[sitl.faults]``, `sitl.faults`) act on those lines; their counters go to status.json.
 """
 
 from __future__ import annotations
@@ -33,8 +34,10 @@ import signal
 import time
 from pathlib import Path
 
+from sitl import faults
 from sitl.autopilot import Autopilot
 from sitl.log import TruthLog
+from slungload.errors import ConfigError
 from slungload.io.dialect import mavlink
 from slungload.io.endpoints import parse_mavlink_endpoint
 from slungload.io.link import Link, open_link
@@ -86,6 +89,9 @@ class Server:
         self.stopping = False
         self.log_dir = Path(log_dir) if log_dir else None
         parsed = [parse_mavlink_endpoint(e, allow_remote) for e in endpoints]  # all validated before any is opened
+        for k in cfg.settings.faults.links:
+            if int(k) >= len(parsed):
+                raise ConfigError(f"sitl.faults.links.{k}", f"no such link: {len(parsed)} --mavlink given")
         self.links: list[Link] = []
         self.truth = None
         self.events = None
@@ -203,8 +209,15 @@ class Server:
                 "t_boot": v.t_boot, "t_world": v.t_world, "mode": v.mode.name, "armed": v.armed,
                 "landed": v.landed, "crashed": v.crashed, "crash_reason": v.crash_reason,
                 "state": [float(x) for x in v.state], "vehicle": dict(v.counters), "autopilot": dict(ap.counters),
-                "links": [{"endpoint": lk.endpoint.text, **lk.stats.as_dict(), "peer_left": lk.peer_left}
-                          for lk in self.links]}
+                "links": [{"endpoint": lk.endpoint.text, **lk.stats.as_dict(), "peer_left": lk.peer_left,
+                           **self._faults(sess)} for lk, sess in zip(self.links, ap.sessions)]}
+
+    @staticmethod
+    def _faults(sess) -> dict:
+        """The fault counters of a session's directions that inject faults ([sitl.faults])."""
+        held = sess.held.line if sess.held is not None else None
+        out = {d: faults.report(line) for d, line in (("faults_up", sess.up), ("faults_down", held))}
+        return {k: v for k, v in out.items() if v is not None}
 
     def close(self) -> None:
         if getattr(self, "ap", None) is not None and self.log_dir is not None:

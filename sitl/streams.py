@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
+from sitl.faults import Uplink
 from sitl.linkdelay import DelayLine
 from slungload.io.schema import STATE_STREAMS
 from slungload.io.dialect import mavlink
@@ -66,7 +67,8 @@ class DelayedLink:
     what is due (then a `tail` that is never held: the lockstep tick) in one write.  Reading is the link's.
 
     A message is packed when it is sent (the SITL reuses its message objects; the sequence numbers follow
-    the order sent, which the delay keeps), and written when due.
+    the order sent, which the delay keeps), and written when due.  A `sitl.faults.FaultLine` may drop, double,
+    reorder or corrupt the packed frames: the receiver sees the gaps in the sequence numbers a real link shows.
     """
 
     def __init__(self, link: Link, line: DelayLine, now_us: Callable[[], int]):
@@ -103,11 +105,12 @@ class Session:
     """One link and its per-link stream state.
 
     `link` is the `Link`, or a `DelayedLink` around it when the downlink is delayed (`held` is then that
-    wrapper); `up` holds what arrived until the uplink delay has passed (None: handled on arrival).
+    wrapper); `up` holds what arrived until the uplink delay has passed (None: handled on arrival; a
+    `sitl.faults.Uplink` with faults).
     """
 
     link: Link | DelayedLink
-    up: DelayLine | None = None
+    up: DelayLine | Uplink | None = None
     held: DelayedLink | None = None
     interval_us: dict = field(default_factory=dict)  # stream -> interval [us], 0 = off
     next_due_us: dict = field(default_factory=dict)

@@ -674,7 +674,91 @@ class LinkDelay(Table):
                               "(the lockstep tick never)", ge=0, le=10.0)
     down_jitter_s: float = num(0.0, "s", "extra downlink delay, uniform in [0, down_jitter_s] per entry time, order "
                                "kept", ge=0, le=10.0)
-    seed: int = num(0, doc="random seed of the jitter", ge=0)
+    seed: int = num(0, doc="random seed of the jitter and of every [sitl.faults] draw", ge=0)
+
+
+class Burst(Table):
+    """Gilbert-Elliott burst loss of one direction: a good and a bad state, moving once per step of the autopilot
+    clock (1/rate s), so a burst is a stretch of autopilot time and hits every frame in it."""
+
+    p_good_to_bad: float = num(0.0, "1/step", "probability per step that a burst starts (0: no bursts)", ge=0,
+                               le=1)
+    p_bad_to_good: float = num(1.0, "1/step", "probability per step that a burst ends: its mean length is "
+                               "1/p_bad_to_good steps", gt=0, le=1)
+    loss_in_bad: float = num(1.0, "", "probability a frame entering during a burst is lost", ge=0, le=1)
+
+
+class DirectionFaults(Table):
+    """[sitl.faults.up] (companion -> autopilot) or [sitl.faults.down] (autopilot -> companion): what happens to
+    each frame entering that direction, in autopilot time, drawn from [sitl.link].seed (all off by default).
+    The lockstep tick is never touched; a setpoint lost on the uplink still ticks the lockstep clock."""
+
+    delay_s: float | None = num(None, "s", "one-way delay; default [sitl.link]'s up_delay_s / down_delay_s", ge=0,
+                                le=10.0)
+    jitter_s: float | None = num(None, "s", "extra delay uniform in [0, jitter_s] per entry time; default "
+                                 "[sitl.link]'s up_jitter_s / down_jitter_s", ge=0, le=10.0)
+    loss: float = num(0.0, "", "probability a frame is lost", ge=0, le=1)
+    burst: Burst = num(default_factory=Burst, doc="Gilbert-Elliott burst loss")
+    duplicate: float = num(0.0, "", "probability a frame arrives twice (the copy right after it)", ge=0, le=1)
+    reorder: float = num(0.0, "", "probability a frame is held back by up to reorder_max_s, so that later frames "
+                         "pass it", ge=0, le=1)
+    reorder_max_s: float = num(0.01, "s", "a reordered frame's extra delay, uniform in (0, reorder_max_s]", gt=0,
+                               le=10.0)
+    corrupt: float = num(0.0, "", "probability a frame has bytes flipped in its payload and checksum (the "
+                         "receiver's CRC check drops it)", ge=0, le=1)
+    corrupt_bytes: int = num(1, "bytes", "bytes flipped in a corrupted frame", ge=1, le=16)
+    blackouts: list[Annotated[list[float], Field(min_length=2, max_length=2)]] = num([], "s", "[[start_s, stop_s], ...]: windows of world time (since "
+                                               "the world's start, truth.csv's t) in which every frame is lost")
+    baud: int = num(0, "bit/s", "serial rate: frames queue behind each other at baud/10 bytes/s, each delayed by "
+                    "its serialization time (10 bits a byte, as a UART); 0 = unlimited", ge=0, le=100_000_000)
+    buffer_bytes: int = num(0, "bytes", "with baud: the transmit buffer; a frame that does not fit behind the "
+                            "queue is dropped (0 = unbounded)", ge=0)
+
+    @field_validator("blackouts")
+    @classmethod
+    def _windows(cls, v):
+        for start, stop in v:
+            if not (0 <= start < stop):
+                raise ValueError(f"a blackout is [start_s, stop_s] with 0 <= start_s < stop_s, got [{start:g}, "
+                                 f"{stop:g}]")
+        return v
+
+    @property
+    def active(self) -> bool:
+        """Any fault other than the delay and jitter."""
+        return bool(self.loss or self.burst.p_good_to_bad or self.duplicate or self.reorder or self.corrupt
+                    or self.blackouts or self.baud)
+
+
+class LinkFaults(Table):
+    """[sitl.faults.links.N]: the faults of the N-th --mavlink (from 0), instead of [sitl.faults.up/down]."""
+
+    up: DirectionFaults = num(default_factory=DirectionFaults, doc="companion -> autopilot")
+    down: DirectionFaults = num(default_factory=DirectionFaults, doc="autopilot -> companion")
+
+
+class Faults(LinkFaults):
+    """[sitl.faults]: fault injection per link and direction (docs/sitl.md, "Fault injection"); `up` and `down`
+    apply to every link but those listed in `links`."""
+
+    from_boot: bool = num(False, doc="the faults act from boot, on the connection and handshake too (default: "
+                          "from the world's start; before it, in lockstep, the autopilot times of what crosses a link "
+                          "depend on the wall clock, so a flight would not be reproducible); blackouts always count "
+                          "from the world's start")
+    links: dict[str, LinkFaults] = num({}, doc="per link index (\"0\", \"1\", ... in --mavlink order): that "
+                                       "link's faults, replacing up and down")
+
+    @field_validator("links")
+    @classmethod
+    def _indices(cls, v):
+        for k in v:
+            if not (k.isdigit() and str(int(k)) == k):
+                raise ValueError(f"keys are link indices (0, 1, ...), got {k!r}")
+        return v
+
+    def of(self, index: int) -> LinkFaults:
+        """The faults of the link at `index`."""
+        return self.links.get(str(index), self)
 
 
 class Failsafe(Table):
@@ -802,6 +886,7 @@ class SitlSettings(Table):
     loop_rate_hz: float = num(0.0, "Hz", "ardupilot: SCHED_LOOP_RATE (ArduCopter 400); SET_MESSAGE_INTERVAL faster "
                               "than 0.8 x this is refused, as ArduPilot does; 0 = no limit", ge=0, le=2000.0)
     link: LinkDelay = num(default_factory=LinkDelay, doc="link delay and jitter")
+    faults: Faults = num(default_factory=Faults, doc="fault injection in the links")
     failsafe: Failsafe = num(default_factory=Failsafe, doc="failsafes")
     px4: Px4Inner = num(default_factory=Px4Inner, doc="PX4's inner loops (personality px4)")
     ardupilot: ArduCopterInner = num(default_factory=ArduCopterInner, doc="ArduCopter's inner loops (personality "
