@@ -89,6 +89,15 @@ def test_assembler_tracks_staleness_and_refuses_nonfinite():
     assert a.rejected["quaternion"] == 1
 
 
+def test_assembler_drops_a_sample_overtaken_on_the_link_and_takes_a_clock_that_went_back():
+    a = StateAssembler()
+    a.on_message(roundtrip(MAV.local_position_ned_encode(1000, 1.0, 0, 0, 0, 0, 0)), 1.0)
+    assert a.on_message(roundtrip(MAV.local_position_ned_encode(992, 2.0, 0, 0, 0, 0, 0)), 1.01) is None
+    assert a.rejected["late"] == 1 and a.samples["position"].values[0] == 1.0  # the newest kept
+    # Far older: not a late datagram but the clock (a reboot): taken, for the watchdog to judge.
+    assert a.on_message(roundtrip(MAV.local_position_ned_encode(10, 3.0, 0, 0, 0, 0, 0)), 1.02) == "position"
+
+
 def test_assembler_takes_the_attitude_quaternion():
     a = StateAssembler()
     q = frames.quaternion_from_pitch(-0.05)  # theta = +0.05

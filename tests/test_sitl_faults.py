@@ -24,8 +24,16 @@ ENCODER = m.MAVLink(None, 1, 1)
 
 
 def frame(i: int = 0) -> bytes:
-    """A packed ATTITUDE (its time field `i`)."""
+    """A packed ATTITUDE, its time field and sequence number from `i`."""
+    ENCODER.seq = i & 0xFF
     return m.MAVLink_attitude_message(i, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(ENCODER)
+
+
+def received(frames: list) -> tuple:
+    """What a datagram link (the companion's) makes of `frames`: (messages, its stats)."""
+    link, transport = memory_link(255, 190, lambda data: None)
+    transport.incoming.extend(frames)
+    return link.poll(max_reads=len(frames) + 1), link.stats
 
 
 def line(seed: str = "1", **faults) -> FaultLine:
@@ -121,15 +129,30 @@ def test_a_corrupted_frame_fails_the_receivers_crc_and_is_counted():
     for k in range(n):
         ln.push(k * STEP_US, frame(k))
     frames = ln.pop_all()
-    bad = [f for k, f in enumerate(frames) if f != frame(k)]
+    bad = [k for k, f in enumerate(frames) if f != frame(k)]
     assert len(bad) == ln.counters["corrupted"] and abs(len(bad) / n - 0.2) < 0.04
-    assert all(f[:10] == frame(0)[:10] for f in bad)  # the header is kept: the receiver stays in step
+    assert all(frames[k][:10] == frame(k)[:10] for k in bad)  # the header is kept: the receiver stays in step
     # The receiver: a datagram link, as the companion's; every corrupted frame dropped, every other decoded.
-    link, transport = memory_link(255, 190, lambda data: None)
-    transport.incoming.extend(frames)
-    got = link.poll(max_reads=n + 1)
+    got, stats = received(frames)
     assert len(got) == n - len(bad) and all(x.get_type() == "ATTITUDE" for x in got)
-    assert link.stats.crc_errors == len(bad) and link.stats.bad_frames == 0
+    assert stats.crc_errors == len(bad) and stats.bad_frames == 0
+
+
+def test_the_receiver_counts_lost_frames_as_lost_and_duplicated_or_overtaken_ones_as_late():
+    n = 5000
+    for faults, lost, late in (({"loss": 0.05}, "lost", None), ({"duplicate": 0.05}, None, "duplicated")):
+        ln = line(**faults)
+        for k in range(n):
+            ln.push(k * STEP_US, frame(k))
+        got, stats = received(ln.pop_all())
+        assert stats.seq_lost == (ln.counters[lost] if lost else 0), faults
+        assert stats.seq_late == (ln.counters[late] if late else 0), faults
+    # A frame overtaken is first missed (a gap when the next one arrives), then late: never a gap of 255.
+    ln = line(reorder=0.05, reorder_max_s=0.012)
+    for k in range(n):
+        ln.push(k * STEP_US, frame(k))
+    got, stats = received(ln.pop_all())
+    assert len(got) == n and 0 < stats.seq_late == stats.seq_lost <= ln.counters["reordered"]
 
 
 def test_the_uplink_parses_its_frames_again_so_its_corrupted_ones_meet_the_crc_check():

@@ -33,6 +33,9 @@ from slungload import frames
 from slungload.contract import PAYLOAD_NAME
 
 SOURCES = ("position", "attitude", "payload")
+# A sample at most this much older than the one its source holds came late (overtaken on a link that reorders,
+# as UDP may): dropped, as the newest is kept.  Older still, it is taken and the watchdog judges the clock.
+LATE_MAX_S = 0.5
 
 
 @dataclass
@@ -49,7 +52,7 @@ class StateAssembler:
     max_age_s: float = 0.2  # a source older than this (receive time) is stale in real time
     lockstep: bool = False  # step on the SITL's SYSTEM_TIME clock (lockstep) or when told (`take` at a time)
     samples: dict = field(default_factory=dict)
-    rejected: dict = field(default_factory=lambda: {"nonfinite": 0, "quaternion": 0})
+    rejected: dict = field(default_factory=lambda: {"nonfinite": 0, "quaternion": 0, "late": 0})
     tick: Sample | None = None  # lockstep: the newest SYSTEM_TIME (its time is the autopilot's now)
     swing: object = None  # a companion.estimation.swing.SwingEstimator: the payload from the IMU, not a sensor
     swing_estimate: object = None  # its newest SwingEstimate
@@ -76,7 +79,7 @@ class StateAssembler:
             vals = (msg.x, msg.y)
             src, t_ap = "payload", msg.time_usec * 1e-6
         elif mtype == "HIGHRES_IMU" and self.swing is not None:
-            return self._swing_from_imu(msg, t_rx)
+            return None if self._late("payload", msg.time_usec * 1e-6) else self._swing_from_imu(msg, t_rx)
         elif mtype == "SYSTEM_TIME":
             self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
             return None
@@ -85,8 +88,18 @@ class StateAssembler:
         if not all(math.isfinite(v) for v in vals):
             self.rejected["nonfinite"] += 1
             return None
+        if self._late(src, t_ap):
+            return None
         self.samples[src] = Sample(vals, t_ap, t_rx)
         return src
+
+    def _late(self, src: str, t_ap: float) -> bool:
+        """A sample of `src` at `t_ap` came after a newer one (`LATE_MAX_S`): counted, to be dropped."""
+        held = self.samples.get(src)
+        if held is not None and 0.0 < held.t_ap - t_ap <= LATE_MAX_S:
+            self.rejected["late"] += 1
+            return True
+        return False
 
     def _swing_from_imu(self, msg, t_rx: float) -> str | None:
         """The payload sample of the swing estimator, updated with an IMU sample (paper frame inside)."""

@@ -37,6 +37,7 @@ from slungload.io.tlog import TlogWriter, wall_usec
 __all__ = ["LinkError", "LinkStats", "Link", "open_link"]
 
 STREAM_CHUNK = 4096  # bytes read per call from a byte stream (TCP, serial)
+SEQ_LATE_WINDOW = 32  # a sequence number this close behind the last one is late, not a wrap of 224+ lost frames
 
 
 class LinkError(CompanionError):
@@ -100,6 +101,7 @@ class LinkStats:
     bad_frames: int = 0  # malformed frames: bad length, bad flags, garbage between frames
     unknown_messages: int = 0  # well-formed frames of a message id the dialect lacks
     seq_lost: int = 0  # gaps in the peers' sequence numbers
+    seq_late: int = 0  # frames at or just behind a peer's last sequence number: duplicated or overtaken, not lost
     tx_dropped: int = 0  # writes the transport could not take at once (a serial port that is not drained)
     _last_seq: dict = field(default_factory=dict, repr=False)
 
@@ -249,9 +251,14 @@ class Link:
             src = (m.get_srcSystem(), m.get_srcComponent())
             seq = m.get_seq()
             last = st._last_seq.get(src)
-            if last is not None:
-                st.seq_lost += (seq - last - 1) & 0xFF
-            st._last_seq[src] = seq
+            if last is not None and (last - seq) & 0xFF < SEQ_LATE_WINDOW:
+                # A duplicate or a frame overtaken on the way (a radio's retry, a reordering link): a gap of
+                # 255 otherwise.  The frame is delivered; the newest sequence number stays the last.
+                st.seq_late += 1
+            else:
+                if last is not None:
+                    st.seq_lost += (seq - last - 1) & 0xFF
+                st._last_seq[src] = seq
             st.rx_messages += 1
             out.append(m)
 
