@@ -4,6 +4,8 @@
          [--set KEY=VALUE ...] [--baud N] [--personality px4|ardupilot] [--clock lockstep|realtime] [--speed X]
          [--rate HZ] [--sysid N] [--log DIR] [--allow-remote]
 
+Link faults (docs/sitl.md, "Fault injection") are config keys: ``--set sitl.faults.down.loss=0.02``.
+
 Expected failures (bad config, bad endpoint, port in use) print one line and
 exit non-zero (2 for bad input, 1 for the rest); never a traceback.
 """

@@ -17,6 +17,7 @@ CRC check there.  The lockstep tick never enters a line.  docs/sitl.md, "Fault i
 
 from __future__ import annotations
 
+import hashlib
 import random
 
 from sitl.linkdelay import DelayLine
@@ -25,6 +26,13 @@ from slungload.io.dialect import mavlink
 MAVLINK2_HEADER = 10  # bytes before the payload: what corruption leaves alone, so the receiver stays in sync
 COUNTERS = ("frames", "lost", "burst_lost", "blacked_out", "duplicated", "reordered", "corrupted", "baud_queued",
             "baud_overflow")
+
+
+def uniforms(key: str, n: int) -> tuple[float, ...]:
+    """`n` uniform draws in [0, 1) from `key`: its BLAKE2b digest, 53 bits a draw as `random.random` has (the
+    same in every process; a tenth of the cost of seeding a `random.Random` per frame)."""
+    d = hashlib.blake2b(key.encode(), digest_size=8 * n).digest()
+    return tuple((int.from_bytes(d[8 * i:8 * i + 8], "little") >> 11) * 2.0 ** -53 for i in range(n))
 
 
 def msg_id(frame: bytes) -> int:
@@ -63,7 +71,9 @@ class FaultLine(DelayLine):
 
     # --- the draws -----------------------------------------------------------------------------------------------
 
-    def _rng(self, t_us: int, frame: bytes) -> random.Random:
+    def _key(self, t_us: int, frame: bytes) -> str:
+        """The frame's draw key: the seed, its entry time since the world's start, its message id and how many
+        frames of that id entered at that time before it."""
         at, count = self._entering
         if at != t_us:
             count = {}
@@ -71,7 +81,7 @@ class FaultLine(DelayLine):
         mid = msg_id(frame)
         k = count.get(mid, 0)
         count[mid] = k + 1
-        return random.Random(f"{self.seed}/f/{t_us - self.epoch_us}/{mid}/{k}")
+        return f"{self.seed}/f/{t_us - self.epoch_us}/{mid}/{k}"
 
     def _in_burst(self, t_us: int) -> bool:
         """The burst chain's state at the step of `t_us`, moved once per step since the last frame."""
@@ -79,12 +89,13 @@ class FaultLine(DelayLine):
         step = (t_us - self.epoch_us) // self.step_us
         while self._chain_step < step:
             self._chain_step += 1
-            u = random.Random(f"{self.seed}/b/{self._chain_step}").random()
+            u, = uniforms(f"{self.seed}/b/{self._chain_step}", 1)
             self._bad = u >= b.p_bad_to_good if self._bad else u < b.p_good_to_bad
         return self._bad
 
-    def _corrupted(self, frame: bytes, rng: random.Random) -> bytes:
+    def _corrupted(self, frame: bytes, key: str) -> bytes:
         """`frame` with `corrupt_bytes` of its payload and checksum flipped (header kept)."""
+        rng = random.Random(key)
         out = bytearray(frame)
         positions = range(MAVLINK2_HEADER, len(out))
         for i in rng.sample(positions, min(self.faults.corrupt_bytes, len(positions))):
@@ -129,9 +140,9 @@ class FaultLine(DelayLine):
         reordered = False
         copies = 1
         if self._random:
-            rng = self._rng(t_us, frame)
-            # Every draw, in this order, whatever the outcome: a frame's fate depends on its key alone.
-            u_loss, u_burst, u_dup, u_reorder, u_extra, u_corrupt = (rng.random() for _ in range(6))
+            key = self._key(t_us, frame)
+            # Every draw at once, whatever the outcome: a frame's fate depends on its key alone.
+            u_loss, u_burst, u_dup, u_reorder, u_extra, u_corrupt = uniforms(key, 6)
             if u_loss < f.loss:
                 c["lost"] += 1
                 return []
@@ -140,7 +151,7 @@ class FaultLine(DelayLine):
                 return []
             if u_corrupt < f.corrupt:
                 c["corrupted"] += 1
-                frame = self._corrupted(frame, rng)
+                frame = self._corrupted(frame, key)
             if u_dup < f.duplicate:
                 c["duplicated"] += 1
                 copies = 2

@@ -147,12 +147,29 @@ def test_the_receiver_counts_lost_frames_as_lost_and_duplicated_or_overtaken_one
         got, stats = received(ln.pop_all())
         assert stats.seq_lost == (ln.counters[lost] if lost else 0), faults
         assert stats.seq_late == (ln.counters[late] if late else 0), faults
-    # A frame overtaken is first missed (a gap when the next one arrives), then late: never a gap of 255.
+    # A frame overtaken is first missed (a gap when the next one arrives), then late: it fills the gap.
     ln = line(reorder=0.05, reorder_max_s=0.012)
     for k in range(n):
         ln.push(k * STEP_US, frame(k))
     got, stats = received(ln.pop_all())
-    assert len(got) == n and 0 < stats.seq_late == stats.seq_lost <= ln.counters["reordered"]
+    assert len(got) == n and stats.seq_lost == 0 and 0 < stats.seq_late <= ln.counters["reordered"]
+    # Both: exactly the frames lost.
+    ln = line(loss=0.05, reorder=0.05, reorder_max_s=0.012, duplicate=0.02)
+    for k in range(n):
+        ln.push(k * STEP_US, frame(k))
+    got, stats = received(ln.pop_all())
+    assert stats.seq_lost == ln.counters["lost"] > 0
+
+
+def test_sequence_accounting_fills_gaps_with_late_frames_and_wraps():
+    from slungload.io.link import LinkStats
+
+    st = LinkStats()
+    for seq in (250, 251, 253, 252, 252, 255, 0, 1):
+        st.count_seq((1, 1), seq)
+    assert (st.seq_lost, st.seq_late) == (1, 2)  # 254 never came; 252 came late, then again
+    st.count_seq((2, 1), 7)  # another source: its own numbers
+    assert (st.seq_lost, st.seq_late) == (1, 2)
 
 
 def test_the_uplink_parses_its_frames_again_so_its_corrupted_ones_meet_the_crc_check():

@@ -37,7 +37,7 @@ from slungload.io.tlog import TlogWriter, wall_usec
 __all__ = ["LinkError", "LinkStats", "Link", "open_link"]
 
 STREAM_CHUNK = 4096  # bytes read per call from a byte stream (TCP, serial)
-SEQ_LATE_WINDOW = 32  # a sequence number this close behind the last one is late, not a wrap of 224+ lost frames
+SEQ_HALF = 128  # a sequence number at most this far behind the newest is a late frame, not a wrap
 
 
 class LinkError(CompanionError):
@@ -100,13 +100,40 @@ class LinkStats:
     crc_errors: int = 0  # frames whose checksum (or signature) did not match
     bad_frames: int = 0  # malformed frames: bad length, bad flags, garbage between frames
     unknown_messages: int = 0  # well-formed frames of a message id the dialect lacks
-    seq_lost: int = 0  # gaps in the peers' sequence numbers
-    seq_late: int = 0  # frames at or just behind a peer's last sequence number: duplicated or overtaken, not lost
+    seq_lost: int = 0  # frames missing from the peers' sequence numbers (gaps not filled by a late frame)
+    seq_late: int = 0  # frames behind a peer's newest sequence number: overtaken on the way, or duplicates
     tx_dropped: int = 0  # writes the transport could not take at once (a serial port that is not drained)
     _last_seq: dict = field(default_factory=dict, repr=False)
+    _missing: dict = field(default_factory=dict, repr=False)  # source -> the sequence numbers a gap skipped
 
     def as_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
+
+    def count_seq(self, src, seq: int) -> None:
+        """A frame of `src` with sequence number `seq`: gaps ahead count lost, until a late frame fills them.
+
+        A frame up to half the sequence range behind the newest came late (a reordering link, a radio's
+        retry; in lockstep the SITL's tick overtakes its delayed streams): not 255 frames lost.  Sequence
+        numbers wrap at 256, so a gap of more than 127 frames reads as late frames.
+        """
+        last = self._last_seq.get(src)
+        if last is None:
+            self._last_seq[src] = seq
+            self._missing[src] = set()
+            return
+        missing = self._missing[src]
+        ahead = (seq - last) & 0xFF
+        if ahead == 0 or ahead > SEQ_HALF:
+            self.seq_late += 1
+            if seq in missing:
+                missing.discard(seq)
+                self.seq_lost -= 1
+            return
+        self.seq_lost += ahead - 1
+        missing.update((last + k) & 0xFF for k in range(1, ahead))
+        if missing:
+            self._missing[src] = {x for x in missing if 0 < (seq - x) & 0xFF < SEQ_HALF}  # still fillable
+        self._last_seq[src] = seq
 
 
 class Link:
@@ -248,17 +275,7 @@ class Link:
             if kind.startswith("UNKNOWN_"):
                 st.unknown_messages += 1
                 continue
-            src = (m.get_srcSystem(), m.get_srcComponent())
-            seq = m.get_seq()
-            last = st._last_seq.get(src)
-            if last is not None and (last - seq) & 0xFF < SEQ_LATE_WINDOW:
-                # A duplicate or a frame overtaken on the way (a radio's retry, a reordering link): a gap of
-                # 255 otherwise.  The frame is delivered; the newest sequence number stays the last.
-                st.seq_late += 1
-            else:
-                if last is not None:
-                    st.seq_lost += (seq - last - 1) & 0xFF
-                st._last_seq[src] = seq
+            st.count_seq((m.get_srcSystem(), m.get_srcComponent()), m.get_seq())
             st.rx_messages += 1
             out.append(m)
 
