@@ -232,10 +232,10 @@ def test_the_faults_are_drawn_per_entry_time_and_message_so_other_frames_change_
     hb = m.MAVLink_heartbeat_message(2, 12, 0, 0, 0, 3).pack(ENCODER)
     a, b, c = line("5", **kw), line("5", **kw), line("6", **kw)
     for k in range(3000):
+        if k % 7 == 0:
+            b.push(k * STEP_US, hb)  # what the wall clock sends, in lockstep: here before the stream's frame
         for ln in (a, b, c):
             ln.push(k * STEP_US, frame(k))
-        if k % 7 == 0:
-            b.push(k * STEP_US, hb)  # what the wall clock sends, in lockstep
     assert msg_id(hb) == m.MAVLINK_MSG_ID_HEARTBEAT
     out_a = a.pop_all()
     out_b = [f for f in b.pop_all() if msg_id(f) != m.MAVLINK_MSG_ID_HEARTBEAT]
@@ -301,14 +301,23 @@ MIX = ("sitl.faults.down.loss=0.02", "sitl.faults.down.burst.p_good_to_bad=0.002
        "sitl.faults.up.corrupt=0.01", "sitl.faults.down.blackouts=[[2.0, 2.2]]")
 
 
+def flown(run, duration: float) -> list[str]:
+    """The rows of truth.csv over the flight's `duration`: after it the companion's mode change, which the
+    faults may make it retry on the wall clock, decides how long the SITL keeps stepping."""
+    rows = (run / "sitl" / "truth.csv").read_text().splitlines()
+    return [r for r in rows[1:] if float(r.split(",", 1)[0]) <= duration]
+
+
 def test_two_lockstep_flights_through_a_fault_mix_complete_with_the_same_truth(tmp_path):
     for run in ("a", "b"):
         r, s = fly(CONFIGS / "px4.toml", tmp_path / run, *MIX, duration=4.0)
         assert r.returncode == 0, r.stderr
-    a, b = ((tmp_path / run / "sitl" / "truth.csv").read_bytes() for run in ("a", "b"))
-    assert len(a) > 10_000 and a == b
+    a, b = (flown(tmp_path / run, 4.0) for run in ("a", "b"))
+    assert len(a) == 1001 and a == b  # 4 s at 250 Hz, to the bit
     st = json.loads((tmp_path / "a" / "sitl" / "status.json").read_text())
     down = st["links"][0]["faults_down"]
     assert min(down[k] for k in ("lost", "burst_lost", "duplicated", "reordered", "corrupted", "blacked_out")) > 0
+    link = json.loads((tmp_path / "a" / "summary.json").read_text())["link"]
+    assert 0 < link["crc_errors"] <= 2 * down["corrupted"]  # the companion's CRC check dropped them
     m_ = truth(tmp_path / "a", s, CONFIGS / "px4.toml", *MIX)
     assert m_["e_F_rms_m"] < 5e-3, m_
