@@ -17,7 +17,7 @@ from slungload.errors import ConfigError
 from slungload.io.dialect import mavlink as m
 from slungload.io.schema import DirectionFaults
 from tests.test_real_link import CONFIGS, fly, truth
-from tests.test_sitl_linkdelay import NO_STREAMS, Companion, lockstep
+from tests.test_sitl_linkdelay import ATT_EVERY_STEP, NO_STREAMS, Companion, lockstep
 
 STEP_US = 4000  # 250 Hz
 ENCODER = m.MAVLink(None, 1, 1)
@@ -280,6 +280,22 @@ def test_a_setpoint_lost_on_the_uplink_still_ticks_the_clock_and_the_counters_co
     att = len(comp.of("ATTITUDE"))
     assert down["frames"] > 100 and abs(down["lost"] / down["frames"] - 0.3) < 0.12
     assert att + down["lost"] >= 100
+
+
+def test_a_blackout_in_real_time_is_the_same_window_of_autopilot_time(tmp_path, monkeypatch):
+    stamps = []
+
+    def respond(datagrams):
+        return None if stamps and stamps[-1] >= 400_000 else []
+
+    # Landed: the world runs from the first step (airborne, from OFFBOARD on).
+    sitl = ('[sitl]\npersonality = "px4"\nlockstep_rate_hz = 500.0\nstreams_at_boot = true\n' + ATT_EVERY_STEP
+            + "[sitl.faults.down]\nblackouts = [[0.1, 0.2]]\n")
+    server, written = lockstep(tmp_path, monkeypatch, sitl, 500.0, respond, clock="realtime", stamps=stamps)
+    epoch_ms = server.ap.sessions[0].held.line.epoch_us // 1000
+    got = {x.time_boot_ms - epoch_ms for d in written for x in d if x.get_type() == "ATTITUDE"}
+    assert set(range(2, 380, 2)) - got == set(range(100, 200, 2))  # every sample but those of the window
+    assert server.ap.sessions[0].held.line.counters["blacked_out"] >= 50
 
 
 def test_without_faults_nothing_changes_and_a_bad_link_index_is_refused(tmp_path, monkeypatch):
