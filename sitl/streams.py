@@ -67,8 +67,9 @@ class DelayedLink:
     what is due (then a `tail` that is never held: the lockstep tick) in one write.  Reading is the link's.
 
     A message is packed when it is sent (the SITL reuses its message objects; the sequence numbers follow
-    the order sent, which the delay keeps), and written when due.  A `sitl.faults.FaultLine` may drop, double,
-    reorder or corrupt the packed frames: the receiver sees the gaps in the sequence numbers a real link shows.
+    the order sent, which the delay keeps), and written when due; the lockstep tick, packed when written,
+    overtakes them (the receiver counts the held frames after it as late).  A `sitl.faults.FaultLine` may
+    drop, double, reorder or corrupt the packed frames: the receiver sees the gaps a real link shows.
     """
 
     def __init__(self, link: Link, line: DelayLine, now_us: Callable[[], int]):
