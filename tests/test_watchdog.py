@@ -205,6 +205,16 @@ def test_a_refusal_is_setpoints_ignored_once_a_heartbeat_shows_our_mode():
     assert isinstance(verdict(wd), SetpointsIgnored) and Outcome.SETPOINTS_IGNORED.exit_code == 9
 
 
+def test_news_about_setpoints_is_no_refusal():
+    # ArduPilot's guided timeout ends when setpoints come again (a link that came back): flying on is right.
+    wd, _ = watchdog()
+    wd.engage("GUIDED")
+    wd.on_statustext(mavlink.MAV_SEVERITY_INFO, "Guided: attitude setpoints resumed")
+    wd.on_heartbeat("GUIDED", True, mavlink.MAV_STATE_ACTIVE)
+    wd.check()
+    assert not wd.tripped
+
+
 def test_a_refusal_of_another_stream_is_not_about_our_setpoints():
     # On the ground in lockstep the companion keeps the clock running with actuator setpoints that ArduPilot
     # refuses; the flight itself streams SET_ATTITUDE_TARGET.

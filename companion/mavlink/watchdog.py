@@ -165,10 +165,10 @@ class Watchdog:
             self.trip(Crashed(f"the autopilot says: {text}"))
         elif "failsafe" in low and severity <= mavlink.MAV_SEVERITY_WARNING:
             self.trip(AutopilotFailsafe(f"the autopilot says: {text}"))
-        elif any(w in low for w in SETPOINT_WORDS) and (self.engaged_mode is not None or "not supported" in low) \
-                and not self._about_another_stream(low):
+        elif any(w in low for w in SETPOINT_WORDS) and severity <= mavlink.MAV_SEVERITY_NOTICE \
+                and (self.engaged_mode is not None or "not supported" in low) and not self._about_another_stream(low):
             # Before engaging, setpoints are ignored in the hold mode as they should be; "not supported" is
-            # final in any mode.
+            # final in any mode.  An INFO text is news, not a refusal ("Guided: attitude setpoints resumed").
             self._ignored = self._ignored or f"it says: {text}"
 
     def _about_another_stream(self, low: str) -> bool:
