@@ -261,6 +261,18 @@ def test_every_key_is_settable_and_bad_values_name_their_key():
             config.load("paper", [(key, value)])
 
 
+def test_the_resolved_scenario_keeps_the_faults_of_each_link():
+    # A run directory's scenario.toml is the rendered config: the per-link tables must come back as they were.
+    import tomllib
+
+    from slungload.io.config import load, render, validate
+
+    sets = [("sitl.faults.links.1.down.loss", 0.1), ("sitl.faults.up.blackouts", [[1.0, 2.0]])]
+    cfg = load("paper", sets).config
+    again = validate(tomllib.loads(render(cfg)))
+    assert again.sitl.faults == cfg.sitl.faults and again.sitl.faults.of(1).down.loss == 0.1
+
+
 # --- in-process lockstep SITLs ----------------------------------------------------------------------------------
 
 def test_a_setpoint_lost_on_the_uplink_still_ticks_the_clock_and_the_counters_count_the_faults(tmp_path,

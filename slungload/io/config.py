@@ -348,6 +348,8 @@ def _render_table(model, prefix: str, lines: list, array: bool) -> None:
             tables.append((key, [value], False))
         elif isinstance(value, list) and value and _is_model(type(value[0])):
             tables.append((key, value, True))
+        elif isinstance(value, dict) and value and _is_model(type(next(iter(value.values())))):
+            tables.extend((f"{key}.{k}", [v], False) for k, v in value.items())  # [sitl.faults.links.1]
         elif isinstance(value, list) and not value and key == "disturbance":
             leaves.append(f"# {key}: none")
         elif value is None:
