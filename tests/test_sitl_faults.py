@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from sitl.faults import FaultLine, Uplink, msg_id
+from sitl.linkdelay import DelayLine
 from sitl.harness import memory_link
 from slungload.errors import ConfigError
 from slungload.io.dialect import mavlink as m
@@ -259,6 +260,21 @@ def test_every_key_is_settable_and_bad_values_name_their_key():
                              ("sitl.faults.links.x.up.loss", 0.1, "sitl.faults.links: keys are link indices")):
         with pytest.raises(ConfigError, match=text.replace("[", r"\[")):
             config.load("paper", [(key, value)])
+
+
+def test_each_link_gets_its_own_lines():
+    from sitl import config, faults
+
+    s = config.load("paper", [("sitl.link.up_delay_s", 0.01), ("sitl.faults.down.loss", 0.5),
+                              ("sitl.faults.links.1.up.corrupt", 0.2),
+                              ("sitl.faults.links.1.down.delay_s", 0.02)]).settings
+    (up0, down0), (up1, down1) = faults.lines(0, s, STEP_US), faults.lines(1, s, STEP_US)
+    assert type(up0) is DelayLine and up0.delay_us == 10_000  # [sitl.link]: a delay, no faults
+    assert isinstance(down0, FaultLine) and down0.faults.loss == 0.5 and down0.delay_us == 0
+    assert isinstance(up1, Uplink) and up1.line.faults.corrupt == 0.2 and up1.line.delay_us == 10_000
+    assert type(down1) is DelayLine and down1.delay_us == 20_000  # link 1: its own table, no loss
+    assert down0.seed != faults.lines(1, config.load("paper", [("sitl.faults.down.loss", 0.5)]).settings,
+                                      STEP_US)[1].seed  # each link draws its own faults
 
 
 def test_the_resolved_scenario_keeps_the_faults_of_each_link():
