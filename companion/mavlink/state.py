@@ -38,6 +38,9 @@ from slungload import frames
 from slungload.contract import PAYLOAD_NAME, PAYLOAD_RATE_NAME
 
 SOURCES = ("position", "attitude", "payload")
+# A sample at most this much older than the one its source holds came late (overtaken on a link that reorders,
+# as UDP may): dropped, as the newest is kept.  Older still, it is taken and the watchdog judges the clock.
+LATE_MAX_S = 0.5
 
 
 @dataclass
@@ -54,7 +57,7 @@ class StateAssembler:
     max_age_s: float = 0.2  # a source older than this (receive time) is stale in real time
     lockstep: bool = False  # step on the SITL's SYSTEM_TIME clock (lockstep) or when told (`take` at a time)
     samples: dict = field(default_factory=dict)
-    rejected: dict = field(default_factory=lambda: {"nonfinite": 0, "quaternion": 0})
+    rejected: dict = field(default_factory=lambda: {"nonfinite": 0, "quaternion": 0, "late": 0})
     tick: Sample | None = None  # lockstep: the newest SYSTEM_TIME (its time is the autopilot's now)
     swing: object = None  # a companion.estimation.swing.SwingEstimator: the payload from the IMU, not a sensor
     swing_estimate: object = None  # its newest SwingEstimate
@@ -70,6 +73,8 @@ class StateAssembler:
             self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
             return None
         if mtype == "HIGHRES_IMU" and self.swing is not None:
+            if self._late("payload", msg.time_usec * 1e-6):
+                return None
             return self._swing3d_from_imu(msg, t_rx) if self.world3d else self._swing_from_imu(msg, t_rx)
         got = self._sample3d(msg, mtype) if self.world3d else self._sample(msg, mtype)
         if got is None:
@@ -77,6 +82,8 @@ class StateAssembler:
         src, vals, t_ap = got
         if not all(math.isfinite(v) for v in vals):
             self.rejected["nonfinite"] += 1
+            return None
+        if self._late(src, t_ap):
             return None
         self.samples[src] = Sample(vals, t_ap, t_rx)
         return src
@@ -151,6 +158,14 @@ class StateAssembler:
         e = self.swing_estimate = self.swing.estimate()
         self.samples["payload"] = Sample((e.alpha_n, e.alpha_e, e.alphad_n, e.alphad_e), t, t_rx)
         return "payload"
+
+    def _late(self, src: str, t_ap: float) -> bool:
+        """A sample of `src` at `t_ap` came after a newer one (`LATE_MAX_S`): counted, to be dropped."""
+        held = self.samples.get(src)
+        if held is not None and 0.0 < held.t_ap - t_ap <= LATE_MAX_S:
+            self.rejected["late"] += 1
+            return True
+        return False
 
     def _swing_from_imu(self, msg, t_rx: float) -> str | None:
         """The payload sample of the swing estimator, updated with an IMU sample (paper frame inside)."""
