@@ -46,6 +46,8 @@ import numpy as np
 
 from slungload.jit import njit
 from slungload.plant import clamp_inputs, rk4_steps
+from slungload.plant3d import U_TAU, U_THRUST
+from slungload.plant3d import rk4_steps as rk4_steps3d
 
 # What the autopilot is asked to do: thrust and torque as given, a pitch rate, or a pitch.
 DIRECT, RATE, ATTITUDE = 0, 1, 2
@@ -53,8 +55,8 @@ DIRECT, RATE, ATTITUDE = 0, 1, 2
 PX4, ARDUCOPTER = 0, 1
 # Gains array: the loops, then the motors.
 (AP_ATT_P, AP_RATE_P, AP_RATE_I, AP_RATE_D, AP_RATE_MAX, AP_INT_LIM, AP_TORQUE, AP_MOTOR_TC, AP_PERSONALITY,
- AP_FLTT, AP_FLTE, AP_FLTD, AP_ACCEL_MAX, AP_CURVE, AP_CURVE_COMP, AP_U1_MAX, AP_TAU_MAX) = range(17)
-AP_SIZE = 17
+ AP_FLTT, AP_FLTE, AP_FLTD, AP_ACCEL_MAX, AP_CURVE, AP_CURVE_COMP, AP_U1_MAX, AP_TAU_MAX, AP_YAW_WEIGHT) = range(18)
+AP_SIZE = 18
 # Memory: initialized, rate integrator, last rate (PX4 D), motor torque and thrust, controller to reset
 # (after DIRECT), ArduCopter's filtered target, error and derivative, its last output saturated.
 AM_INIT, AM_INT, AM_Q_PREV, AM_TAU, AM_U1, AM_RESET, AM_TARGET, AM_ERR, AM_DERIV, AM_LIMIT = range(10)
@@ -167,18 +169,18 @@ def _lag(u1_d, tau_d, gains, mem, dt):
 
 
 @njit
-def _rate_setpoint(s, mode, a, b, gains):
-    if mode == ATTITUDE:
-        e = a - s[4]
-        kp = gains[AP_ATT_P]
-        acc = gains[AP_ACCEL_MAX]
-        lin = acc / (kp * kp) if acc > 0.0 else 0.0
-        if acc > 0.0 and abs(e) > lin:
-            q_sp = math.copysign(math.sqrt(2.0 * acc * (abs(e) - 0.5 * lin)), e) + b
-        else:
-            q_sp = kp * e + b
-    else:
-        q_sp = a
+def _shaped_rate(e, b, gains):
+    """The attitude loop of one axis: the sqrt controller of the angle error `e` plus the feedforward `b`."""
+    kp = gains[AP_ATT_P]
+    acc = gains[AP_ACCEL_MAX]
+    lin = acc / (kp * kp) if acc > 0.0 else 0.0
+    if acc > 0.0 and abs(e) > lin:
+        return math.copysign(math.sqrt(2.0 * acc * (abs(e) - 0.5 * lin)), e) + b
+    return kp * e + b
+
+
+@njit
+def _rate_limited(q_sp, gains):
     rate_max = gains[AP_RATE_MAX]
     if rate_max > 0.0:
         if q_sp > rate_max:
@@ -186,6 +188,12 @@ def _rate_setpoint(s, mode, a, b, gains):
         elif q_sp < -rate_max:
             q_sp = -rate_max
     return q_sp
+
+
+@njit
+def _rate_setpoint(s, mode, a, b, gains):
+    q_sp = _shaped_rate(a - s[4], b, gains) if mode == ATTITUDE else a
+    return _rate_limited(q_sp, gains)
 
 
 @njit
@@ -297,6 +305,237 @@ def advance(s, mode, a, b, u1_cmd, fx, fz, tq, p, dt, n, u1_max, tau_max, gains,
         acc += tau
     out[0] = u1
     out[1] = acc / n
+
+
+# --- the 3D world: roll, pitch and yaw -----------------------------------------------------------------------------
+# The 3D kernel keeps one row of the planar layouts per FRD axis (roll, pitch, yaw): gains3 is (3, AP_SIZE), mem3
+# (3, AM_SIZE); the per-axis loops are the planar ones run on each row.  Row 0 also holds the shared state
+# (AM_INIT, AM_RESET, the motors' thrust AM_U1); the motors' settings are read from row 1.
+AXES = 3
+# A 3D request: the attitude quaternion (FRD to NED), three body rates or torques, the thrust.
+C3_Q, C3_AXES, C3_U1 = 0, 4, 7
+C3_SIZE = 8
+
+
+def gains3d(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray, yaw_weight: float = 1.0) -> np.ndarray:
+    """The 3D kernel's gains: the planar gains of each axis (`px4_gains`, `arducopter_gains` on that axis'
+    inertia, `with_thrust_curve` with that axis' torque limit).
+
+    PX4's MC_YAW_WEIGHT `yaw_weight` in (0, 1]: the yaw row's attitude P is divided by it, as PX4's
+    AttitudeControl::setProportionalGain does, so MC_YAW_P stays the yaw gain.  ArduCopter: leave it 1.
+    """
+    if not 0.0 < yaw_weight <= 1.0:
+        raise ValueError(f"yaw weight {yaw_weight:g} outside (0, 1]")
+    g = np.array([roll, pitch, yaw], dtype=np.float64)
+    g[:, AP_YAW_WEIGHT] = yaw_weight
+    g[2, AP_ATT_P] /= yaw_weight
+    return g
+
+
+@njit
+def _qmul(aw, ax, ay, az, bw, bx, by, bz):
+    """Hamilton product a (x) b of (w, x, y, z) quaternions."""
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+@njit
+def _body_z(w, x, y, z):
+    """Body z (FRD down) in NED: the third column of R(q), q a unit quaternion."""
+    return 2.0 * (x * z + w * y), 2.0 * (y * z - w * x), w * w - x * x - y * y + z * z
+
+
+@njit
+def _rotation_vector(w, x, y, z):
+    """Axis times angle of a unit quaternion's rotation, the short way round (ArduPilot's to_axis_angle)."""
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 / w if n == 0.0 else 2.0 * math.atan2(n, w) / n
+    return k * x, k * y, k * z
+
+
+@njit
+def _attitude_error(s, cmd, gains3):
+    """The body-frame attitude error (rotation vector, FRD [rad]) from the state's attitude to the
+    requested one, split as the personality does into the tilt and the heading.
+
+    Both first take the reduced (tilt-only) target: the current attitude turned, in NED, so that its thrust axis
+    is the target's (PX4 AttitudeControl::update, ArduPilot thrust_heading_rotation_angles).  PX4 then turns that
+    by MC_YAW_WEIGHT times the remaining heading rotation and takes the error to it whole; ArduCopter takes the
+    tilt correction for roll and pitch and the heading angle for yaw.  Where PX4 uses 2 sin(angle / 2) times the
+    axis, this uses the angle (as ArduPilot): the same to third order, and in the plane exactly the planar loop's
+    pitch error.
+    """
+    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+    dw, dx, dy, dz = cmd[C3_Q], cmd[C3_Q + 1], cmd[C3_Q + 2], cmd[C3_Q + 3]
+    n = math.sqrt(dw * dw + dx * dx + dy * dy + dz * dz)
+    dw, dx, dy, dz = dw / n, dx / n, dy / n, dz / n
+    zn, ze, zd = _body_z(qw, qx, qy, qz)
+    tn, te, td = _body_z(dw, dx, dy, dz)
+    # The shortest rotation (NED) of the thrust axis onto the target's: (1 + cos, sin axis), normalized.
+    rw = 1.0 + zn * tn + ze * te + zd * td
+    rx, ry, rz = ze * td - zd * te, zd * tn - zn * td, zn * te - ze * tn
+    rn = math.sqrt(rw * rw + rx * rx + ry * ry + rz * rz)
+    if rn < 1e-12 or abs(rx / rn) > 1.0 - 1e-5 or abs(ry / rn) > 1.0 - 1e-5:
+        # Thrust axes (nearly) opposite: PX4's corner case, the full target.
+        aw, ax, ay, az = dw, dx, dy, dz
+    else:
+        aw, ax, ay, az = _qmul(rw / rn, rx / rn, ry / rn, rz / rn, qw, qx, qy, qz)
+    # The heading rotation left: reduced^-1 (x) target, about the target's thrust axis.
+    hw, hx, hy, hz = _qmul(aw, -ax, -ay, -az, dw, dx, dy, dz)
+    if hw < 0.0:
+        hw, hx, hy, hz = -hw, -hx, -hy, -hz
+    if gains3[0, AP_PERSONALITY] == ARDUCOPTER:
+        tw, tx, ty, tz = _qmul(qw, -qx, -qy, -qz, aw, ax, ay, az)
+        e_x, e_y, _ = _rotation_vector(tw, tx, ty, tz)
+        return e_x, e_y, _rotation_vector(hw, hx, hy, hz)[2]
+    w = gains3[2, AP_YAW_WEIGHT]
+    hw = min(1.0, max(-1.0, hw))
+    hz = min(1.0, max(-1.0, hz))
+    fw, fx, fy, fz = _qmul(aw, ax, ay, az, math.cos(w * math.acos(hw)), 0.0, 0.0, math.sin(w * math.asin(hz)))
+    ew, ex, ey, ez = _qmul(qw, -qx, -qy, -qz, fw, fx, fy, fz)
+    return _rotation_vector(ew, ex, ey, ez)
+
+
+@njit
+def motors3d(u1_sp, tx, ty, tz, gains3):
+    """(u1, tau_x, tau_y, tau_z) four motors in an X deliver for a demand, before their lag.
+
+    Each motor's fraction is ``t +- rx +- ry +- rz`` (r = tau / (2 tau_max) per axis), through the same curve and
+    compensation as the planar pair; restricted to the plane the two front motors are the planar front one, the
+    two back ones its back one.
+    """
+    g = gains3[1]
+    curve = g[AP_CURVE]
+    comp = g[AP_CURVE_COMP]
+    if curve == 0.0 and comp == 0.0:
+        return u1_sp, tx, ty, tz
+    u1_max = g[AP_U1_MAX]
+    t = u1_sp / u1_max
+    rx = 0.5 * tx / gains3[0, AP_TAU_MAX]
+    ry = 0.5 * ty / gains3[1, AP_TAU_MAX]
+    rz = 0.5 * tz / gains3[2, AP_TAU_MAX]
+    fr = _motor_thrust(t - rx + ry + rz, curve, comp)  # front right
+    bl = _motor_thrust(t + rx - ry + rz, curve, comp)  # back left
+    fl = _motor_thrust(t + rx + ry - rz, curve, comp)  # front left
+    br = _motor_thrust(t - rx - ry - rz, curve, comp)  # back right
+    return (0.25 * u1_max * (fr + bl + fl + br), 0.5 * gains3[0, AP_TAU_MAX] * (bl + fl - fr - br),
+            0.5 * gains3[1, AP_TAU_MAX] * (fr + fl - bl - br), 0.5 * gains3[2, AP_TAU_MAX] * (fr + bl - fl - br))
+
+
+@njit
+def _lag3d(u1_d, tx, ty, tz, gains3, mem3, dt):
+    tc = gains3[1, AP_MOTOR_TC]
+    k = 1.0 - math.exp(-dt / tc) if tc > 0.0 else 1.0  # exact first-order step for inputs held over dt
+    mem3[0, AM_U1] += k * (u1_d - mem3[0, AM_U1])
+    mem3[0, AM_TAU] += k * (tx - mem3[0, AM_TAU])
+    mem3[1, AM_TAU] += k * (ty - mem3[1, AM_TAU])
+    mem3[2, AM_TAU] += k * (tz - mem3[2, AM_TAU])
+    return mem3[0, AM_U1], mem3[0, AM_TAU], mem3[1, AM_TAU], mem3[2, AM_TAU]
+
+
+@njit
+def _axis_torque(s, mode, cmd, gains3, mem3, dt, reset, k, e):
+    """The torque demand of axis `k` [N m]: its attitude loop on the error `e` (ATTITUDE) or the requested rate,
+    the rate limit, then its rate loop."""
+    g = gains3[k]
+    r_sp = _shaped_rate(e, cmd[C3_AXES + k], g) if mode == ATTITUDE else cmd[C3_AXES + k]
+    r_sp = _rate_limited(r_sp, g)
+    if g[AP_PERSONALITY] == ARDUCOPTER:
+        u = _arducopter_rate(r_sp, s[10 + k], g, mem3[k], dt, reset)
+    else:
+        u = _px4_rate(r_sp, s[10 + k], g, mem3[k], dt)
+    return g[AP_TORQUE] * u
+
+
+@njit
+def inner_step3d(s, mode, cmd, gains3, mem3, dt):
+    """(u1, tau_x, tau_y, tau_z) the motors deliver over the next plant step of `dt` for a RATE or ATTITUDE
+    request `cmd` (layout C3_*): ATTITUDE the quaternion with body-rate feedforward, RATE the body rates
+    [rad/s]; the thrust [N] in both.  `s` is the 3D state (`slungload.plant3d`)."""
+    m0 = mem3[0]
+    first = m0[AM_INIT] == 0.0
+    reset = first or m0[AM_RESET] != 0.0
+    if reset:
+        m0[AM_RESET] = 0.0
+        for k in range(AXES):
+            mem3[k, AM_Q_PREV] = s[10 + k]
+            if not first:  # back from DIRECT: the loops start again from rest
+                mem3[k, AM_INT] = 0.0
+                mem3[k, AM_LIMIT] = 0.0
+    e_x, e_y, e_z = _attitude_error(s, cmd, gains3) if mode == ATTITUDE else (0.0, 0.0, 0.0)
+    tau_x = _axis_torque(s, mode, cmd, gains3, mem3, dt, reset, 0, e_x)
+    tau_y = _axis_torque(s, mode, cmd, gains3, mem3, dt, reset, 1, e_y)
+    tau_z = _axis_torque(s, mode, cmd, gains3, mem3, dt, reset, 2, e_z)
+    u1_d, tx, ty, tz = motors3d(cmd[C3_U1], tau_x, tau_y, tau_z, gains3)
+    if first:
+        m0[AM_INIT] = 1.0
+        m0[AM_U1] = u1_d  # spun up: the motors start at the first thrust asked
+    return _lag3d(u1_d, tx, ty, tz, gains3, mem3, dt)
+
+
+@njit
+def _clamp3(u1, tx, ty, tz, u1_max, tau_max):
+    """The plant's actuator limits per channel (`clamp_inputs` on each); non-finite inputs become all 0."""
+    if not (math.isfinite(u1) and math.isfinite(tx) and math.isfinite(ty) and math.isfinite(tz)):
+        return 0.0, 0.0, 0.0, 0.0
+    u1, tx = clamp_inputs(u1, tx, u1_max, tau_max[0])
+    ty = min(tau_max[1], max(-tau_max[1], ty))
+    tz = min(tau_max[2], max(-tau_max[2], tz))
+    return u1, tx, ty, tz
+
+
+@njit
+def advance3d(s, mode, cmd, u_ext, p, dt, n, u1_max, tau_max, gains3, mem3, work, u, out):
+    """Integrate `n` steps of `slungload.plant3d` under one request; returns the least cable tension [N] seen.
+
+    `cmd` (layout C3_*): DIRECT the body torques FRD [N m] and thrust through the motors only; RATE, ATTITUDE as
+    `inner_step3d`.  `u_ext`: the plant's input array (`plant3d.inputs`) with the disturbances (its thrust is
+    ignored; the torques are added to the motors').  `u` (N_INPUT,) is scratch, `work` (5, 19);
+    out = (u1 applied, mean tau_x, tau_y, tau_z applied by the motors).
+    """
+    for i in range(u.shape[0]):
+        u[i] = u_ext[i]
+    m0 = mem3[0]
+    u1_d, tx_d, ty_d, tz_d = 0.0, 0.0, 0.0, 0.0
+    if mode == DIRECT:
+        m0[AM_RESET] = 1.0
+        u1, tx, ty, tz = _clamp3(cmd[C3_U1], cmd[C3_AXES], cmd[C3_AXES + 1], cmd[C3_AXES + 2], u1_max, tau_max)
+        g = gains3[1]
+        if g[AP_MOTOR_TC] == 0.0 and g[AP_CURVE] == 0.0 and g[AP_CURVE_COMP] == 0.0:
+            u[U_THRUST] = u1
+            u[U_TAU] += tx
+            u[U_TAU + 1] += ty
+            u[U_TAU + 2] += tz
+            out[0], out[1], out[2], out[3] = u1, tx, ty, tz
+            return rk4_steps3d(s, u, p, dt, n, work)
+        u1_d, tx_d, ty_d, tz_d = motors3d(u1, tx, ty, tz, gains3)
+        if m0[AM_INIT] == 0.0:
+            m0[AM_INIT] = 1.0
+            m0[AM_U1] = u1_d
+            mem3[0, AM_TAU], mem3[1, AM_TAU], mem3[2, AM_TAU] = tx_d, ty_d, tz_d
+    acc_x, acc_y, acc_z = 0.0, 0.0, 0.0
+    u1 = 0.0
+    t_min = math.inf
+    for _ in range(n):
+        if mode == DIRECT:
+            l1, lx, ly, lz = _lag3d(u1_d, tx_d, ty_d, tz_d, gains3, mem3, dt)
+        else:
+            l1, lx, ly, lz = inner_step3d(s, mode, cmd, gains3, mem3, dt)
+        u1, tx, ty, tz = _clamp3(l1, lx, ly, lz, u1_max, tau_max)
+        u[U_THRUST] = u1
+        u[U_TAU] = u_ext[U_TAU] + tx
+        u[U_TAU + 1] = u_ext[U_TAU + 1] + ty
+        u[U_TAU + 2] = u_ext[U_TAU + 2] + tz
+        t_min = min(t_min, rk4_steps3d(s, u, p, dt, 1, work))
+        acc_x += tx
+        acc_y += ty
+        acc_z += tz
+    out[0], out[1], out[2], out[3] = u1, acc_x / n, acc_y / n, acc_z / n
+    return t_min
 
 
 @njit
