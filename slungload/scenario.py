@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from slungload import flatness
-from slungload.params import PhysicalParams
+from slungload import flatness, frames
+from slungload.params import PhysicalParams, PhysicalParams3D
 from slungload.references import REF_F, REF_Z, Reference
 
 
@@ -30,7 +30,7 @@ class Limits:
 class Disturbance:
     """One disturbance source added to the plant's physical inputs."""
 
-    channel: str  # d_x [m/s^6], d_z [m/s^2], fx [N], fz [N], tau [N m]
+    channel: str  # d_x [m/s^6], d_z [m/s^2], fx [N], fz [N], tau [N m], f_e [N] (3D world only)
     kind: str  # uniform | constant | gust
     start: float  # [s]
     stop: float  # [s], inf for none
@@ -58,6 +58,17 @@ class World:
     initial_state_given: np.ndarray | None
     disturbances: list[Disturbance] = field(default_factory=list)
     duration: float = 100.0
+    model_kind: str = "planar"  # [world] model: planar | 3d
+    J: tuple[float, float, float] | None = None  # the plant's diag(Jx, Jy, Jz) [kg m^2]; None: I_theta on each axis
+
+    @property
+    def is_3d(self) -> bool:
+        return self.model_kind == "3d"
+
+    @property
+    def plant3d(self) -> PhysicalParams3D:
+        """The 3D world's vehicle: the plant's parameters with its J."""
+        return PhysicalParams3D.from_planar(self.plant, self.J)
 
     @property
     def disturbance_start(self) -> float:
@@ -70,27 +81,55 @@ class World:
         r = self.reference.sample(0.0)
         return flatness.state(r[REF_F:REF_F + 6], r[REF_Z], r[REF_Z + 1], self.plant)
 
+    def initial_state3d(self) -> np.ndarray:
+        """The 3D world's initial state (`slungload.plant3d` layout): for now the planar one in the North-Down
+        plane."""
+        return frames.state3d_from_planar(self.initial_state())
+
     def disturbance_table(self, t: np.ndarray) -> np.ndarray:
         """Physical disturbance inputs [fx N, fz N, tau N m] at the times `t`, held until the next time."""
         return disturbance_table(self.disturbances, self.plant, np.asarray(t, dtype=float))
 
+    def disturbance_table3d(self, t: np.ndarray) -> np.ndarray:
+        """The 3D world's disturbance inputs at the times `t`: columns (f_n, f_e, f_d) [N] on the vehicle, NED,
+        and (tau_x, tau_y, tau_z) [N m] body FRD.  fx is f_n, f_e its own channel, fz = -f_d, and the planar
+        torque channels (tau, d_x) act about body y: tau_y = -tau."""
+        t = np.asarray(t, dtype=float)
+        planar = disturbance_table(self.disturbances, self.plant, t)
+        out = np.zeros((t.size, 6))
+        out[:, 0] = planar[:, 0]
+        out[:, 2] = -planar[:, 1]
+        out[:, 4] = -planar[:, 2]
+        for d in self.disturbances:
+            if d.channel == "f_e":
+                out[:, 1] += _signal(d, t)
+        return out
+
+
+def _signal(d: Disturbance, t: np.ndarray) -> np.ndarray:
+    """The value of source `d` at the times `t` (0 outside its interval), in its channel's unit."""
+    active = (t >= d.start) & (t < d.stop)
+    if d.kind == "uniform":
+        # Sample k holds over [start + k hold, start + (k + 1) hold): the same values whatever the times asked.
+        k = np.floor((t - d.start) / d.hold + 1e-9).astype(np.int64)
+        n = int(k.max()) + 1 if t.size and k.max() >= 0 else 1
+        values = np.random.default_rng(d.seed).uniform(d.low, d.high, max(n, 1))
+        sig = values[np.clip(k, 0, values.size - 1)]
+    elif d.kind == "constant":
+        sig = np.full(t.size, d.value)
+    else:  # gust: 1 - cos bump of peak `value` over `duration`
+        phase = np.clip((t - d.start) / d.duration, 0.0, 1.0)
+        sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
+    return np.where(active, sig, 0.0)
+
 
 def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray) -> np.ndarray:
+    """The planar channels' inputs [fx N, fz N, tau N m] at the times `t` (f_e, out of the plane, is not one)."""
     out = np.zeros((t.size, 3))
     for d in disturbances:
-        active = (t >= d.start) & (t < d.stop)
-        if d.kind == "uniform":
-            # Sample k holds over [start + k hold, start + (k + 1) hold): the same values whatever the times asked.
-            k = np.floor((t - d.start) / d.hold + 1e-9).astype(np.int64)
-            n = int(k.max()) + 1 if t.size and k.max() >= 0 else 1
-            values = np.random.default_rng(d.seed).uniform(d.low, d.high, max(n, 1))
-            sig = values[np.clip(k, 0, values.size - 1)]
-        elif d.kind == "constant":
-            sig = np.full(t.size, d.value)
-        else:  # gust: 1 - cos bump of peak `value` over `duration`
-            phase = np.clip((t - d.start) / d.duration, 0.0, 1.0)
-            sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
-        sig = np.where(active, sig, 0.0)
+        if d.channel == "f_e":
+            continue
+        sig = _signal(d, t)
         if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
             # tau = d_x / K6, K6 rounded as K / I_theta: the shipped results were computed so (flat_gains' K6
             # differs from it in the last bit for Table I).

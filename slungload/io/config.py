@@ -317,7 +317,7 @@ def world(resolved: Resolved):
                  plant_limits=plant_limits, plant_rate_hz=p.rate_hz,
                  reference=Reference(F=signal(cfg.reference.F), z=signal(cfg.reference.z)),
                  initial_mode=cfg.initial.mode, initial_state_given=given, disturbances=disturbances,
-                 duration=cfg.simulation.duration)
+                 duration=cfg.simulation.duration, model_kind=cfg.world.model, J=p.inertia(v))
 
 
 # ---------------------------------------------------------------------------------------------------- showing

@@ -186,8 +186,9 @@ class Initial(Table):
         return self
 
 
-_CHANNEL_DOC = "d_x [m/s^6] | d_z [m/s^2] | fx [N] | fz [N] | tau [N m]"
-Channel = Literal["d_x", "d_z", "fx", "fz", "tau"]
+_CHANNEL_DOC = ("d_x [m/s^6] | d_z [m/s^2] | fx [N] (North force) | fz [N] (Up force) | tau [N m] (pitch torque) | "
+                "f_e [N] (East force on the vehicle; only with world.model = \"3d\")")
+Channel = Literal["d_x", "d_z", "fx", "fz", "tau", "f_e"]
 
 
 class _Source(Table):
@@ -232,7 +233,8 @@ DisturbanceSource = Annotated[Union[Uniform, Constant, Gust], Field(discriminato
 
 
 class Px4Inner(Table):
-    """[sitl.px4]: PX4's pitch loops (mc_att_control, mc_rate_control) with PX4's defaults."""
+    """[sitl.px4]: PX4's attitude and rate loops (mc_att_control, mc_rate_control) with PX4's defaults; the 3D
+    world flies all three axes, the planar one pitch only."""
 
     mc_pitch_p: float = num(6.5, "1/s", "attitude P gain (PX4 MC_PITCH_P)", gt=0, le=100.0)
     mc_pitchrate_p: float = num(0.15, "1/(rad/s)", "rate P gain, normalized torque (PX4 MC_PITCHRATE_P)", gt=0,
@@ -244,14 +246,41 @@ class Px4Inner(Table):
                                   le=50.0)
     mc_pr_int_lim: float = num(0.3, "", "rate integrator limit, normalized torque (PX4 MC_PR_INT_LIM)", ge=0,
                                le=1.0)
-    authority: float = num(200.0, "rad/s^2", "pitch acceleration of a full-scale rate-loop output", gt=0,
-                           le=10000.0)
+    mc_roll_p: float = num(6.5, "1/s", "3D: roll attitude P gain (PX4 MC_ROLL_P)", gt=0, le=100.0)
+    mc_rollrate_p: float = num(0.15, "1/(rad/s)", "3D: roll rate P gain (PX4 MC_ROLLRATE_P)", gt=0, le=10.0)
+    mc_rollrate_i: float = num(0.2, "1/rad", "3D: roll rate I gain (PX4 MC_ROLLRATE_I)", ge=0, le=100.0)
+    mc_rollrate_d: float = num(0.003, "s/rad", "3D: roll rate D gain (PX4 MC_ROLLRATE_D)", ge=0, le=1.0)
+    mc_rollrate_max: float = num(math.radians(220.0), "rad/s", "3D: roll-rate limit (PX4 MC_ROLLRATE_MAX)", gt=0,
+                                 le=50.0)
+    mc_rr_int_lim: float = num(0.3, "", "3D: roll rate integrator limit (PX4 MC_RR_INT_LIM)", ge=0, le=1.0)
+    mc_yaw_p: float = num(2.8, "1/s", "3D: yaw attitude P gain (PX4 MC_YAW_P)", gt=0, le=100.0)
+    mc_yaw_weight: float = num(0.4, "", "3D: yaw priority against roll and pitch in the attitude error (PX4 "
+                               "MC_YAW_WEIGHT)", gt=0, le=1.0)
+    mc_yawrate_p: float = num(0.2, "1/(rad/s)", "3D: yaw rate P gain (PX4 MC_YAWRATE_P)", gt=0, le=10.0)
+    mc_yawrate_i: float = num(0.1, "1/rad", "3D: yaw rate I gain (PX4 MC_YAWRATE_I)", ge=0, le=100.0)
+    mc_yawrate_d: float = num(0.0, "s/rad", "3D: yaw rate D gain (PX4 MC_YAWRATE_D)", ge=0, le=1.0)
+    mc_yawrate_max: float = num(math.radians(200.0), "rad/s", "3D: yaw-rate limit (PX4 MC_YAWRATE_MAX)", gt=0,
+                                le=50.0)
+    mc_yr_int_lim: float = num(0.3, "", "3D: yaw rate integrator limit (PX4 MC_YR_INT_LIM)", ge=0, le=1.0)
+    authority: float = num(200.0, "rad/s^2", "angular acceleration of a full-scale rate-loop output (every axis)",
+                           gt=0, le=10000.0)
 
     def gains(self, inertia: float, motor_tc: float) -> np.ndarray:
         """The `slungload.autopilot_loops` gains array on a vehicle of pitch inertia `inertia` [kg m^2]."""
         return autopilot_loops.px4_gains(inertia, self.mc_pitch_p, self.mc_pitchrate_p, self.mc_pitchrate_i,
                                          self.mc_pitchrate_d, self.mc_pitchrate_max, self.mc_pr_int_lim,
                                          self.authority, motor_tc)
+
+    def axis_gains(self, J, motor_tc: float) -> tuple[list[np.ndarray], float]:
+        """The planar gains of each FRD axis (roll, pitch, yaw) on inertias `J`, and the yaw weight."""
+        axes = ((self.mc_roll_p, self.mc_rollrate_p, self.mc_rollrate_i, self.mc_rollrate_d, self.mc_rollrate_max,
+                 self.mc_rr_int_lim),
+                (self.mc_pitch_p, self.mc_pitchrate_p, self.mc_pitchrate_i, self.mc_pitchrate_d,
+                 self.mc_pitchrate_max, self.mc_pr_int_lim),
+                (self.mc_yaw_p, self.mc_yawrate_p, self.mc_yawrate_i, self.mc_yawrate_d, self.mc_yawrate_max,
+                 self.mc_yr_int_lim))
+        return [autopilot_loops.px4_gains(j, *a, self.authority, motor_tc) for j, a in zip(J, axes)], \
+            self.mc_yaw_weight
 
 
 class Px4Loops(Px4Inner):
@@ -263,7 +292,8 @@ class Px4Loops(Px4Inner):
 
 
 class ArduCopterInner(Table):
-    """[sitl.ardupilot]: ArduCopter's pitch loops (AC_AttitudeControl_Multi, AC_PID) with ArduCopter's defaults."""
+    """[sitl.ardupilot]: ArduCopter's attitude and rate loops (AC_AttitudeControl_Multi, AC_PID) with ArduCopter's
+    defaults; the 3D world flies all three axes, the planar one pitch only."""
 
     atc_ang_pit_p: float = num(4.5, "1/s", "attitude P gain of the sqrt controller (ATC_ANG_PIT_P)", gt=0,
                                le=100.0)
@@ -281,15 +311,41 @@ class ArduCopterInner(Table):
     atc_rate_p_max: float = num(0.0, "rad/s", "pitch-rate limit, 0 = none (ATC_RATE_P_MAX)", ge=0, le=50.0)
     atc_accel_p_max: float = num(math.radians(1100.0), "rad/s^2", "acceleration of the sqrt controller, 0 = a "
                                  "plain P (ATC_ACCEL_P_MAX 110000 cdeg/s^2)", ge=0, le=1000.0)
-    authority: float = num(200.0, "rad/s^2", "pitch acceleration of a full-scale rate-loop output", gt=0,
-                           le=10000.0)
+    atc_ang_rll_p: float = num(4.5, "1/s", "3D: roll attitude P gain (ATC_ANG_RLL_P)", gt=0, le=100.0)
+    atc_rat_rll_p: float = num(0.135, "1/(rad/s)", "3D: roll rate P gain (ATC_RAT_RLL_P)", gt=0, le=10.0)
+    atc_rat_rll_i: float = num(0.135, "1/rad", "3D: roll rate I gain (ATC_RAT_RLL_I)", ge=0, le=100.0)
+    atc_rat_rll_d: float = num(0.0036, "s/rad", "3D: roll rate D gain (ATC_RAT_RLL_D)", ge=0, le=1.0)
+    atc_rat_rll_imax: float = num(0.5, "", "3D: roll rate integrator limit (ATC_RAT_RLL_IMAX)", ge=0, le=1.0)
+    atc_rat_rll_fltt: float = num(20.0, "Hz", "3D: roll rate target low-pass (ATC_RAT_RLL_FLTT)", ge=0, le=1000.0)
+    atc_rat_rll_flte: float = num(0.0, "Hz", "3D: roll rate error low-pass (ATC_RAT_RLL_FLTE)", ge=0, le=1000.0)
+    atc_rat_rll_fltd: float = num(20.0, "Hz", "3D: roll derivative low-pass (ATC_RAT_RLL_FLTD)", ge=0, le=1000.0)
+    atc_rate_r_max: float = num(0.0, "rad/s", "3D: roll-rate limit, 0 = none (ATC_RATE_R_MAX)", ge=0, le=50.0)
+    atc_accel_r_max: float = num(math.radians(1100.0), "rad/s^2", "3D: roll sqrt-controller acceleration "
+                                 "(ATC_ACCEL_R_MAX 110000 cdeg/s^2)", ge=0, le=1000.0)
+    atc_ang_yaw_p: float = num(4.5, "1/s", "3D: yaw attitude P gain (ATC_ANG_YAW_P)", gt=0, le=100.0)
+    atc_rat_yaw_p: float = num(0.18, "1/(rad/s)", "3D: yaw rate P gain (ATC_RAT_YAW_P)", gt=0, le=10.0)
+    atc_rat_yaw_i: float = num(0.018, "1/rad", "3D: yaw rate I gain (ATC_RAT_YAW_I)", ge=0, le=100.0)
+    atc_rat_yaw_d: float = num(0.0, "s/rad", "3D: yaw rate D gain (ATC_RAT_YAW_D)", ge=0, le=1.0)
+    atc_rat_yaw_imax: float = num(0.5, "", "3D: yaw rate integrator limit (ATC_RAT_YAW_IMAX)", ge=0, le=1.0)
+    atc_rat_yaw_fltt: float = num(20.0, "Hz", "3D: yaw rate target low-pass (ATC_RAT_YAW_FLTT)", ge=0, le=1000.0)
+    atc_rat_yaw_flte: float = num(2.5, "Hz", "3D: yaw rate error low-pass (ATC_RAT_YAW_FLTE)", ge=0, le=1000.0)
+    atc_rat_yaw_fltd: float = num(0.0, "Hz", "3D: yaw derivative low-pass (ATC_RAT_YAW_FLTD)", ge=0, le=1000.0)
+    atc_rate_y_max: float = num(0.0, "rad/s", "3D: yaw-rate limit, 0 = none (ATC_RATE_Y_MAX)", ge=0, le=50.0)
+    atc_accel_y_max: float = num(math.radians(270.0), "rad/s^2", "3D: yaw sqrt-controller acceleration "
+                                 "(ATC_ACCEL_Y_MAX 27000 cdeg/s^2)", ge=0, le=1000.0)
+    authority: float = num(200.0, "rad/s^2", "angular acceleration of a full-scale rate-loop output (every axis)",
+                           gt=0, le=10000.0)
 
     def gains(self, inertia: float, motor_tc: float) -> np.ndarray:
         """The `slungload.autopilot_loops` gains array on a vehicle of pitch inertia `inertia` [kg m^2]."""
-        return autopilot_loops.arducopter_gains(
-            inertia, self.atc_ang_pit_p, self.atc_rat_pit_p, self.atc_rat_pit_i, self.atc_rat_pit_d,
-            self.atc_rat_pit_imax, self.atc_rat_pit_fltt, self.atc_rat_pit_flte, self.atc_rat_pit_fltd,
-            self.atc_rate_p_max, self.atc_accel_p_max, self.authority, motor_tc)
+        return self.axis_gains((inertia,) * 3, motor_tc)[0][1]
+
+    def axis_gains(self, J, motor_tc: float) -> tuple[list[np.ndarray], float]:
+        """The planar gains of each FRD axis (roll, pitch, yaw) on inertias `J`, and the yaw weight (1: none)."""
+        names = ("ang_{a}_p", "rat_{a}_p", "rat_{a}_i", "rat_{a}_d", "rat_{a}_imax", "rat_{a}_fltt", "rat_{a}_flte",
+                 "rat_{a}_fltd", "rate_{r}_max", "accel_{r}_max")  # ArduCopter's names: ATC_RATE_R_MAX, ...
+        axes = [[getattr(self, "atc_" + n.format(a=a, r=a[0])) for n in names] for a in ("rll", "pit", "yaw")]
+        return [autopilot_loops.arducopter_gains(j, *a, self.authority, motor_tc) for j, a in zip(J, axes)], 1.0
 
 
 class Simulation(Table):
@@ -855,6 +911,10 @@ class ScenarioConfig(Table):
                 and self.vehicle.J[1] != plant_I:
             raise FieldError("plant.I_theta", f"replaces the pitch inertia vehicle.J[1] = {self.vehicle.J[1]:g} "
                                               "of the world's J: set plant.J too")
+        for i, d in enumerate(self.disturbance):
+            if d.channel == "f_e" and self.world.model != "3d":
+                raise FieldError(f"disturbance[{i}].channel", "f_e (the East force) needs world.model = \"3d\" "
+                                                              f"(world.model is {self.world.model!r})")
         if self.sitl.lockstep_rate_hz is None:
             self.sitl.lockstep_rate_hz = self.controller.rate_hz
         else:
