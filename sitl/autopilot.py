@@ -50,6 +50,8 @@ class Autopilot:
         self.cfg = cfg
         self.settings = s = cfg.settings
         self.vehicle = Vehicle(cfg.world, s, rate_hz)
+        if truth_log is not None:
+            truth_log.attach(self.vehicle)
         self.pers = self.vehicle.pers
         self.px4 = self.pers.name == "px4"
         self.sysid, self.compid = s.sysid, s.compid
@@ -238,7 +240,7 @@ class Autopilot:
         if moved:
             # After the state set is sent: in lockstep the companion computes meanwhile.
             if log is not None:
-                log.add(t0, s0, v.applied, v.dist, v.t_boot - v.dt)
+                log.record(v, t0, s0)
             if pub is not None:
                 pub.publish(t0, s0, v.dist)
 
@@ -326,7 +328,8 @@ class Autopilot:
         return True
 
     def _on_attitude(self, sess, msg) -> bool:
-        self._setpoint_outcome(*self.vehicle.offer_attitude(msg.type_mask, msg.q, msg.body_pitch_rate, msg.thrust))
+        self._setpoint_outcome(*self.vehicle.offer_attitude(
+            msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust))
         return True
 
     def _on_position_target(self, sess, msg) -> bool:

@@ -183,15 +183,10 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             p("MPC_LAND_SPEED", REAL32, hold, "land_speed", 0.1, 5.0),
             p("MPC_TKO_SPEED", REAL32, hold, "takeoff_speed", 0.1, 10.0),
             p("MIS_TAKEOFF_ALT", REAL32, hold, "takeoff_altitude", 0.5, 100.0),
-            loop("MC_PITCH_P", REAL32, px, "mc_pitch_p", 0.1, 12.0),
-            loop("MC_PITCHRATE_P", REAL32, px, "mc_pitchrate_p", 0.01, 0.6),
-            loop("MC_PITCHRATE_I", REAL32, px, "mc_pitchrate_i", 0.0, 100.0),
-            loop("MC_PITCHRATE_D", REAL32, px, "mc_pitchrate_d", 0.0, 1.0),
-            loop("MC_PITCHRATE_MAX", REAL32, px, "mc_pitchrate_max", 1.0, 1800.0, deg),
-            loop("MC_PR_INT_LIM", REAL32, px, "mc_pr_int_lim", 0.0, 1.0),
             loop("THR_MDL_FAC", REAL32, mot, "compensation", 0.0, 1.0),
             p("MPC_TILTMAX_AIR", REAL32, hold, "max_tilt", 1.0, 80.0, deg),
         ]
+        out += px4_axes(px, loop, deg)
     else:
         out += [
             ro("SYSID_THISMAV", INT16, lambda: float(sysid), "set by --sysid"),
@@ -203,23 +198,55 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             p("WPNAV_SPEED_UP", REAL32, hold, "climb_speed_up", 10.0, 2000.0, 100.0),
             p("WPNAV_SPEED_DN", REAL32, hold, "climb_speed_down", 10.0, 2000.0, 100.0),
             p("DISARM_DELAY", INT8, f, "disarm_after_land_s", 0.0, 127.0),
-            loop("ATC_ANG_PIT_P", REAL32, ac, "atc_ang_pit_p", 3.0, 12.0),
-            loop("ATC_RAT_PIT_P", REAL32, ac, "atc_rat_pit_p", 0.01, 0.5),
-            loop("ATC_RAT_PIT_I", REAL32, ac, "atc_rat_pit_i", 0.0, 2.0),
-            loop("ATC_RAT_PIT_D", REAL32, ac, "atc_rat_pit_d", 0.0, 0.05),
-            loop("ATC_RAT_PIT_IMAX", REAL32, ac, "atc_rat_pit_imax", 0.0, 1.0),
-            loop("ATC_RAT_PIT_FLTT", REAL32, ac, "atc_rat_pit_fltt", 0.0, 100.0),
-            loop("ATC_RAT_PIT_FLTE", REAL32, ac, "atc_rat_pit_flte", 0.0, 100.0),
-            loop("ATC_RAT_PIT_FLTD", REAL32, ac, "atc_rat_pit_fltd", 0.0, 100.0),
-            loop("ATC_RATE_P_MAX", REAL32, ac, "atc_rate_p_max", 0.0, 1080.0, deg),
-            loop("ATC_ACCEL_P_MAX", REAL32, ac, "atc_accel_p_max", 0.0, 180000.0, deg * 100.0),
             loop("MOT_THST_EXPO", REAL32, mot, "compensation", 0.0, 1.0),
             p("ANGLE_MAX", INT16, hold, "max_tilt", 1000.0, 8000.0, deg * 100.0),
             p("PILOT_TKOFF_ALT", REAL32, hold, "takeoff_altitude", 50.0, 10000.0, 100.0),
         ]
+        out += arducopter_axes(ac, loop, deg)
         if s.loop_rate_hz:
             out.append(ro("SCHED_LOOP_RATE", INT16, lambda: s.loop_rate_hz, "read at boot ([sitl].loop_rate_hz)"))
     return ParamTable(out, bytewise=px4)
+
+
+# The inner loops' parameters per axis (roll, pitch, yaw): PX4's names, setting prefix, ranges of the attitude P,
+# rate P, I, D and limit [deg/s], from PX4's parameter definitions (mc_att_control, mc_rate_control).
+PX4_AXES = (("ROLL", "RR", "roll", (0.1, 12.0), (0.01, 0.5), (0.0, 100.0), (0.0, 1.0)),
+            ("PITCH", "PR", "pitch", (0.1, 12.0), (0.01, 0.6), (0.0, 100.0), (0.0, 1.0)),
+            ("YAW", "YR", "yaw", (0.1, 5.0), (0.01, 0.6), (0.0, 100.0), (0.0, 1.0)))
+# ArduCopter's: name infix, limit letter, ranges of ATC_ANG_*_P, ATC_RAT_*_P, _I, _D and ATC_ACCEL_*_MAX [cdeg/s^2].
+ARDUCOPTER_AXES = (("RLL", "R", (3.0, 12.0), (0.01, 0.5), (0.0, 2.0), (0.0, 0.05), (0.0, 180000.0)),
+                   ("PIT", "P", (3.0, 12.0), (0.01, 0.5), (0.0, 2.0), (0.0, 0.05), (0.0, 180000.0)),
+                   ("YAW", "Y", (3.0, 12.0), (0.1, 2.5), (0.0, 1.0), (0.0, 0.02), (0.0, 72000.0)))
+
+
+def px4_axes(px, loop, deg: float) -> list[Param]:
+    """MC_<AXIS>_P, MC_<AXIS>RATE_P/I/D/MAX, MC_<xR>_INT_LIM of the three axes, and MC_YAW_WEIGHT."""
+    out = [loop("MC_YAW_WEIGHT", REAL32, px, "mc_yaw_weight", 0.01, 1.0)]
+    for name, lim, key, att_p, rate_p, rate_i, rate_d in PX4_AXES:
+        out += [loop(f"MC_{name}_P", REAL32, px, f"mc_{key}_p", *att_p),
+                loop(f"MC_{name}RATE_P", REAL32, px, f"mc_{key}rate_p", *rate_p),
+                loop(f"MC_{name}RATE_I", REAL32, px, f"mc_{key}rate_i", *rate_i),
+                loop(f"MC_{name}RATE_D", REAL32, px, f"mc_{key}rate_d", *rate_d),
+                loop(f"MC_{name}RATE_MAX", REAL32, px, f"mc_{key}rate_max", 1.0, 1800.0, deg),
+                loop(f"MC_{lim}_INT_LIM", REAL32, px, f"mc_{lim.lower()}_int_lim", 0.0, 1.0)]
+    return out
+
+
+def arducopter_axes(ac, loop, deg: float) -> list[Param]:
+    """ATC_ANG_<AX>_P, ATC_RAT_<AX>_P/I/D/IMAX/FLTT/FLTE/FLTD, ATC_RATE_<x>_MAX, ATC_ACCEL_<x>_MAX per axis."""
+    out = []
+    for name, lim, ang_p, rate_p, rate_i, rate_d, accel in ARDUCOPTER_AXES:
+        a, r = name.lower(), lim.lower()
+        out += [loop(f"ATC_ANG_{name}_P", REAL32, ac, f"atc_ang_{a}_p", *ang_p),
+                loop(f"ATC_RAT_{name}_P", REAL32, ac, f"atc_rat_{a}_p", *rate_p),
+                loop(f"ATC_RAT_{name}_I", REAL32, ac, f"atc_rat_{a}_i", *rate_i),
+                loop(f"ATC_RAT_{name}_D", REAL32, ac, f"atc_rat_{a}_d", *rate_d),
+                loop(f"ATC_RAT_{name}_IMAX", REAL32, ac, f"atc_rat_{a}_imax", 0.0, 1.0)]
+        out += [loop(f"ATC_RAT_{name}_{f}", REAL32, ac, f"atc_rat_{a}_{f.lower()}", 0.0, 100.0)
+                for f in ("FLTT", "FLTE", "FLTD")]
+        out += [loop(f"ATC_RATE_{lim}_MAX", REAL32, ac, f"atc_rate_{r}_max", 0.0, 1080.0, deg),
+                loop(f"ATC_ACCEL_{lim}_MAX", REAL32, ac, f"atc_accel_{r}_max", *accel, deg * 100.0)]
+    return out
 
 
 def param_name(raw) -> str:

@@ -29,6 +29,14 @@ is read by the arming check only.
 Setpoints: actuator, attitude (through the personality's inner loops) and
 position targets (SET_POSITION_TARGET_LOCAL_NED, through the position
 controller), each a valid setpoint for PX4's offboard entry and loss rules.
+
+The world is planar or 3D (``[world] model``): the physics, the inner loops
+and what the flight logic reads of the state are the body's
+(`sitl.body.PlanarBody`, `sitl.body.Body3D`), so every rule here holds in
+both.  In the 3D world the ground state is level at the vehicle's heading,
+the tilt limit applies to the full tilt, the slack check to the least
+tension over each tick, and the heading is held (`target_yaw`) by every
+mode the position controller flies.
 The battery (``[sitl.battery]``) drains with the thrust; it is reported,
 never limits the thrust.
 
@@ -42,22 +50,26 @@ import math
 
 import numpy as np
 
-from slungload.io.schema import SitlSettings, check_rate
-from sitl.control import PositionController, loop_gains
+from slungload.io.schema import ConfigError, SitlSettings, check_rate
+from sitl.body import make_body
+from sitl.control import PositionController
 from sitl.personality import PERSONALITIES, Mode
-from slungload.autopilot_loops import AM_SIZE, ATTITUDE, DIRECT, RATE, advance, hover_demand, motors
-from slungload.plant import Plant, accel_and_tension, cable_tension
-from slungload import flatness, frames
+from slungload.autopilot_loops import ATTITUDE, DIRECT, hover_demand
 from slungload.contract import Normalization
 from slungload.io.dialect import GUID_OPTIONS_THRUST, mavlink
-from slungload.references import REF_F, REF_Z
 from slungload.scenario import World
 
+# SET_ATTITUDE_TARGET: the type-mask bit that leaves out each body rate (roll, pitch, yaw).
+RATE_IGNORE = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,
+               mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
+               mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+AXIS_NAMES = ("roll", "pitch", "yaw")
 # SET_POSITION_TARGET_LOCAL_NED: bits of the type mask this SITL reads (the rest, accelerations and yaw, ignored).
 POS_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
               | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
 VEL_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
               | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+NO_GOAL = (None, None)  # no (north, east) goal for the position controller
 POSITION_TARGET_MAX = 10_000.0  # [m], [m/s]: beyond this a position target is rejected as nonsense
 DIST_CHUNK = 16384  # world ticks of disturbance table computed at a time
 # ArduCopter's throttle channel as the arming check reads it (defaults RC3_MIN 1100, RC3_MAX 1900, RC3_DZ 30,
@@ -79,31 +91,26 @@ class Vehicle:
         self.n_sub = check_rate(rate_hz, world.plant_rate_hz, "--rate")
         self.params = world.plant
         lim = world.plant_limits
-        self.plant = Plant(world.plant, world.plant_rate_hz, lim.u1_max, lim.tau_max)
+        self.body = make_body(world, lim.u1_max, lim.tau_max)
         self.norm = Normalization(u1_max=lim.u1_max, tau_max=lim.tau_max)
         self.hover_thrust = self.params.hover_thrust
         self.pos = PositionController(self.hover_thrust, self.params.g, settings.hold)
-        self._p = self.params.as_array()
-        self._work = np.zeros((5, 8))
-        self._out = np.zeros(2)
-        self._acc = np.zeros(8)
-        self._sense = np.zeros(3)
-        self._loops = np.zeros(AM_SIZE)  # the inner loops' and motors' memory (rest: on the ground)
         self.refresh_loops()
         # Load (or compile) the inner-loop kernel now, on a scratch state: a vehicle that starts on the ground
         # first calls it at lift-off, and a first call that compiles stalls the SITL for seconds, mid-flight,
         # long enough for a companion to call the link lost.
-        advance(self.plant.state.copy(), DIRECT, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, self._p, self.plant.dt, 0,
-                self.norm.u1_max, self.norm.tau_max, self.gains, np.zeros(AM_SIZE), self._work, self._out)
-        motors(0.0, 0.0, self.gains)
+        self.body.warm_up(self.norm.u1_max, self.norm.tau_max)
+        every = settings.truth_every or self.n_sub
+        if self.n_sub % every:
+            raise ConfigError("sitl.truth_every", f"must divide the plant steps per lockstep period ({self.n_sub}), "
+                                                  f"got {every}")
+        self.truth_every = every  # plant steps per truth row (3D world)
 
         self.boot_ticks = 0
         self.world_ticks = 0
         self.events: list[tuple[int, str]] = []
         self.counters = {"setpoints_accepted": 0, "setpoints_ignored_mode": 0, "setpoints_rejected": 0,
                          "slack_cable": 0}
-        self.applied = (0.0, 0.0)  # u1 [N], mean tau [N m] over the last tick
-        self.dist = (0.0, 0.0, 0.0)  # fx, fz [N], tq [N m] over the last tick
         self._dist_table = None
         self._dist_k0 = 0
 
@@ -116,18 +123,22 @@ class Vehicle:
         self.failsafe = ""  # "" | "offboard_hold" | "offboard_land"
         self.failsafe_land_at = math.inf
         self.guided_sub = "position"  # ArduPilot GUIDED: position | takeoff | attitude | level
-        self.target_x = 0.0
-        self.target_z = 0.0
+        self.target_x = 0.0  # the held position: north [m]
+        self.target_e = 0.0  # east [m]
+        self.target_z = 0.0  # altitude z = -p_d [m]
+        self.target_yaw = 0.0  # heading [rad] (3D)
         self.takeoff_z = settings.hold.takeoff_altitude
-        self.home_x = 0.0
+        self.home_x = 0.0  # home north, east [m]
+        self.home_e = 0.0
         self.rtl_phase = "return"
         self.slack = False
 
         # Setpoints: the last valid one (whatever the mode), and when valid ones came.
         self.cmd_kind = None  # None | DIRECT | RATE | ATTITUDE
-        self.cmd = (0.0, 0.0, 0.0)  # (a, b, u1) as `autopilot_loops.advance` takes them
+        self.cmd = (None, 0.0)  # (the body's command, u1 [N]) of the last setpoint (`sitl.body`)
         self.cmd_climb: float | None = None  # ArduPilot thrust-as-climb-rate [m/s], else None
-        self.pos_target: tuple | None = None  # SET_POSITION_TARGET_LOCAL_NED: (n, d, vn, vd), None where ignored
+        # SET_POSITION_TARGET_LOCAL_NED: (n, e, d, vn, ve, vd), None where ignored (planar: e, ve not flown).
+        self.pos_target: tuple | None = None
         self.sp_last = -math.inf
         self.sp_last_accepted = -math.inf
         self.takeoff_at: float | None = None  # boot time of the last lift-off (FLIGHT_INFORMATION)
@@ -137,8 +148,7 @@ class Vehicle:
         self.rc_throttle_at = -math.inf
 
         if settings.start == "airborne":
-            self.plant.state[:] = world.initial_state()
-            self.applied = self._held_inputs()
+            self.body.start_airborne(self.hover_thrust, self.norm.u1_max, self.norm.tau_max)
             self.landed = False
             self.armed = True
             self.took_off = True
@@ -146,25 +156,28 @@ class Vehicle:
             self.world_running = False
             self.mode = self.pers.by_name(self.pers.hold_mode)
         else:
-            self.plant.state[:] = self._ground_state(0.0)
+            self.body.rest_on_ground(0.0, 0.0)
             self.landed = True
             self.landed_at = None
             self.world_running = True
             self.mode = self.pers.by_name(self.pers.boot_mode)
-        self.home_x = float(self.plant.state[0])
+        self.home_x, self.home_e = self.body.north, self.body.east
         self._capture_hold()
 
     # --- clocks and state ----------------------------------------------------------------------------------------
 
     def refresh_loops(self) -> None:
         """Take the inner loops' and motors' settings as they are now (after a PARAM_SET)."""
-        self.gains = loop_gains(self.settings, self.params.I_theta, self.norm.u1_max, self.norm.tau_max)
+        self.body.refresh_loops(self.settings, self.norm.u1_max, self.norm.tau_max)
 
-    def rate_limit(self) -> float:
-        """The personality's pitch-rate limit [rad/s] (inf: none, ArduCopter's ATC_RATE_P_MAX = 0)."""
+    def rate_limits(self) -> tuple[float, float, float]:
+        """The personality's roll, pitch and yaw rate limits [rad/s] (inf: none, ArduCopter's ATC_RATE_*_MAX = 0)."""
         s = self.settings
-        limit = s.px4.mc_pitchrate_max if self.pers.name == "px4" else s.ardupilot.atc_rate_p_max
-        return limit if limit > 0.0 else math.inf
+        if self.pers.name == "px4":
+            limits = (s.px4.mc_rollrate_max, s.px4.mc_pitchrate_max, s.px4.mc_yawrate_max)
+        else:
+            limits = (s.ardupilot.atc_rate_r_max, s.ardupilot.atc_rate_p_max, s.ardupilot.atc_rate_y_max)
+        return tuple(v if v > 0.0 else math.inf for v in limits)
 
     @property
     def hover_throttle(self) -> float:
@@ -187,19 +200,43 @@ class Vehicle:
         h = (1.0 - e) * c + e * c * c
         u1_max = self.hover_thrust / h
         self.norm = Normalization(u1_max=u1_max, tau_max=self.norm.tau_max)
-        self.plant.u1_max = u1_max
         self.refresh_loops()
 
     @property
     def home_ned(self) -> tuple[float, float, float]:
         """Home, local NED [m]: where the vehicle sat on the ground when armed (airborne start: the ground below
         its start).  Planar: east 0."""
-        return self.home_x, 0.0, -self.params.l
+        return self.home_x, self.home_e, -self.params.l
 
     @property
     def yaw(self) -> float:
         """Heading [rad] (planar: north)."""
-        return 0.0
+        return self.body.yaw
+
+    @property
+    def state3d(self) -> np.ndarray:
+        """The 3D state (`slungload.plant3d` layout, NED / FRD); planar: the planar state in the North-Down plane."""
+        return self.body.state3d
+
+    @property
+    def tension(self) -> float:
+        """The cable tension now [N] under the last inputs; NaN on the ground."""
+        return math.nan if self.landed or self.crashed else self.body.tension()
+
+    def specific_force_frd(self) -> tuple[float, float, float]:
+        """What the IMU feels, body FRD [m/s^2]: (0, 0, -g) level on the ground."""
+        return self.body.specific_force_frd(not (self.landed or self.crashed))
+
+    @property
+    def applied(self) -> tuple:
+        """The inputs over the last tick: planar (u1 [N], mean tau [N m]); 3D (u1, mean tau_x, tau_y, tau_z)."""
+        return self.body.applied
+
+    @property
+    def dist(self) -> tuple:
+        """The disturbances over the last tick: planar (fx, fz [N], tq [N m]); 3D (f_n, f_e, f_d, tau_x, tau_y,
+        tau_z) NED / FRD."""
+        return self.body.dist
 
     @property
     def t_boot(self) -> float:
@@ -210,38 +247,25 @@ class Vehicle:
         return self.world_ticks * self.dt
 
     @property
+    def plant(self):
+        """The planar world's `slungload.plant.Plant` (its state and thrust limit)."""
+        return self.body.plant
+
+    @property
     def state(self) -> np.ndarray:
-        return self.plant.state
+        """The planar state (3D world: its North-Down channel, what the planar sensors read)."""
+        return self.body.state
 
     @property
     def warmed_up(self) -> bool:
         """The estimator has a position: after the warm-up, or at once for a vehicle that boots flying."""
         return self.settings.start == "airborne" or self.t_boot >= self.settings.estimator_warmup_s - 1e-9
 
-    def _held_inputs(self) -> tuple[float, float]:
-        """What the sensors of a held airborne start see applied: the reference's inputs at t = 0 (flatness),
-        or for a given initial state the thrust that holds its altitude."""
-        w = self.world
-        if w.initial_mode == "on_reference":
-            r = w.reference.sample(0.0)
-            u1 = flatness.thrust_from_flag(r[REF_Z + 2], self._p)
-            tau = flatness.torque_from_flag(r[REF_F + 4], r[REF_F + 6], self._p)
-        else:
-            u1 = self.hover_thrust / max(0.3, math.cos(self.plant.state[4]))
-            tau = 0.0
-        return (max(0.0, min(u1, self.norm.u1_max)), max(-self.norm.tau_max, min(tau, self.norm.tau_max)))
-
-    def _ground_state(self, x: float) -> np.ndarray:
-        return np.array([x, 0.0, self.params.l, 0.0, 0.0, 0.0, 0.0, 0.0])
-
     def sensed(self) -> tuple[float, float, float]:
         """Paper-frame (xdd, zdd) and cable tension now, under the last inputs; (0, 0, NaN) on the ground."""
         if self.landed or self.crashed:
             return 0.0, 0.0, math.nan
-        o = self._sense
-        accel_and_tension(self.plant.state, self.applied[0], self.applied[1], self.dist[0], self.dist[1],
-                          self.dist[2], self._p, self._acc, o)
-        return o[0], o[1], o[2]
+        return self.body.sensed()
 
     def event(self, severity: int, text: str) -> None:
         self.events.append((severity, text))
@@ -254,9 +278,9 @@ class Vehicle:
         return self.t_boot - self.sp_last <= self.settings.failsafe.offboard_loss_s + 1e-9
 
     def _capture_hold(self) -> None:
-        s = self.plant.state
-        self.target_x = float(s[0])
-        self.target_z = float(s[2])
+        b = self.body
+        self.target_x, self.target_e, self.target_z = b.north, b.east, b.altitude
+        self.target_yaw = b.yaw
 
     def set_mode(self, mode: Mode, internal: bool = False) -> tuple[bool, str]:
         """Change mode; (False, reason) if refused."""
@@ -314,7 +338,8 @@ class Vehicle:
         self.armed_at = self.t_boot
         self.landed_at = None
         if self.landed:
-            self.home_x = float(self.plant.state[0])
+            self.home_x, self.home_e = self.body.north, self.body.east
+        self.target_yaw = self.body.yaw
         self.pos.reset()
         self.event(mavlink.MAV_SEVERITY_INFO, "Armed" + (" (forced)" if force else ""))
         return True, ""
@@ -402,14 +427,16 @@ class Vehicle:
         if self.pers.name != "px4":
             self.counters["setpoints_ignored_mode"] += 1
             return "ignored", "SET_ACTUATOR_CONTROL_TARGET is not supported by ArduPilot"
-        pitch, throttle = float(controls[1]), float(controls[3])
-        if not (math.isfinite(pitch) and math.isfinite(throttle)):
+        axes = [(AXIS_NAMES[k], float(controls[k])) for k in self.body.rate_axes]
+        throttle = float(controls[3])
+        if not (all(math.isfinite(v) for _, v in axes) and math.isfinite(throttle)):
             return self._reject("actuator setpoint not finite")
-        if not (-1.0 <= pitch <= 1.0 and 0.0 <= throttle <= 1.0):
-            return self._reject(f"actuator setpoint out of range (pitch {pitch:g}, throttle {throttle:g})")
+        if not (all(-1.0 <= v <= 1.0 for _, v in axes) and 0.0 <= throttle <= 1.0):
+            values = ", ".join(f"{name} {v:g}" for name, v in axes)
+            return self._reject(f"actuator setpoint out of range ({values}, throttle {throttle:g})")
         self._note_valid_setpoint()
         self.cmd_kind = DIRECT
-        self.cmd = (self.norm.torque(pitch), 0.0, self.norm.thrust(throttle))
+        self.cmd = (self.body.actuator_command(controls, self.norm), self.norm.thrust(throttle))
         self.cmd_climb = None
         self.pos_target = None
         return self._take()
@@ -419,8 +446,8 @@ class Vehicle:
         type mask says (accelerations, force and yaw are not read), flown by the position controller.
 
         Planar: east and its velocity are read and must be finite, but the vehicle flies the north-down plane.
-        Only MAV_FRAME_LOCAL_NED.  Each axis (north, down) takes its position if given, else its velocity, else
-        holds; a velocity given with its position is the feedforward.
+        Only MAV_FRAME_LOCAL_NED.  Each axis (north, east, down) takes its position if given, else its velocity,
+        else holds; a velocity given with its position is the feedforward.  The heading is held.
         """
         if frame != mavlink.MAV_FRAME_LOCAL_NED:
             return self._reject(f"position target: frame {frame} not supported (only MAV_FRAME_LOCAL_NED)")
@@ -429,9 +456,10 @@ class Vehicle:
         if not (use_pos or use_vel):
             return self._reject("position target ignores both position and velocity")
         m = mavlink
-        bits = (m.POSITION_TARGET_TYPEMASK_X_IGNORE, m.POSITION_TARGET_TYPEMASK_Z_IGNORE,
-                m.POSITION_TARGET_TYPEMASK_VX_IGNORE, m.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
-        values = (pos[0], pos[2], vel[0], vel[2])
+        bits = (m.POSITION_TARGET_TYPEMASK_X_IGNORE, m.POSITION_TARGET_TYPEMASK_Y_IGNORE,
+                m.POSITION_TARGET_TYPEMASK_Z_IGNORE, m.POSITION_TARGET_TYPEMASK_VX_IGNORE,
+                m.POSITION_TARGET_TYPEMASK_VY_IGNORE, m.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+        values = (*pos, *vel)
         target = []
         for bit, val in zip(bits, values):
             if type_mask & bit:
@@ -441,38 +469,42 @@ class Vehicle:
                 return self._reject(f"position target: {val:g} not finite or out of range")
             target.append(float(val))
         self._note_valid_setpoint()
+        if self.pos_target is None:
+            self.target_yaw = self.body.yaw  # the heading a position target holds: the one it found
         self.pos_target = tuple(target)
         self.cmd_kind = None
         self.cmd_climb = None
         return self._take()
 
-    def offer_attitude(self, type_mask: int, q, pitch_rate: float, thrust: float) -> tuple[str, str]:
-        """SET_ATTITUDE_TARGET: attitude (+ rate feedforward) + thrust, or body rate + thrust."""
+    def offer_attitude(self, type_mask: int, q, body_rates, thrust: float) -> tuple[str, str]:
+        """SET_ATTITUDE_TARGET: attitude (+ body-rate feedforward) + thrust, or body rates + thrust.
+
+        `body_rates` (roll, pitch, yaw) [rad/s], FRD; each is read unless its type-mask bit leaves it out, and
+        only on the axes the world flies (planar: pitch).
+        """
         use_att = not (type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
-        use_rate = not (type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE)
+        used = [k for k in self.body.rate_axes if not (type_mask & RATE_IGNORE[k])]
         use_thrust = not (type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE)
-        if not (use_att or use_rate):
+        if not (use_att or used):
             return self._reject("attitude setpoint ignores both attitude and rate")
-        theta = 0.0
+        qv = None
         if use_att:
-            try:
-                qv = [float(v) for v in q]
-                norm = math.sqrt(sum(v * v for v in qv))
-                if not all(math.isfinite(v) for v in qv) or abs(norm - 1.0) > 0.1:
-                    return self._reject("attitude setpoint: quaternion not finite or not unit")
-                theta = frames.theta_from_pitch(frames.pitch_from_quaternion(qv))
-            except ValueError:
-                return self._reject("attitude setpoint: quaternion has no direction")
-        rate = 0.0
-        if use_rate:
-            if not math.isfinite(pitch_rate) or abs(pitch_rate) > self.rate_limit():
-                return self._reject(f"attitude setpoint: pitch rate {pitch_rate:g} rad/s out of range")
-            rate = frames.thetad_from_body_rate(pitch_rate)
+            qv = [float(v) for v in q]
+            norm = math.sqrt(sum(v * v for v in qv))
+            if not all(math.isfinite(v) for v in qv) or abs(norm - 1.0) > 0.1:
+                return self._reject("attitude setpoint: quaternion not finite or not unit")
+        rates = [None, None, None]
+        limits = self.rate_limits()
+        for k in used:
+            r = float(body_rates[k])
+            if not math.isfinite(r) or abs(r) > limits[k]:
+                return self._reject(f"attitude setpoint: {AXIS_NAMES[k]} rate {r:g} rad/s out of range")
+            rates[k] = r
         if use_thrust:
             if not math.isfinite(thrust) or not (0.0 <= thrust <= 1.0):
                 return self._reject(f"attitude setpoint: thrust {thrust:g} out of [0, 1]")
         self._note_valid_setpoint()
-        last_u1 = self.cmd[2] if self.cmd_kind is not None else self.hover_thrust
+        last_u1 = self.cmd[1] if self.cmd_kind is not None else self.hover_thrust
         climb = None
         if self.pers.name == "ardupilot" and not (self.settings.hold.guid_options & GUID_OPTIONS_THRUST):
             # ArduPilot's default: thrust 0.5 holds the climb rate at 0, 1 climbs at WPNAV_SPEED_UP, 0 sinks.
@@ -482,8 +514,8 @@ class Vehicle:
             u1 = last_u1
         else:
             u1 = self.norm.thrust(thrust) if use_thrust else last_u1
-        self.cmd_kind = ATTITUDE if use_att else RATE
-        self.cmd = (theta if use_att else rate, rate if use_att else 0.0, u1)
+        self.cmd_kind, cmd = self.body.attitude_command(use_att, qv, rates)
+        self.cmd = (cmd, u1)
         self.cmd_climb = climb
         self.pos_target = None
         return self._take()
@@ -529,22 +561,24 @@ class Vehicle:
                        f"Guided: no attitude target for {f.guided_timeout_s:g} s, level, climb rate 0")
         if kind == "guided" and self.guided_sub == "target" and t - self.sp_last_accepted > f.guided_timeout_s + 1e-9:
             # ArduCopter's guided velocity control stops after GUID_TIMEOUT without a target; a position stays.
-            n, d, vn, vd = self.pos_target
-            stopped = (n, d, vn if n is not None else None, vd if d is not None else None)
+            n, e, d, vn, ve, vd = self.pos_target
+            stopped = (n, e, d, vn if n is not None else None, ve if e is not None else None,
+                       vd if d is not None else None)
             if stopped != self.pos_target:
                 self.pos_target = stopped
                 self.event(mavlink.MAV_SEVERITY_WARNING,
                            f"Guided: no velocity target for {f.guided_timeout_s:g} s, stop")
-        s = self.plant.state
-        if kind == "takeoff" and not self.landed and s[2] >= self.takeoff_z - 0.05:
+        b = self.body
+        if kind == "takeoff" and not self.landed and b.altitude >= self.takeoff_z - 0.05:
             self.set_mode(self.pers.by_name("AUTO.LOITER"), internal=True)
             self.target_z = self.takeoff_z
             self.event(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
-        if kind == "guided" and self.guided_sub == "takeoff" and not self.landed and s[2] >= self.takeoff_z - 0.05:
+        if kind == "guided" and self.guided_sub == "takeoff" and not self.landed and b.altitude >= self.takeoff_z - 0.05:
             self.guided_sub = "position"
-            self.target_x, self.target_z = float(s[0]), self.takeoff_z
+            self.target_x, self.target_e, self.target_z = b.north, b.east, self.takeoff_z
             self.event(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
-        if kind == "rtl" and self.rtl_phase == "return" and abs(s[0] - self.home_x) < 0.1 and abs(s[1]) < 0.2:
+        if kind == "rtl" and self.rtl_phase == "return" and b.horizontal_gap(self.home_x, self.home_e) < 0.1 and \
+                b.horizontal_speed() < 0.2:
             self.rtl_phase = "land"
         if self.armed and self.landed:
             if self.landed_at is not None:
@@ -555,68 +589,65 @@ class Vehicle:
                     t - self.armed_at >= f.disarm_preflight_s - 1e-9:
                 self.disarm(True, "no takeoff")
 
-    def _request(self) -> tuple[int, float, float, float]:
-        """What the autopilot asks of the inner loop this tick: (mode, a, b, u1)."""
+    def _request(self) -> tuple:
+        """What the autopilot asks of the inner loop this tick: (mode, the body's command, u1) (`sitl.body`)."""
         if not self.armed or self.crashed:
-            return DIRECT, 0.0, 0.0, 0.0
+            return self._idle
         kind = self.mode.kind
-        s = self.plant.state
+        b = self.body
         dt = self.dt
         integrate = not self.landed
         if (kind == "offboard" or (kind == "guided" and self.guided_sub == "target")) and \
                 self.pos_target is not None:
-            return self._fly_position_target(s, dt, integrate)
+            return self._fly_position_target(dt, integrate)
         if kind == "offboard" or (kind == "guided" and self.guided_sub == "attitude"):
             if self.cmd_kind is None:
-                return DIRECT, 0.0, 0.0, 0.0
-            a, b, u1 = self.cmd
+                return self._idle
+            cmd, u1 = self.cmd
             if self.cmd_climb is not None:
-                _, u1 = self.pos.command(s, dt, None, None, self.cmd_climb, integrate)
-                theta = a if self.cmd_kind == ATTITUDE else s[4]
-                u1 /= max(0.3, math.cos(theta))
-            return self.cmd_kind, a, b, u1
+                u1 = b.position(self.pos, dt, NO_GOAL, None, self.cmd_climb, integrate, NO_GOAL, self.target_yaw)[2]
+                u1 /= max(0.3, b.cos_tilt(self.cmd_kind, cmd))
+            return self.cmd_kind, cmd, u1
         if self.landed and kind not in ("takeoff",) and not (kind == "guided" and self.guided_sub == "takeoff"):
-            return DIRECT, 0.0, 0.0, 0.0  # idle on the ground
-        if kind == "guided" and self.guided_sub == "level":
-            theta, u1 = self.pos.command(s, dt, None, None, 0.0, integrate)
-            return ATTITUDE, 0.0, 0.0, u1
+            return self._idle  # idle on the ground
+        here = (self.target_x, self.target_e)
+        if kind == "guided" and self.guided_sub == "level":  # no horizontal goal: level, at the held heading
+            return b.position(self.pos, dt, NO_GOAL, None, 0.0, integrate, NO_GOAL, self.target_yaw)
         if kind == "takeoff" or (kind == "guided" and self.guided_sub == "takeoff"):
-            if s[2] < self.takeoff_z - 0.3:
-                theta, u1 = self.pos.command(s, dt, self.target_x, None, self.settings.hold.takeoff_speed, integrate)
-            else:
-                theta, u1 = self.pos.command(s, dt, self.target_x, self.takeoff_z, 0.0, integrate)
-            return ATTITUDE, theta, 0.0, u1
+            if b.altitude < self.takeoff_z - 0.3:
+                return b.position(self.pos, dt, here, None, self.settings.hold.takeoff_speed, integrate, NO_GOAL,
+                                  self.target_yaw)
+            return b.position(self.pos, dt, here, self.takeoff_z, 0.0, integrate, NO_GOAL, self.target_yaw)
+        home = (self.home_x, self.home_e)
         if kind == "land" or (kind == "rtl" and self.rtl_phase == "land"):
-            x = self.home_x if kind == "rtl" else self.target_x
-            theta, u1 = self.pos.command(s, dt, x, None, -self.settings.hold.land_speed, integrate)
-            return ATTITUDE, theta, 0.0, u1
+            return b.position(self.pos, dt, home if kind == "rtl" else here, None, -self.settings.hold.land_speed,
+                              integrate, NO_GOAL, self.target_yaw)
         if kind == "rtl":
-            theta, u1 = self.pos.command(s, dt, self.home_x, self.target_z, 0.0, integrate)
-            return ATTITUDE, theta, 0.0, u1
+            return b.position(self.pos, dt, home, self.target_z, 0.0, integrate, NO_GOAL, self.target_yaw)
         if kind == "manual":
-            return DIRECT, 0.0, 0.0, 0.0  # no RC: throttle at its minimum
-        theta, u1 = self.pos.command(s, dt, self.target_x, self.target_z, 0.0, integrate)
-        return ATTITUDE, theta, 0.0, u1
+            return self._idle  # no RC: throttle at its minimum
+        return b.position(self.pos, dt, here, self.target_z, 0.0, integrate, NO_GOAL, self.target_yaw)
 
-    def _fly_position_target(self, s, dt: float, integrate: bool) -> tuple[int, float, float, float]:
-        """A SET_POSITION_TARGET_LOCAL_NED goal through the position controller (NED to the paper frame: x = n,
-        z = -d)."""
-        n, d, vn, vd = self.pos_target
-        theta, u1 = self.pos.command(s, dt, n, None if d is None else -d, 0.0 if vd is None else -vd, integrate,
-                                     vx_sp=0.0 if vn is None else vn)
-        return ATTITUDE, theta, 0.0, u1
+    @property
+    def _idle(self) -> tuple:
+        return DIRECT, self.body.zero_command, 0.0
 
-    def _disturbance(self) -> tuple[float, float, float]:
+    def _fly_position_target(self, dt: float, integrate: bool) -> tuple:
+        """A SET_POSITION_TARGET_LOCAL_NED goal through the position controller (NED to the paper frame: z = -d)."""
+        n, e, d, vn, ve, vd = self.pos_target
+        return self.body.position(self.pos, dt, (n, e), None if d is None else -d, 0.0 if vd is None else -vd,
+                                  integrate, (0.0 if vn is None else vn, 0.0 if ve is None else ve), self.target_yaw)
+
+    def _disturbance(self) -> tuple:
         if not self.world.disturbances:
-            return 0.0, 0.0, 0.0
+            return self.body.no_disturbance
         k = self.world_ticks
         tab = self._dist_table
         if tab is None or not (self._dist_k0 <= k < self._dist_k0 + tab.shape[0]):
             self._dist_k0 = k
             t = (k + np.arange(DIST_CHUNK)) * self.dt
-            self._dist_table = tab = self.world.disturbance_table(t)
-        row = tab[k - self._dist_k0]
-        return float(row[0]), float(row[1]), float(row[2])
+            self._dist_table = tab = self.body.disturbance_table(t)
+        return tuple(float(v) for v in tab[k - self._dist_k0])
 
     def tick(self) -> bool:
         """Advance one lockstep period; True if the world (physics) moved."""
@@ -625,24 +656,21 @@ class Vehicle:
         if not self.world_running or self.crashed:
             self.boot_ticks += 1
             return False
-        mode, a, b, u1 = self._request()
-        fx, fz, tq = self.dist = self._disturbance()
-        s = self.plant.state
+        mode, cmd, u1 = self._request()
+        b = self.body
+        b.dist = self._disturbance()
         if self.landed:
-            thrust = motors(max(0.0, min(u1, self.norm.u1_max)), 0.0, self.gains)[0] if self.armed else 0.0
-            if self.armed and thrust + fz > self.params.total_mass * self.params.g:
+            thrust = b.ground_thrust(u1, self.norm.u1_max) if self.armed else 0.0
+            if self.armed and thrust + b.lift_force() > self.params.total_mass * self.params.g:
                 self.landed = False
                 self.landed_at = None
                 self.took_off = True
                 self.takeoff_at = self.t_boot
                 self.event(mavlink.MAV_SEVERITY_INFO, "Lift-off")
             else:
-                self.applied = (thrust, 0.0)
-                self._loops[:] = 0.0  # at rest: the loops and motors start afresh at lift-off
+                b.idle(thrust)  # at rest: the loops and motors start afresh at lift-off
         if not self.landed:
-            advance(s, mode, a, b, u1, fx, fz, tq, self._p, self.plant.dt, self.n_sub, self.norm.u1_max,
-                    self.norm.tau_max, self.gains, self._loops, self._work, self._out)
-            self.applied = (float(self._out[0]), float(self._out[1]))
+            b.advance(mode, cmd, u1, self.n_sub, self.norm.u1_max, self.norm.tau_max)
             self._check_flight()
         self.world_ticks += 1
         self.boot_ticks += 1
@@ -674,27 +702,26 @@ class Vehicle:
         return self._arducopter_arm_check() if self.pers.name == "ardupilot" else self._px4_arm_check()
 
     def _check_flight(self) -> None:
-        s = self.plant.state
-        if not all(math.isfinite(v) for v in s):
+        b = self.body
+        if not b.finite():
             self._crash("state diverged")
             return
-        p = self.params
-        zp = s[2] - p.l * math.cos(s[6])
-        if zp <= 0.0 or s[2] <= 0.0:
-            sink = -s[3] if s[2] <= 0.0 else -(s[3] + p.l * math.sin(s[6]) * s[7])
+        sink = b.contact()
+        if sink is not None:
             if sink > self.settings.limits.touchdown_speed_max:
                 self._crash(f"hard touchdown at {sink:.2f} m/s")
                 return
-            self.plant.state[:] = self._ground_state(float(s[0]))
+            b.rest_on_ground()
             self.landed = True
             self.landed_at = self.t_boot + self.dt
             self.slack = False
             self.event(mavlink.MAV_SEVERITY_INFO, f"Landed (touchdown at {max(sink, 0.0):.2f} m/s)")
             return
-        if abs(s[4]) > self.settings.limits.tilt_max:
-            self._crash(f"tilt {abs(s[4]):.2f} rad beyond limit {self.settings.limits.tilt_max:g}")
+        tilt = b.tilt()
+        if tilt > self.settings.limits.tilt_max:
+            self._crash(f"tilt {tilt:.2f} rad beyond limit {self.settings.limits.tilt_max:g}")
             return
-        tension = float(cable_tension(s, self.applied[0], self.dist[0], self.dist[1], self._p))
+        tension = b.slack_tension()
         if tension < self.settings.limits.tension_min:
             if not self.slack:
                 self.slack = True

@@ -868,6 +868,8 @@ class SitlSettings(Table):
     home: Home = num(default_factory=Home, doc="the geodetic origin (GLOBAL_POSITION_INT, GPS_RAW_INT, HOME_POSITION)")
     battery: Battery = num(default_factory=Battery, doc="the battery (BATTERY_STATUS, SYS_STATUS)")
     limits: CrashLimits = num(default_factory=CrashLimits, doc="crash limits")
+    truth_every: int = num(0, "plant steps", "3D world: a truth.csv row every this many plant steps (it must divide "
+                           "a lockstep period's); 0 = one row per lockstep period", ge=0)
 
     @model_validator(mode="after")
     def _personality_defaults(self):
@@ -911,6 +913,9 @@ class ScenarioConfig(Table):
                 and self.vehicle.J[1] != plant_I:
             raise FieldError("plant.I_theta", f"replaces the pitch inertia vehicle.J[1] = {self.vehicle.J[1]:g} "
                                               "of the world's J: set plant.J too")
+        if self.sitl.truth_every and self.world.model != "3d":
+            raise FieldError("sitl.truth_every", "only in a 3D world (world.model = \"3d\"); the planar truth.csv "
+                                                 "has a row per lockstep period")
         for i, d in enumerate(self.disturbance):
             if d.channel == "f_e" and self.world.model != "3d":
                 raise FieldError(f"disturbance[{i}].channel", "f_e (the East force) needs world.model = \"3d\" "
