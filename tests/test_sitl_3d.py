@@ -291,3 +291,50 @@ def test_roll_and_yaw_parameters_have_their_real_names_and_defaults_and_are_writ
     assert table.set(prm, default * 1.5) == ""
     expected = default * 1.5 / (a.settings.px4.mc_yaw_weight if name == "MC_YAW_P" else 1.0)
     assert a.vehicle.body.gains[axis, column] == pytest.approx(expected)
+
+
+def test_set_attitude_target_messages_carry_all_three_body_rates():
+    """Through the autopilot's dispatch: a SET_ATTITUDE_TARGET with a yaw rate only turns the vehicle."""
+    a = Autopilot(config(), RATE, [], lockstep=True)
+    v = a.vehicle
+    engage(v)
+    msg = m.MAVLink_set_attitude_target_message(0, 1, 1, RATES_ONLY, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.4,
+                                                hover_command(v))
+    for _ in range(int(RATE)):
+        assert a.handle(None, msg)
+        a.step()
+    assert v.counters["setpoints_accepted"] == RATE and v.state3d[12] == pytest.approx(0.4, abs=0.02)
+    assert v.yaw > 0.3
+
+
+def test_actuator_torques_act_on_their_axes():
+    """SET_ACTUATOR_CONTROL_TARGET in 3D: a small positive roll torque rolls right (wx > 0), yaw turns right."""
+    for axis in (0, 2):
+        v = vehicle()
+        throttle = v.hover_throttle
+        controls = [0.0, 0.0, 0.0, throttle]
+        v.offer_actuator(controls)
+        assert v.set_mode(v.pers.by_name("OFFBOARD"))[0]
+        controls[axis] = 0.001
+        for _ in range(int(0.2 * RATE)):
+            assert v.offer_actuator(controls)[0] == "applied"
+            v.tick()
+        w = v.state3d[10:13]
+        assert w[axis] > 0.0 and abs(w[1]) < 1e-9 and abs(w[2 - axis]) < 1e-9
+        assert v.offer_actuator([0.0, 0.0, 1.5, throttle]) == ("rejected", "actuator setpoint out of range "
+                                                                           "(roll 0, pitch 0, yaw 1.5, throttle "
+                                                                           f"{throttle:g})")
+
+
+def test_offboard_loss_holds_then_lands_in_3d_where_it_was():
+    v = vehicle(**{"sitl.failsafe.hold_before_land_s": 1.0})
+    engage(v)
+    q = frames.quaternion_from_axis_angle((1.0, 0.0, 0.0), 0.05)
+    fly_attitude(v, q, 1.5, thrust=hover_command(v, 0.05))  # drifting east, then the stream stops
+    for _ in range(int(30 * RATE)):
+        v.tick()
+        if not v.armed:
+            break
+    texts = [t for _, t in v.events]
+    assert "Failsafe: landing" in texts and v.landed and not v.crashed and not v.armed
+    assert v.state3d[1] > 0.3  # it stopped and landed east of its start, not back at home
