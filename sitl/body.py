@@ -212,7 +212,7 @@ class Body3D:
         self.p3 = world.plant3d
         self._p = self.p3.as_array()
         self.dt_plant = 1.0 / world.plant_rate_hz
-        self.state3d_ = plant3d.hanging_at_rest()
+        self._s3 = plant3d.hanging_at_rest()
         self._work = np.zeros((5, plant3d.N_STATE))
         self._u = np.zeros(plant3d.N_INPUT)
         self._u_ext = np.zeros(plant3d.N_INPUT)
@@ -235,17 +235,17 @@ class Body3D:
 
     def warm_up(self, u1_max: float, tau_max: float) -> None:
         self._cmd[C3_Q] = 1.0
-        advance3d(self.state3d_.copy(), DIRECT, self._cmd, self._u_ext, self._p, self.dt_plant, 0, u1_max,
+        advance3d(self._s3.copy(), DIRECT, self._cmd, self._u_ext, self._p, self.dt_plant, 0, u1_max,
                   tau_max * self.tau_scale, self.gains, np.zeros((3, AM_SIZE)), self._work, self._u, self._out)
         motors3d(0.0, 0.0, 0.0, 0.0, self.gains)
-        plant3d.cable_tension(self.state3d_, self._u, self._p)
+        plant3d.cable_tension(self._s3, self._u, self._p)
 
     # --- the state -------------------------------------------------------------------------------------------------
 
     @property
     def state(self) -> np.ndarray:
         """The North-Down channel [p_n, v_n, -p_d, -v_d, theta_n, theta_n', alpha_pn, alpha_pn'] (SPEC3D)."""
-        s = self.state3d_
+        s = self._s3
         # Thrust direction t = -R e_z and its rate -R (w x e_z); theta_n = atan2(t_n, -t_d).
         R = frames.dcm_from_quaternion(s[6:10])
         t = -R[:, 2]
@@ -260,41 +260,41 @@ class Body3D:
 
     @property
     def state3d(self) -> np.ndarray:
-        return self.state3d_
+        return self._s3
 
     @property
     def yaw(self) -> float:
-        w, x, y, z = self.state3d_[6:10]
+        w, x, y, z = self._s3[6:10]
         return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
     @property
     def north(self) -> float:
-        return float(self.state3d_[0])
+        return float(self._s3[0])
 
     @property
     def east(self) -> float:
-        return float(self.state3d_[1])
+        return float(self._s3[1])
 
     @property
     def altitude(self) -> float:
-        return float(-self.state3d_[2])
+        return float(-self._s3[2])
 
     def horizontal_gap(self, north: float, east: float) -> float:
-        return math.hypot(self.state3d_[0] - north, self.state3d_[1] - east)
+        return math.hypot(self._s3[0] - north, self._s3[1] - east)
 
     def horizontal_speed(self) -> float:
-        return math.hypot(self.state3d_[3], self.state3d_[4])
+        return math.hypot(self._s3[3], self._s3[4])
 
     def tilt(self) -> float:
         """The full tilt: the angle between the thrust axis and the vertical [rad]."""
-        s = self.state3d_
+        s = self._s3
         return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (s[7] * s[7] + s[8] * s[8]))))
 
     def finite(self) -> bool:
-        return bool(np.isfinite(self.state3d_).all())
+        return bool(np.isfinite(self._s3).all())
 
     def contact(self) -> float | None:
-        s = self.state3d_
+        s = self._s3
         l = self.params.l
         if -s[2] - l * s[15] <= 0.0 or -s[2] <= 0.0:
             return s[5] if -s[2] <= 0.0 else s[5] + l * s[18]
@@ -304,7 +304,7 @@ class Body3D:
 
     def rest_on_ground(self, north: float | None = None, east: float | None = None) -> None:
         """On the ground, level at its heading, at rest, where it is (or at `north`, `east`)."""
-        s = self.state3d_
+        s = self._s3
         yaw = self.yaw
         n = s[0] if north is None else north
         e = s[1] if east is None else east
@@ -313,7 +313,7 @@ class Body3D:
 
     def start_airborne(self, hover_thrust: float, u1_max: float, tau_max: float) -> None:
         """On `World.initial_state3d`, the thrust that holds its altitude applied."""
-        self.state3d_[:] = self.world.initial_state3d()
+        self._s3[:] = self.world.initial_state3d()
         u1 = hover_thrust / max(0.3, math.cos(self.tilt()))
         self.applied = (max(0.0, min(u1, u1_max)), 0.0, 0.0, 0.0)
 
@@ -334,12 +334,12 @@ class Body3D:
         return cmd
 
     def cos_tilt(self, mode: int, cmd) -> float:
-        q = cmd[C3_Q:C3_Q + 4] if mode == ATTITUDE else self.state3d_[6:10]
+        q = cmd[C3_Q:C3_Q + 4] if mode == ATTITUDE else self._s3[6:10]
         w, x, y, z = q
         return (w * w - x * x - y * y + z * z) / (w * w + x * x + y * y + z * z)
 
     def position(self, pos, dt: float, h_sp, z_sp, vz_sp: float, integrate: bool, vh_sp, yaw: float):
-        q, u1 = pos.command3d(self.state3d_, dt, h_sp, z_sp, vz_sp, integrate, vh_sp, yaw)
+        q, u1 = pos.command3d(self._s3, dt, h_sp, z_sp, vz_sp, integrate, vh_sp, yaw)
         cmd = np.zeros(C3_SIZE - 1)
         cmd[C3_Q:C3_Q + 4] = q
         return ATTITUDE, cmd, u1
@@ -377,8 +377,8 @@ class Body3D:
         chunk = self.trace_every or n
         t_min = math.inf
         for _ in range(n // chunk):
-            s0 = self.state3d_.copy() if self.trace_every else None
-            t_min = min(t_min, advance3d(self.state3d_, mode, c, u_ext, self._p, self.dt_plant, chunk, u1_max, lim,
+            s0 = self._s3.copy() if self.trace_every else None
+            t_min = min(t_min, advance3d(self._s3, mode, c, u_ext, self._p, self.dt_plant, chunk, u1_max, lim,
                                          self.gains, self._loops, self._work, self._u, self._out))
             if s0 is not None:
                 self.trace.append(self._row(s0, self._out))
@@ -405,7 +405,7 @@ class Body3D:
         return u
 
     def tension(self) -> float:
-        return float(plant3d.cable_tension(self.state3d_, self._applied_inputs(), self._p))
+        return float(plant3d.cable_tension(self._s3, self._applied_inputs(), self._p))
 
     def slack_tension(self) -> float:
         """The tension the slack-cable check reads after a tick: the least over its plant steps."""
@@ -414,14 +414,14 @@ class Body3D:
     def sensed(self) -> tuple[float, float, float]:
         """The North-Down channel's (xdd, zdd) and the tension, under the last inputs (the planar sensors')."""
         u = self._applied_inputs()
-        plant3d.derivatives(self.state3d_, u, self._p, self._ds)
-        return float(self._ds[3]), float(-self._ds[5]), float(plant3d.cable_tension(self.state3d_, u, self._p))
+        plant3d.derivatives(self._s3, u, self._p, self._ds)
+        return float(self._ds[3]), float(-self._ds[5]), float(plant3d.cable_tension(self._s3, u, self._p))
 
     def specific_force_frd(self, flying: bool) -> tuple[float, float, float]:
         if flying:
-            plant3d.specific_force(self.state3d_, self._applied_inputs(), self._p, self._f)
+            plant3d.specific_force(self._s3, self._applied_inputs(), self._p, self._f)
             return float(self._f[0]), float(self._f[1]), float(self._f[2])
-        R = frames.dcm_from_quaternion(self.state3d_[6:10])
+        R = frames.dcm_from_quaternion(self._s3[6:10])
         f = R.T @ np.array([0.0, 0.0, -self.params.g])
         return float(f[0]), float(f[1]), float(f[2])
 

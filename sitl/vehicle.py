@@ -29,6 +29,8 @@ is read by the arming check only.
 Setpoints: actuator, attitude (through the personality's inner loops) and
 position targets (SET_POSITION_TARGET_LOCAL_NED, through the position
 controller), each a valid setpoint for PX4's offboard entry and loss rules.
+The battery (``[sitl.battery]``) drains with the thrust; it is reported,
+never limits the thrust.
 
 The world is planar or 3D (``[world] model``): the physics, the inner loops
 and what the flight logic reads of the state are the body's
@@ -37,8 +39,6 @@ both.  In the 3D world the ground state is level at the vehicle's heading,
 the tilt limit applies to the full tilt, the slack check to the least
 tension over each tick, and the heading is held (`target_yaw`) by every
 mode the position controller flies.
-The battery (``[sitl.battery]``) drains with the thrust; it is reported,
-never limits the thrust.
 
 Events (STATUSTEXT severity and text) are queued in `events` for the MAVLink
 side to send.
@@ -50,11 +50,12 @@ import math
 
 import numpy as np
 
-from slungload.io.schema import ConfigError, SitlSettings, check_rate
+from slungload.errors import ConfigError
+from slungload.io.schema import SitlSettings, check_rate
 from sitl.body import make_body
 from sitl.control import PositionController
 from sitl.personality import PERSONALITIES, Mode
-from slungload.autopilot_loops import ATTITUDE, DIRECT, hover_demand
+from slungload.autopilot_loops import DIRECT, hover_demand
 from slungload.contract import Normalization
 from slungload.io.dialect import GUID_OPTIONS_THRUST, mavlink
 from slungload.scenario import World
@@ -573,7 +574,8 @@ class Vehicle:
             self.set_mode(self.pers.by_name("AUTO.LOITER"), internal=True)
             self.target_z = self.takeoff_z
             self.event(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
-        if kind == "guided" and self.guided_sub == "takeoff" and not self.landed and b.altitude >= self.takeoff_z - 0.05:
+        if kind == "guided" and self.guided_sub == "takeoff" and not self.landed and \
+                b.altitude >= self.takeoff_z - 0.05:
             self.guided_sub = "position"
             self.target_x, self.target_e, self.target_z = b.north, b.east, self.takeoff_z
             self.event(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
