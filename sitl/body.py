@@ -28,6 +28,8 @@ from slungload.plant import Plant, accel_and_tension, cable_tension
 from slungload import plant3d
 from slungload.references import REF_F, REF_Z
 
+CMD3 = C3_U1  # the 3D body's command: the C3 layout up to the thrust (quaternion, three rates or torques)
+
 class PlanarBody:
     """The paper's planar vehicle: state [x, xd, z, zd, theta, thetad, alpha, alphad] (slungload.plant)."""
 
@@ -238,7 +240,10 @@ class Body3D:
         advance3d(self._s3.copy(), DIRECT, self._cmd, self._u_ext, self._p, self.dt_plant, 0, u1_max,
                   tau_max * self.tau_scale, self.gains, np.zeros((3, AM_SIZE)), self._work, self._u, self._out)
         motors3d(0.0, 0.0, 0.0, 0.0, self.gains)
-        plant3d.cable_tension(self._s3, self._u, self._p)
+        plant3d.cable_tension(self._s3, self._u, self._p)  # and what the sensors and the truth log call
+        plant3d.derivatives(self._s3, self._u, self._p, self._ds)
+        plant3d.specific_force(self._s3, self._u, self._p, self._f)
+        plant3d.payload_force(self._s3, self._u, self._p, self._f)
 
     # --- the state -------------------------------------------------------------------------------------------------
 
@@ -320,14 +325,14 @@ class Body3D:
     # --- commands --------------------------------------------------------------------------------------------------
 
     def attitude_command(self, use_att: bool, q, rates):
-        cmd = np.zeros(C3_SIZE - 1)
+        cmd = np.zeros(CMD3)
         cmd[C3_Q:C3_Q + 4] = q if use_att else (1.0, 0.0, 0.0, 0.0)
         cmd[C3_AXES:C3_AXES + 3] = [0.0 if r is None else r for r in rates]
         return (ATTITUDE if use_att else RATE), cmd
 
     def actuator_command(self, controls, norm):
         """SET_ACTUATOR_CONTROL_TARGET group 0: roll, pitch, yaw in [-1, 1] of each axis' torque limit, FRD."""
-        cmd = np.zeros(C3_SIZE - 1)
+        cmd = np.zeros(CMD3)
         cmd[C3_Q] = 1.0
         for k in range(3):
             cmd[C3_AXES + k] = min(1.0, max(-1.0, float(controls[k]))) * norm.tau_max * self.tau_scale[k]
@@ -340,7 +345,7 @@ class Body3D:
 
     def position(self, pos, dt: float, h_sp, z_sp, vz_sp: float, integrate: bool, vh_sp, yaw: float):
         q, u1 = pos.command3d(self._s3, dt, h_sp, z_sp, vz_sp, integrate, vh_sp, yaw)
-        cmd = np.zeros(C3_SIZE - 1)
+        cmd = np.zeros(CMD3)
         cmd[C3_Q:C3_Q + 4] = q
         return ATTITUDE, cmd, u1
 
@@ -370,7 +375,7 @@ class Body3D:
 
     def advance(self, mode: int, cmd, u1: float, n: int, u1_max: float, tau_max: float) -> None:
         c = self._cmd
-        c[:C3_U1] = cmd
+        c[:CMD3] = cmd
         c[C3_U1] = u1
         u_ext = self._inputs()
         lim = tau_max * self.tau_scale

@@ -1,7 +1,10 @@
 """A real autopilot's inner loops, its motors and the link in front of it, as pure math for both simulators.
 
 One kernel (`inner_step`, `advance`) is the autopilot of the offline simulator and of the SITL; the gains
-array says which autopilot it is.  Paper frame, pitch only; every loop runs at the plant rate.
+array says which autopilot it is.  Paper frame, pitch only; every loop runs at the plant rate.  The SITL's 3D
+world flies `advance3d` (`inner_step3d`): the same loops on each FRD axis (roll, pitch, yaw) of
+`slungload.plant3d`, after a quaternion attitude error, with four motors in an X (docs/model.md, "The 3D inner
+loops"); restricted to the plane it is `advance`.
 
 The attitude loop, both autopilots (PX4 mc_att_control; ArduCopter AC_AttitudeControl, its sqrt controller)::
 

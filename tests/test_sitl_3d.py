@@ -338,3 +338,11 @@ def test_offboard_loss_holds_then_lands_in_3d_where_it_was():
     texts = [t for _, t in v.events]
     assert "Failsafe: landing" in texts and v.landed and not v.crashed and not v.armed
     assert v.state3d[1] > 0.3  # it stopped and landed east of its start, not back at home
+
+
+def test_a_3d_vehicle_reads_as_its_north_down_channel_to_the_planar_sensors():
+    """`Vehicle.state` in the 3D world: the North-Down channel; in the plane, the planar state itself."""
+    cfg = load_sitl("paper", {"world.model": "3d", "sitl.start": "airborne"})
+    v = Vehicle(cfg.world, cfg.settings, RATE)
+    assert v.state == pytest.approx(cfg.world.initial_state(), abs=1e-12)
+    assert v.state == pytest.approx(frames.planar_from_state3d(v.state3d), abs=1e-12)
