@@ -346,3 +346,32 @@ def test_a_3d_vehicle_reads_as_its_north_down_channel_to_the_planar_sensors():
     v = Vehicle(cfg.world, cfg.settings, RATE)
     assert v.state == pytest.approx(cfg.world.initial_state(), abs=1e-12)
     assert v.state == pytest.approx(frames.planar_from_state3d(v.state3d), abs=1e-12)
+
+
+def test_the_tilt_limit_is_on_the_full_tilt():
+    """limits.tilt_max 0.52 rad: a roll of 0.4 rad flies; a roll and a pitch of 0.4 rad each, a tilt of 0.56 rad,
+    crash."""
+    roll = frames.quaternion_from_axis_angle((1.0, 0.0, 0.0), 0.4)
+    both = frames.quaternion_multiply(frames.quaternion_from_axis_angle((0.0, 1.0, 0.0), 0.4), roll)
+    for q, crashes in ((roll, False), (both, True)):
+        v = vehicle(**{"sitl.limits.tilt_max": 0.52})
+        engage(v)
+        for _ in range(int(1.0 * RATE)):
+            v.offer_attitude(0, q, (0.0, 0.0, 0.0), hover_command(v, 0.56))
+            v.tick()
+            if v.crashed:
+                break
+        assert v.crashed == crashes, v.crash_reason
+        if crashes:
+            assert v.crash_reason.startswith("tilt") and "beyond limit 0.52" in v.crash_reason
+        else:
+            assert v.body.tilt() == pytest.approx(0.4, abs=0.02)
+
+
+def test_a_cable_gone_slack_is_reported():
+    """A 10 N push down on the vehicle: it falls faster than the payload and the cable would go slack."""
+    v = vehicle(disturbance=[{"kind": "constant", "channel": "fz", "value": -10.0, "start": 0.2, "stop": 0.3}])
+    engage(v)
+    fly_attitude(v, (1.0, 0.0, 0.0, 0.0), 0.5)
+    assert v.counters["slack_cable"] == 1
+    assert any(t.startswith("Limit: cable slack") for _, t in v.events)
