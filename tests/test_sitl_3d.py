@@ -58,22 +58,23 @@ def fly_attitude(v, q, seconds, rates=(0.0, 0.0, 0.0), mask=0, thrust=None):
 
 # --- the kernel ----------------------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("motor_tc, curve, comp", [(0.03, 0.6, 0.3), (0.0, 0.0, 0.0)])
 @pytest.mark.parametrize("personality", ["px4", "ardupilot"])
-def test_the_3d_kernel_restricted_to_the_plane_is_the_planar_kernel(personality):
-    """Random planar states and requests in every mode (with motor lag and a thrust curve, PX4's yaw weight): the
-    3D kernel's state, mapped back to the plane, and its inputs equal the planar kernel's to 1e-9."""
+def test_the_3d_kernel_restricted_to_the_plane_is_the_planar_kernel(personality, motor_tc, curve, comp):
+    """Random planar states and requests in every mode (with and without motor lag and a thrust curve; PX4's yaw
+    weight): the 3D kernel's state, mapped back to the plane, and its inputs equal the planar kernel's to 1e-9."""
     P = PhysicalParams(M=0.5, m_c=0.2, l=0.3, g=9.8, I_theta=0.1)
     P3 = PhysicalParams3D.from_planar(P, J=(0.08, 0.1, 0.15))
     u1_max, tau_max = 15.0, 2.0
     tau3 = tau_max * np.asarray(P3.J) / P3.J[1]
     if personality == "px4":
-        def make(J): return ap.px4_gains(J, motor_tc=0.03)
+        def make(J): return ap.px4_gains(J, motor_tc=motor_tc)
         yaw_weight = 0.4
     else:
-        def make(J): return ap.arducopter_gains(J, motor_tc=0.03, rate_max=math.radians(200))
+        def make(J): return ap.arducopter_gains(J, motor_tc=motor_tc, rate_max=math.radians(200))
         yaw_weight = 1.0
-    gp = ap.with_thrust_curve(make(0.1), u1_max, tau_max, 0.6, 0.3)
-    g3 = ap.gains3d(*(ap.with_thrust_curve(make(J), u1_max, t, 0.6, 0.3) for J, t in zip(P3.J, tau3)),
+    gp = ap.with_thrust_curve(make(0.1), u1_max, tau_max, curve, comp)
+    g3 = ap.gains3d(*(ap.with_thrust_curve(make(J), u1_max, t, curve, comp) for J, t in zip(P3.J, tau3)),
                     yaw_weight=yaw_weight)
     rng = np.random.default_rng(11)
     worst, modes = 0.0, set()
