@@ -6,6 +6,8 @@ import os
 import threading
 import time
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -128,8 +130,9 @@ def test_a_streamed_flight_log_is_byte_identical_to_one_written_at_the_end(tmp_p
 def test_the_truth_log_keeps_17_digits(tmp_path):
     rows = odd_rows(50, len(TRUTH_COLUMNS))
     truth = TruthLog(tmp_path / "truth.csv")
+    truth.attach(SimpleNamespace(body=SimpleNamespace(is_3d=False)))  # a planar vehicle's columns
     for r in rows:
-        truth.add(r[0], r[1:9], r[9:11], r[11:14], r[14])
+        truth.add(tuple(r))
     truth.close()
     with open(tmp_path / "expected.csv", "w") as fh:
         fh.write(",".join(TRUTH_COLUMNS) + "\n")

@@ -318,7 +318,7 @@ def world(resolved: Resolved):
                  reference3d=Reference3D(F_n=signal(cfg.reference.F), F_e=signal(cfg.reference.F_e),
                                          z=signal(cfg.reference.z), yaw=signal(cfg.reference.yaw)),
                  initial_mode=cfg.initial.mode, initial_state_given=given, disturbances=disturbances,
-                 duration=cfg.simulation.duration)
+                 duration=cfg.simulation.duration, model_kind=cfg.world.model, J=p.inertia(v))
 
 
 # ---------------------------------------------------------------------------------------------------- showing
