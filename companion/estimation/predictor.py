@@ -122,6 +122,7 @@ class Predictor3D:
                  w_a: tuple[float, float], w_r: float, dt_max: float = 1e-3, capacity: int = 128):
         roll, pitch = w_a
         common = dict(dt_max=dt_max, capacity=capacity, w_r=w_r)
+        self.delay_s = float(delay_s)
         self.north = Predictor(model_p, "attitude", delay_s, u1_max, tau_max, w_a=pitch, **common)
         self.east = Predictor(model_p, "attitude", delay_s, u1_max, tau_max, w_a=roll, **common)
 

@@ -307,11 +307,12 @@ class FlightLoop3D(FlightLoop):
         est = self.session.assembler.swing_estimate
         yaw = frames.euler_from_quaternion(*state[6:10])[2]
         roll_sp, pitch_sp, yaw_sp = frames.euler_from_quaternion(*out[OUT3_Q_SP:OUT3_Q_SP + 4])
-        c_n, c_e = float(state[13]), float(state[14])
+        # The cable angles as the payload source gave them (the swing estimate, or the cable sensor), at their time.
+        pay = self.session.assembler.samples["payload"].values
         self.log.append((t, *north.tolist(), float(out[OUT3_U1]), NAN, NAN, NAN, NAN, F_n_d + e_n, F_n_d, z_d,
                          e_n, e_z, NAN, NAN, latency, period, *(ages[1:] if ages else (NAN, NAN, NAN)), horizon,
                          float(out[OUT3_THETA_N_SP]), float(out[OUT3_THETAD_N_FF]), F_n_d, F_e_d,
-                         math.asin(max(-1.0, min(1.0, c_n))), math.asin(max(-1.0, min(1.0, c_e))),
+                         *pay[:2],
                          est.sigma_alpha_n if est is not None else NAN,
                          east[0], east[1], east[4], east[5], east[6], east[7], F_e_d + e_e, e_e,
                          float(out[OUT3_THETA_E_SP]), yaw, ref[REF3_YAW], roll_sp, pitch_sp, yaw_sp,

@@ -110,6 +110,24 @@ def run(args) -> int:
             signal.signal(sig, handler)
 
 
+def warm_up3d(scn) -> None:
+    """Compile (or load) the companion's 3D kernels: the controller, the predictor and the swing estimator."""
+    import numpy as np
+
+    from companion.estimation.predictor import Predictor3D
+    from companion.estimation.swing3d import Swing3DEstimator
+
+    s3, ref = scn.initial_state3d(), scn.reference3d.sample(0.0)
+    out = scn.build_controller3d().compute(0.0, s3, ref)
+    pred = Predictor3D(scn.model.as_array(), 0.01, scn.limits.u1_max, scn.limits.tau_max, w_a=(6.5, 6.5), w_r=20.0)
+    pred.record(0.0, out)
+    pred.predict(s3, 0.0, 0.01)
+    est = Swing3DEstimator.from_config(scn.model.as_array(), scn.settings["estimator"])
+    est.update(0.0, s3[6:10], (0.0, 0.0, -scn.model.g), scn.model.hover_thrust)
+    est.update(0.004, s3[6:10], (0.0, 0.0, -scn.model.g), scn.model.hover_thrust)
+    est.fuse_velocity(0.002, np.zeros(3))
+
+
 def _run(args, out: Path) -> int:
     from dataclasses import replace
 
@@ -137,7 +155,11 @@ def _run(args, out: Path) -> int:
     t0 = time.perf_counter()
     # Compile (or load) the shared numeric kernels here first: two processes writing numba's cache for the
     # same functions at once can corrupt it.
-    simulate.run(scn, duration=0.01)
+    world3d = scn.config.world.model == "3d"
+    if world3d:
+        warm_up3d(scn)
+    else:
+        simulate.run(scn, duration=0.01)
     placement = None if args.realtime else lockstep_placement()
     tele = scn.settings["telemetry"]
     progress = FlightProgress("demo", args.progress)
@@ -169,13 +191,20 @@ def _run(args, out: Path) -> int:
     for warning in flight_warnings(flown.metrics):
         print(f"companion demo: warning during the flight: {warning}", file=sys.stderr)
     report.render(out)
-    offline = simulate.run(scn, duration=args.duration or scn.duration).summary
     s = flown.metrics
     print(f"\nflown through MAVLink ({'real time' if args.realtime else 'lockstep'}, {scn.controller.rate_hz:g} Hz, "
           f"{s['setpoint']} setpoints, {s['autopilot']} SITL):")
     print_key_metrics(s)
-    print("offline simulator, same scenario:")
-    print_key_metrics({k: v for k, v in offline.items() if k not in ("wall_time_s", "real_time_factor")})
+    if world3d:
+        # No offline simulator flies the 3D world: the flight judged on the SITL's truth instead.
+        from companion.studies.truth3d import print_truth_metrics3d, truth_metrics3d
+
+        print("on the SITL's truth (sitl/truth.csv):")
+        print_truth_metrics3d(truth_metrics3d(out, s, scn))
+    else:
+        offline = simulate.run(scn, duration=args.duration or scn.duration).summary
+        print("offline simulator, same scenario:")
+        print_key_metrics({k: v for k, v in offline.items() if k not in ("wall_time_s", "real_time_factor")})
     loop = s["loop"] or {}
     if loop.get("latency_p50_s") is not None:
         print(f"loop: {loop['steps']} steps, receive-to-send latency p50 {1e3 * loop['latency_p50_s']:.3f} ms, "
@@ -198,6 +227,6 @@ def add_parser(sub) -> None:
     d.add_argument("--no-telemetry", action="store_true", help="no zenoh router, no telemetry")
     keyfile.add_arguments(d, "the SITL and the companion")
     progress.add_argument(d)
-    d.add_argument("--config", help=argparse.SUPPRESS)  # another scenario, for development
+    d.add_argument("--config", help="the scenario to fly (default demo; demo3d: the 3D world)")
     add_set_argument(d)
     d.set_defaults(func=run)
