@@ -61,6 +61,9 @@ class Scenario(World):
             raise ConfigError("world.model", f"the 3D controller flies the 3D world, not {self.config.world.model!r}")
         if c.type != "cascade":
             raise ConfigError("controller.type", f"the 3D world is flown by the cascade, not {c.type!r}")
+        if c.cascade3d.body_force and self.settings["estimator"].swing != "imu":
+            raise ConfigError("controller.cascade.body_force", "\"estimate\" feeds the swing estimator's force on "
+                                                               "the body forward: set estimator.swing = \"imu\"")
         return Cascade3DController(c.cascade3d, self.model, c.rate_hz, self.limits.u1_max)
 
 
@@ -88,7 +91,9 @@ def _design(ctype: str, table) -> dict:
         cascade = CascadeSettings(flat=tuple(_surface(table, "gains", "poles", 5, key)),
                                   altitude=tuple(_surface(table, "altitude_gains", "altitude_poles", 3, key)),
                                   tilt_max=table.tilt_max, observer=table.observer)
-        return {"cascade": cascade, "cascade3d": Cascade3DSettings(cascade, yaw_hold=table.yaw == "hold")}
+        return {"cascade": cascade, "cascade3d": Cascade3DSettings(cascade, yaw_hold=table.yaw == "hold",
+                                                                      body_force=table.body_force == "estimate",
+                                                                      body_force_bandwidth=table.body_force_bandwidth)}
     return {"lqr": LqrSettings(q=tuple(table.q), r=tuple(table.r))}
 
 

@@ -61,11 +61,16 @@ assert MEM_OBS + 2 < MEM_SIZE
 
 
 @njit(refcount=False)
-def flat_axis(cp, p, mem, int_slot, sat_slot, obs_slot, wo, s, ref, first, u1, dt, flag):
+def flat_axis(cp, p, mem, int_slot, sat_slot, obs_slot, wo, s, ref, first, u1, dt, flag, f_body=0.0,
+              f_body_rate=0.0):
     """(theta_sp, q_ff, e_F) of the flat law on the channel `s` (planar layout) with its reference at `first`.
 
     The integral `mem[int_slot]` holds while the tilt limit held the previous step (`mem[sat_slot]`); with
-    `wo` > 0 the swing disturbance observer runs in `mem[obs_slot .. obs_slot + 2]`.
+    `wo` > 0 the swing disturbance observer runs in `mem[obs_slot .. obs_slot + 2]`.  `f_body` [N] is a known
+    force on the body along the channel's axis (an estimate): it moves alpha'' by f_body / (M l), so F^(4) by
+    g f_body / (M l), and the tilt asked is that much less (the tilt then cancels it, theta_sp - f_body / U);
+    `f_body_rate` [N/s], its rate, goes into the rate feedforward the same way, so the attitude loop follows the
+    cancelling tilt without waiting for its attitude error.
     """
     flag_from_state(s, p, flag)
     e0 = flag[0] - ref[first]
@@ -77,6 +82,9 @@ def flat_axis(cp, p, mem, int_slot, sat_slot, obs_slot, wo, s, ref, first, u1, d
     g = p[P_G]
     K_U = g * max(u1, 1e-3) / (M * l)
     F4 = K_U * (s[4] - s[6])
+    fk = g * f_body / (M * l)
+    if fk != 0.0:
+        F4 += fk
     d4 = 0.0
     if wo > 0.0:
         # alpha'' = U (theta - alpha) / (M l) + d: d is what the linear chain does not see (forces on the body,
@@ -90,6 +98,9 @@ def flat_axis(cp, p, mem, int_slot, sat_slot, obs_slot, wo, s, ref, first, u1, d
     v5 = ref[first + 5] - (c[0] * e4 + c[1] * e3 + c[2] * e2 + c[3] * e1 + c[4] * e0)
     if wo > 0.0:
         v4 -= d4
+    if fk != 0.0:
+        v4 -= fk
+        v5 -= g * f_body_rate / (M * l)
     return s[6] + v4 / K_U, s[7] + v5 / K_U, e0
 
 

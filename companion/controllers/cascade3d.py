@@ -66,14 +66,15 @@ OUT3_SIZE = 19
 # Layout of the parameter array.
 C3_F = CC_F  # c0 .. c4 of the flat chains (both axes) at 0 .. 4, where `flat_axis` reads them
 C3_Z = 5  # k0 .. k2 of the altitude PID at 5 .. 7
-C3_U1_MAX, C3_TILT_MAX, C3_MAX_DT, C3_YAW_HOLD, C3_OBS = 8, 9, 10, 11, 12
-CP3_SIZE = 13
+C3_U1_MAX, C3_TILT_MAX, C3_MAX_DT, C3_YAW_HOLD, C3_OBS, C3_FB_BW = 8, 9, 10, 11, 12, 13
+CP3_SIZE = 14
 
 # Memory: the shared slots (`companion.controllers.base`), then the integrals, the tilt-limit flags, the held yaw,
 # and each axis' swing observer (three slots each).
 MEM_INT_FN, MEM_INT_FE, MEM_INT_Z, MEM_SAT_N, MEM_SAT_E, MEM_YAW_INIT, MEM_YAW = 3, 4, 5, 6, 7, 8, 9
 MEM_OBS_N, MEM_OBS_E = 10, 13
-MEM3_SIZE = 16
+MEM_FB_INIT, MEM_FB = 16, 17  # the known force on the body, low-passed (North, East at 17, 18)
+MEM3_SIZE = 19
 # Scratch: the North and East channels, then a flag.
 W_NORTH, W_EAST, W_FLAG = 0, 8, 16
 WORK3_SIZE = 22
@@ -97,7 +98,7 @@ def f_z3(c_d, rate2, p):
 
 
 @njit(refcount=False)
-def cascade3d_kernel(cp, p, mem, t, s3, ref, work, out):
+def cascade3d_kernel(cp, p, mem, t, s3, ref, f_body, work, out):
     dt = step_dt(mem, t, cp[C3_MAX_DT])
     u1_free, _ = free_inputs(mem)
     north = work[W_NORTH:W_NORTH + 8]
@@ -121,11 +122,26 @@ def cascade3d_kernel(cp, p, mem, t, s3, ref, work, out):
         u1 = cp[C3_U1_MAX]
         sat_u1 = 1.0
     mem[MEM_SAT] = sat_u1 * SAT_U1  # the torque is the autopilot's: only u1 is clipped
+    # The known force on the body, low-passed to what the attitude loop can follow: a tilt that cancelled each of its
+    # steps at once would ask for more torque than the vehicle has.
+    bw = cp[C3_FB_BW]
+    if mem[MEM_FB_INIT] == 0.0:
+        mem[MEM_FB] = f_body[0]
+        mem[MEM_FB + 1] = f_body[1]
+        mem[MEM_FB_INIT] = 1.0
+    else:
+        k = 1.0 - math.exp(-bw * dt)
+        mem[MEM_FB] += k * (f_body[0] - mem[MEM_FB])
+        mem[MEM_FB + 1] += k * (f_body[1] - mem[MEM_FB + 1])
+    rate_n = bw * (f_body[0] - mem[MEM_FB])  # the low-pass's rate [N/s]
+    rate_e = bw * (f_body[1] - mem[MEM_FB + 1])
     # Each horizontal axis, the planar flat law.
     flag = work[W_FLAG:W_FLAG + 6]
     wo = cp[C3_OBS]
-    th_n, thd_n, e_n = flat_axis(cp, p, mem, MEM_INT_FN, MEM_SAT_N, MEM_OBS_N, wo, north, ref, REF3_FN, u1, dt, flag)
-    th_e, thd_e, e_e = flat_axis(cp, p, mem, MEM_INT_FE, MEM_SAT_E, MEM_OBS_E, wo, east, ref, REF3_FE, u1, dt, flag)
+    th_n, thd_n, e_n = flat_axis(cp, p, mem, MEM_INT_FN, MEM_SAT_N, MEM_OBS_N, wo, north, ref, REF3_FN, u1, dt, flag,
+                                 mem[MEM_FB], rate_n)
+    th_e, thd_e, e_e = flat_axis(cp, p, mem, MEM_INT_FE, MEM_SAT_E, MEM_OBS_E, wo, east, ref, REF3_FE, u1, dt, flag,
+                                 mem[MEM_FB + 1], rate_e)
     # The tilt limit on the whole tilt; a non-finite axis asks for level on that axis.
     sat_n = 0.0
     sat_e = 0.0
@@ -189,6 +205,8 @@ def cascade3d_kernel(cp, p, mem, t, s3, ref, work, out):
 class Cascade3DSettings:
     cascade: CascadeSettings  # the planar cascade's gains, for both horizontal axes; tilt_max on the full tilt
     yaw_hold: bool = False  # hold the yaw of the first update instead of the yaw reference
+    body_force: bool = False  # the flight feeds the swing estimator's force on the body forward (`compute`'s f_body)
+    body_force_bandwidth: float = 5.0  # its low-pass [rad/s]
 
 
 class Cascade3DController:
@@ -206,6 +224,7 @@ class Cascade3DController:
         cp[C3_MAX_DT] = 10.0 / rate_hz  # integrate across a few missed periods, not across a pause
         cp[C3_YAW_HOLD] = float(settings.yaw_hold)
         cp[C3_OBS] = c.observer
+        cp[C3_FB_BW] = settings.body_force_bandwidth
         self.kernel = cascade3d_kernel
         self.cp = cp
         self.settings = settings
@@ -216,10 +235,18 @@ class Cascade3DController:
         self.mem = np.zeros(MEM3_SIZE)
         self._work = np.zeros(WORK3_SIZE)
         self._out = np.zeros(OUT3_SIZE)
+        self._force = np.zeros(2)
+        self._no_force = np.zeros(2)
 
     def reset(self) -> None:
         self.mem[:] = 0.0
 
-    def compute(self, t: float, s3: np.ndarray, ref3: np.ndarray) -> np.ndarray:
-        self.kernel(self.cp, self.p, self.mem, float(t), s3, ref3, self._work, self._out)
+    def compute(self, t: float, s3: np.ndarray, ref3: np.ndarray, f_body=None) -> np.ndarray:
+        """`f_body`: a known (estimated) force on the body, North and East [N], the tilt cancels; None: none."""
+        if f_body is None:
+            fb = self._no_force
+        else:
+            fb = self._force
+            fb[0], fb[1] = f_body
+        self.kernel(self.cp, self.p, self.mem, float(t), s3, ref3, fb, self._work, self._out)
         return self._out

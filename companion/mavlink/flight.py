@@ -286,7 +286,9 @@ class FlightLoop3D(FlightLoop):
             state = pred.predict(state, t_f, t_act)
             frames.channels_into(state, north, east)
         ref = self.reference.sample(t_ctrl)
-        out = self.controller.compute(t_ctrl, state, ref)
+        est = self.session.assembler.swing_estimate
+        force = (est.force_n, est.force_e) if est is not None and self.controller.settings.body_force else None
+        out = self.controller.compute(t_ctrl, state, ref, force)
         try:
             target = self.adapter.target3d(out, state)
         except SetpointError as exc:

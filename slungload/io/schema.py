@@ -496,6 +496,12 @@ class Cascade(Table):
                                             "hold the yaw the vehicle has when the controller starts")
     observer: float = num(0.0, "rad/s", "bandwidth of the swing disturbance observer on each horizontal axis "
                           "(forces on the body at F^(4)); 0 = off", ge=0, le=1000.0)
+    body_force: Literal["none", "estimate"] = num("none", doc="3D world: estimate: the swing estimator's force on "
+                                                  "the body (estimator.swing = \"imu\") fed forward, the tilt "
+                                                  "cancelling it | none")
+    body_force_bandwidth: float = num(5.0, "rad/s", "3D world: the low-pass of the body force fed forward (about the "
+                                      "autopilot's attitude bandwidth: faster asks for more torque than there is)",
+                                      gt=0, le=1000.0)
 
     _poles = field_validator("poles", "altitude_poles")(_check_poles)
 
