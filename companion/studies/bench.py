@@ -104,12 +104,22 @@ def bench_link(args) -> int:
 TARGETS["link"] = bench_link
 
 
+def bench_demo3d(args) -> int:
+    """Issue 11's 3D targets on the SITL's truth (companion/studies/bench_demo3d.py)."""
+    from companion.studies.bench_demo3d import bench_demo3d as run
+
+    return run(args)
+
+
+TARGETS["demo3d"] = bench_demo3d
+
+
 def add_parser(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks and target checks (see docs/performance.md)")
     b.add_argument("target", nargs="?", default="core", choices=sorted(TARGETS))
     b.add_argument("--repeat", type=int, default=5, help="timed repetitions")
-    b.add_argument("--config", help="link: the scenario (default px4)")
-    b.add_argument("--duration", type=float, default=100.0, help="link: flight length [s] (default 100)")
+    b.add_argument("--config", help="link, demo3d: the scenario (default px4, demo3d)")
+    b.add_argument("--duration", type=float, default=100.0, help="link, demo3d: flight length [s] (default 100)")
     b.add_argument("--controllers", nargs="*", default=["paper", "lqr"],
                    help="link: also fly these through the same link (default paper lqr)")
     b.add_argument("--out", help="link: also write the table to this file (docs/results/link-CONFIG.md, which "

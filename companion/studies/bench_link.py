@@ -88,8 +88,10 @@ def truth_metrics(run: Path, summary: dict, scn) -> dict:
             "u1_lo": float(u1.min() / hover), "u1_hi": float(u1.max() / hover)}
 
 
-def fly_case(config: str, case: Case, controller: str | None, duration: float, out: Path) -> dict:
-    """One lockstep flight of `case`; its truth metrics, or the outcome that ended it."""
+def fly_case(config: str, case: Case, controller: str | None, duration: float, out: Path,
+             metrics=truth_metrics) -> dict:
+    """One lockstep flight of `case`; its truth metrics (`metrics(run, summary, scenario)`), or the outcome that
+    ended it."""
     config = case.config or config
     over = dict(case.overrides)
     scn = load_scenario(config, controller, overrides=over)
@@ -108,7 +110,7 @@ def fly_case(config: str, case: Case, controller: str | None, duration: float, o
         said_lines = said.getvalue().splitlines()
         why = [ln for ln in said_lines if "error:" in ln or "Crash" in ln] or said_lines[-1:]
         return {"outcome": result.outcome.name, "why": why[0].replace("companion: ", "")}
-    return {"outcome": "COMPLETED", **truth_metrics(out, result.metrics, scn)}
+    return {"outcome": "COMPLETED", **metrics(out, result.metrics, scn)}
 
 
 def verdict(case: Case, m: dict) -> tuple[bool, str]:

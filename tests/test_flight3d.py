@@ -1,0 +1,44 @@
+"""The 3D world through MAVLink, in lockstep (issue 11): the companion flies configs/demo3d.toml against the SITL's
+3D world, without a cable sensor, and is judged on the SITL's truth (companion/studies/truth3d.py)."""
+
+import csv
+
+import pytest
+
+from companion.config import load as load_scenario
+from companion.flightlog import FLIGHT3D_COLUMNS
+from companion.studies.truth3d import truth_metrics3d
+from tests.test_real_link import CONFIGS, fly
+
+DEMO3D = CONFIGS / "demo3d.toml"
+
+
+@pytest.fixture(scope="module")
+def flown3d(tmp_path_factory):
+    run = tmp_path_factory.mktemp("demo3d")
+    r, summary = fly(DEMO3D, run, duration=8.0)  # before the wind (from 20 s)
+    return run, r, summary
+
+
+def test_the_3d_demo_tracks_both_axes_and_holds_the_yaw_on_the_truth(flown3d):
+    run, r, summary = flown3d
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert summary["outcome"]["name"] == "COMPLETED"
+    m = truth_metrics3d(run, summary, load_scenario(str(DEMO3D)))
+    # The reference moves 1 m North and 0.5 m East: a controller flying one axis only would be off by ~0.3 m.
+    assert m["e_Fn_rms_m"] < 5e-3 and m["e_Fe_rms_m"] < 5e-3, m
+    assert m["e_H_rms_m"] < 6e-3, m
+    assert m["alpha_est_rms_rad"] < 5e-3, m  # the swing from the IMU, no cable sensor
+    assert m["yaw_error_max_rad"] < 0.02, m
+
+
+def test_the_3d_flight_log_has_both_channels(flown3d):
+    run, _, summary = flown3d
+    with open(run / "log.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == FLIGHT3D_COLUMNS
+    east = [float(row["p_e"]) for row in rows]
+    assert max(east) - min(east) > 0.5  # F_e = 0.5 sin(2 pi t / 14) over 8 s: the vehicle moved East
+    sigma = [float(row["alpha_sigma"]) for row in rows]
+    assert all(0.0 < s < 0.05 for s in sigma[100:])  # the swing estimator's 1-sigma, finite once it runs
+    assert summary["e_H_rms_m"] is not None and summary["yaw_error_max_abs_rad"] < 0.02
