@@ -3,7 +3,9 @@
 ``render(run_dir)`` reads ``run_dir/log.csv`` (the columns of
 `companion.metrics.LOG_COLUMNS`; flown runs add more, which are ignored) and
 ``summary.json`` when present, and writes ``figures/fig02_*.png`` ...
-``fig11_*.png`` and ``animation.gif``; a 3D flight's log (it has ``p_e``) gets the 3D figures of
+``fig11_*.png`` (and ``.svg``, ``.pdf`` with ``--format``; PNG at ``--dpi``) and ``animation.gif``: no titles,
+the paper's figure number in a caption under the axes, math labels, errors in mm, the disturbance onset
+marked; a 3D flight's log (it has ``p_e``) gets the 3D figures of
 `companion.ground.report3d` instead.  A flown run's disturbances (Fig. 11)
 come from the SITL's truth log beside it when there is one.  Given a telemetry recording instead
 of a directory, it renders the run directories converted from it.
@@ -26,12 +28,14 @@ from slungload.errors import CompanionError, MissingExtraError
 from slungload.flatness import flat_gains
 from slungload.io.tlog import tlog_end
 from slungload.params import PhysicalParams
-from companion.ground.plotting import plot_series, with_ink
+from companion.ground.plotting import (
+    DEFAULT_DPI, DEFAULT_FORMATS, REFERENCE_POINTS, add_figure_arguments, caption, cross, disturbance_onset, finish,
+    gif_background, ink_legend, legend, mark_onset, plot_series, save_figure, save_gif, scaled_ticks,
+)
 from companion.ground.report3d import is_3d, render3d
 from companion.metrics import LOG_COLUMNS
 
 GIF_FRAMES = 120
-GIF_FPS = 12
 
 
 def read_csv(path: Path) -> tuple[list[str], np.ndarray, bool]:
@@ -126,8 +130,9 @@ def truth_series(run_dir: Path, log: dict[str, np.ndarray], summary: dict, colum
 
 def disturbance_figure(plt, t: np.ndarray, dist: tuple | None, plant: dict, name: str):
     """Fig. 11: the disturbances (`disturbances`) over the log's time `t`, or "no disturbance data"."""
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6), dpi=100, sharex=True)
-    for ax, col, unit in zip(axes, DIST_COLUMNS, ("f_x [N]", "f_z [N]", "tau_d [N m]")):
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.3), sharex=True)
+    for ax, col, unit, scale in zip(axes, DIST_COLUMNS, (r"$f_x$ [N]", r"$f_z$ [N]", r"$\tau_d$ [mN m]"),
+                                    (1.0, 1.0, 1e3)):
         if dist is None:
             ax.text(0.5, 0.5, "no disturbance data", transform=ax.transAxes, ha="center", va="center")
             ax.set_yticks([])
@@ -135,25 +140,38 @@ def disturbance_figure(plt, t: np.ndarray, dist: tuple | None, plant: dict, name
                 ax.set_xlim(t[0], t[-1])
         else:
             plot_series(ax, dist[0], dist[1][col])
+            legend(ax, loc="upper left")
+            scaled_ticks(ax.yaxis, scale)
         ax.set_ylabel(unit)
         ax.grid(True, alpha=0.3)
     if plant and dist is not None:
         mt = plant["M"] + plant["m_c"]
         k6 = flat_gains(PhysicalParams(**plant).as_array())[1]
-        axes[1].secondary_yaxis("right", functions=(lambda f: f / mt, lambda d: d * mt)).set_ylabel("d_z [m/s^2]")
-        axes[2].secondary_yaxis("right", functions=(lambda q: q * k6, lambda d: d / k6)).set_ylabel("d_x [m/s^6]")
-    axes[0].set_title(f"Fig. 11: external disturbances on the body ({name})", fontsize=10)
-    axes[-1].set_xlabel("t [s]")
+        axes[1].secondary_yaxis("right", functions=(lambda f: f / mt, lambda d: d * mt)).set_ylabel(
+            r"$d_z$ [m/s$^2$]")
+        axes[2].secondary_yaxis("right", functions=(lambda q: q * k6, lambda d: d / k6)).set_ylabel(
+            r"$d_x$ [m/s$^6$]")
+    if dist is not None:
+        mark_onset(axes, disturbance_onset(dist[0], dist[1].values()))
+    caption(fig, f"Fig. 11: external disturbances on the body ({name})")
+    axes[-1].set_xlabel("$t$ [s]")
     return fig
 
 
-def _figure(plt, title, ylabel):
-    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
-    ax.set_title(title, fontsize=10)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel(ylabel)
-    ax.grid(True, alpha=0.3)
-    return fig, ax
+# The planar figures (Figs 2-10): file, caption, y label, [(column, legend label)], the label's unit in the log's.
+PANELS = (
+    ("fig02_flat_output.png", r"Fig. 2: flat output $\mathcal{F}$ and reference $\mathcal{F}_d$",
+     r"$\mathcal{F}$ [m]", [("F", r"$\mathcal{F}$"), ("F_d", r"$\mathcal{F}_d$")], 1.0),
+    ("fig03_x.png", "Fig. 3: horizontal position $x$", "$x$ [m]", [("x", None)], 1.0),
+    ("fig04_e_F.png", r"Fig. 4: flat-output tracking error $e_\mathcal{F}$", r"$e_\mathcal{F}$ [mm]",
+     [("e_F", None)], 1e3),
+    ("fig05_z.png", "Fig. 5: altitude $z$ and reference $z_d$", "$z$ [m]", [("z", "$z$"), ("z_d", "$z_d$")], 1.0),
+    ("fig06_e_z.png", "Fig. 6: altitude tracking error $e_z$", "$e_z$ [mm]", [("e_z", None)], 1e3),
+    ("fig07_theta.png", r"Fig. 7: pitch angle $\theta$", r"$\theta$ [rad]", [("theta", None)], 1.0),
+    ("fig08_alpha.png", r"Fig. 8: payload angle $\alpha$", r"$\alpha$ [rad]", [("alpha", None)], 1.0),
+    ("fig09_tau.png", r"Fig. 9: pitch torque $\tau$", r"$\tau$ [N m]", [("tau", None)], 1.0),
+    ("fig10_u1.png", "Fig. 10: total thrust $u_1$", "$u_1$ [N]", [("u1", None)], 1.0),
+)
 
 
 def pyplot():
@@ -168,19 +186,21 @@ def pyplot():
     return plt
 
 
-def render_recording(path: str | Path, animation: bool = True) -> list[Path]:
+def render_recording(path: str | Path, animation: bool = True, formats=DEFAULT_FORMATS,
+                     dpi: int = DEFAULT_DPI) -> list[Path]:
     """A telemetry recording (`companion monitor --record FILE`): convert it to run directories beside it
     (`companion.ground.recording`) and render each."""
     from companion.ground.recording import convert
 
-    return [p for run_dir in convert(path) for p in render(run_dir, animation)]
+    return [p for run_dir in convert(path) for p in render(run_dir, animation, formats=formats, dpi=dpi)]
 
 
-def render(run_dir: str | Path, animation: bool = True, notes: list | None = None) -> list[Path]:
-    """Write the figures (and the animation) of the run in `run_dir`; return the paths written.  Where an
-    unfinished run's logs end (`log_ends`) is added to `notes`."""
+def render(run_dir: str | Path, animation: bool = True, notes: list | None = None, formats=DEFAULT_FORMATS,
+           dpi: int = DEFAULT_DPI) -> list[Path]:
+    """Write the figures (each in `formats`, PNG at `dpi`) and the animation of the run in `run_dir`; return the
+    paths written.  Where an unfinished run's logs end (`log_ends`) is added to `notes`."""
     if Path(run_dir).is_file():
-        return render_recording(run_dir, animation)
+        return render_recording(run_dir, animation, formats, dpi)
     plt = pyplot()
 
     run_dir = Path(run_dir)
@@ -196,64 +216,67 @@ def render(run_dir: str | Path, animation: bool = True, notes: list | None = Non
         notes.extend(log_ends(run_dir, log, cut, finished))
     fig_dir = run_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
-    t = log["t"]
     name = summary.get("name") or summary.get("controller") or run_dir.name
     written = []
 
     def save(fig, fname):
-        fig.tight_layout()
-        p = fig_dir / fname
-        fig.savefig(p)
+        finish(fig)
+        written.extend(save_figure(fig, fig_dir / fname, formats, dpi))
         plt.close(fig)
-        written.append(p)
 
     if is_3d(log):
         return written + render3d(plt, run_dir, log, summary, name, save, animation,
                                   lambda columns: truth_series(run_dir, log, summary, columns))
-    panels = [
-        ("fig02_flat_output.png", "Fig. 2: flat output F and reference F_d", "F [m]", [("F", "F"), ("F_d", "F_d")]),
-        ("fig03_x.png", "Fig. 3: horizontal position x", "x [m]", [("x", "x")]),
-        ("fig04_e_F.png", "Fig. 4: flat-output tracking error e_F", "e_F [m]", [("e_F", "e_F")]),
-        ("fig05_z.png", "Fig. 5: altitude z and reference z_d", "z [m]", [("z", "z"), ("z_d", "z_d")]),
-        ("fig06_e_z.png", "Fig. 6: altitude tracking error e_z", "e_z [m]", [("e_z", "e_z")]),
-        ("fig07_theta.png", "Fig. 7: pitch angle theta", "theta [rad]", [("theta", "theta")]),
-        ("fig08_alpha.png", "Fig. 8: payload angle alpha", "alpha [rad]", [("alpha", "alpha")]),
-        ("fig09_tau.png", "Fig. 9: pitch torque tau", "tau [N m]", [("tau", "tau")]),
-        ("fig10_u1.png", "Fig. 10: total thrust u1", "u1 [N]", [("u1", "u1")]),
-    ]
-    for fname, title, ylabel, series in panels:
-        fig, ax = _figure(plt, f"{title} ({name})", ylabel)
-        for col, label in series:
-            plot_series(ax, t, log[col], label=label, ls="--" if col.endswith("_d") else "-")
-        if len(series) > 1:
-            ax.legend(fontsize=8)
-        save(fig, fname)
-
-    plant = summary.get("plant") or {}
-    fig = disturbance_figure(plt, t, disturbances(run_dir, log, summary), plant, name)
-    save(fig, "fig11_disturbances.png")
-
+    figures(plt, run_dir, log, summary, name, save)
     if animation:
+        plant = summary.get("plant") or {}
         written.append(render_animation(log, run_dir / "animation.gif", plant.get("l"), name))
     return written
 
 
-# The moving parts of Fig. 12, in RGB: they get palette entries of their own.
-GIF_INK = {"trace": (255, 160, 60), "body": (31, 119, 180), "cable": (70, 70, 70), "payload": (255, 127, 14),
-           "text": (0, 0, 0)}
+def figures(plt, run_dir: Path, log: dict, summary: dict, name: str, save) -> None:
+    """Draw the planar figures, Figs 2-11 (`PANELS` and `disturbance_figure`); `save(fig, filename)` writes and
+    closes each.  Each has its caption under the axes and the disturbance onset marked when it is inside the
+    run."""
+    t = log["t"]
+    dist = disturbances(run_dir, log, summary)
+    onset = None if dist is None else disturbance_onset(dist[0], dist[1].values())
+    for fname, text, ylabel, series, scale in PANELS:
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        for col, label in series:
+            plot_series(ax, t, log[col], label=label, ls="--" if col.endswith("_d") else "-")
+        scaled_ticks(ax.yaxis, scale)
+        ax.set_xlabel("$t$ [s]")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+        legend(ax)
+        mark_onset([ax], onset)
+        caption(fig, f"{text} ({name})")
+        save(fig, fname)
+    save(disturbance_figure(plt, t, dist, summary.get("plant") or {}, name), "fig11_disturbances.png")
+
+
+# The moving parts of Fig. 12, in RGB: they get palette entries of their own, and the legend says which.  The
+# payload's trail is light and wide, the reference path drawn over it thin and green: both stay visible.
+GIF_INK = {"trace": (255, 200, 150), "body": (31, 119, 180), "cable": (70, 70, 70), "payload": (255, 127, 14),
+           "reference": (44, 160, 44), "text": (0, 0, 0)}
+GIF_LEGEND = {"body": "vehicle", "cable": "cable", "payload": "payload", "reference": "reference (now)",
+              "trace": "payload's path", "reference_path": "reference path"}
+GIF_SIZE_IN, GIF_DPI = (8.0, 6.0), 100  # 800 x 600 pixels
 
 
 def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float | None, name: str) -> Path:
-    """Fig. 12: the quadrotor and its payload moving in the x-z plane, as a GIF.
+    """Fig. 12: the quadrotor (its arms, tilted by theta), the cable, the payload and the reference moving in
+    the x-z plane, as a GIF with a legend.
 
-    Matplotlib draws the axes and the reference once; Pillow draws the moving
-    parts on copies of that background (redrawing the whole figure per frame
-    costs ~0.1 s a frame).  The background is reduced to a palette once, with
-    the moving parts' colours appended, and frames are drawn in palette
-    indices: quantizing every frame instead took two thirds of the time.
+    Matplotlib draws the axes, the legend and the caption once; Pillow draws the moving parts on copies of that
+    background (redrawing the whole figure per frame costs ~0.1 s a frame): the payload's trail, the reference
+    path over it, the vehicle, the cable, the payload and the current reference over the payload.  The
+    background is reduced to a palette once, with the moving parts' colours appended, and frames are drawn in
+    palette indices: quantizing every frame instead took two thirds of the time.
     """
     import matplotlib.pyplot as plt
-    from PIL import Image, ImageDraw
+    from PIL import ImageDraw
 
     t, x, z, th, al = log["t"], log["x"], log["z"], log["theta"], log["alpha"]
     if cable_length is None:
@@ -263,23 +286,24 @@ def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float
     l = cable_length
     xp = x - l * np.sin(al)
     zp = z - l * np.cos(al)
+    xr, zr = log["F_d"], log["z_d"] - l
     arm = 0.2
     idx = np.unique(np.linspace(0, t.size - 1, min(GIF_FRAMES, t.size)).astype(int))
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=80)
+    fig, ax = plt.subplots(figsize=GIF_SIZE_IN, dpi=GIF_DPI)
     pad = 0.5
-    ax.set_xlim(min(x.min(), xp.min()) - pad, max(x.max(), xp.max()) + pad)
-    ax.set_ylim(min(z.min(), zp.min()) - pad, max(z.max(), zp.max()) + pad)
+    ax.set_xlim(min(x.min(), xp.min(), xr.min()) - pad, max(x.max(), xp.max(), xr.max()) + pad)
+    ax.set_ylim(min(z.min(), zp.min(), zr.min()) - pad, max(z.max(), zp.max(), zr.max()) + pad)
     ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("z [m]")
+    ax.set_xlabel("$x$ [m]")
+    ax.set_ylabel("$z$ [m]")
     ax.grid(True, alpha=0.3)
-    ax.set_title(f"Fig. 12: quadrotor (blue), cable and payload (orange): {name}", fontsize=9)
-    ax.plot(log["F_d"], log["z_d"] - l, color="0.7", lw=0.8, ls="--", label="reference (F_d, z_d - l)")
-    ax.legend(fontsize=7, loc="lower right")
-    fig.canvas.draw()
-    background = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
-    background, ink = with_ink(background, GIF_INK)
-    height = background.height
+    keys = ("body", "cable", "payload", "reference", "trace", "reference_path")
+    legend = ink_legend(fig, {k: GIF_LEGEND[k] for k in keys}, loc="lower center", ncol=6,
+                        bbox_to_anchor=(0.5, 0.06))
+    caption(fig, rf"Fig. 12: the quadrotor, its cable and payload, and the payload's reference $(\mathcal{{F}}_d, "
+                 rf"z_d - l)$ in the $x$-$z$ plane ({name})")
+    finish(fig, rect=(0, 0.1, 1, 1))
+    background, ink, height = gif_background(fig, GIF_INK, legend, keys, {"body": 4, "trace": 3})
     to_px = ax.transData.transform
     text_at = (float(ax.bbox.x0) + 6, float(height - ax.bbox.y1) + 6)
     plt.close(fig)
@@ -288,23 +312,27 @@ def render_animation(log: dict[str, np.ndarray], path: Path, cable_length: float
         pts = to_px(np.column_stack([xs, zs]))
         return [(float(u), float(height - v)) for u, v in pts]
 
+    reference = px(xr[:: max(1, t.size // REFERENCE_POINTS)], zr[:: max(1, t.size // REFERENCE_POINTS)])
     frames = []
     for k in idx:
         img = background.copy()
         d = ImageDraw.Draw(img)
-        trace = px(xp[: k + 1: max(1, k // 400 or 1)], zp[: k + 1: max(1, k // 400 or 1)])
+        step = max(1, k // 400)
+        trace = px(xp[: k + 1: step], zp[: k + 1: step])
         if len(trace) > 1:
-            d.line(trace, fill=ink["trace"], width=1)
+            d.line(trace, fill=ink["trace"], width=3)
+        d.line(reference, fill=ink["reference"], width=1)
         c, s_ = math.cos(th[k]), math.sin(th[k])
         # Arms perpendicular to the thrust direction (sin theta, cos theta).
         d.line(px([x[k] - arm * c, x[k] + arm * c], [z[k] + arm * s_, z[k] - arm * s_]), fill=ink["body"], width=4)
         d.line(px([x[k], xp[k]], [z[k], zp[k]]), fill=ink["cable"], width=1)
         (u, v), = px([xp[k]], [zp[k]])
         d.ellipse([u - 4, v - 4, u + 4, v + 4], fill=ink["payload"])
+        (u, v), = px([xr[k]], [zr[k]])
+        cross(d, u, v, ink["reference"])  # over the payload: a payload on its reference shows both
         d.text(text_at, f"t = {t[k]:6.1f} s", fill=ink["text"])
         frames.append(img)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / GIF_FPS), loop=0)
-    return path
+    return save_gif(frames, path)
 
 
 def cmd_report(args) -> int:
@@ -314,7 +342,7 @@ def cmd_report(args) -> int:
     where they end; that is a success (exit 0): the report is what the logs hold.
     """
     notes: list[str] = []
-    paths = render(args.dir, animation=not args.no_animation, notes=notes)
+    paths = render(args.dir, animation=not args.no_animation, notes=notes, formats=args.format, dpi=args.dpi)
     for note in notes:
         print(f"warning: {note}", file=sys.stderr)
     print(f"wrote {len(paths)} files under {args.dir}")
@@ -325,4 +353,5 @@ def add_parser(sub) -> None:
     r = sub.add_parser("report", help="render the figures and animation of a run directory")
     r.add_argument("dir", help="run directory holding log.csv, or a telemetry recording (companion monitor --record)")
     r.add_argument("--no-animation", action="store_true")
+    add_figure_arguments(r)
     r.set_defaults(func=cmd_report)

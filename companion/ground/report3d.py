@@ -29,18 +29,23 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.ground.plotting import plot_series, with_ink
+from companion.ground.plotting import (
+    REFERENCE_POINTS, caption, cross, disturbance_onset, finish, gif_background, ink_legend, legend, mark_onset,
+    plot_series, save_gif, scaled_ticks,
+)
 
 FIGURES_3D = ("fig3d_01_top.png", "fig3d_02_side_north.png", "fig3d_03_side_east.png", "fig3d_04_errors.png",
               "fig3d_05_altitude.png", "fig3d_06_yaw.png", "fig3d_07_tilts.png", "fig3d_08_commands.png",
               "fig3d_09_cable.png", "fig3d_10_disturbances.png")
 FORCES = (("fext_n", "fext_e", "fext_d"), ("fL_n", "fL_e", "fL_d"))  # the SITL truth's, on vehicle and payload
 # The moving parts of the 3D animation, in RGB: each gets a palette entry of its own, and the legend says which.
+# As in the planar one, the payload's trail is light and wide, the reference path drawn over it thin and green.
 INK3D = {"vehicle": (31, 119, 180), "cable": (70, 70, 70), "payload": (255, 127, 14), "reference": (44, 160, 44),
-         "trace": (255, 190, 120), "text": (0, 0, 0)}
+         "trace": (255, 200, 150), "text": (0, 0, 0)}
+LEGEND3D = {"vehicle": "vehicle", "cable": "cable", "payload": "payload", "reference": "reference (now)",
+            "trace": "payload's path", "reference_path": "reference path"}
 ARM = 0.2  # drawn arm length [m] (centre to rotor)
 GIF_FRAMES = 120  # as the planar animation's
-GIF_FPS = 12
 
 
 def is_3d(log: dict) -> bool:
@@ -82,31 +87,33 @@ def truth_angles(truth) -> tuple | None:
     return t, np.arcsin(np.clip(c["c_n"], -1, 1)), np.arcsin(np.clip(c["c_e"], -1, 1))
 
 
-def _panels(plt, n: int, title: str, height: float = 2.4):
-    fig, axes = plt.subplots(n, 1, figsize=(7, 0.6 + height * n), dpi=100, sharex=True, squeeze=False)
+def _panels(plt, n: int, text: str, height: float = 2.4):
+    """`n` time-series axes, one above the other, with the caption `text` under them."""
+    fig, axes = plt.subplots(n, 1, figsize=(7, 0.9 + height * n), sharex=True, squeeze=False)
     axes = axes[:, 0]
-    axes[0].set_title(title, fontsize=10)
-    axes[-1].set_xlabel("t [s]")
+    caption(fig, text)
+    axes[-1].set_xlabel("$t$ [s]")
     for ax in axes:
         ax.grid(True, alpha=0.3)
     return fig, axes
 
 
-def _lines(ax, t, log, series, ylabel):
-    """Plot the columns of `series` ((column, label)) that the log has with a finite value; '_d'/'_sp' dashed."""
+def _lines(ax, t, log, series, ylabel, scale: float = 1.0):
+    """Plot the columns of `series` ((column, label)) that the log has with a finite value; '_d'/'_sp' dashed;
+    the ticks `scale` times the log's unit (1e3: mm)."""
     for col, label in series:
         if col in log and np.isfinite(log[col]).any():
             plot_series(ax, t, log[col], label=label, ls="--" if col.endswith(("_d", "_sp")) else "-")
     ax.set_ylabel(ylabel)
-    if len(ax.get_lines()) > 1:
-        ax.legend(fontsize=8)
+    scaled_ticks(ax.yaxis, scale)
+    legend(ax, minimum=2)
 
 
-def _view(plt, title, xlabel, ylabel, traces):
-    fig, ax = plt.subplots(figsize=(6.5, 5.5), dpi=100)
+def _view(plt, text, xlabel, ylabel, traces):
+    fig, ax = plt.subplots(figsize=(6.5, 5.8))
     for (h, v), label, kw in traces:
         ax.plot(h, v, label=label, lw=1.0, **kw)
-    ax.set_title(title, fontsize=10)
+    caption(fig, text)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_aspect("equal", adjustable="datalim")
@@ -131,44 +138,56 @@ def figures3d(plt, log: dict, summary: dict, name: str, save, truth) -> None:
     vehicle = {"color": _rgb("vehicle")}
     payload = {"color": _rgb("payload")}
     ref = {"color": _rgb("reference"), "ls": "--"}
-    save(_view(plt, f"Top view: paths and reference ({name})", "East [m]", "North [m]", [
+    save(_view(plt, f"Top view (North-East) of the paths and the reference ({name})", "East [m]", "North [m]", [
         ((ve, vn), "vehicle", vehicle), ((pe, pn), "payload", payload),
         ((log["F_e_d"], log["F_n_d"]), "reference (F_e_d, F_n_d)", ref)]), FIGURES_3D[0])
     for fname, h_v, h_p, h_r, axis in ((FIGURES_3D[1], vn, pn, log["F_n_d"], "North"),
                                         (FIGURES_3D[2], ve, pe, log["F_e_d"], "East")):
-        save(_view(plt, f"Side view, {axis}-up ({name})", f"{axis} [m]", "altitude z [m]", [
-            ((h_v, vu), "vehicle", vehicle), ((h_p, pu), "payload", payload),
-            ((h_r, ref_up), "reference (F_d, z_d - l)", ref)]), fname)
+        save(_view(plt, f"Side view ({axis}-up) of the paths and the reference ({name})", f"{axis} [m]",
+                   "altitude $z$ [m]", [((h_v, vu), "vehicle", vehicle), ((h_p, pu), "payload", payload),
+                                        ((h_r, ref_up), "reference (F_d, z_d - l)", ref)]), fname)
+    forces = [truth(cols) for cols in FORCES]
+    got = [f for f in forces if f is not None]  # the vehicle's and the payload's: one truth log, one clock
+    onset = disturbance_onset(got[0][0], [v for f in got for v in f[1].values()]) if got else None
 
-    fig, axes = _panels(plt, 3, f"Flat-output (payload) tracking errors ({name})")
-    _lines(axes[0], t, log, [("e_F", "e_F (North)")], "e_F [m]")
-    _lines(axes[1], t, log, [("e_Fe", "e_Fe (East)")], "e_Fe [m]")
+    fig, axes = _panels(plt, 3, f"Flat-output (payload) tracking errors, North and East (cf. Fig. 4) ({name})")
+    _lines(axes[0], t, log, [("e_F", "e_F (North)")], r"$e_{\mathcal{F},n}$ [mm]", 1e3)
+    _lines(axes[1], t, log, [("e_Fe", "e_Fe (East)")], r"$e_{\mathcal{F},e}$ [mm]", 1e3)
     plot_series(axes[2], t, np.hypot(log["e_F"], log["e_Fe"]), label="|e| horizontal")
-    axes[2].set_ylabel("|e| [m]")
+    axes[2].set_ylabel(r"$|e_\mathcal{F}|$ [mm]")
+    scaled_ticks(axes[2].yaxis, 1e3)
+    legend(axes[2])
+    mark_onset(axes, onset)
     save(fig, FIGURES_3D[3])
 
-    fig, axes = _panels(plt, 2, f"Altitude z and reference z_d ({name})")
-    _lines(axes[0], t, log, [("z", "z"), ("z_d", "z_d")], "z [m]")
-    _lines(axes[1], t, log, [("e_z", "e_z")], "e_z [m]")
+    fig, axes = _panels(plt, 2, f"Altitude $z$, its reference $z_d$ and the error $e_z$ (cf. Figs 5, 6) ({name})")
+    _lines(axes[0], t, log, [("z", "z"), ("z_d", "z_d")], "$z$ [m]")
+    _lines(axes[1], t, log, [("e_z", "e_z")], "$e_z$ [mm]", 1e3)
+    mark_onset(axes, onset)
     save(fig, FIGURES_3D[4])
 
-    fig, axes = _panels(plt, 1, f"Heading yaw and its reference yaw_d ({name})", 3.0)
-    _lines(axes[0], t, log, [("yaw", "yaw"), ("yaw_d", "yaw_d")], "yaw [rad]")
+    fig, axes = _panels(plt, 1, rf"Heading $\psi$ and its reference $\psi_d$ ({name})", 3.0)
+    _lines(axes[0], t, log, [("yaw", "yaw"), ("yaw_d", "yaw_d")], r"$\psi$ [rad]")
+    mark_onset(axes, onset)
     save(fig, FIGURES_3D[5])
 
-    fig, axes = _panels(plt, 2, f"Thrust tilts and their setpoints ({name})")
-    _lines(axes[0], t, log, [("theta", "theta_n (toward North)"), ("theta_sp", "theta_n_sp")], "theta_n [rad]")
-    _lines(axes[1], t, log, [("theta_e", "theta_e (toward East)"), ("theta_e_sp", "theta_e_sp")], "theta_e [rad]")
+    fig, axes = _panels(plt, 2, rf"Thrust tilts $\theta_n$, $\theta_e$ and their setpoints (cf. Fig. 7) ({name})")
+    _lines(axes[0], t, log, [("theta", "theta_n (toward North)"), ("theta_sp", "theta_n_sp")], r"$\theta_n$ [rad]")
+    _lines(axes[1], t, log, [("theta_e", "theta_e (toward East)"), ("theta_e_sp", "theta_e_sp")],
+           r"$\theta_e$ [rad]")
+    mark_onset(axes, onset)
     save(fig, FIGURES_3D[6])
 
-    fig, axes = _panels(plt, 2, f"Thrust and body-rate commands ({name})")
-    _lines(axes[0], t, log, [("u1", "u1")], "u1 [N]")
+    fig, axes = _panels(plt, 2, f"Thrust $u_1$ (cf. Fig. 10) and body-rate commands ({name})")
+    _lines(axes[0], t, log, [("u1", "u1")], "$u_1$ [N]")
     _lines(axes[1], t, log, [("p_cmd", "p (roll rate)"), ("q_cmd", "q (pitch rate)"), ("r_cmd", "r (yaw rate)")],
-           "rate [rad/s]")
+           "$p$, $q$, $r$ [rad/s]")
+    mark_onset(axes, onset)
     save(fig, FIGURES_3D[7])
 
     angles = truth_angles(truth)
-    fig, axes = _panels(plt, 2, f"Cable angles acted on (asin c), 1-sigma band where known ({name})")
+    fig, axes = _panels(plt, 2, rf"Cable angles acted on ($\arcsin c$), 1-$\sigma$ band where known (cf. Fig. 8) "
+                                rf"({name})")
     for k, (ax, col, sig, axis) in enumerate(zip(axes, ("alpha_n_est", "alpha_e_est"), ("alpha_sigma",
                                                                                           "alpha_e_sigma"),
                                                  ("North", "East"))):
@@ -180,22 +199,22 @@ def figures3d(plt, log: dict, summary: dict, name: str, save, truth) -> None:
                             color=lines[0].get_color(), alpha=0.25, lw=0, label="1 sigma")
         if angles is not None:
             plot_series(ax, angles[0], angles[1 + k], label="truth", color="k", ls=":")
-        ax.set_ylabel(f"alpha_{axis[0].lower()} [rad]")
-        if len(ax.get_legend_handles_labels()[0]) > 1:
-            ax.legend(fontsize=8)
+        ax.set_ylabel(rf"$\alpha_{axis[0].lower()}$ [rad]")
+        legend(ax, minimum=2)
+    mark_onset(axes, onset)
     save(fig, FIGURES_3D[8])
 
-    fig, axes = _panels(plt, 2, f"External forces, NED, from the SITL's truth ({name})")
-    for ax, cols, what in zip(axes, FORCES, ("vehicle", "payload")):
-        got = truth(cols)
+    fig, axes = _panels(plt, 2, f"External forces (NED) from the SITL's truth (cf. Fig. 11) ({name})")
+    for ax, cols, got, what in zip(axes, FORCES, forces, ("vehicle", "payload")):
         if got is None:
             ax.text(0.5, 0.5, "no disturbance data", transform=ax.transAxes, ha="center", va="center")
             ax.set_yticks([])
         else:
             for col in cols:
                 plot_series(ax, got[0], got[1][col], label=col)
-            ax.legend(fontsize=8)
+            legend(ax)
         ax.set_ylabel(f"on the {what} [N]")
+    mark_onset(axes, onset)
     save(fig, FIGURES_3D[9])
 
 
@@ -208,23 +227,17 @@ def render3d(plt, run_dir: Path, log: dict, summary: dict, name: str, save, anim
     return [render_animation3d(plt, log, run_dir / "animation.gif", cable_length(log, summary), name)]
 
 
-def _cross(d, u: float, v: float, fill: int) -> None:
-    """The reference's mark: a thin cross, larger than the payload's dot."""
-    d.line([(u - 7, v), (u + 7, v)], fill=fill, width=1)
-    d.line([(u, v - 7), (u, v + 7)], fill=fill, width=1)
-
-
 def render_animation3d(plt, log: dict, path: Path, l: float, name: str) -> Path:
     """The vehicle, its cable, the payload and the reference seen from above (North-East) and from the side
     (North-up), side by side, as a GIF.
 
     As for the planar animation (companion.ground.report's `render_animation`), matplotlib draws the axes, the
-    reference path and the legend once and Pillow draws the moving parts on copies of that background, in
+    legend and the caption once and Pillow draws the moving parts on copies of that background (the payload's
+    trail, the reference path over it, vehicle, cable, payload, the current reference over the payload), in
     palette entries of their own (`INK3D`).  The vehicle is drawn as its two arms, turned by the yaw in the top
     view and tilted by theta_n in the side view.
     """
-    from matplotlib.lines import Line2D
-    from PIL import Image, ImageDraw
+    from PIL import ImageDraw
 
     t = log["t"]
     p = paths(log, l)
@@ -233,7 +246,7 @@ def render_animation3d(plt, log: dict, path: Path, l: float, name: str) -> Path:
     yaw = np.nan_to_num(log["yaw"])
     th = np.nan_to_num(log["theta"])
     idx = np.unique(np.linspace(0, t.size - 1, min(GIF_FRAMES, t.size)).astype(int))
-    fig, (top, side) = plt.subplots(1, 2, figsize=(9, 4.4), dpi=80)
+    fig, (top, side) = plt.subplots(1, 2, figsize=(10, 5.4), dpi=100)
     pad = 0.5
 
     def limits(ax, h, v):
@@ -250,41 +263,22 @@ def render_animation3d(plt, log: dict, path: Path, l: float, name: str) -> Path:
     top.set_ylabel("North [m]")
     top.set_title("top view", fontsize=9)
     side.set_xlabel("North [m]")
-    side.set_ylabel("altitude z [m]")
+    side.set_ylabel("altitude $z$ [m]")
     side.set_title("side view (North-up)", fontsize=9)
-    top.plot(re_, rn, color="0.75", lw=0.8, ls="--")
-    side.plot(rn, ru, color="0.75", lw=0.8, ls="--")
-    fig.suptitle(f"3D flight: {name}", fontsize=10)
-    # The legend's samples of the moving parts are drawn in their inks with the frames' (matplotlib's would be
-    # reduced to the background's palette): matplotlib places them, invisible.
-    glyphs = ("vehicle", "cable", "payload", "reference")
-    proxies = [Line2D([], [], alpha=0.0, lw=4, label="vehicle"), Line2D([], [], alpha=0.0, label="cable"),
-               Line2D([], [], alpha=0.0, label="payload"), Line2D([], [], alpha=0.0, label="reference (now)"),
-               Line2D([], [], color="0.75", ls="--", lw=0.8, label="reference path")]
-    legend = fig.legend(handles=proxies, loc="lower center", ncol=5, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
-    fig.canvas.draw()
-    background = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB")
-    background, ink = with_ink(background, INK3D)
-    height = background.height
+    keys = tuple(LEGEND3D)
+    legend = ink_legend(fig, LEGEND3D, loc="lower center", ncol=6, bbox_to_anchor=(0.5, 0.06))
+    caption(fig, f"The 3D flight from above and from the side (cf. Fig. 12) ({name})")
+    finish(fig, rect=(0, 0.1, 1, 1))
+    background, ink, height = gif_background(fig, INK3D, legend, keys, {"vehicle": 4, "trace": 3})
     to_top, to_side = top.transData.transform, side.transData.transform
     text_at = (float(top.bbox.x0) + 6, float(height - top.bbox.y1) + 6)
-    renderer = fig.canvas.get_renderer()
-    d = ImageDraw.Draw(background)
-    for key, handle in zip(glyphs, legend.legend_handles):
-        box = handle.get_window_extent(renderer)
-        u, v, half = float(box.x0 + box.x1) / 2, float(height - (box.y0 + box.y1) / 2), float(box.width) / 2
-        if key == "payload":
-            d.ellipse([u - 4, v - 4, u + 4, v + 4], fill=ink[key])
-        elif key == "reference":
-            _cross(d, u, v, ink[key])
-        else:
-            d.line([(u - half, v), (u + half, v)], fill=ink[key], width=4 if key == "vehicle" else 1)
     plt.close(fig)
 
     def px(to, hs, vs):
         return [(float(u), float(height - v)) for u, v in to(np.column_stack([hs, vs]))]
 
+    every = max(1, t.size // REFERENCE_POINTS)
+    reference = [px(to_top, re_[::every], rn[::every]), px(to_side, rn[::every], ru[::every])]
     frames = []
     for k in idx:
         img = background.copy()
@@ -293,7 +287,9 @@ def render_animation3d(plt, log: dict, path: Path, l: float, name: str) -> Path:
         for to, h, v in ((to_top, pe, pn), (to_side, pn, pu)):
             trace = px(to, h[: k + 1: step], v[: k + 1: step])
             if len(trace) > 1:
-                d.line(trace, fill=ink["trace"], width=1)
+                d.line(trace, fill=ink["trace"], width=3)
+        for path_px in reference:
+            d.line(path_px, fill=ink["reference"], width=1)
         # Top view: an X frame (arms at +-45 degrees from the nose), turned by the yaw.
         for a in (yaw[k] + math.pi / 4, yaw[k] - math.pi / 4):
             dn, de = ARM * math.cos(a), ARM * math.sin(a)
@@ -308,8 +304,7 @@ def render_animation3d(plt, log: dict, path: Path, l: float, name: str) -> Path:
             (u, v), = px(to, [h1], [v1])
             d.ellipse([u - 4, v - 4, u + 4, v + 4], fill=ink["payload"])
             (u, v), = px(to, [hr], [vr])
-            _cross(d, u, v, ink["reference"])  # over the payload: a payload on its reference shows both
+            cross(d, u, v, ink["reference"])  # over the payload: a payload on its reference shows both
         d.text(text_at, f"t = {t[k]:6.1f} s", fill=ink["text"])
         frames.append(img)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / GIF_FPS), loop=0)
-    return path
+    return save_gif(frames, path)

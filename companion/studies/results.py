@@ -12,6 +12,7 @@ from pathlib import Path
 
 from slungload.io.config import read_document
 
+from companion.ground.plotting import DEFAULT_DPI, DEFAULT_FORMATS, add_figure_arguments
 from companion.paths import CONFIGS, DOCS
 
 CONTROLLERS = ("paper", "improved", "lqr")
@@ -29,29 +30,51 @@ def _mm(v):
     return "n/a" if v is None else f"{1e3 * v:.3f}"
 
 
-def _fig(runs: dict, title: str, path: Path) -> None:
-    from companion.ground.plotting import plot_series
+# The panels of a scenario's figure: column (the page's name of it), its mathtext, unit, tick unit in the log's,
+# and the paper's figure of it.
+PANELS = (("e_F", r"$e_\mathcal{F}$", "mm", 1e3, 4), ("e_z", "$e_z$", "mm", 1e3, 6),
+          ("alpha", r"$\alpha$", "rad", 1.0, 8), ("u1", "$u_1$", "N", 1.0, 10), ("tau", r"$\tau$", "N m", 1.0, 9))
+
+
+def caption(scenario: str, math: bool = True) -> str:
+    """What a scenario's figure shows, with the paper's figure numbers of its panels: the quantities in
+    mathtext (the figure's) or by their names (the page's)."""
+    panels = ", ".join(f"{tex if math else col} (Fig. {n})" for col, tex, _, _, n in PANELS)
+    return f"The {scenario} scenario flown by paper, improved and lqr: {panels}"
+
+
+def _fig(runs: dict, scenario: str, path: Path, formats, dpi: int) -> list[Path]:
+    """A scenario's figure (`PANELS`, one line per controller, the disturbance onset marked), written in
+    `formats`; the paths."""
+    from companion.ground.plotting import (
+        caption as put_caption, disturbance_onset, finish, legend, mark_onset, plot_series, save_figure, scaled_ticks,
+    )
     from companion.ground.report import pyplot
     from companion.metrics import COL
 
     plt = pyplot()
 
-    fig, axes = plt.subplots(5, 1, figsize=(8, 10), dpi=90, sharex=True)
-    for ax, (col, label) in zip(axes, (("e_F", "e_F [m]"), ("e_z", "e_z [m]"), ("alpha", "alpha [rad]"),
-                                      ("u1", "u1 [N]"), ("tau", "tau [N m]"))):
+    fig, axes = plt.subplots(len(PANELS), 1, figsize=(8, 10.5), sharex=True)
+    for ax, (col, tex, unit, scale, _) in zip(axes, PANELS):
         for ctrl, res in runs.items():
             plot_series(ax, res.log[:, COL["t"]], res.log[:, COL[col]], label=ctrl)
-        ax.set_ylabel(label)
+        ax.set_ylabel(f"{tex} [{unit}]")
+        scaled_ticks(ax.yaxis, scale)
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=8, ncol=3)
-    axes[0].set_title(title, fontsize=10)
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(path)
+        legend(ax, minimum=1 if ax is axes[0] else len(runs) + 1, ncol=3)  # the controllers; below, envelopes
+    log = next(iter(runs.values())).log
+    mark_onset(axes, disturbance_onset(log[:, COL["t"]], [log[:, COL[c]] for c in ("dist_fx", "dist_fz", "dist_tau")]))
+    axes[-1].set_xlabel("$t$ [s]")
+    put_caption(fig, caption(scenario))
+    finish(fig)
+    written = save_figure(fig, path, formats, dpi)
     plt.close(fig)
+    return written
 
 
-def generate(out: Path = DOCS / "results.md") -> Path:
+def generate(out: Path = DOCS / "results.md", formats=DEFAULT_FORMATS, dpi: int = DEFAULT_DPI) -> Path:
+    """Fly every shipped scenario with the three controllers, write the page `out` and its figures beside it
+    (``results/SCENARIO.FORMAT`` for each of `formats`, the page showing the first)."""
     from companion.studies import simulate
     from companion.config import load as load_scenario
     from slungload.jit import backend
@@ -75,8 +98,7 @@ def generate(out: Path = DOCS / "results.md") -> Path:
             runs[ctrl] = simulate.run(scn)
             print(f"  {scenario:10s} {ctrl:9s} done", file=sys.stderr)
         table[scenario] = {c: r.summary for c, r in runs.items()}
-        fig_path = fig_dir / f"{scenario}.png"
-        _fig(runs, f"{scenario}: paper vs improved vs lqr", fig_path)
+        fig_path = _fig(runs, scenario, fig_dir / scenario, formats, dpi)[0]
         first = read_document(main)  # resolved: a file that extends another states only what differs
         header = []
         for line in main.read_text().splitlines():
@@ -107,6 +129,9 @@ def generate(out: Path = DOCS / "results.md") -> Path:
             *rows,
             "",
             f"![{scenario}](results/{fig_path.name})",
+            "",
+            f"*{caption(scenario, math=False)}"
+            + ("; the dotted line marks the disturbance onset.*" if start else ".*"),
             "",
         ]))
     ablation = _ablations(load_scenario, simulate)
@@ -252,7 +277,7 @@ def _page(table: dict, sections: list[str], ab: dict, backend: str, links: list[
 
 
 def cmd_results(args) -> int:
-    out = generate(Path(args.out))
+    out = generate(Path(args.out), args.format, args.dpi)
     print(f"wrote {out} and its figures")
     return 0
 
@@ -260,4 +285,5 @@ def cmd_results(args) -> int:
 def add_parser(sub) -> None:
     r = sub.add_parser("results", help="regenerate docs/results.md: paper vs improved vs lqr on every config")
     r.add_argument("--out", default=str(DOCS / "results.md"))
+    add_figure_arguments(r)
     r.set_defaults(func=cmd_results)

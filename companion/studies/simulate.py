@@ -216,7 +216,7 @@ def cmd_simulate(args) -> int:
     if result.diverged_at is not None:
         print(f"warning: the state stopped being finite at t = {result.diverged_at:.3f} s", file=sys.stderr)
     if not args.no_plots and result.log.shape[0] > 1:
-        report.render(out)
+        report.render(out, formats=args.format, dpi=args.dpi)
     print_key_metrics(summary)
     print(f"wrote {out}/log.csv, summary.json" + ("" if args.no_plots else ", figures/, animation.gif"))
     return 0
@@ -225,6 +225,7 @@ def cmd_simulate(args) -> int:
 def add_parser(sub) -> None:
     from companion import progress
     from companion.argtypes import positive_seconds
+    from companion.ground.plotting import add_figure_arguments
     from slungload.io.config import add_set_argument
 
     s = sub.add_parser("simulate", help="run the closed loop offline (in-process, no MAVLink)")
@@ -234,5 +235,6 @@ def add_parser(sub) -> None:
     s.add_argument("--duration", type=positive_seconds, help="override simulation.duration [s]")
     s.add_argument("--controller", choices=("paper", "improved", "lqr", "cascade"), help="override controller.type")
     s.add_argument("--no-plots", action="store_true", help="skip figures and animation")
+    add_figure_arguments(s)
     progress.add_argument(s)
     s.set_defaults(func=cmd_simulate)
