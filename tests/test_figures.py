@@ -213,3 +213,19 @@ def test_docs_results_md_holds_no_wall_time_and_captions_each_figure():
     for path, cap in figures:
         assert (DOCS / path).exists(), path
         assert "(Fig. 4)" in cap and "(Fig. 10)" in cap, path
+
+
+def test_the_same_figure_is_the_same_bytes_in_every_format(tmp_path):
+    plt = report.pyplot()
+    files = []
+    for run in ("a", "b"):
+        fig, ax = plt.subplots(figsize=(3, 2))
+        plotting.plot_series(ax, np.arange(10.0), np.arange(10.0) ** 2, label="$x^2$")
+        plotting.caption(fig, "Fig. 1: a parabola")
+        plotting.finish(fig)
+        (tmp_path / run).mkdir()
+        files.append(plotting.save_figure(fig, tmp_path / run / "f.png", ("png", "svg", "pdf"), 40))
+        plt.close(fig)
+    assert [p.name for p in files[0]] == ["f.png", "f.svg", "f.pdf"]
+    for a, b in zip(*files):
+        assert a.read_bytes() == b.read_bytes(), a.name

@@ -18,6 +18,7 @@ MAX_POINTS = 4000  # per plotted line; longer logs are shown as a min/max envelo
 ENVELOPE_PT = 2.0  # [pt] a band wider than the mean's line (1 pt) by this much shows: it is drawn ...
 ENVELOPE_SHARE = 0.01  # ... when it shows in more than this share of its windows (not just at a step)
 GIF_COLORS = 64
+GIF_FRAMES = 120  # per animation
 GIF_FPS = 12
 REFERENCE_POINTS = 2000  # an animation's reference path, redrawn on every frame, decimated to at most these
 FORMATS = ("png", "svg", "pdf")
@@ -108,7 +109,7 @@ def scaled_ticks(axis, factor: float) -> None:
 
 
 def caption(fig, text: str) -> None:
-    """The figure's caption ("Fig. 3: ..."), under the axes: `save_figure` leaves room for it."""
+    """The figure's caption ("Fig. 3: ..."), under the axes: `finish` leaves room for it."""
     fig.text(0.5, 0.08 / fig.get_figheight(), text, ha="center", va="bottom", fontsize=9, wrap=True,
              gid=CAPTION_GID)
 
@@ -130,25 +131,28 @@ def finish(fig, rect=(0, 0, 1, 1)) -> None:
     """Plain ticks, and the layout within `rect` with room for the caption at the bottom."""
     plain_ticks(fig)
     x0, y0, x1, y1 = rect
-    if any(getattr(a, "get_gid", lambda: None)() == CAPTION_GID for a in fig.texts):
+    if any(a.get_gid() == CAPTION_GID for a in fig.texts):
         y0 = max(y0, CAPTION_IN / fig.get_figheight())
     fig.tight_layout(rect=(x0, y0, x1, y1))
 
 
 def save_figure(fig, path: Path, formats=DEFAULT_FORMATS, dpi: int = DEFAULT_DPI) -> list[Path]:
-    """Write `fig` as `path` with each suffix of `formats` (png at `dpi`; svg and pdf are vector); the paths."""
+    """Write `fig` as `path` with each suffix of `formats` (png at `dpi`; svg and pdf are vector), the same bytes
+    for the same figure on every run (`REPRODUCIBLE`); the paths."""
+    import matplotlib
+
     written = []
     for fmt in formats:
         p = Path(path).with_suffix(f".{fmt}")
-        fig.savefig(p, dpi=dpi, format=fmt, metadata=_reproducible(fmt))
+        with matplotlib.rc_context({"svg.hashsalt": "slungload"}):  # the SVG's ids the same on every run
+            fig.savefig(p, dpi=dpi, format=fmt, metadata=REPRODUCIBLE[fmt])
         written.append(p)
     return written
 
 
-def _reproducible(fmt: str) -> dict:
-    """savefig metadata without the creation date (and software version) that would change every file each run."""
-    return {"png": {"Software": None}, "svg": {"Date": None, "Creator": None},
-            "pdf": {"CreationDate": None, "Producer": None, "Creator": None}}[fmt]
+# savefig metadata without what would change the same figure's file from run to run (date, software version).
+REPRODUCIBLE = {"png": {"Software": None}, "svg": {"Date": None, "Creator": None},
+                "pdf": {"CreationDate": None, "Producer": None, "Creator": None}}
 
 
 def formats_arg(text: str) -> tuple[str, ...]:
@@ -199,14 +203,14 @@ def cross(d, u: float, v: float, fill: int) -> None:
     d.line([(u, v - 7), (u, v + 7)], fill=fill, width=1)
 
 
-def ink_legend(fig, labels: dict, extra=(), **kw):
+def ink_legend(fig, labels: dict, **kw):
     """A figure legend whose entries for the animated parts (`labels`: ink key -> label) are invisible
     placeholders that `gif_background` draws over in the frames' inks (matplotlib's samples would be reduced to
-    the background's palette); `extra` are ordinary handles for what matplotlib draws itself."""
+    the background's palette)."""
     from matplotlib.lines import Line2D
 
     proxies = [Line2D([], [], alpha=0.0, lw=4, label=label) for label in labels.values()]
-    return fig.legend(handles=proxies + list(extra), fontsize=8, frameon=False, **kw)
+    return fig.legend(handles=proxies, fontsize=8, frameon=False, **kw)
 
 
 def gif_background(fig, ink: dict, legend, keys, widths: dict):

@@ -29,13 +29,12 @@ from slungload.flatness import flat_gains
 from slungload.io.tlog import tlog_end
 from slungload.params import PhysicalParams
 from companion.ground.plotting import (
-    DEFAULT_DPI, DEFAULT_FORMATS, REFERENCE_POINTS, add_figure_arguments, caption, cross, disturbance_onset, finish,
-    gif_background, ink_legend, legend, mark_onset, plot_series, save_figure, save_gif, scaled_ticks,
+    DEFAULT_DPI, DEFAULT_FORMATS, GIF_FRAMES, REFERENCE_POINTS, add_figure_arguments, caption, cross,
+    disturbance_onset, finish, gif_background, ink_legend, legend, mark_onset, plot_series, save_figure, save_gif,
+    scaled_ticks,
 )
 from companion.ground.report3d import is_3d, render3d
 from companion.metrics import LOG_COLUMNS
-
-GIF_FRAMES = 120
 
 
 def read_csv(path: Path) -> tuple[list[str], np.ndarray, bool]:

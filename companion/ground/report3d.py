@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.ground.plotting import (
-    REFERENCE_POINTS, caption, cross, disturbance_onset, finish, gif_background, ink_legend, legend, mark_onset,
-    plot_series, save_gif, scaled_ticks,
+    GIF_FRAMES, REFERENCE_POINTS, caption, cross, disturbance_onset, finish, gif_background, ink_legend, legend,
+    mark_onset, plot_series, save_gif, scaled_ticks,
 )
 
 FIGURES_3D = ("fig3d_01_top.png", "fig3d_02_side_north.png", "fig3d_03_side_east.png", "fig3d_04_errors.png",
@@ -45,7 +45,6 @@ INK3D = {"vehicle": (31, 119, 180), "cable": (70, 70, 70), "payload": (255, 127,
 LEGEND3D = {"vehicle": "vehicle", "cable": "cable", "payload": "payload", "reference": "reference (now)",
             "trace": "payload's path", "reference_path": "reference path"}
 ARM = 0.2  # drawn arm length [m] (centre to rotor)
-GIF_FRAMES = 120  # as the planar animation's
 
 
 def is_3d(log: dict) -> bool:
