@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from slungload.io.csvformat import SPEC as LOG_FORMAT, format_rows
 from slungload.io.durable import DurableWriter, row_format
 
 from companion.metrics import LOG_COLUMNS
 
-LOG_FORMAT = "%.10g"
 LOG_CAPACITY = 4096  # rows queued at most (about 4 MB): seconds at 500 Hz, the writer drains 10 times a second
 
 
@@ -26,12 +26,13 @@ def _header(columns) -> str:
 
 
 def write_log(path: Path, log: np.ndarray, columns=LOG_COLUMNS) -> None:
-    """The whole log at once.  The metrics in summary.json are computed from the arrays in memory, at full
-    precision."""
-    with open(path, "w") as fh:
-        fh.write(_header(columns))
+    """The whole log at once, the bytes savetxt would write, formatted in one compiled pass
+    (slungload.io.csvformat: 0.6 s of savetxt for the 100 s paper scenario).  The metrics in summary.json
+    are computed from the arrays in memory, at full precision."""
+    with open(path, "wb") as fh:
+        fh.write(_header(columns).encode())
         if log.size:
-            np.savetxt(fh, log, delimiter=",", fmt=LOG_FORMAT)
+            fh.write(format_rows(log))
 
 
 def log_writer(path: Path, columns) -> DurableWriter:

@@ -195,7 +195,6 @@ def cmd_simulate(args) -> int:
     from pathlib import Path
 
     from companion import config
-    from companion.ground import report
     from companion.metrics import print_key_metrics
     from companion.runlog import params_dict, write_log, write_summary
 
@@ -216,6 +215,8 @@ def cmd_simulate(args) -> int:
     if result.diverged_at is not None:
         print(f"warning: the state stopped being finite at t = {result.diverged_at:.3f} s", file=sys.stderr)
     if not args.no_plots and result.log.shape[0] > 1:
+        from companion.ground import report  # matplotlib and pymavlink: only for the figures
+
         report.render(out)
     print_key_metrics(summary)
     print(f"wrote {out}/log.csv, summary.json" + ("" if args.no_plots else ", figures/, animation.gif"))
