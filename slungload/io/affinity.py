@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import threading
+import time
 
 
 def usable_cpus() -> set[int] | None:
@@ -52,3 +53,17 @@ def pin_this_thread(cpu: int) -> set[int]:
 
 def unpin_this_thread(cpus: set[int]) -> None:
     os.sched_setaffinity(threading.get_native_id(), cpus)
+
+
+def cpu_share(cpu: int, seconds: float = 0.05) -> float:
+    """The share of `seconds` of wall time the calling thread, spinning on `cpu`, was on it (1.0: the CPU was
+    free; about 0.5 with one other runnable thread there).  The start-up probe of `lockstep_placement`."""
+    before = pin_this_thread(cpu)
+    try:
+        wall0, cpu0 = time.perf_counter(), time.thread_time()
+        end = wall0 + seconds
+        while (now := time.perf_counter()) < end:
+            pass
+        return (time.thread_time() - cpu0) / (now - wall0)
+    finally:
+        unpin_this_thread(before)

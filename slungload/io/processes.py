@@ -14,6 +14,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 from slungload.io import affinity
+from slungload.io.waiter import MIN_SHARE
 
 
 def sitl_command(config, *endpoints: str, clock: str = "lockstep", log_dir=None, extra=()) -> list[str]:
@@ -78,10 +79,17 @@ class LockstepPlacement:
         return ([] if cpu is None else ["--pin-cpu", str(cpu)]) + (["--busy-poll"] if self.busy_poll else [])
 
 
-def lockstep_placement() -> LockstepPlacement:
-    """Two CPUs of this process's set, busy-polling; with one CPU (or no affinity), neither pinned nor busy
-    (two busy-pollers on one CPU would each spin through the other's turn)."""
+def lockstep_placement(share=affinity.cpu_share) -> LockstepPlacement:
+    """Two CPUs of this process's set, busy-polling, when both are free: a short spin on each
+    (`share(cpu)`, slungload.io.affinity.cpu_share) got at least waiter.MIN_SHARE of it.  Otherwise, and with
+    one CPU (or no affinity), neither pinned nor busy: two busy-pollers on one CPU would each spin through
+    the other's turn, and a spinner sharing its CPU with other work is preempted mid-spin while its peer
+    waits (docs/performance.md).  Once flying, each side's waiter keeps measuring and falls back to blocking
+    (slungload.io.waiter)."""
     cpus = sorted(affinity.usable_cpus() or ())
     if len(cpus) < 2:
         return LockstepPlacement(None, None, False)
-    return LockstepPlacement(cpus[-2], cpus[-1], True)
+    pair = cpus[-2], cpus[-1]
+    if min(share(cpu) for cpu in pair) < MIN_SHARE:
+        return LockstepPlacement(None, None, False)
+    return LockstepPlacement(*pair, True)

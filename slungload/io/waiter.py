@@ -5,28 +5,47 @@ first polls without sleeping, for up to BUSY_POLL_S.  A lockstep pair on two CPU
 messages at once instead of paying the wake-up of a sleeping process on another CPU, which on virtual
 machines costs more than a whole simulation step (docs/performance.md).  It costs a CPU per side while it
 spins: never for two busy-pollers on one CPU.
+
+Spinning only pays while the spinner has its CPU to itself.  When other work competes for it (other
+processes, a loaded host), the spinner is preempted mid-spin and its peer waits for it; blocking is then
+several times faster (docs/performance.md: 76.5 s against 11.8 s for the demo under load).  So a busy-polling
+waiter measures, over each SHARE_WINDOW_S of wall time it did not sleep, the share of it its thread was on
+a CPU (`time.thread_time`); below MIN_SHARE the CPU is contended and it blocks instead, trying to spin again
+after RETRY_S.
 """
 
 from __future__ import annotations
 
 import select
-from time import monotonic, sleep
+from time import monotonic, sleep, thread_time
 
 BUSY_POLL_S = 0.002  # lockstep peers answer within ~0.2 ms; past this the peer is stalled: sleep instead
+SHARE_WINDOW_S = 0.5  # wall time (not slept) over which a spinner's share of its CPU is measured
+MIN_SHARE = 0.6  # below: something else runs on the spinner's CPU (one other runnable thread leaves it 0.5)
+RETRY_S = 10.0  # after a fall-back, blocking this long before spinning is tried again for one window
 
 
 class InputWaiter:
     """Waits until one of a set of descriptors has input: one `select.poll` object, rebuilt when the set
     changes (a TCP link's descriptor changes when its peer reconnects).
 
-    With ``busy_poll`` the first BUSY_POLL_S of a wait poll without sleeping (see the module docstring).
-    With no descriptor at all (a TCP listener before its client) a wait sleeps, at most ``idle_s``."""
+    With ``busy_poll`` the first BUSY_POLL_S of a wait poll without sleeping, while the thread gets its CPU
+    (see the module docstring; `spinning` says which it does now, `fallbacks` counts the switches to
+    blocking).  With no descriptor at all (a TCP listener before its client) a wait sleeps, at most
+    ``idle_s``.  `clock` and `cpu_clock` (wall and this thread's CPU time) are for tests."""
 
-    def __init__(self, busy_poll: bool = False, idle_s: float = 0.001):
-        self.busy_s = BUSY_POLL_S if busy_poll else 0.0
+    def __init__(self, busy_poll: bool = False, idle_s: float = 0.001, *, clock=monotonic, cpu_clock=thread_time):
+        self.busy_poll = busy_poll
+        self.spinning = busy_poll
+        self.fallbacks = 0
         self.idle_s = idle_s
+        self._clock = clock
+        self._cpu_clock = cpu_clock
         self._fds: tuple = ()
         self._poller = None
+        self._window = None  # (wall, cpu time) at the start of the share window, while spinning
+        self._slept = 0.0  # wall time slept in the window
+        self._retry_at = 0.0
 
     def wait(self, fds, timeout: float) -> None:
         """Return when a descriptor of `fds` is readable or `timeout` s have passed."""
@@ -41,17 +60,58 @@ class InputWaiter:
                 self._poller.register(fd, select.POLLIN)
             self._fds = fds
         poller = self._poller
-        if self.busy_s > 0.0:
-            start = monotonic()
-            end = start + min(self.busy_s, timeout)
-            now = start
-            while now < end:
-                if poller.poll(0):
+        if self.busy_poll:
+            now = self._clock()
+            if self.spinning:
+                if self._check_share(now):
+                    if self._spin(poller, now, timeout):
+                        return
+                    after = self._clock()
+                    timeout -= after - now
+                    if timeout <= 0.0:
+                        return
+                    self._block(poller, timeout)
+                    self._slept += self._clock() - after
                     return
-                now = monotonic()
-            timeout -= now - start
-            if timeout <= 0.0:
-                return
+            elif now >= self._retry_at:
+                self.spinning = True
+                self._window = None
+        self._block(poller, timeout)
+
+    def _spin(self, poller, start: float, timeout: float) -> bool:
+        """Poll without sleeping for up to BUSY_POLL_S (and `timeout`); True when input came."""
+        end = start + min(BUSY_POLL_S, timeout)
+        clock = self._clock
+        now = start
+        while now < end:
+            if poller.poll(0):
+                return True
+            now = clock()
+        return False
+
+    def _check_share(self, now: float) -> bool:
+        """Whether to go on spinning: False (and blocking until RETRY_S) when the last window's CPU share
+        was below MIN_SHARE."""
+        if self._window is None:
+            self._window = (now, self._cpu_clock())
+            self._slept = 0.0
+            return True
+        wall0, cpu0 = self._window
+        awake = now - wall0 - self._slept
+        if awake < SHARE_WINDOW_S:
+            return True
+        cpu = self._cpu_clock()
+        self._window = (now, cpu)
+        self._slept = 0.0
+        if (cpu - cpu0) >= MIN_SHARE * awake:
+            return True
+        self.spinning = False
+        self.fallbacks += 1
+        self._retry_at = now + RETRY_S
+        return False
+
+    @staticmethod
+    def _block(poller, timeout: float) -> None:
         try:
             poller.poll(timeout * 1000.0)
         except (InterruptedError, ValueError, OSError):
