@@ -1025,6 +1025,7 @@ class Flight:
             "outcome": {**self.outcome, "name": Outcome(self.exit_code).name, "exit_code": self.exit_code},
             "left_vehicle": self.left, "watchdog": session.watchdog.as_dict(),
             "loop": loop.stats.as_dict() if loop is not None else None,
+            "waiter": session.waiter.stats(),  # busy-polling, and its fall-backs to blocking (slungload.io.waiter)
             "thrust_saturated": self.adapter.thrust_saturated if self.adapter is not None else None,
             "t0_autopilot_s": loop.t0 if loop is not None else None,  # the log's t = 0 on the autopilot's clock
             "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),

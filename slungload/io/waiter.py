@@ -110,6 +110,10 @@ class InputWaiter:
         self._retry_at = now + RETRY_S
         return False
 
+    def stats(self) -> dict:
+        """For a run's summary: whether it busy-polls, spins now, and how often it fell back to blocking."""
+        return {"busy_poll": self.busy_poll, "spinning": self.spinning, "fallbacks": self.fallbacks}
+
     @staticmethod
     def _block(poller, timeout: float) -> None:
         try:
