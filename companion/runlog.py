@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slungload.io.csvformat import SPEC as LOG_FORMAT, format_rows
+from slungload.io.csvformat import SPEC as LOG_FORMAT, write_rows
 from slungload.io.durable import DurableWriter, row_format
 
 from companion.metrics import LOG_COLUMNS
@@ -32,7 +32,7 @@ def write_log(path: Path, log: np.ndarray, columns=LOG_COLUMNS) -> None:
     with open(path, "wb") as fh:
         fh.write(_header(columns).encode())
         if log.size:
-            fh.write(format_rows(log))
+            write_rows(fh, log)
 
 
 def log_writer(path: Path, columns) -> DurableWriter:

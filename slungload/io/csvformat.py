@@ -1,8 +1,8 @@
 """CSV rows of float64 numbers as ``%.10g``, byte for byte what Python's ``"%.10g" % x`` (and numpy's savetxt) write.
 
-`format_rows(a)` formats a 2D array in one compiled pass: about 20x faster than Python's `%` (a 100 s log of
-100 000 rows x 21 columns in about 0.03 s instead of 0.6 s), which is most of `companion simulate`'s time
-otherwise.  Without numba it is Python's `%` itself.
+`format_rows(a)` (and `write_rows(fh, a)`) formats a 2D array in one compiled pass, 2-5x faster than Python's `%`
+on this machine (the 100 s paper log, 100 000 rows x 21 columns: about 0.14 s against 0.6 s of savetxt), which
+was 40 % of `companion simulate`'s time.  Without numba it is Python's `%` itself.
 
 How a number is formatted exactly: the value v (a double, exact) times 10^s, with s chosen so the product has
 10 digits before the point, is computed in double-double arithmetic (Dekker's exact product, 10^s as the
@@ -197,23 +197,34 @@ def _format_rows(a, powers, buf, row_end, flagged, digits):
 
 def format_rows(a: np.ndarray) -> bytes:
     """The rows of a 2D array (a 1D one: a column) as CSV, each number as ``%.10g``, each row ending in a newline."""
+    return b"".join(_pieces(a))
+
+
+def write_rows(fh, a: np.ndarray) -> None:
+    """`format_rows(a)` written to the binary file `fh`, without copying the formatted text once more."""
+    for piece in _pieces(a):
+        fh.write(piece)
+
+
+def _pieces(a: np.ndarray) -> list:
+    """The formatted text as consecutive bytes-like pieces: the compiled pass's buffer, cut where a row was
+    left to Python's `%` (see the module docstring)."""
     a = np.ascontiguousarray(a, dtype=np.float64)
     if a.ndim == 1:  # as savetxt: one number a row
         a = a.reshape(-1, 1)
     rows, cols = a.shape
     line = ",".join([SPEC] * cols) + "\n"
     if not ENABLED or rows == 0:
-        return ((line * rows) % tuple(a.ravel().tolist())).encode()
+        return [((line * rows) % tuple(a.ravel().tolist())).encode()]
     buf = np.empty(rows * cols * MAX_FIELD + rows, dtype=np.uint8)
     row_end = np.empty(rows, dtype=np.int64)
     flagged = np.zeros(rows, dtype=np.bool_)
     end = _format_rows(a, POWERS, buf, row_end, flagged, np.empty(DIGITS, dtype=np.uint8))
-    if not flagged.any():
-        return buf[:end].tobytes()
+    text = memoryview(buf)
     parts, at = [], 0
     for i in np.flatnonzero(flagged):  # ties and extreme magnitudes: Python's own formatting, in place
-        parts.append(buf[at:row_end[i]].tobytes())
+        parts.append(text[at:row_end[i]])
         parts.append((line % tuple(a[i].tolist())).encode())
         at = row_end[i]
-    parts.append(buf[at:end].tobytes())
-    return b"".join(parts)
+    parts.append(text[at:end])
+    return parts
