@@ -70,6 +70,40 @@ def bench_core(args) -> int:
 TARGETS = {"core": bench_core}
 
 
+def bench_simulate(args) -> int:
+    """`companion simulate --no-plots` for the 100 s paper scenario as a whole process, run `--repeat` times
+    (after one untimed run that fills numba's cache); and what the lockstep CPU probe sees now."""
+    import subprocess
+    import sys
+    import tempfile
+
+    from slungload.io import affinity
+    from slungload.io.processes import lockstep_placement
+
+    cmd = [sys.executable, "-m", "companion.cli", "simulate", "--config", "paper", "--no-plots", "--progress", "off"]
+    cpus = sorted(affinity.usable_cpus() or ())
+    print(f"# companion bench simulate --repeat {args.repeat}")
+    print(f"machine: {platform.machine()} python {platform.python_version()}, {len(cpus)} cores")
+    with tempfile.TemporaryDirectory() as tmp:
+        walls = []
+        for i in range(args.repeat + 1):
+            t0 = time.perf_counter()
+            subprocess.run(cmd + ["--out", f"{tmp}/run"], check=True, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+            if i:
+                walls.append(time.perf_counter() - t0)
+    walls.sort()
+    p90 = walls[min(len(walls) - 1, int(round(0.9 * (len(walls) - 1))))]
+    print(f"companion simulate --no-plots, 100 s paper scenario, whole process: p50 {statistics.median(walls):.2f} s, "
+          f"p90 {p90:.2f} s, min {walls[0]:.2f} s   target <= 0.5 s")
+    shares = ", ".join(f"cpu {c} {affinity.cpu_share(c):.2f}" for c in cpus)
+    print(f"lockstep CPU probe (share of a 50 ms spin): {shares}; placement: {lockstep_placement()}")
+    return 0
+
+
+TARGETS["simulate"] = bench_simulate
+
+
 def bench_telemetry(args) -> int:
     """Telemetry publishing inside a 250 Hz control loop (companion/studies/telemetry_bench.py)."""
     from companion.studies.telemetry_bench import run
