@@ -209,7 +209,7 @@ class Server:
         ap = self.ap
         v = ap.vehicle
         return {"personality": ap.pers.name, "clock": self.clock, "rate_hz": v.rate_hz, "steps": ap.steps,
-                "waiter": self.waiter.stats(), "t_boot": v.t_boot, "t_world": v.t_world, "mode": v.mode.name, "armed": v.armed,
+                "t_boot": v.t_boot, "t_world": v.t_world, "mode": v.mode.name, "armed": v.armed,
                 "landed": v.landed, "crashed": v.crashed, "crash_reason": v.crash_reason,
                 "state": [float(x) for x in v.state], "vehicle": dict(v.counters), "autopilot": dict(ap.counters),
                 "links": [{"endpoint": lk.endpoint.text, **lk.stats.as_dict(), "peer_left": lk.peer_left,
