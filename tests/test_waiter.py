@@ -118,3 +118,28 @@ def test_the_probe_restores_the_threads_cpus():
     share = affinity.cpu_share(min(before), seconds=0.01)
     assert os.sched_getaffinity(0) == before
     assert 0.0 <= share <= 1.5  # CPU time and wall time are read by different clocks
+
+
+def test_a_pinned_spinner_is_unpinned_when_it_falls_back_and_pinned_again_to_retry(idle_socket, fake_sleep,
+                                                                                    monkeypatch):
+    where = [{0, 1}]  # the thread's CPUs as the fake OS sees them
+    monkeypatch.setattr(affinity, "thread_cpus", lambda: set(where[0]))
+    monkeypatch.setattr(affinity, "set_thread_cpus", lambda cpus: where.__setitem__(0, set(cpus)))
+    clocks = FakeClocks(share=0.3)
+    w = waiter_on(clocks, fake_sleep)  # made before the pinning, as `sitl` and `companion run` make it
+    where[0] = {1}  # --pin-cpu 1
+    while w.spinning:
+        w.wait([idle_socket.fileno()], 0.0015)
+    assert where[0] == {0, 1}  # blocking, free to run where the scheduler finds room
+    clocks.wall += RETRY_S
+    w.wait([idle_socket.fileno()], 0.0015)
+    assert w.spinning and where[0] == {1}
+    while w.spinning:  # still contended: the next retry waits twice as long
+        w.wait([idle_socket.fileno()], 0.0015)
+    assert where[0] == {0, 1} and w.fallbacks == 2
+    clocks.wall += RETRY_S
+    w.wait([idle_socket.fileno()], 0.0015)
+    assert not w.spinning
+    clocks.wall += RETRY_S
+    w.wait([idle_socket.fileno()], 0.0015)
+    assert w.spinning

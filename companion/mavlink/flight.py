@@ -682,7 +682,7 @@ class Flight:
                 self._leave_on_error()
             link.close()
             if unpinned is not None:
-                affinity.unpin_this_thread(unpinned)  # `companion demo` goes on in this thread (the report)
+                affinity.set_thread_cpus(unpinned)  # `companion demo` goes on in this thread (the report)
             self.tele.status(link="closed", session=self.outcome["result"])
             self.tele.close()
             self.summary = self._write()

@@ -44,6 +44,14 @@ def add_arguments(parser: argparse.ArgumentParser, thread: str, waits_for: str) 
                              "CPUs, the fastest lockstep (docs/performance.md)")
 
 
+def thread_cpus() -> set[int] | None:
+    """The CPUs the calling thread may run on (None where the OS has no affinity call)."""
+    try:
+        return os.sched_getaffinity(threading.get_native_id())
+    except (AttributeError, OSError):
+        return None
+
+
 def pin_this_thread(cpu: int) -> set[int]:
     """Run the calling thread on `cpu` only; return its previous CPU set (to restore it)."""
     before = os.sched_getaffinity(0)
@@ -51,8 +59,13 @@ def pin_this_thread(cpu: int) -> set[int]:
     return before
 
 
-def unpin_this_thread(cpus: set[int]) -> None:
-    os.sched_setaffinity(threading.get_native_id(), cpus)
+def set_thread_cpus(cpus: set[int]) -> None:
+    """Let the calling thread run on `cpus` (after `pin_this_thread`, the waiter's fall-back and retry); a
+    refusal leaves it as it was."""
+    try:
+        os.sched_setaffinity(threading.get_native_id(), cpus)
+    except OSError:
+        pass
 
 
 def cpu_share(cpu: int, seconds: float = 0.05) -> float:
@@ -66,4 +79,4 @@ def cpu_share(cpu: int, seconds: float = 0.05) -> float:
             pass
         return (time.thread_time() - cpu0) / (now - wall0)
     finally:
-        unpin_this_thread(before)
+        set_thread_cpus(before)

@@ -11,7 +11,10 @@ processes, a loaded host), the spinner is preempted mid-spin and its peer waits 
 several times faster (docs/performance.md: 76.5 s against 11.8 s for the demo under load).  So a busy-polling
 waiter measures, over each SHARE_WINDOW_S of wall time it did not sleep, the share of it its thread was on
 a CPU (`time.thread_time`); below MIN_SHARE the CPU is contended and it blocks instead, trying to spin again
-after RETRY_S.
+after RETRY_S (doubled after each retry that fails, up to 8x).  Falling back also lets a thread pinned to
+one CPU (`--pin-cpu`) run on every CPU it could when the waiter was made: a pinned thread cannot move off a
+CPU that other work holds (docs/performance.md: 270 s for the 100 s demo pinned and falling back, 85 s
+unpinned, at a load average of 11 on 2 CPUs); a retry pins it again.
 """
 
 from __future__ import annotations
@@ -19,10 +22,13 @@ from __future__ import annotations
 import select
 from time import monotonic, sleep, thread_time
 
+from slungload.io import affinity
+
 BUSY_POLL_S = 0.002  # lockstep peers answer within ~0.2 ms; past this the peer is stalled: sleep instead
 SHARE_WINDOW_S = 0.5  # wall time (not slept) over which a spinner's share of its CPU is measured
 MIN_SHARE = 0.6  # below: something else runs on the spinner's CPU (one other runnable thread leaves it 0.5)
 RETRY_S = 10.0  # after a fall-back, blocking this long before spinning is tried again for one window
+RETRY_MAX_DOUBLINGS = 3  # consecutive failed retries wait 20, 40, then 80 s
 
 
 class InputWaiter:
@@ -46,6 +52,9 @@ class InputWaiter:
         self._window = None  # (wall, cpu time) at the start of the share window, while spinning
         self._slept = 0.0  # wall time slept in the window
         self._retry_at = 0.0
+        self._failed_retries = 0  # fall-backs since spinning last held for a whole window
+        self._cpus = affinity.thread_cpus()  # where the thread may run before anyone pins it
+        self._pinned = None  # its CPUs when it fell back, to pin it again on a retry
 
     def wait(self, fds, timeout: float) -> None:
         """Return when a descriptor of `fds` is readable or `timeout` s have passed."""
@@ -76,6 +85,9 @@ class InputWaiter:
             elif now >= self._retry_at:
                 self.spinning = True
                 self._window = None
+                if self._pinned is not None:
+                    affinity.set_thread_cpus(self._pinned)
+                    self._pinned = None
         self._block(poller, timeout)
 
     def _spin(self, poller, start: float, timeout: float) -> bool:
@@ -104,10 +116,16 @@ class InputWaiter:
         self._window = (now, cpu)
         self._slept = 0.0
         if (cpu - cpu0) >= MIN_SHARE * awake:
+            self._failed_retries = 0
             return True
         self.spinning = False
         self.fallbacks += 1
-        self._retry_at = now + RETRY_S
+        self._retry_at = now + RETRY_S * 2 ** min(self._failed_retries, RETRY_MAX_DOUBLINGS)
+        self._failed_retries += 1
+        pinned = affinity.thread_cpus()
+        if self._cpus is not None and pinned is not None and pinned != self._cpus:
+            affinity.set_thread_cpus(self._cpus)
+            self._pinned = pinned
         return False
 
     def stats(self) -> dict:
