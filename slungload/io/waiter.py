@@ -13,8 +13,8 @@ waiter measures, over each SHARE_WINDOW_S of wall time it did not sleep, the sha
 a CPU (`time.thread_time`); below MIN_SHARE the CPU is contended and it blocks instead, trying to spin again
 after RETRY_S (doubled after each retry that fails, up to 8x).  Falling back also lets a thread pinned to
 one CPU (`--pin-cpu`) run on every CPU it could when the waiter was made: a pinned thread cannot move off a
-CPU that other work holds (docs/performance.md: 270 s for the 100 s demo pinned and falling back, 85 s
-unpinned, at a load average of 11 on 2 CPUs); a retry pins it again.
+CPU that other work holds (docs/performance.md, at a load average of 10-13 on 2 CPUs: the 100 s demo
+flight took 271 s falling back pinned, 99 s falling back unpinned, 94 s blocking); a retry pins it again.
 """
 
 from __future__ import annotations
