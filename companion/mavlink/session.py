@@ -114,19 +114,12 @@ class Session:
     def pump(self, timeout: float = 0.0) -> int:
         """Read and dispatch what has arrived (waiting at most `timeout` s for the first, and in real time not
         past the next control step); return the count."""
-        fd = self.link.fileno()
-        fds = () if fd is None else (fd,)
-        if self.lockstep and timeout > 0:
-            # The SITL answers each setpoint with the next step's state: right after sending there is nothing
-            # to read yet.  Waiting first (the wait returns at once when input is there) saves a read that
-            # fails every step (pymavlink raises and catches EAGAIN).
-            self.waiter.wait(fds, timeout)
-            timeout = 0.0
         msgs = self.link.poll()
         if not msgs and timeout > 0:
-            if self.on_state is not None:
+            if self.on_state is not None and not self.lockstep:
                 timeout = min(timeout, max(0.0, self._next_step - self.clock()))
-            self.waiter.wait(fds, timeout)
+            fd = self.link.fileno()
+            self.waiter.wait(() if fd is None else (fd,), timeout)
             msgs = self.link.poll()
         now = self.clock()
         for m in msgs:
