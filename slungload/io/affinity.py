@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import threading
+import time
 
 
 def usable_cpus() -> set[int] | None:
@@ -43,6 +44,14 @@ def add_arguments(parser: argparse.ArgumentParser, thread: str, waits_for: str) 
                              "CPUs, the fastest lockstep (docs/performance.md)")
 
 
+def thread_cpus() -> set[int] | None:
+    """The CPUs the calling thread may run on (None where the OS has no affinity call)."""
+    try:
+        return os.sched_getaffinity(threading.get_native_id())
+    except (AttributeError, OSError):
+        return None
+
+
 def pin_this_thread(cpu: int) -> set[int]:
     """Run the calling thread on `cpu` only; return its previous CPU set (to restore it)."""
     before = os.sched_getaffinity(0)
@@ -50,5 +59,24 @@ def pin_this_thread(cpu: int) -> set[int]:
     return before
 
 
-def unpin_this_thread(cpus: set[int]) -> None:
-    os.sched_setaffinity(threading.get_native_id(), cpus)
+def set_thread_cpus(cpus: set[int]) -> None:
+    """Let the calling thread run on `cpus` (after `pin_this_thread`, the waiter's fall-back and retry); a
+    refusal leaves it as it was."""
+    try:
+        os.sched_setaffinity(threading.get_native_id(), cpus)
+    except OSError:
+        pass
+
+
+def cpu_share(cpu: int, seconds: float = 0.05) -> float:
+    """The share of `seconds` of wall time the calling thread, spinning on `cpu`, was on it (1.0: the CPU was
+    free; about 0.5 with one other runnable thread there).  The start-up probe of `lockstep_placement`."""
+    before = pin_this_thread(cpu)
+    try:
+        wall0, cpu0 = time.perf_counter(), time.thread_time()
+        end = wall0 + seconds
+        while (now := time.perf_counter()) < end:
+            pass
+        return (time.thread_time() - cpu0) / (now - wall0)
+    finally:
+        set_thread_cpus(before)
