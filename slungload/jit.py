@@ -23,15 +23,17 @@ if not DISABLED_BY_ENV:
         _numba = None
 
 
-def njit(fn=None, *, refcount: bool = True):
+def njit(fn=None, *, refcount: bool = True, parallel: bool = False):
     """Compile `fn` with numba when it is available and enabled, else return it.
+
+    ``@njit(parallel=True)`` runs the kernel's `prange` loops on numba's threads (`set_threads`).
 
     ``@njit(refcount=False)`` is for kernels that create no arrays: numba then counts no references to the
     arrays they take (its ``_nrt`` flag), which otherwise costs two atomic operations per array argument
     whenever such a kernel calls a helper that LLVM does not inline.
     """
     if fn is None:
-        return lambda f: njit(f, refcount=refcount)
+        return lambda f: njit(f, refcount=refcount, parallel=parallel)
     if ENABLED:
         # fastmath stays off: IEEE semantics keep the JIT and Python paths equal.
         if not refcount:
@@ -39,8 +41,21 @@ def njit(fn=None, *, refcount: bool = True):
                 return _numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)(fn)
             except (KeyError, TypeError):  # a private flag: a numba without it compiles the same code counting
                 pass
-        return _numba.njit(cache=True, fastmath=False, error_model="numpy")(fn)
+        return _numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=parallel)(fn)
     return fn
+
+
+# A loop whose iterations a parallel kernel shares out among threads (a plain range without numba).
+prange = _numba.prange if ENABLED else range
+
+
+def set_threads(n: int) -> int:
+    """Use at most `n` of numba's threads for the parallel kernels called from this thread; returns how many."""
+    if not ENABLED:
+        return 1
+    n = max(1, min(int(n), _numba.config.NUMBA_NUM_THREADS))
+    _numba.set_num_threads(n)
+    return n
 
 
 def backend() -> str:

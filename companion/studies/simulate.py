@@ -52,56 +52,77 @@ def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_e
     out = np.zeros(OUT_SIZE)
     rk = np.zeros((5, 8))
     for k in range(k_begin, k_end):
-        for i in range(8):
-            if not math.isfinite(s[i]):
-                return k
-        t = k * dt_ctrl
-        if kernel_id == KERNEL_LQR:
-            lqr_kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
-        elif kernel_id == KERNEL_CASCADE:
-            cascade_kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
-        else:
-            sliding_mode_kernel(cp, p_ctrl, mem, t, s, refs[k], work, out)
-        fx = dist[k, 0]
-        fz = dist[k, 1]
-        tq = dist[k, 2]
-        if inner == INNER_PX4:
-            u1, tau = 0.0, 0.0  # logged below as the motors' mean over the period
-        else:
-            u1, tau = clamp_inputs(out[0], out[1], u1_max, tau_max)
-        row = log[k]
-        row[0] = t
-        for i in range(8):
-            row[1 + i] = s[i]
-        row[9] = u1
-        row[10] = tau
-        row[11] = fx
-        row[12] = fz
-        row[13] = tq
-        row[14] = refs[k, REF_F] + out[OUT_EF]
-        row[15] = refs[k, REF_F]
-        row[16] = refs[k, REF_Z]
-        row[17] = out[OUT_EF]
-        row[18] = out[OUT_EZ]
-        row[19] = out[OUT_S]
-        row[20] = out[OUT_SIGMA]
-        sat[k, 0] = out[OUT_SAT_U1]
-        sat[k, 1] = out[OUT_SAT_TAU]
-        if inner != INNER_PX4:
-            rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, n_sub, rk)
-            continue
-        link_at[0], link_at[1] = link_send(link, link_at[0], link_at[1], arrival[k], out[OUT_THETA_SP],
-                                           out[OUT_Q_SP], out[OUT_U1])
-        if k == 0:
-            held[0], held[1], held[2] = out[OUT_THETA_SP], out[OUT_Q_SP], out[OUT_U1]  # hovering on it
-        for j in range(n_sub):
-            link_at[0], link_at[1] = link_receive(link, link_at[0], link_at[1], k * n_sub + j, held)
-            u1_m, tau_m = inner_step(s, ATTITUDE, held[0], held[1], held[2], ap_gains, ap_mem, dt_plant)
-            u1, tau = clamp_inputs(u1_m, tau_m, u1_max, tau_max)
-            rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, 1, rk)
-            row[9] += u1 / n_sub
-            row[10] += tau / n_sub
+        if not state_finite(s):
+            return k
+        control_step(kernel_id, cp, p_ctrl, mem, p_plant, s, refs[k], dist[k], k, dt_ctrl, n_sub, dt_plant, u1_max,
+                     tau_max, log[k], sat[k], inner, ap_gains, ap_mem, link, link_at, arrival[k], held, work, out, rk)
     return k_end
+
+
+@njit
+def state_finite(s):
+    for i in range(8):
+        if not math.isfinite(s[i]):
+            return False
+    return True
+
+
+@njit
+def control_step(kernel_id, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_max, tau_max,
+                 row, sat, inner, ap_gains, ap_mem, link, link_at, arrival, held, work, out, rk):
+    """Controller step k of `closed_loop` (and of the batch, `companion.studies.batch`): its log row (LOG_COLUMNS)
+    into `row`, the saturation flags into `sat`; `ref`, `dist` are the step's reference and disturbance rows,
+    `arrival` the plant step its command arrives at; `work`, `out`, `rk` scratch."""
+    t = k * dt_ctrl
+    if kernel_id == KERNEL_LQR:
+        lqr_kernel(cp, p_ctrl, mem, t, s, ref, work, out)
+    elif kernel_id == KERNEL_CASCADE:
+        cascade_kernel(cp, p_ctrl, mem, t, s, ref, work, out)
+    else:
+        sliding_mode_kernel(cp, p_ctrl, mem, t, s, ref, work, out)
+    fx = dist[0]
+    fz = dist[1]
+    tq = dist[2]
+    if inner == INNER_PX4:
+        u1, tau = 0.0, 0.0  # logged below as the motors' mean over the period
+    else:
+        u1, tau = clamp_inputs(out[0], out[1], u1_max, tau_max)
+    row[0] = t
+    for i in range(8):
+        row[1 + i] = s[i]
+    row[9] = u1
+    row[10] = tau
+    row[11] = fx
+    row[12] = fz
+    row[13] = tq
+    row[14] = ref[REF_F] + out[OUT_EF]
+    row[15] = ref[REF_F]
+    row[16] = ref[REF_Z]
+    row[17] = out[OUT_EF]
+    row[18] = out[OUT_EZ]
+    row[19] = out[OUT_S]
+    row[20] = out[OUT_SIGMA]
+    sat[0] = out[OUT_SAT_U1]
+    sat[1] = out[OUT_SAT_TAU]
+    if inner != INNER_PX4:
+        rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, n_sub, rk)
+        return
+    link_at[0], link_at[1] = link_send(link, link_at[0], link_at[1], arrival, out[OUT_THETA_SP], out[OUT_Q_SP],
+                                       out[OUT_U1])
+    if k == 0:
+        held[0], held[1], held[2] = out[OUT_THETA_SP], out[OUT_Q_SP], out[OUT_U1]  # hovering on it
+    for j in range(n_sub):
+        link_at[0], link_at[1] = link_receive(link, link_at[0], link_at[1], k * n_sub + j, held)
+        u1_m, tau_m = inner_step(s, ATTITUDE, held[0], held[1], held[2], ap_gains, ap_mem, dt_plant)
+        u1, tau = clamp_inputs(u1_m, tau_m, u1_max, tau_max)
+        rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, 1, rk)
+        row[9] += u1 / n_sub
+        row[10] += tau / n_sub
+
+
+def kernel_id(ctrl) -> int:
+    """The `closed_loop` id of a controller's kernel."""
+    return {lqr_kernel: KERNEL_LQR, cascade_kernel: KERNEL_CASCADE}.get(ctrl.kernel, KERNEL_SLIDING)
 
 
 def px4_gains(scn: Scenario, bandwidth_scale: float) -> np.ndarray:
@@ -154,10 +175,10 @@ def run(scn: Scenario, duration: float | None = None, progress: Progress | None 
     sat = np.zeros((n, 2))
     p_plant = scn.plant.as_array()
     chunk = max(1, n // 20)
-    kernel_id = {lqr_kernel: KERNEL_LQR, cascade_kernel: KERNEL_CASCADE}.get(ctrl.kernel, KERNEL_SLIDING)
-    args = (kernel_id, ctrl.cp, ctrl.p, ctrl.mem, p_plant, s, refs, dist)
+    kid = kernel_id(ctrl)
+    args = (kid, ctrl.cp, ctrl.p, ctrl.mem, p_plant, s, refs, dist)
     tail = (1.0 / rate, n_sub, 1.0 / scn.plant_rate_hz, scn.plant_limits.u1_max, scn.plant_limits.tau_max, log, sat,
-            *inner_loop(scn, kernel_id, n, n_sub))
+            *inner_loop(scn, kid, n, n_sub))
     closed_loop(*args, 0, 0, *tail)  # zero steps: JIT compile or cache load happens here, outside the timing
     t0 = time.perf_counter()
     k = 0

@@ -1,0 +1,414 @@
+"""Many scenario samples of the offline simulator in one compiled call, with their metrics computed on the fly.
+
+Each sample is a whole scenario (`companion.config.Scenario`): plant and model, controller and its gains,
+references, disturbances, link delay and inner loops may all differ.  `prepare` turns the scenarios into
+per-sample parameter arrays (references, disturbance and arrival tables shared by the samples whose
+configs give the same ones); `run_batch` flies every sample with the very step of `companion simulate`
+(`simulate.control_step`, the same floating-point operations in the same order), the samples shared out
+among numba's threads (`prange`), and keeps no log: it accumulates the metrics of
+`companion.metrics.summarize` step by step.
+
+Bit for bit: numpy sums an array pairwise (blocks of 128 summed with 8 accumulators, halves added up;
+`numpy/_core/src/umath/loops_utils.h.src`), so the sums of squares and the total variations are
+accumulated here in that same tree, which a streaming sum can do when the length is known at the start
+(`_pw_*`).  A sample whose state stops being finite ends early, on a tree planned for the full length:
+its sums then match summarize's of its shorter log to rounding (about 1e-16 relative), not bit for bit;
+its maxima, minima, counts and times are exact in every case.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from slungload.autopilot_loops import AM_SIZE, AP_SIZE, LINK_WIDTH
+from slungload.jit import njit, prange, set_threads
+from slungload.references import REF_SIZE
+
+from companion.config import Scenario
+from companion.controllers.base import MEM_SIZE, OUT_SIZE, WORK_SIZE
+from companion.metrics import LOG_COLUMNS
+from companion.studies.simulate import control_step, inner_loop, kernel_id, state_finite
+
+# What the batch returns per sample: summarize's metrics (same names, same order) and the run's own.
+SUMMARY_METRICS = (
+    "samples", "duration_s", "e_F_rms_before_m", "e_F_max_before_m", "e_F_rms_after_m", "e_F_max_after_m",
+    "e_z_rms_before_m", "e_z_max_before_m", "e_z_rms_after_m", "e_z_max_after_m", "e_F_rms_m", "e_z_rms_m",
+    "alpha_max_abs_rad", "theta_max_abs_rad", "u1_min_N", "u1_max_N", "tau_max_abs_Nm",
+    "u1_total_variation_N_per_s", "tau_total_variation_Nm_per_s",
+)
+RUN_METRICS = ("simulated_s", "diverged_at_s", "u1_saturated_fraction", "tau_saturated_fraction")
+METRICS = SUMMARY_METRICS + RUN_METRICS
+(M_SAMPLES, M_DURATION, M_EF_RMS_B, M_EF_MAX_B, M_EF_RMS_A, M_EF_MAX_A, M_EZ_RMS_B, M_EZ_MAX_B, M_EZ_RMS_A,
+ M_EZ_MAX_A, M_EF_RMS, M_EZ_RMS, M_ALPHA_MAX, M_THETA_MAX, M_U1_MIN, M_U1_MAX, M_TAU_MAX, M_U1_TV, M_TAU_TV,
+ M_SIMULATED, M_DIVERGED_AT, M_U1_SAT, M_TAU_SAT) = range(len(METRICS))
+
+# Per-sample integers and floats of `run_batch`.
+I_STEPS, I_SUB, I_INNER, I_LINK_CAP = range(4)
+N_INTS = 4
+F_DT_CTRL, F_DT_PLANT, F_U1_MAX, F_TAU_MAX, F_DIST_START, F_RATE = range(6)
+N_FLOATS = 6
+CP_MAX = 32  # longer than every controller's parameter array
+
+# ---------------------------------------------------------------------------------- numpy's pairwise sum, streamed
+# A sum's state: integers [leaf length (-1 once done), position in the leaf, depth, the stack: the length of the
+# right half still to come, or -1 once the left half's value is on the float stack]; floats per lane [the 8
+# accumulators, the leaf's result (the total once done), the stack of left halves' values].  Two lanes (e_F and
+# e_z, u1 and tau) share one tree.
+PW_BLOCK = 128  # numpy's PW_BLOCKSIZE
+PW_DEPTH = 48  # log2 of any length that fits in memory
+PI_LEN, PI_POS, PI_DEPTH, PI_STACK = 0, 1, 2, 3
+PF_RES, PF_STACK = 8, 9
+
+
+@njit(refcount=False)
+def _pw_descend(pi, m):
+    while m > PW_BLOCK:
+        n2 = m // 2
+        n2 -= n2 % 8
+        pi[PI_STACK + pi[PI_DEPTH]] = m - n2
+        pi[PI_DEPTH] += 1
+        m = n2
+    pi[PI_LEN] = m
+    pi[PI_POS] = 0
+
+
+@njit(refcount=False)
+def _pw_start(pi, pf, m):
+    """Plan the sum of `m` values."""
+    pi[PI_DEPTH] = 0
+    pf[0, PF_RES] = 0.0
+    pf[1, PF_RES] = 0.0
+    _pw_descend(pi, m)
+
+
+@njit(refcount=False)
+def _pw_leaf_done(pi, pf):
+    v0 = pf[0, PF_RES]
+    v1 = pf[1, PF_RES]
+    d = pi[PI_DEPTH]
+    while d > 0:
+        top = PI_STACK + d - 1
+        if pi[top] > 0:  # this was a left half: keep it, start on the right half
+            right = pi[top]
+            pi[top] = -1
+            pf[0, PF_STACK + d - 1] = v0
+            pf[1, PF_STACK + d - 1] = v1
+            pf[0, PF_RES] = 0.0
+            pf[1, PF_RES] = 0.0
+            _pw_descend(pi, right)
+            return
+        v0 = pf[0, PF_STACK + d - 1] + v0
+        v1 = pf[1, PF_STACK + d - 1] + v1
+        d -= 1
+        pi[PI_DEPTH] = d
+    pf[0, PF_RES] = v0
+    pf[1, PF_RES] = v1
+    pi[PI_LEN] = -1
+
+
+@njit(refcount=False)
+def _pw_add(pi, pf, x0, x1):
+    """The next value of each lane."""
+    n = pi[PI_LEN]
+    p = pi[PI_POS]
+    body = n - n % 8
+    if n < 8 or p >= body:
+        pf[0, PF_RES] += x0
+        pf[1, PF_RES] += x1
+    elif p < 8:
+        pf[0, p] = x0
+        pf[1, p] = x1
+    else:
+        pf[0, p % 8] += x0
+        pf[1, p % 8] += x1
+    p += 1
+    pi[PI_POS] = p
+    if n >= 8 and p == body:
+        for lane in range(2):
+            r = pf[lane]
+            r[PF_RES] = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    if p == n:
+        _pw_leaf_done(pi, pf)
+
+
+@njit(refcount=False)
+def _pw_total(pi, pf, lane):
+    """The sum: numpy's when all the planned values came; else the partial sums added up (a diverged sample)."""
+    if pi[PI_LEN] == -1:
+        return pf[lane, PF_RES]
+    n = pi[PI_LEN]
+    p = pi[PI_POS]
+    v = pf[lane, PF_RES]
+    if n >= 8 and p < n - n % 8:
+        v = 0.0
+        for j in range(min(p, 8)):
+            v += pf[lane, j]
+    for d in range(pi[PI_DEPTH] - 1, -1, -1):
+        if pi[PI_STACK + d] == -1:
+            v = pf[lane, PF_STACK + d] + v
+    return v
+
+
+@njit(refcount=False)
+def _max_nan(m, x):
+    """max(m, x) that keeps a nan once seen, as numpy's max."""
+    if x > m or x != x:
+        return x
+    return m
+
+
+@njit(refcount=False)
+def _min_nan(m, x):
+    if x < m or x != x:
+        return x
+    return m
+
+
+@njit(refcount=False)
+def _rms(pi, pf, lane, count):
+    return math.sqrt(_pw_total(pi, pf, lane) / count) if count > 0 else np.nan
+
+
+# ---------------------------------------------------------------------------------------------------- the kernel
+
+@njit(parallel=True)
+def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, dists, dist_of, arrivals, arrival_of,
+              ints, floats, ap_gains, ap_mem0, out):
+    """Fly sample i (row i of every per-sample array; `*_of[i]` its row of a shared table) to its end or its
+    divergence; its metrics (METRICS) into out[i]."""
+    for i in prange(kernel_ids.shape[0]):
+        n = ints[i, I_STEPS]
+        dt_ctrl = floats[i, F_DT_CTRL]
+        start = floats[i, F_DIST_START]
+        # Private copies: a view of an array the threads share would count references on it at every step,
+        # from every thread (an atomic operation on one cache line).
+        s = s0[i].copy()
+        mem = mem0[i].copy()
+        ap_mem = ap_mem0[i].copy()
+        cp = cps[i].copy()
+        p_ctrl = p_ctrls[i].copy()
+        p_plant = p_plants[i].copy()
+        gains = ap_gains[i].copy()
+        r_i = ref_of[i]
+        d_i = dist_of[i]
+        a_i = arrival_of[i]
+        ref = np.zeros(refs.shape[2])
+        dist = np.zeros(dists.shape[2])
+        link = np.zeros((ints[i, I_LINK_CAP], LINK_WIDTH))
+        link_at = np.zeros(2, dtype=np.int64)
+        held = np.zeros(3)
+        work = np.zeros(WORK_SIZE)
+        ctrl_out = np.zeros(OUT_SIZE)
+        rk = np.zeros((5, 8))
+        row = np.zeros(len(LOG_COLUMNS))
+        sat = np.zeros(2)
+        kid = kernel_ids[i]
+        n_sub = ints[i, I_SUB]
+        inner = ints[i, I_INNER]
+        dt_plant = floats[i, F_DT_PLANT]
+        u1_lim = floats[i, F_U1_MAX]
+        tau_lim = floats[i, F_TAU_MAX]
+        n_before = 0
+        while n_before < n and n_before * dt_ctrl < start:
+            n_before += 1
+        # The sums: of squares over the whole run, before and after the disturbance start; total variations.
+        pi = np.zeros((4, PI_STACK + PW_DEPTH), dtype=np.int64)
+        pf = np.zeros((4, 2, PF_STACK + PW_DEPTH))
+        _pw_start(pi[0], pf[0], n)
+        _pw_start(pi[1], pf[1], n_before)
+        _pw_start(pi[2], pf[2], n - n_before)
+        _pw_start(pi[3], pf[3], max(n - 1, 0))
+        ef_max_b = ef_max_a = ez_max_b = ez_max_a = al_max = th_max = tau_max = 0.0
+        u1_min = np.inf
+        u1_max = -np.inf
+        u1_prev = tau_prev = 0.0
+        sat_u1 = sat_tau = 0.0
+        k = 0
+        while k < n:
+            if not state_finite(s):
+                break
+            for j in range(ref.size):
+                ref[j] = refs[r_i, k, j]
+            for j in range(dist.size):
+                dist[j] = dists[d_i, k, j]
+            control_step(kid, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_lim, tau_lim,
+                         row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out, rk)
+            ef = row[17]
+            ez = row[18]
+            u1 = row[9]
+            tau = row[10]
+            _pw_add(pi[0], pf[0], ef * ef, ez * ez)
+            if row[0] < start:
+                _pw_add(pi[1], pf[1], ef * ef, ez * ez)
+                ef_max_b = _max_nan(ef_max_b, abs(ef))
+                ez_max_b = _max_nan(ez_max_b, abs(ez))
+            else:
+                _pw_add(pi[2], pf[2], ef * ef, ez * ez)
+                ef_max_a = _max_nan(ef_max_a, abs(ef))
+                ez_max_a = _max_nan(ez_max_a, abs(ez))
+            if k > 0:
+                _pw_add(pi[3], pf[3], abs(u1 - u1_prev), abs(tau - tau_prev))
+            u1_prev = u1
+            tau_prev = tau
+            al_max = _max_nan(al_max, abs(row[7]))
+            th_max = _max_nan(th_max, abs(row[5]))
+            tau_max = _max_nan(tau_max, abs(tau))
+            u1_min = _min_nan(u1_min, u1)
+            u1_max = _max_nan(u1_max, u1)
+            sat_u1 += sat[0]
+            sat_tau += sat[1]
+            k += 1
+        o = out[i]
+        o[:] = np.nan
+        rate = floats[i, F_RATE]
+        o[M_SIMULATED] = k / rate
+        if k < n:
+            o[M_DIVERGED_AT] = k / rate
+        if k > 0:
+            o[M_U1_SAT] = sat_u1 / k
+            o[M_TAU_SAT] = sat_tau / k
+        if k <= 1:  # as `simulate.run`: no summary of a run that did not get past its first step
+            continue
+        nb = min(k, n_before)
+        na = k - nb
+        span = (k - 1) * dt_ctrl
+        o[M_SAMPLES] = k
+        o[M_DURATION] = span
+        o[M_EF_RMS_B] = _rms(pi[1], pf[1], 0, nb)
+        o[M_EZ_RMS_B] = _rms(pi[1], pf[1], 1, nb)
+        o[M_EF_RMS_A] = _rms(pi[2], pf[2], 0, na)
+        o[M_EZ_RMS_A] = _rms(pi[2], pf[2], 1, na)
+        if nb > 0:
+            o[M_EF_MAX_B] = ef_max_b
+            o[M_EZ_MAX_B] = ez_max_b
+        if na > 0:
+            o[M_EF_MAX_A] = ef_max_a
+            o[M_EZ_MAX_A] = ez_max_a
+        o[M_EF_RMS] = _rms(pi[0], pf[0], 0, k)
+        o[M_EZ_RMS] = _rms(pi[0], pf[0], 1, k)
+        o[M_ALPHA_MAX] = al_max
+        o[M_THETA_MAX] = th_max
+        o[M_U1_MIN] = u1_min
+        o[M_U1_MAX] = u1_max
+        o[M_TAU_MAX] = tau_max
+        if span > 0.0:
+            o[M_U1_TV] = _pw_total(pi[3], pf[3], 0) / span
+            o[M_TAU_TV] = _pw_total(pi[3], pf[3], 1) / span
+
+
+# ------------------------------------------------------------------------------------------- from the scenarios
+
+@dataclass
+class Batch:
+    """The arguments of `run_batch` for a list of scenarios."""
+
+    args: tuple
+    size: int
+    simulated_s: float  # planned simulated time of all the samples [s]
+
+
+def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
+    """The per-sample arrays of `scenarios`, each flown for `duration` (default: its own), as `simulate.run`
+    builds them; the reference, disturbance and arrival tables are made once for the samples that share them."""
+    size = len(scenarios)
+    kernel_ids = np.zeros(size, dtype=np.int64)
+    cps = np.zeros((size, CP_MAX))
+    p_ctrls = np.zeros((size, 5))
+    p_plants = np.zeros((size, 5))
+    mem0 = np.zeros((size, MEM_SIZE))
+    s0 = np.zeros((size, 8))
+    ints = np.zeros((size, N_INTS), dtype=np.int64)
+    floats = np.zeros((size, N_FLOATS))
+    ap_gains = np.zeros((size, AP_SIZE))
+    ap_mem0 = np.zeros((size, AM_SIZE))
+    tables = {"ref": {}, "dist": {}, "arrival": {}}
+    of = {name: np.zeros(size, dtype=np.int64) for name in tables}
+    simulated = 0.0
+    for i, scn in enumerate(scenarios):
+        ctrl = scn.build_controller()
+        rate = scn.controller.rate_hz
+        n = int(round((scn.duration if duration is None else duration) * rate))
+        n_sub = int(round(scn.plant_rate_hz / rate))
+        kid = kernel_id(ctrl)
+        t = None
+
+        def grid():
+            nonlocal t
+            if t is None:
+                t = np.arange(n) / rate
+            return t
+
+        of["ref"][i] = _shared(tables["ref"], (scn.reference, n, rate),
+                               lambda: np.ascontiguousarray(scn.reference.table(grid())))
+        of["dist"][i] = _shared(tables["dist"], (tuple(scn.disturbances), scn.plant, n, rate),
+                                lambda: scn.disturbance_table(grid()))
+        inner, gains, ap_mem, link, _, arrival, _ = inner_loop(scn, kid, n, n_sub)
+        sim = scn.config.simulation
+        of["arrival"][i] = _shared(tables["arrival"], (n, n_sub, sim.delay_s, sim.jitter_s, sim.jitter_seed,
+                                                       scn.plant_rate_hz), lambda: arrival)
+        kernel_ids[i] = kid
+        cps[i, :ctrl.cp.size] = ctrl.cp
+        p_ctrls[i] = ctrl.p
+        p_plants[i] = scn.plant.as_array()
+        mem0[i] = ctrl.mem
+        s0[i] = scn.initial_state()
+        ints[i] = (n, n_sub, inner, link.shape[0])
+        floats[i] = (1.0 / rate, 1.0 / scn.plant_rate_hz, scn.plant_limits.u1_max, scn.plant_limits.tau_max,
+                     scn.disturbance_start, rate)
+        ap_gains[i] = gains
+        ap_mem0[i] = ap_mem
+        simulated += n / rate
+    stacked = {name: _stack(list(table.values())) for name, table in tables.items()}
+    args = (kernel_ids, cps, p_ctrls, mem0, p_plants, s0, stacked["ref"], of["ref"], stacked["dist"], of["dist"],
+            stacked["arrival"], of["arrival"], ints, floats, ap_gains, ap_mem0)
+    return Batch(args=args, size=size, simulated_s=simulated)
+
+
+def _shared(table: dict, key, make) -> int:
+    """The index of `key`'s array in `table`, made by `make()` the first time."""
+    if key not in table:
+        table[key] = make()
+    return list(table).index(key)
+
+
+def _stack(arrays: list[np.ndarray]) -> np.ndarray:
+    """The arrays (rows of different lengths) as one zero-padded array."""
+    rows = max(a.shape[0] for a in arrays)
+    out = np.zeros((len(arrays), rows, *arrays[0].shape[1:]))
+    for j, a in enumerate(arrays):
+        out[j, :a.shape[0]] = a
+    return out
+
+
+@dataclass
+class BatchResult:
+    metrics: np.ndarray  # (samples, len(METRICS)), nan where a metric has no value
+    simulated_s: float  # simulated time of all the samples [s]
+    wall_s: float  # time in the kernel [s]
+    threads: int
+
+
+def run(scenarios: list[Scenario], duration: float | None = None, threads: int | None = None) -> BatchResult:
+    """Fly `scenarios` in one batch on `threads` of numba's threads (default: all)."""
+    batch = prepare(scenarios, duration)
+    used = set_threads(threads if threads is not None else 1 << 30)
+    out = np.zeros((batch.size, len(METRICS)))
+    t0 = time.perf_counter()
+    run_batch(*batch.args, out)
+    wall = time.perf_counter() - t0
+    simulated = float(np.nansum(out[:, M_SIMULATED]))
+    return BatchResult(metrics=out, simulated_s=simulated, wall_s=wall, threads=used)
+
+
+def summary_of(metrics_row: np.ndarray, disturbance_start: float) -> dict:
+    """One sample's metrics as `simulate.run`'s summary names them (None where there is no value)."""
+    out = {name: (None if not math.isfinite(v) else v) for name, v in zip(METRICS, metrics_row.tolist())}
+    for name in ("samples",):
+        if out[name] is not None:
+            out[name] = int(out[name])
+    out["disturbance_start_s"] = disturbance_start if math.isfinite(disturbance_start) else None
+    return out
