@@ -13,7 +13,7 @@ from slungload.errors import CompanionError
 
 
 # Subcommands that run the numeric kernels: they say once when those run as plain Python.
-KERNEL_COMMANDS = ("run", "demo", "simulate", "bench", "results")
+KERNEL_COMMANDS = ("run", "demo", "simulate", "study", "bench", "results")
 
 # Subcommand -> the module that defines its parser (`add_parser(sub)`) and runs it, and its one-line help.
 # Only the module of the subcommand asked for is imported, so `companion run --help` does not pay for numpy,
@@ -23,6 +23,7 @@ COMMANDS = {
     "config": ("companion.config_show", "print a scenario config resolved (extends, --set), with units"),
     "demo": ("companion.studies.demo", "start the SITL, fly the paper scenario over MAVLink, write the report"),
     "simulate": ("companion.studies.simulate", "run the closed loop offline (in-process, no MAVLink)"),
+    "study": ("companion.studies.study", "Monte-Carlo over config keys: many offline runs on Dask, their metrics"),
     "report": ("companion.ground.report", "render the figures and animation of a run directory"),
     "monitor": ("companion.ground.monitor", "live view of the zenoh telemetry of one or many vehicles"),
     "router": ("companion.ground.router", "host a zenoh router for the telemetry"),

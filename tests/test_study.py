@@ -1,0 +1,129 @@
+"""The batch kernel against single runs, its streamed pairwise sums against numpy's, and `companion study`."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from companion import config
+from companion.cli import main
+from companion.studies import batch, simulate, study
+
+# (config, overrides): each sample of one batch differs from the others in its own keys.
+SAMPLES = [
+    ("paper", {}),
+    ("improved", {"plant.m_c": 0.3, "disturbance[1].high": 1.5}),
+    ("cascade", {"simulation.delay_s": 0.012, "controller.cascade.observer": 10.0,
+                 "simulation.px4.bandwidth_scale": 0.7}),
+    ("paper", {"disturbance[0].seed": 7, "controller.paper.rho1": 2.0}),
+    ("lqr", {"plant.l": 0.35, "controller.rate_hz": 500.0}),
+    # e_F and e_z overflow to inf and nan while the state stays finite: the metrics go missing alike.
+    ("paper", {"initial.mode": "state", "initial.state": [0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1e150]}),
+]
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # summarize() of the last sample
+def test_batch_equals_single_runs_bit_for_bit():
+    scenarios = [config.load(name, overrides=o) for name, o in SAMPLES]
+    duration = 50.5  # past the disturbance start at 50 s: the before and after metrics both have values
+    result = batch.run(scenarios, duration=duration)
+    assert result.metrics.shape == (len(SAMPLES), len(batch.METRICS))
+    for (name, o), scn, row in zip(SAMPLES, scenarios, result.metrics):
+        single = simulate.run(scn, duration=duration).summary
+        got = batch.summary_of(row, scn.disturbance_start)
+        assert got.keys() <= single.keys()
+        assert {k: got[k] for k in got if got[k] != single[k]} == {}, (name, o)
+    assert not math.isfinite(result.metrics[-1, batch.M_EF_RMS]) and result.metrics[-1, batch.M_SAMPLES] == 50500
+    assert len({tuple(r) for r in result.metrics[:5].tolist()}) == 5  # the keys made a difference
+
+
+def _streamed(values, planned):
+    pi = np.zeros(batch.PI_STACK + batch.PW_DEPTH, dtype=np.int64)
+    pf = np.zeros((2, batch.PF_STACK + batch.PW_DEPTH))
+    batch._pw_start(pi, pf, planned)
+    for x in values:
+        batch._pw_add(pi, pf, x, -x)
+    return batch._pw_total(pi, pf, 0), batch._pw_total(pi, pf, 1)
+
+
+@pytest.mark.parametrize("n", [*range(0, 140), 255, 256, 257, 1000, 4099, 20001])
+def test_streamed_pairwise_sum_is_numpys(n):
+    x = np.random.default_rng(n).standard_normal(n) * 10.0 ** np.random.default_rng(n + 1).uniform(-6, 6, n)
+    a, b = _streamed(x, n)
+    assert a == np.sum(x) and b == np.sum(-x)
+
+
+def test_streamed_sum_of_a_shorter_run_is_close():
+    x = np.random.default_rng(3).uniform(0.0, 1.0, 5000)
+    for stop in (0, 7, 130, 777, 4999):
+        a, _ = _streamed(x[:stop], 5000)
+        assert a == pytest.approx(np.sum(x[:stop]), rel=1e-13, abs=0.0)
+
+
+ARGS = ["study", "--config", "improved", "--vary", "plant.m_c=uniform:0.15:0.25",
+        "--vary", "disturbance[0].seed=uniform:1:100", "--vary", "controller.improved.flat.q=choice:20.0,30.0",
+        "--samples", "5", "--seed", "11", "--duration", "1", "--progress", "off"]
+HEAD = ["sample", "plant.m_c", "disturbance[0].seed", "controller.improved.flat.q", "eF_rms_before",
+        "eF_rms_after", "eF_max", "ez_rms", "alpha_max", "u1_tv", "diverged"]
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.reader(f))
+
+
+def test_study_on_the_embedded_cluster_and_in_process(tmp_path):
+    assert main([*ARGS, "--out", str(tmp_path / "a"), "--workers", "2", "--chunk", "2"]) == 0
+    rows = _rows(tmp_path / "a" / "samples.csv")
+    assert rows[0][:len(HEAD)] == HEAD and len(rows) == 6
+    assert [r[0] for r in rows[1:]] == ["0", "1", "2", "3", "4"]
+    assert all(r[2].isdigit() and 1 <= int(r[2]) <= 100 for r in rows[1:])  # an integer key gets integers
+    assert all(0.15 <= float(r[1]) <= 0.25 and r[3] in ("20.0", "30.0") for r in rows[1:])
+    for name in ("samples.parquet", "summary.json", "histograms.png", "cdfs.png", "failure_rate.png"):
+        assert (tmp_path / "a" / name).stat().st_size > 0
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(tmp_path / "a" / "samples.parquet").column_names == rows[0]
+    # The same seed gives the same file, whatever runs it and however it is chunked; another seed does not.
+    assert main([*ARGS, "--out", str(tmp_path / "b"), "--workers", "0", "--no-plots"]) == 0
+    assert _rows(tmp_path / "b" / "samples.csv") == rows
+    assert main([*ARGS[:-4], "--seed", "12", *ARGS[-2:], "--out", str(tmp_path / "c"), "--workers", "0",
+                 "--no-plots"]) == 0
+    assert _rows(tmp_path / "c" / "samples.csv")[1:] != rows[1:]
+
+
+def test_study_on_a_scheduler_the_test_starts(tmp_path):
+    from distributed import LocalCluster
+
+    with LocalCluster(host="127.0.0.1", dashboard_address="127.0.0.1:0", n_workers=1, threads_per_worker=1,
+                      processes=False, protocol="tcp") as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        assert main([*ARGS, "--out", str(tmp_path), "--scheduler", cluster.scheduler_address, "--no-plots"]) == 0
+    assert len(_rows(tmp_path / "samples.csv")) == 6
+
+
+@pytest.mark.parametrize("vary, key, says", [
+    ("plant.m_cc=uniform:0.1:0.2", "plant.m_cc", "did you mean m_c"),
+    ("plant.m_c=gauss:0.2:0.1", "plant.m_c", "unknown distribution 'gauss'"),
+    ("plant.m_c=uniform:0.3:0.1", "plant.m_c", "LO <= HI"),
+    ("plant.m_c=normal:0.2", "plant.m_c", "two finite numbers"),
+    ("plant.m_c=normal:0.05:0.1", "plant.m_c", "(sample "),  # some draws are negative masses
+    ("controller.type=choice:improved,pid", "controller.type", "must be one of"),
+])
+def test_a_bad_vary_is_one_line_naming_the_key(tmp_path, capsys, vary, key, says):
+    assert main(["study", "--config", "improved", "--vary", vary, "--samples", "20", "--duration", "1",
+                 "--workers", "0", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"companion: error: {key}") and says in err[0], err
+    assert not (tmp_path / "samples.csv").exists()
+
+
+def test_run_study_entry_point():
+    varied = [study.parse_vary("plant.l=normal:0.3:0.01")]
+    res = study.run_study("paper", varied, samples=3, seed=5, duration=0.5)
+    assert res.rows == 3 and list(res.columns)[:2] == ["sample", "plant.l"]
+    assert res.columns["diverged"] == [False] * 3
+    assert res.timing["simulated_s"] == pytest.approx(1.5)
