@@ -404,6 +404,18 @@ def run(scenarios: list[Scenario], duration: float | None = None, threads: int |
     return BatchResult(metrics=out, simulated_s=simulated, wall_s=wall, threads=used)
 
 
+def warm_up() -> None:
+    """Load the compiled kernels (numba's disk cache) by flying one short sample: a Dask worker does it as it
+    starts (`dask_setup`, LocalCluster's preload), while the client still checks the samples."""
+    from companion import config
+
+    run([config.load("paper")], duration=0.002, threads=1)
+
+
+def dask_setup(worker) -> None:
+    warm_up()
+
+
 def summary_of(metrics_row: np.ndarray, disturbance_start: float) -> dict:
     """One sample's metrics as `simulate.run`'s summary names them (None where there is no value)."""
     out = {name: (None if not math.isfinite(v) else v) for name, v in zip(METRICS, metrics_row.tolist())}

@@ -104,6 +104,20 @@ def bench_link(args) -> int:
 TARGETS["link"] = bench_link
 
 
+def bench_studies(name):
+    def target(args) -> int:
+        from companion.studies import study
+
+        return getattr(study, f"bench_{name}")(args)
+
+    target.__doc__ = f"Studies: {name} (companion/studies/study.py)."
+    return target
+
+
+for _name in ("batch", "study"):
+    TARGETS[_name] = bench_studies(_name)
+
+
 def add_parser(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks and target checks (see docs/performance.md)")
     b.add_argument("target", nargs="?", default="core", choices=sorted(TARGETS))

@@ -201,6 +201,7 @@ def run_study(base: Base | str, varied: list[Vary], samples: int, seed: int = 0,
               duration: float | None = None, progress=None, chunk: int | None = None) -> StudyResult:
     """Draw `samples` configs of `base` (a Base, a path or a shipped name) with `varied` keys, validate them all,
     fly them on the Dask `client` (in this process, on all cores, without one) and return one row per sample.
+    `client` may be a callable that returns the client: it is called once the samples are checked.
 
     `progress` (companion.progress.Progress over the simulated seconds) is updated as chunks finish.
     """
@@ -212,6 +213,8 @@ def run_study(base: Base | str, varied: list[Vary], samples: int, seed: int = 0,
     values = draw(varied, samples, seed, scenario_files.validate(base.document, base.path))
     overrides = sample_overrides(values, samples)
     check_samples(base, overrides)
+    if callable(client):
+        client = client()
     t_checked = time.perf_counter()
     workers = len(client.scheduler_info()["workers"]) if client is not None else 1
     size = chunk or chunk_size(samples, workers)
@@ -411,8 +414,31 @@ def start_cluster(workers: int):
     except ImportError:
         raise MissingExtraError("companion study", "dask[distributed]", "study") from None
     cluster = LocalCluster(host="127.0.0.1", dashboard_address="127.0.0.1:0", n_workers=workers, threads_per_worker=1,
-                           processes=True, silence_logs=logging.ERROR)
+                           processes=True, silence_logs=logging.ERROR, preload=["companion.studies.batch"])
     return cluster, Client(cluster)
+
+
+class Background:
+    """`start()` run in a thread: the cluster comes up while this process checks the samples."""
+
+    def __init__(self, start):
+        import threading
+
+        self.value = self.error = None
+        self._thread = threading.Thread(target=self._run, args=(start,), daemon=True)
+        self._thread.start()
+
+    def _run(self, start):
+        try:
+            self.value = start()
+        except BaseException as exc:  # handed to the caller by result()
+            self.error = exc
+
+    def result(self):
+        self._thread.join()
+        if self.error is not None:
+            raise self.error
+        return self.value
 
 
 def connect(address: str):
@@ -426,6 +452,17 @@ def connect(address: str):
         raise CompanionError(f"--scheduler: cannot reach the Dask scheduler at {address} ({exc})") from None
 
 
+def _close(started: Background) -> None:
+    """Close the client and the embedded cluster, once they are up (a failed start leaves nothing to close)."""
+    try:
+        cluster, client = started.result()
+    except Exception:
+        return
+    client.close()
+    if cluster is not None:
+        cluster.close()
+
+
 def cmd_study(args) -> int:
     from companion.progress import Progress
 
@@ -436,12 +473,12 @@ def cmd_study(args) -> int:
         raise ConfigError(dup, "varied twice (one --vary per key)")
     base = base_of(args.config, args.overrides)
     out = Path(args.out)
-    cluster = client = None
+    started = None
+    if args.scheduler:
+        started = Background(lambda: (None, connect(args.scheduler)))
+    elif args.workers != 0:
+        started = Background(lambda: start_cluster(args.workers or os.cpu_count() or 1))
     try:
-        if args.scheduler:
-            client = connect(args.scheduler)
-        elif args.workers != 0:
-            cluster, client = start_cluster(args.workers or os.cpu_count() or 1)
         progress = None
         t0 = time.perf_counter()
         try:
@@ -451,16 +488,15 @@ def cmd_study(args) -> int:
             duration = args.duration if args.duration is not None else \
                 scenario_files.validate(base.document, base.path).simulation.duration
             progress = Progress("study", duration * args.samples, args.progress)
+            client = (lambda: started.result()[1]) if started is not None else None
             result = run_study(base, varied, args.samples, args.seed, client, args.duration, progress, args.chunk)
         finally:
             if progress is not None:
                 progress.close()
         wall = time.perf_counter() - t0
     finally:
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+        if started is not None:
+            _close(started)
     out.mkdir(parents=True, exist_ok=True)
     written = write_samples(result, out)
     stats = statistics(result)
@@ -513,3 +549,68 @@ def _positive_int(text: str) -> int:
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
     return v
+
+
+# ------------------------------------------------------------------------------------------------ benchmarks
+
+BENCH_VARY = ["plant.m_c=uniform:0.1:0.3", "plant.l=uniform:0.21:0.39", "disturbance[0].seed=uniform:0:100000"]
+
+
+def bench_batch(args) -> int:
+    """`companion bench batch`: 1000 samples of the 100 s scenario (--config, default paper; its flat-output gain
+    varied +-20 %) in one batch call on all cores: simulated seconds per wall second of the kernel."""
+    import statistics as stats_
+
+    from companion.studies import batch
+    from slungload.jit import backend
+
+    base = base_of(args.config or "paper")
+    scn = scenario_of(base, {})
+    key = {"paper": "controller.paper.rho1", "improved": "controller.improved.flat.rho"}.get(scn.controller.type)
+    gain = _value_at(scn.config, key) if key else None
+    samples = 1000
+    values = np.random.default_rng(0).uniform(0.8, 1.2, samples) * gain if gain else [None] * samples
+    scenarios = [scenario_of(base, {key: float(v)} if key else {}) for v in values]
+    batch.run(scenarios[:2], duration=0.01)  # compile or load the cache, not timed
+    print(f"# companion bench batch --config {args.config or 'paper'} --repeat {args.repeat}  ({backend()})")
+    rates = []
+    for _ in range(args.repeat):
+        cpu = time.process_time()
+        r = batch.run(scenarios)
+        cpu = time.process_time() - cpu
+        rates.append(r.simulated_s / r.wall_s)
+        # CPU time (all threads) shows what a loaded machine hides: the rate of the cores this run got.
+        print(f"  {samples} samples x {r.simulated_s / samples:g} s on {r.threads} threads: kernel {r.wall_s:.2f} s, "
+              f"{rates[-1]:.0f} simulated s per wall s; {r.simulated_s / cpu:.0f} per CPU s, load average "
+              f"{os.getloadavg()[0]:.1f}")
+    print(f"p50 {stats_.median(rates):.0f} simulated s per wall s (target >= 8000 on 2 cores)")
+    return 0
+
+
+def bench_study(args) -> int:
+    """`companion bench study`: the whole `companion study` command (a new process) on 1000 and 10 000 samples of
+    the 100 s improved scenario, payload mass, cable length and disturbance seed varied, embedded cluster."""
+    import statistics as stats_
+    import subprocess
+    import tempfile
+
+    for samples, target in ((1000, 20.0), (10000, 180.0)):
+        walls = []
+        for _ in range(args.repeat if samples == 1000 else 1):
+            with tempfile.TemporaryDirectory() as out:
+                cmd = [sys.executable, "-m", "companion.cli", "study", "--config", args.config or "improved",
+                       *(a for v in BENCH_VARY for a in ("--vary", v)), "--samples", str(samples), "--progress",
+                       "off", "--out", out]
+                t0 = time.perf_counter()
+                run = subprocess.run(cmd, capture_output=True, text=True)
+                walls.append(time.perf_counter() - t0)
+                if run.returncode != 0:
+                    print(run.stderr, file=sys.stderr)
+                    return run.returncode
+                timing = json.loads((Path(out) / "summary.json").read_text())["timing"]
+            print(f"  {samples} samples: whole command {walls[-1]:.1f} s; in the study {timing['run_wall_s']:.1f} s, "
+                  f"{timing['simulated_s_per_wall_s']:.0f} simulated s per s, {timing['tasks']} tasks, "
+                  f"scheduling and idle {100 * timing['overhead_fraction']:.1f} %")
+        print(f"{samples} samples: p50 {stats_.median(walls):.1f} s (target <= {target:g} s)")
+        print("  " + " ".join(cmd[1:]).replace(out, "OUT"))
+    return 0
