@@ -94,22 +94,12 @@ class World:
         return disturbance_table(self.disturbances, self.plant, np.asarray(t, dtype=float))
 
 
-def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray) -> np.ndarray:
+def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray, signals=None) -> np.ndarray:
+    """The table of `World.disturbance_table`; `signals`, if given, are the sources' `disturbance_signal` at `t`
+    (a study makes them once for the samples that share a source)."""
     out = np.zeros((t.size, 3))
-    for d in disturbances:
-        active = (t >= d.start) & (t < d.stop)
-        if d.kind == "uniform":
-            # Sample k holds over [start + k hold, start + (k + 1) hold): the same values whatever the times asked.
-            k = np.floor((t - d.start) / d.hold + 1e-9).astype(np.int64)
-            n = int(k.max()) + 1 if t.size and k.max() >= 0 else 1
-            values = np.random.default_rng(d.seed).uniform(d.low, d.high, max(n, 1))
-            sig = values[np.clip(k, 0, values.size - 1)]
-        elif d.kind == "constant":
-            sig = np.full(t.size, d.value)
-        else:  # gust: 1 - cos bump of peak `value` over `duration`
-            phase = np.clip((t - d.start) / d.duration, 0.0, 1.0)
-            sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
-        sig = np.where(active, sig, 0.0)
+    for j, d in enumerate(disturbances):
+        sig = disturbance_signal(d, t) if signals is None else signals[j]
         if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
             # tau = d_x / K6, K6 rounded as K / I_theta: the shipped results were computed so (flat_gains' K6
             # differs from it in the last bit for Table I).
@@ -119,3 +109,20 @@ def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray) -> np.
         else:
             out[:, {"fx": 0, "fz": 1, "tau": 2}[d.channel]] += sig
     return out
+
+
+def disturbance_signal(d: Disturbance, t: np.ndarray) -> np.ndarray:
+    """One source's signal at the times `t`, in its channel's units, 0 outside [start, stop)."""
+    active = (t >= d.start) & (t < d.stop)
+    if d.kind == "uniform":
+        # Sample k holds over [start + k hold, start + (k + 1) hold): the same values whatever the times asked.
+        k = np.floor((t - d.start) / d.hold + 1e-9).astype(np.int64)
+        n = int(k.max()) + 1 if t.size and k.max() >= 0 else 1
+        values = np.random.default_rng(d.seed).uniform(d.low, d.high, max(n, 1))
+        sig = values[np.clip(k, 0, values.size - 1)]
+    elif d.kind == "constant":
+        sig = np.full(t.size, d.value)
+    else:  # gust: 1 - cos bump of peak `value` over `duration`
+        phase = np.clip((t - d.start) / d.duration, 0.0, 1.0)
+        sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
+    return np.where(active, sig, 0.0)

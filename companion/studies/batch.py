@@ -26,7 +26,7 @@ import numpy as np
 
 from slungload.autopilot_loops import AM_SIZE, AP_SIZE, LINK_WIDTH
 from slungload.jit import njit, prange, set_threads
-from slungload.references import REF_SIZE
+from slungload.scenario import disturbance_signal, disturbance_table
 
 from companion.config import Scenario
 from companion.controllers.base import MEM_SIZE, OUT_SIZE, WORK_SIZE
@@ -328,6 +328,14 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
     tables = {"ref": {}, "dist": {}, "arrival": {}}
     of = {name: np.zeros(size, dtype=np.int64) for name in tables}
     simulated = 0.0
+    signals = {}
+
+    def signal(d, n, rate):
+        """A source's signal, made once for the samples that differ only in their plant."""
+        if (d, n, rate) not in signals:
+            signals[d, n, rate] = disturbance_signal(d, np.arange(n) / rate)
+        return signals[d, n, rate]
+
     for i, scn in enumerate(scenarios):
         ctrl = scn.build_controller()
         rate = scn.controller.rate_hz
@@ -345,7 +353,8 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
         of["ref"][i] = _shared(tables["ref"], (scn.reference, n, rate),
                                lambda: np.ascontiguousarray(scn.reference.table(grid())))
         of["dist"][i] = _shared(tables["dist"], (tuple(scn.disturbances), scn.plant, n, rate),
-                                lambda: scn.disturbance_table(grid()))
+                                lambda: disturbance_table(scn.disturbances, scn.plant, grid(),
+                                                          [signal(d, n, rate) for d in scn.disturbances]))
         inner, gains, ap_mem, link, _, arrival, _ = inner_loop(scn, kid, n, n_sub)
         sim = scn.config.simulation
         of["arrival"][i] = _shared(tables["arrival"], (n, n_sub, sim.delay_s, sim.jitter_s, sim.jitter_seed,
