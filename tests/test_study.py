@@ -41,12 +41,12 @@ def test_batch_equals_single_runs_bit_for_bit():
 
 
 def _streamed(values, planned):
-    pi = np.zeros(batch.PI_STACK + batch.PW_DEPTH, dtype=np.int64)
-    pf = np.zeros((2, batch.PF_STACK + batch.PW_DEPTH))
-    batch._pw_start(pi, pf, planned)
+    pi = np.zeros((1, batch.PI_STACK + batch.PW_DEPTH), dtype=np.int64)
+    pf = np.zeros((1, 2, batch.PF_STACK + batch.PW_DEPTH))
+    batch._pw_start(pi, pf, 0, planned)
     for x in values:
-        batch._pw_add(pi, pf, x, -x)
-    return batch._pw_total(pi, pf, 0), batch._pw_total(pi, pf, 1)
+        batch._pw_add(pi, pf, 0, x, -x)
+    return batch._pw_total(pi, pf, 0, 0), batch._pw_total(pi, pf, 0, 1)
 
 
 @pytest.mark.parametrize("n", [*range(0, 140), 255, 256, 257, 1000, 4099, 20001])

@@ -65,91 +65,92 @@ PF_RES, PF_STACK = 8, 9
 
 
 @njit(refcount=False)
-def _pw_descend(pi, m):
+def _pw_descend(pi, j, m):
     while m > PW_BLOCK:
         n2 = m // 2
         n2 -= n2 % 8
-        pi[PI_STACK + pi[PI_DEPTH]] = m - n2
-        pi[PI_DEPTH] += 1
+        pi[j, PI_STACK + pi[j, PI_DEPTH]] = m - n2
+        pi[j, PI_DEPTH] += 1
         m = n2
-    pi[PI_LEN] = m
-    pi[PI_POS] = 0
+    pi[j, PI_LEN] = m
+    pi[j, PI_POS] = 0
 
 
 @njit(refcount=False)
-def _pw_start(pi, pf, m):
-    """Plan the sum of `m` values."""
-    pi[PI_DEPTH] = 0
-    pf[0, PF_RES] = 0.0
-    pf[1, PF_RES] = 0.0
-    _pw_descend(pi, m)
+def _pw_start(pi, pf, j, m):
+    """Plan sum `j` (row j of `pi`, `pf`) of `m` values."""
+    pi[j, PI_DEPTH] = 0
+    pf[j, 0, PF_RES] = 0.0
+    pf[j, 1, PF_RES] = 0.0
+    _pw_descend(pi, j, m)
 
 
 @njit(refcount=False)
-def _pw_leaf_done(pi, pf):
-    v0 = pf[0, PF_RES]
-    v1 = pf[1, PF_RES]
-    d = pi[PI_DEPTH]
+def _pw_leaf_done(pi, pf, j):
+    v0 = pf[j, 0, PF_RES]
+    v1 = pf[j, 1, PF_RES]
+    d = pi[j, PI_DEPTH]
     while d > 0:
         top = PI_STACK + d - 1
-        if pi[top] > 0:  # this was a left half: keep it, start on the right half
-            right = pi[top]
-            pi[top] = -1
-            pf[0, PF_STACK + d - 1] = v0
-            pf[1, PF_STACK + d - 1] = v1
-            pf[0, PF_RES] = 0.0
-            pf[1, PF_RES] = 0.0
-            _pw_descend(pi, right)
+        if pi[j, top] > 0:  # this was a left half: keep it, start on the right half
+            right = pi[j, top]
+            pi[j, top] = -1
+            pf[j, 0, PF_STACK + d - 1] = v0
+            pf[j, 1, PF_STACK + d - 1] = v1
+            pf[j, 0, PF_RES] = 0.0
+            pf[j, 1, PF_RES] = 0.0
+            _pw_descend(pi, j, right)
             return
-        v0 = pf[0, PF_STACK + d - 1] + v0
-        v1 = pf[1, PF_STACK + d - 1] + v1
+        v0 = pf[j, 0, PF_STACK + d - 1] + v0
+        v1 = pf[j, 1, PF_STACK + d - 1] + v1
         d -= 1
-        pi[PI_DEPTH] = d
-    pf[0, PF_RES] = v0
-    pf[1, PF_RES] = v1
-    pi[PI_LEN] = -1
+        pi[j, PI_DEPTH] = d
+    pf[j, 0, PF_RES] = v0
+    pf[j, 1, PF_RES] = v1
+    pi[j, PI_LEN] = -1
 
 
 @njit(refcount=False)
-def _pw_add(pi, pf, x0, x1):
-    """The next value of each lane."""
-    n = pi[PI_LEN]
-    p = pi[PI_POS]
+def _pw_add(pi, pf, j, x0, x1):
+    """The next value of each lane of sum `j`.  (Whole arrays and an index, not views: a view per step would
+    count references.)"""
+    n = pi[j, PI_LEN]
+    p = pi[j, PI_POS]
     body = n - n % 8
     if n < 8 or p >= body:
-        pf[0, PF_RES] += x0
-        pf[1, PF_RES] += x1
+        pf[j, 0, PF_RES] += x0
+        pf[j, 1, PF_RES] += x1
     elif p < 8:
-        pf[0, p] = x0
-        pf[1, p] = x1
+        pf[j, 0, p] = x0
+        pf[j, 1, p] = x1
     else:
-        pf[0, p % 8] += x0
-        pf[1, p % 8] += x1
+        pf[j, 0, p % 8] += x0
+        pf[j, 1, p % 8] += x1
     p += 1
-    pi[PI_POS] = p
+    pi[j, PI_POS] = p
     if n >= 8 and p == body:
         for lane in range(2):
-            r = pf[lane]
-            r[PF_RES] = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+            pf[j, lane, PF_RES] = (((pf[j, lane, 0] + pf[j, lane, 1]) + (pf[j, lane, 2] + pf[j, lane, 3]))
+                                   + ((pf[j, lane, 4] + pf[j, lane, 5]) + (pf[j, lane, 6] + pf[j, lane, 7])))
     if p == n:
-        _pw_leaf_done(pi, pf)
+        _pw_leaf_done(pi, pf, j)
 
 
 @njit(refcount=False)
-def _pw_total(pi, pf, lane):
-    """The sum: numpy's when all the planned values came; else the partial sums added up (a diverged sample)."""
-    if pi[PI_LEN] == -1:
-        return pf[lane, PF_RES]
-    n = pi[PI_LEN]
-    p = pi[PI_POS]
-    v = pf[lane, PF_RES]
+def _pw_total(pi, pf, j, lane):
+    """Sum `j`: numpy's when all the planned values came; else the partial sums added up (a diverged sample)."""
+    if pi[j, PI_LEN] == -1:
+        return pf[j, lane, PF_RES]
+    n = pi[j, PI_LEN]
+    p = pi[j, PI_POS]
+    v = pf[j, lane, PF_RES]
     if n >= 8 and p < n - n % 8:
         v = 0.0
-        for j in range(min(p, 8)):
-            v += pf[lane, j]
-    for d in range(pi[PI_DEPTH] - 1, -1, -1):
-        if pi[PI_STACK + d] == -1:
-            v = pf[lane, PF_STACK + d] + v
+        for a in range(min(p, 8)):
+            v += pf[j, lane, a]
+    for d in range(pi[j, PI_DEPTH] - 1, -1, -1):
+        if pi[j, PI_STACK + d] == -1:
+            v = pf[j, lane, PF_STACK + d] + v
     return v
 
 
@@ -169,8 +170,8 @@ def _min_nan(m, x):
 
 
 @njit(refcount=False)
-def _rms(pi, pf, lane, count):
-    return math.sqrt(_pw_total(pi, pf, lane) / count) if count > 0 else np.nan
+def _rms(pi, pf, j, lane, count):
+    return math.sqrt(_pw_total(pi, pf, j, lane) / count) if count > 0 else np.nan
 
 
 # ---------------------------------------------------------------------------------------------------- the kernel
@@ -218,10 +219,10 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, dists,
         # The sums: of squares over the whole run, before and after the disturbance start; total variations.
         pi = np.zeros((4, PI_STACK + PW_DEPTH), dtype=np.int64)
         pf = np.zeros((4, 2, PF_STACK + PW_DEPTH))
-        _pw_start(pi[0], pf[0], n)
-        _pw_start(pi[1], pf[1], n_before)
-        _pw_start(pi[2], pf[2], n - n_before)
-        _pw_start(pi[3], pf[3], max(n - 1, 0))
+        _pw_start(pi, pf, 0, n)
+        _pw_start(pi, pf, 1, n_before)
+        _pw_start(pi, pf, 2, n - n_before)
+        _pw_start(pi, pf, 3, max(n - 1, 0))
         ef_max_b = ef_max_a = ez_max_b = ez_max_a = al_max = th_max = tau_max = 0.0
         u1_min = np.inf
         u1_max = -np.inf
@@ -241,17 +242,17 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, dists,
             ez = row[18]
             u1 = row[9]
             tau = row[10]
-            _pw_add(pi[0], pf[0], ef * ef, ez * ez)
+            _pw_add(pi, pf, 0, ef * ef, ez * ez)
             if row[0] < start:
-                _pw_add(pi[1], pf[1], ef * ef, ez * ez)
+                _pw_add(pi, pf, 1, ef * ef, ez * ez)
                 ef_max_b = _max_nan(ef_max_b, abs(ef))
                 ez_max_b = _max_nan(ez_max_b, abs(ez))
             else:
-                _pw_add(pi[2], pf[2], ef * ef, ez * ez)
+                _pw_add(pi, pf, 2, ef * ef, ez * ez)
                 ef_max_a = _max_nan(ef_max_a, abs(ef))
                 ez_max_a = _max_nan(ez_max_a, abs(ez))
             if k > 0:
-                _pw_add(pi[3], pf[3], abs(u1 - u1_prev), abs(tau - tau_prev))
+                _pw_add(pi, pf, 3, abs(u1 - u1_prev), abs(tau - tau_prev))
             u1_prev = u1
             tau_prev = tau
             al_max = _max_nan(al_max, abs(row[7]))
@@ -278,26 +279,26 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, dists,
         span = (k - 1) * dt_ctrl
         o[M_SAMPLES] = k
         o[M_DURATION] = span
-        o[M_EF_RMS_B] = _rms(pi[1], pf[1], 0, nb)
-        o[M_EZ_RMS_B] = _rms(pi[1], pf[1], 1, nb)
-        o[M_EF_RMS_A] = _rms(pi[2], pf[2], 0, na)
-        o[M_EZ_RMS_A] = _rms(pi[2], pf[2], 1, na)
+        o[M_EF_RMS_B] = _rms(pi, pf, 1, 0, nb)
+        o[M_EZ_RMS_B] = _rms(pi, pf, 1, 1, nb)
+        o[M_EF_RMS_A] = _rms(pi, pf, 2, 0, na)
+        o[M_EZ_RMS_A] = _rms(pi, pf, 2, 1, na)
         if nb > 0:
             o[M_EF_MAX_B] = ef_max_b
             o[M_EZ_MAX_B] = ez_max_b
         if na > 0:
             o[M_EF_MAX_A] = ef_max_a
             o[M_EZ_MAX_A] = ez_max_a
-        o[M_EF_RMS] = _rms(pi[0], pf[0], 0, k)
-        o[M_EZ_RMS] = _rms(pi[0], pf[0], 1, k)
+        o[M_EF_RMS] = _rms(pi, pf, 0, 0, k)
+        o[M_EZ_RMS] = _rms(pi, pf, 0, 1, k)
         o[M_ALPHA_MAX] = al_max
         o[M_THETA_MAX] = th_max
         o[M_U1_MIN] = u1_min
         o[M_U1_MAX] = u1_max
         o[M_TAU_MAX] = tau_max
         if span > 0.0:
-            o[M_U1_TV] = _pw_total(pi[3], pf[3], 0) / span
-            o[M_TAU_TV] = _pw_total(pi[3], pf[3], 1) / span
+            o[M_U1_TV] = _pw_total(pi, pf, 3, 0) / span
+            o[M_TAU_TV] = _pw_total(pi, pf, 3, 1) / span
 
 
 # ------------------------------------------------------------------------------------------- from the scenarios
