@@ -83,7 +83,8 @@ def draw(varied: list[Vary], samples: int, seed: int, base_config) -> dict[str, 
     rng = np.random.default_rng(seed)
     out = {}
     for v in varied:
-        integer = isinstance(_value_at(base_config, v.key), int) and not isinstance(_value_at(base_config, v.key), bool)
+        current = _value_at(base_config, v.key)
+        integer = isinstance(current, int) and not isinstance(current, bool)
         if v.kind == "choice":
             picks = rng.integers(0, len(v.params), samples)
             out[v.key] = [v.params[j] for j in picks]
@@ -223,9 +224,11 @@ def run_study(base: Base | str, varied: list[Vary], samples: int, seed: int = 0,
     task_s = kernel_s = 0.0
     done_s = 0.0
     if client is None:
+        size, chunks = samples, [(0, overrides)]  # one batch call in this process, on all cores
         res = batch.run([scenario_of(base, o) for o in overrides], duration)
         metrics[:] = res.metrics
-        task_s = kernel_s = res.wall_s
+        kernel_s = res.wall_s
+        task_s = time.perf_counter() - t_checked
         if progress is not None:
             progress.update(res.simulated_s)
     else:
@@ -352,13 +355,16 @@ def plot(result: StudyResult, out: Path) -> list[str]:
             label, scale, unit = HEADLINE_UNITS[name]
             x = scale * np.asarray(result.columns[name], dtype=float)[~diverged]
             x = x[np.isfinite(x)]
+            ax.set_xlabel(f"{label} [{unit}]")
+            if not x.size:
+                ax.text(0.5, 0.5, "no values", transform=ax.transAxes, ha="center", va="center")
+                continue
             if kind == "histograms":
                 ax.hist(x, bins=max(5, min(50, int(np.sqrt(x.size)) + 1)), color="tab:blue")
                 ax.set_ylabel("samples")
             else:
                 ax.plot(np.sort(x), np.arange(1, x.size + 1) / max(x.size, 1), color="tab:blue", drawstyle="steps-post")
                 ax.set_ylabel("fraction of samples")
-            ax.set_xlabel(f"{label} [{unit}]")
             ax.grid(alpha=0.3)
         fig.suptitle(f"{result.rows} samples, {int(diverged.sum())} diverged (not shown)")
         fig.savefig(out / f"{kind}.png", dpi=100)
