@@ -94,21 +94,28 @@ class World:
         return disturbance_table(self.disturbances, self.plant, np.asarray(t, dtype=float))
 
 
-def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray, signals=None) -> np.ndarray:
-    """The table of `World.disturbance_table`; `signals`, if given, are the sources' `disturbance_signal` at `t`
-    (a study makes them once for the samples that share a source)."""
+def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray) -> np.ndarray:
     out = np.zeros((t.size, 3))
-    for j, d in enumerate(disturbances):
-        sig = disturbance_signal(d, t) if signals is None else signals[j]
-        if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
-            # tau = d_x / K6, K6 rounded as K / I_theta: the shipped results were computed so (flat_gains' K6
-            # differs from it in the last bit for Table I).
-            out[:, 2] += sig / (flatness.flat_gains(plant.as_array())[0] / plant.I_theta)
-        elif d.channel == "d_z":  # the paper's altitude channel, as a vertical force on the body
-            out[:, 1] += plant.total_mass * sig
-        else:
-            out[:, {"fx": 0, "fz": 1, "tau": 2}[d.channel]] += sig
+    for d in disturbances:
+        sig = disturbance_signal(d, t)
+        column, how, scale = disturbance_input(d, plant)
+        out[:, column] += sig / scale if how == DIVIDE else scale * sig if how == MULTIPLY else sig
     return out
+
+
+# How a source's signal becomes a physical input (`disturbance_input`): as it is, divided or multiplied by a scale.
+AS_IS, DIVIDE, MULTIPLY = 0, 1, 2
+
+
+def disturbance_input(d: Disturbance, plant: PhysicalParams) -> tuple[int, int, float]:
+    """(column of [fx, fz, tau], AS_IS | DIVIDE | MULTIPLY, scale): where and how source `d` acts on `plant`."""
+    if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
+        # tau = d_x / K6, K6 rounded as K / I_theta: the shipped results were computed so (flat_gains' K6
+        # differs from it in the last bit for Table I).
+        return 2, DIVIDE, flatness.flat_gains(plant.as_array())[0] / plant.I_theta
+    if d.channel == "d_z":  # the paper's altitude channel, as a vertical force on the body
+        return 1, MULTIPLY, plant.total_mass
+    return {"fx": 0, "fz": 1, "tau": 2}[d.channel], AS_IS, 1.0
 
 
 def disturbance_signal(d: Disturbance, t: np.ndarray) -> np.ndarray:

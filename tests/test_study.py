@@ -20,6 +20,7 @@ SAMPLES = [
                  "simulation.px4.bandwidth_scale": 0.7}),
     ("paper", {"disturbance[0].seed": 7, "controller.paper.rho1": 2.0}),
     ("lqr", {"plant.l": 0.35, "controller.rate_hz": 500.0}),
+    ("wind", {"disturbance[1].value": 0.7}),  # a constant force and a gust on the body
     # e_F and e_z overflow to inf and nan while the state stays finite: the metrics go missing alike.
     ("paper", {"initial.mode": "state", "initial.state": [0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1e150]}),
 ]
@@ -37,7 +38,7 @@ def test_batch_equals_single_runs_bit_for_bit():
         assert got.keys() <= single.keys()
         assert {k: got[k] for k in got if got[k] != single[k]} == {}, (name, o)
     assert not math.isfinite(result.metrics[-1, batch.M_EF_RMS]) and result.metrics[-1, batch.M_SAMPLES] == 50500
-    assert len({tuple(r) for r in result.metrics[:5].tolist()}) == 5  # the keys made a difference
+    assert len({tuple(r) for r in result.metrics[:6].tolist()}) == 6  # the keys made a difference
 
 
 def _streamed(values, planned):

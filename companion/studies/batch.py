@@ -2,7 +2,7 @@
 
 Each sample is a whole scenario (`companion.config.Scenario`): plant and model, controller and its gains,
 references, disturbances, link delay and inner loops may all differ.  `prepare` turns the scenarios into
-per-sample parameter arrays (references, disturbance and arrival tables shared by the samples whose
+per-sample parameter arrays (reference tables, disturbance signals and arrival tables shared by the samples whose
 configs give the same ones); `run_batch` flies every sample with the very step of `companion simulate`
 (`simulate.control_step`, the same floating-point operations in the same order), the samples shared out
 among numba's threads (`prange`), and keeps no log: it accumulates the metrics of
@@ -26,7 +26,7 @@ import numpy as np
 
 from slungload.autopilot_loops import AM_SIZE, AP_SIZE, LINK_WIDTH
 from slungload.jit import njit, prange, set_threads
-from slungload.scenario import disturbance_signal, disturbance_table
+from slungload.scenario import DIVIDE, MULTIPLY, disturbance_input, disturbance_signal
 
 from companion.config import Scenario
 from companion.controllers.base import MEM_SIZE, OUT_SIZE, WORK_SIZE
@@ -177,10 +177,14 @@ def _rms(pi, pf, j, lane, count):
 # ---------------------------------------------------------------------------------------------------- the kernel
 
 @njit(parallel=True)
-def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, dists, dist_of, arrivals, arrival_of,
-              ints, floats, ap_gains, ap_mem0, out):
+def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signals, sources, source_scale,
+              arrivals, arrival_of, ints, floats, ap_gains, ap_mem0, out):
     """Fly sample i (row i of every per-sample array; `*_of[i]` its row of a shared table) to its end or its
-    divergence; its metrics (METRICS) into out[i]."""
+    divergence; its metrics (METRICS) into out[i].
+
+    The disturbance inputs of each step are made from the sources' `signals` (rows shared by the samples),
+    `sources[i, j]` = (row of `signals`, column, AS_IS | DIVIDE | MULTIPLY; row -1 past the last source) and
+    `source_scale[i, j]`: the operations of `slungload.scenario.disturbance_table`, one step at a time."""
     for i in prange(kernel_ids.shape[0]):
         n = ints[i, I_STEPS]
         dt_ctrl = floats[i, F_DT_CTRL]
@@ -195,10 +199,9 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, dists,
         p_plant = p_plants[i].copy()
         gains = ap_gains[i].copy()
         r_i = ref_of[i]
-        d_i = dist_of[i]
         a_i = arrival_of[i]
         ref = np.zeros(refs.shape[2])
-        dist = np.zeros(dists.shape[2])
+        dist = np.zeros(3)
         link = np.zeros((ints[i, I_LINK_CAP], LINK_WIDTH))
         link_at = np.zeros(2, dtype=np.int64)
         held = np.zeros(3)
@@ -234,8 +237,19 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, dists,
                 break
             for j in range(ref.size):
                 ref[j] = refs[r_i, k, j]
-            for j in range(dist.size):
-                dist[j] = dists[d_i, k, j]
+            dist[0] = 0.0
+            dist[1] = 0.0
+            dist[2] = 0.0
+            for j in range(sources.shape[1]):
+                row_j = sources[i, j, 0]
+                if row_j < 0:
+                    break
+                v = signals[row_j, k]
+                if sources[i, j, 2] == DIVIDE:
+                    v = v / source_scale[i, j]
+                elif sources[i, j, 2] == MULTIPLY:
+                    v = source_scale[i, j] * v
+                dist[sources[i, j, 1]] += v
             control_step(kid, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_lim, tau_lim,
                          row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out, rk)
             ef = row[17]
@@ -314,7 +328,8 @@ class Batch:
 
 def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
     """The per-sample arrays of `scenarios`, each flown for `duration` (default: its own), as `simulate.run`
-    builds them; the reference, disturbance and arrival tables are made once for the samples that share them."""
+    builds them; the reference tables, the disturbance sources' signals and the arrival tables are made once for
+    the samples that share them."""
     size = len(scenarios)
     kernel_ids = np.zeros(size, dtype=np.int64)
     cps = np.zeros((size, CP_MAX))
@@ -326,17 +341,12 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
     floats = np.zeros((size, N_FLOATS))
     ap_gains = np.zeros((size, AP_SIZE))
     ap_mem0 = np.zeros((size, AM_SIZE))
-    tables = {"ref": {}, "dist": {}, "arrival": {}}
-    of = {name: np.zeros(size, dtype=np.int64) for name in tables}
+    tables = {"ref": {}, "signal": {}, "arrival": {}}
+    most = max(len(scn.disturbances) for scn in scenarios)
+    sources = np.full((size, max(most, 1), 3), -1, dtype=np.int64)
+    source_scale = np.zeros((size, max(most, 1)))
+    of = {name: np.zeros(size, dtype=np.int64) for name in ("ref", "arrival")}
     simulated = 0.0
-    signals = {}
-
-    def signal(d, n, rate):
-        """A source's signal, made once for the samples that differ only in their plant."""
-        if (d, n, rate) not in signals:
-            signals[d, n, rate] = disturbance_signal(d, np.arange(n) / rate)
-        return signals[d, n, rate]
-
     for i, scn in enumerate(scenarios):
         ctrl = scn.build_controller()
         rate = scn.controller.rate_hz
@@ -353,9 +363,11 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
 
         of["ref"][i] = _shared(tables["ref"], (scn.reference, n, rate),
                                lambda: np.ascontiguousarray(scn.reference.table(grid())))
-        of["dist"][i] = _shared(tables["dist"], (tuple(scn.disturbances), scn.plant, n, rate),
-                                lambda: disturbance_table(scn.disturbances, scn.plant, grid(),
-                                                          [signal(d, n, rate) for d in scn.disturbances]))
+        for j, d in enumerate(scn.disturbances):
+            column, how, scale = disturbance_input(d, scn.plant)
+            sources[i, j] = (_shared(tables["signal"], (d, n, rate), lambda: disturbance_signal(d, grid())), column,
+                             how)
+            source_scale[i, j] = scale
         inner, gains, ap_mem, link, _, arrival, _ = inner_loop(scn, kid, n, n_sub)
         sim = scn.config.simulation
         of["arrival"][i] = _shared(tables["arrival"], (n, n_sub, sim.delay_s, sim.jitter_s, sim.jitter_seed,
@@ -373,8 +385,8 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
         ap_mem0[i] = ap_mem
         simulated += n / rate
     stacked = {name: _stack(list(table.values())) for name, table in tables.items()}
-    args = (kernel_ids, cps, p_ctrls, mem0, p_plants, s0, stacked["ref"], of["ref"], stacked["dist"], of["dist"],
-            stacked["arrival"], of["arrival"], ints, floats, ap_gains, ap_mem0)
+    args = (kernel_ids, cps, p_ctrls, mem0, p_plants, s0, stacked["ref"], of["ref"], stacked["signal"], sources,
+            source_scale, stacked["arrival"], of["arrival"], ints, floats, ap_gains, ap_mem0)
     return Batch(args=args, size=size, simulated_s=simulated)
 
 
@@ -386,7 +398,9 @@ def _shared(table: dict, key, make) -> int:
 
 
 def _stack(arrays: list[np.ndarray]) -> np.ndarray:
-    """The arrays (rows of different lengths) as one zero-padded array."""
+    """The arrays (rows of different lengths) as one zero-padded array (one row of zeros for none)."""
+    if not arrays:
+        return np.zeros((1, 1))
     rows = max(a.shape[0] for a in arrays)
     out = np.zeros((len(arrays), rows, *arrays[0].shape[1:]))
     for j, a in enumerate(arrays):
