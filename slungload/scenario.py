@@ -116,12 +116,39 @@ class World:
         out[:, 4] = -planar[:, 2]
         for d in self.disturbances:
             if d.channel == "f_e":
-                out[:, 1] += _signal(d, t)
+                out[:, 1] += disturbance_signal(d, t)
         return out
 
 
-def _signal(d: Disturbance, t: np.ndarray) -> np.ndarray:
-    """The value of source `d` at the times `t` (0 outside its interval), in its channel's unit."""
+def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray) -> np.ndarray:
+    """The planar channels' inputs [fx N, fz N, tau N m] at the times `t` (f_e, out of the plane, is not one)."""
+    out = np.zeros((t.size, 3))
+    for d in disturbances:
+        if d.channel == "f_e":
+            continue
+        sig = disturbance_signal(d, t)
+        column, how, scale = disturbance_input(d, plant)
+        out[:, column] += sig / scale if how == DIVIDE else scale * sig if how == MULTIPLY else sig
+    return out
+
+
+# How a source's signal becomes a physical input (`disturbance_input`): as it is, divided or multiplied by a scale.
+AS_IS, DIVIDE, MULTIPLY = 0, 1, 2
+
+
+def disturbance_input(d: Disturbance, plant: PhysicalParams) -> tuple[int, int, float]:
+    """(column of [fx, fz, tau], AS_IS | DIVIDE | MULTIPLY, scale): where and how source `d` acts on `plant`."""
+    if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
+        # tau = d_x / K6, K6 rounded as K / I_theta: the shipped results were computed so (flat_gains' K6
+        # differs from it in the last bit for Table I).
+        return 2, DIVIDE, flatness.flat_gains(plant.as_array())[0] / plant.I_theta
+    if d.channel == "d_z":  # the paper's altitude channel, as a vertical force on the body
+        return 1, MULTIPLY, plant.total_mass
+    return {"fx": 0, "fz": 1, "tau": 2}[d.channel], AS_IS, 1.0
+
+
+def disturbance_signal(d: Disturbance, t: np.ndarray) -> np.ndarray:
+    """One source's signal at the times `t`, in its channel's units, 0 outside [start, stop)."""
     active = (t >= d.start) & (t < d.stop)
     if d.kind == "uniform":
         # Sample k holds over [start + k hold, start + (k + 1) hold): the same values whatever the times asked.
@@ -135,21 +162,3 @@ def _signal(d: Disturbance, t: np.ndarray) -> np.ndarray:
         phase = np.clip((t - d.start) / d.duration, 0.0, 1.0)
         sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
     return np.where(active, sig, 0.0)
-
-
-def disturbance_table(disturbances, plant: PhysicalParams, t: np.ndarray) -> np.ndarray:
-    """The planar channels' inputs [fx N, fz N, tau N m] at the times `t` (f_e, out of the plane, is not one)."""
-    out = np.zeros((t.size, 3))
-    for d in disturbances:
-        if d.channel == "f_e":
-            continue
-        sig = _signal(d, t)
-        if d.channel == "d_x":  # the paper's F^(6) channel, through the pitch torque
-            # tau = d_x / K6, K6 rounded as K / I_theta: the shipped results were computed so (flat_gains' K6
-            # differs from it in the last bit for Table I).
-            out[:, 2] += sig / (flatness.flat_gains(plant.as_array())[0] / plant.I_theta)
-        elif d.channel == "d_z":  # the paper's altitude channel, as a vertical force on the body
-            out[:, 1] += plant.total_mass * sig
-        else:
-            out[:, {"fx": 0, "fz": 1, "tau": 2}[d.channel]] += sig
-    return out
