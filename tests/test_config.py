@@ -18,7 +18,7 @@ from slungload.io.config import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED = {"paper", "improved", "lqr", "demo", "transport", "wind", "mismatch", "cascade", "px4", "ardupilot"}
+SHIPPED = {"paper", "improved", "lqr", "demo", "transport", "wind", "mismatch", "cascade", "px4", "ardupilot", "demo3d"}
 
 
 def paper():
@@ -46,7 +46,10 @@ def test_every_shipped_config_is_valid():
     assert set(shipped_names()) == SHIPPED
     for name in shipped_names():
         scn = config.load(name)
-        scn.build_controller()
+        if scn.config.world.model == "3d":
+            scn.build_controller3d()
+        else:
+            scn.build_controller()
         assert scn.name == name
 
 
