@@ -13,7 +13,7 @@ from slungload.errors import CompanionError
 
 
 # Subcommands that run the numeric kernels: they say once when those run as plain Python.
-KERNEL_COMMANDS = ("run", "demo", "simulate", "study", "bench", "results")
+KERNEL_COMMANDS = ("run", "demo", "simulate", "study", "tune", "bench", "results")
 
 # Subcommand -> the module that defines its parser (`add_parser(sub)`) and runs it, and its one-line help.
 # Only the module of the subcommand asked for is imported, so `companion run --help` does not pay for numpy,
@@ -24,6 +24,7 @@ COMMANDS = {
     "demo": ("companion.studies.demo", "start the SITL, fly the paper scenario over MAVLink, write the report"),
     "simulate": ("companion.studies.simulate", "run the closed loop offline (in-process, no MAVLink)"),
     "study": ("companion.studies.study", "Monte-Carlo over config keys: many offline runs on Dask, their metrics"),
+    "tune": ("companion.studies.tune", "automatic gain tuning (optuna) for a robustness statistic over a study"),
     "report": ("companion.ground.report", "render the figures and animation of a run directory"),
     "monitor": ("companion.ground.monitor", "live view of the zenoh telemetry of one or many vehicles"),
     "router": ("companion.ground.router", "host a zenoh router for the telemetry"),
