@@ -72,7 +72,7 @@ def test_tiny_tuning_writes_a_loadable_config_and_is_deterministic(tmp_path, cap
     # Trial 0 is the shipped gains; the others are the sampler's, inside the bounds.
     assert (float(rows[0]["flat_pole"]), float(rows[0]["altitude_pole"]), float(rows[0]["observer"])) == (2, 3, 0)
     for r in rows[1:]:
-        assert 0.5 <= float(r["flat_pole"]) <= 4.0 and 1.0 <= float(r["altitude_pole"]) <= 8.0
+        assert 0.5 <= float(r["flat_pole"]) <= 2.5 and 1.0 <= float(r["altitude_pole"]) <= 8.0
     best = min(rows, key=lambda r: float(r["value"]))
 
     tuned = scenario_files.load(a / "tuned.toml").config
@@ -99,3 +99,14 @@ def test_another_seed_gives_other_trials(tmp_path):
     ta, tb = _trials(tmp_path / "a" / "trials.csv"), _trials(tmp_path / "b" / "trials.csv")
     assert ta[0]["value"] != tb[0]["value"]  # the shipped gains on other draws
     assert [r["flat_pole"] for r in ta[1:]] != [r["flat_pole"] for r in tb[1:]]
+
+
+def test_tuning_on_a_dask_scheduler_gives_the_in_process_trials(tmp_path):
+    from distributed import LocalCluster
+
+    args = [a if a != "4" else "2" for a in TINY]
+    assert main([*args, "--out", str(tmp_path / "local")]) == 0
+    with LocalCluster(host="127.0.0.1", dashboard_address="127.0.0.1:0", n_workers=1, threads_per_worker=1,
+                      processes=False, protocol="tcp") as cluster:
+        assert main([*args, "--scheduler", cluster.scheduler_address, "--out", str(tmp_path / "dask")]) == 0
+    assert (tmp_path / "dask" / "trials.csv").read_text() == (tmp_path / "local" / "trials.csv").read_text()

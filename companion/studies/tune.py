@@ -96,11 +96,12 @@ class Parameter:
         return [-value] * len(_value_at(base_config, self.key))
 
 
-# Bounds: poles from a tenth to about twice the shipped ones' speed (faster ones meet the inner loop's
-# bandwidth and the delay); switching gains and the observer over a decade or two around the shipped values.
+# Bounds: poles from a quarter to about twice the shipped ones' speed (faster ones meet the inner loop's
+# bandwidth and the delay: the cascade's flat chain beyond 2.1 1/s lost the 20 ms samples in a first tuning);
+# switching gains and the observer over a decade or two around the shipped values.
 PARAMETERS = {
     "cascade": (
-        Parameter("flat_pole", "controller.cascade.poles", 0.5, 4.0, pole=True, unit="1/s"),
+        Parameter("flat_pole", "controller.cascade.poles", 0.5, 2.5, pole=True, unit="1/s"),
         Parameter("altitude_pole", "controller.cascade.altitude_poles", 1.0, 8.0, pole=True, unit="1/s"),
         Parameter("observer", "controller.cascade.observer", 0.0, 60.0, log=False, unit="rad/s"),
     ),
