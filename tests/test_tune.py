@@ -48,6 +48,8 @@ def test_a_bad_objective_is_one_line(text, tmp_path, capsys):
     (["--metric", "e_F_typo"], "--metric: not a column of samples.csv: 'e_F_typo'"),
     (["--vary", "plant.mc=uniform:0.1:0.3"], "plant.mc"),
     (["--eval-seed", "0"], "--eval-seed: must differ from --seed"),
+    (["--vary", "controller.cascade.observer=uniform:0:10"], "controller.cascade.observer: is a tuned key"),
+    (["--set", "disturbance[0].seed=3"], "disturbance[0].seed: tune writes tuned.toml with dotted keys"),
     (["--set", "controller.cascade.gains=[1.0, 2.0, 3.0, 4.0, 5.0]"], "controller.cascade"),
 ])
 def test_bad_arguments_are_one_line(extra, says, tmp_path, capsys):
@@ -62,8 +64,9 @@ def _trials(path):
 
 
 def test_tiny_tuning_writes_a_loadable_config_and_is_deterministic(tmp_path, capsys):
-    assert main([*TINY, "--objective", "cvar:0.5", "--out", str(tmp_path / "a")]) == 0
-    assert main([*TINY, "--objective", "cvar:0.5", "--out", str(tmp_path / "b")]) == 0
+    args = [*TINY, "--objective", "cvar:0.5", "--set", "controller.cascade.tilt_max=0.55"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
     a, b = tmp_path / "a", tmp_path / "b"
     assert (a / "trials.csv").read_text() == (b / "trials.csv").read_text()
     assert (a / "tuned.toml").read_text() == (b / "tuned.toml").read_text()
@@ -79,13 +82,14 @@ def test_tiny_tuning_writes_a_loadable_config_and_is_deterministic(tmp_path, cap
     assert tuned.controller.cascade.poles == [-float(best["flat_pole"])] * 5
     assert tuned.controller.cascade.altitude_poles == [-float(best["altitude_pole"])] * 3
     assert tuned.controller.cascade.observer == float(best["observer"])
+    assert tuned.controller.cascade.tilt_max == 0.55  # the --set overrides, as tuned
     assert tuned.simulation.delay_s == 0.010  # everything else from the config it extends
     capsys.readouterr()
     assert main(["config", "show", str(a / "tuned.toml")]) == 0
     assert "altitude_poles" in capsys.readouterr().out
 
     # The objective of the best trial is what a study of the tuned config on the tuning draws gives.
-    res = study.run_study(study.base_of(str(a / "tuned.toml"), [("simulation.duration", 2.0)]),
+    res = study.run_study(study.base_of(str(a / "tuned.toml"), {"simulation.duration": 2.0}),
                           [study.parse_vary(v) for v in VARY[1::2]], 3, 0)
     assert tune.parse_objective("cvar:0.5")(res.columns["e_F_rms_m"]) == float(best["value"])
 

@@ -170,16 +170,21 @@ def tune(base, varied, samples: int, budget: int, objective: Objective, metric: 
     from companion.studies.study import _value_at
     from slungload.io import config as scenario_files
 
+    from companion.studies.batch import METRICS
+
     config = scenario_files.validate(base.document, base.path)
     params = parameters_of(config)
+    if metric not in set(st.HEADLINE) | set(METRICS):
+        raise ConfigError("--metric", f"not a column of samples.csv: {metric!r} (e.g. e_F_rms_m, eF_rms_after, "
+                                      "eF_max)")
+    for v in varied:
+        if any(v.key == p.key or v.key.startswith(p.key + "[") for p in params):
+            raise ConfigError(v.key, "is a tuned key: it cannot be varied too")
     t0 = time.perf_counter()
 
     def evaluate(settings: dict) -> float:
         trial_base = st.Base(base.path, scenario_files.apply_overrides(base.document, settings))
         res = st.run_study(trial_base, varied, samples, seed, client, duration)
-        if metric not in res.columns:
-            raise ConfigError("--metric", f"not a column of samples.csv: {metric!r} (e.g. e_F_rms_m, eF_rms_after, "
-                                          "eF_max)")
         values = np.asarray(res.columns[metric], dtype=float)
         values[np.asarray(res.columns["diverged"], dtype=bool)] = np.inf
         return objective(values)
@@ -246,8 +251,6 @@ def write_tuned(base, overrides, settings: dict, path: Path, header: str) -> Non
     extends = src.stem if src.parent == shipped else str(src)
     lines = [f"# {header}", f"extends = {scenario_files._toml_value(extends)}", ""]
     for key, value in [*(overrides or []), *settings.items()]:
-        if "[" in key:
-            raise ConfigError(key, "tune writes tuned.toml with dotted keys: an array element cannot be --set")
         lines.append(f"{key} = {scenario_files._toml_value(value)}")
     path.write_text("\n".join(lines) + "\n")
 
@@ -289,6 +292,7 @@ def compare(columns_before: dict, columns_after: dict, objective: Objective, met
 
 def cmd_tune(args) -> int:
     from companion.studies import study as st
+    from slungload.io.config import _toml_value
 
     objective = parse_objective(args.objective)
     varied = [st.parse_vary(v) for v in args.vary]
@@ -297,6 +301,9 @@ def cmd_tune(args) -> int:
         raise ConfigError(next(k for k in keys if keys.count(k) > 1), "varied twice (one --vary per key)")
     if not varied:
         raise ConfigError("--vary", "tune needs at least one varied key (the distribution to be robust over)")
+    for key, _ in args.overrides:
+        if "[" in key:
+            raise ConfigError(key, "tune writes tuned.toml with dotted keys: an array element cannot be --set")
     base = st.base_of(args.config, args.overrides)
     eval_seed = args.eval_seed if args.eval_seed is not None else args.seed + 1
     if eval_seed == args.seed:
@@ -331,7 +338,7 @@ def cmd_tune(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_trials(result, out / "trials.csv")
     command = "companion tune " + " ".join(
-        [f"--config {args.config}", *(f"--set {k}={v!r}" for k, v in args.overrides), *(f"--vary {v.spec()}" for v in
+        [f"--config {args.config}", *(f"--set '{k}={_toml_value(v)}'" for k, v in args.overrides), *(f"--vary {v.spec()}" for v in
          varied), f"--objective {objective.spec()}", f"--metric {args.metric}", f"--budget {args.budget}",
          f"--samples {args.samples}", f"--seed {args.seed}"]
         + ([f"--duration {args.duration:g}"] if args.duration is not None else []))
