@@ -114,3 +114,21 @@ def test_tuning_on_a_dask_scheduler_gives_the_in_process_trials(tmp_path):
                       processes=False, protocol="tcp") as cluster:
         assert main([*args, "--scheduler", cluster.scheduler_address, "--out", str(tmp_path / "dask")]) == 0
     assert (tmp_path / "dask" / "trials.csv").read_text() == (tmp_path / "local" / "trials.csv").read_text()
+
+
+def test_a_held_column_keeps_the_tuned_gains_within_the_shipped_ones(tmp_path):
+    assert main([*TINY, "--hold", "ez_rms", "--out", str(tmp_path)]) == 0
+    rows = _trials(tmp_path / "trials.csv")
+    shipped = float(rows[0]["ez_rms"])
+    assert [r["feasible"] == "True" for r in rows] == [float(r["ez_rms"]) <= shipped for r in rows]
+    feasible = [r for r in rows if r["feasible"] == "True"]
+    best = min(feasible, key=lambda r: float(r["value"]))
+    tuned = scenario_files.load(tmp_path / "tuned.toml").config
+    assert tuned.controller.cascade.observer == float(best["observer"])
+    assert "Held (not above the shipped gains' worst): `ez_rms`" in (tmp_path / "report.md").read_text()
+
+
+def test_a_bad_hold_is_one_line(tmp_path, capsys):
+    assert main([*TINY, "--hold", "ez_typo", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip() == ("companion: error: --hold: not a column of samples.csv: 'ez_typo' "
+                                               "(e.g. e_F_rms_m, eF_rms_after, eF_max, ez_rms)")

@@ -154,14 +154,19 @@ class TuneResult:
     best: dict[str, float]
     best_value: float
     best_settings: dict[str, object]
-    trials: list[dict]  # number, each parameter, value
+    trials: list[dict]  # number, each parameter, value, each held column, feasible, error
+    hold: tuple[str, ...]
+    shipped_held: dict[str, float]
     timing: dict
 
 
 def tune(base, varied, samples: int, budget: int, objective: Objective, metric: str = "e_F_rms_m", seed: int = 0,
-         client=None, duration: float | None = None, log=None) -> TuneResult:
+         client=None, duration: float | None = None, log=None, hold: tuple[str, ...] = ()) -> TuneResult:
     """Tune the gains of `base` (a study Base) over `budget` trials, each a `run_study` of `samples` draws of
-    `varied` with `seed` on the Dask `client` (or in this process); `log(text)` gets one line per trial."""
+    `varied` with `seed` on the Dask `client` (or in this process); `log(text)` gets one line per trial.
+
+    `hold`: metric columns whose statistic (the objective's) must not exceed the shipped gains' (optuna's
+    constraints: the sampler learns them, and only a trial that keeps them all can be the tuned one)."""
     try:
         import optuna
     except ImportError:
@@ -174,23 +179,23 @@ def tune(base, varied, samples: int, budget: int, objective: Objective, metric: 
 
     config = scenario_files.validate(base.document, base.path)
     params = parameters_of(config)
-    if metric not in set(st.HEADLINE) | set(METRICS):
-        raise ConfigError("--metric", f"not a column of samples.csv: {metric!r} (e.g. e_F_rms_m, eF_rms_after, "
-                                      "eF_max)")
+    for flag, name in (("--metric", metric), *(("--hold", h) for h in hold)):
+        if name not in set(st.HEADLINE) | set(METRICS):
+            raise ConfigError(flag, f"not a column of samples.csv: {name!r} (e.g. e_F_rms_m, eF_rms_after, eF_max, "
+                                    "ez_rms)")
     for v in varied:
         if any(v.key == p.key or v.key.startswith(p.key + "[") for p in params):
             raise ConfigError(v.key, "is a tuned key: it cannot be varied too")
     t0 = time.perf_counter()
 
-    def evaluate(settings: dict) -> float:
+    def evaluate(settings: dict) -> tuple[float, dict]:
+        """The objective and the held columns' statistics."""
         trial_base = st.Base(base.path, scenario_files.apply_overrides(base.document, settings))
         res = st.run_study(trial_base, varied, samples, seed, client, duration)
-        values = np.asarray(res.columns[metric], dtype=float)
-        values[np.asarray(res.columns["diverged"], dtype=bool)] = np.inf
-        return objective(values)
+        return statistic(res.columns, metric, objective), {h: statistic(res.columns, h, objective) for h in hold}
 
     # The shipped gains first: this checks the varied keys and the metric before any trial.
-    shipped_value = evaluate({})
+    shipped_value, shipped_held = evaluate({})
     shipped = shipped_values(config, params)
     if log:
         log(f"shipped gains: {objective.spec()} {metric} = {shipped_value:.6g}")
@@ -199,11 +204,14 @@ def tune(base, varied, samples: int, budget: int, objective: Objective, metric: 
         values = {p.name: _round(trial.suggest_float(p.name, p.lo, p.hi, log=p.log)) for p in params}
         trial.set_user_attr("values", values)
         try:
-            value = shipped_value if values == shipped and representable else \
+            value, held = (shipped_value, shipped_held) if values == shipped and representable else \
                 evaluate({p.key: p.setting(values[p.name], config) for p in params})
         except ConfigError as exc:  # a controller these gains cannot design: the worst trial there is
             trial.set_user_attr("error", str(exc))
-            value = math.inf
+            value, held = math.inf, {h: math.inf for h in hold}
+        trial.set_user_attr("held", held)
+        for h in hold:  # optuna's constraints: feasible when every one is <= 0 (an infinite one is not)
+            trial.set_constraint(h, 1.0 if math.isinf(held[h]) else held[h] - shipped_held[h])
         if log:
             shown = ", ".join(f"{k}={v:g}" for k, v in values.items())
             log(f"trial {trial.number}: {shown}: {objective.spec()} {metric} = {value:.6g}")
@@ -219,21 +227,29 @@ def tune(base, varied, samples: int, budget: int, objective: Objective, metric: 
     if representable:
         opt.enqueue_trial(shipped)
     opt.optimize(trial_fn, n_trials=budget)
-    trials = [{"number": t.number, **t.user_attrs["values"], "value": t.value, "error": t.user_attrs.get("error", "")}
+    trials = [{"number": t.number, **t.user_attrs["values"], "value": t.value, **t.user_attrs["held"],
+               "feasible": all(c <= 0 for c in t.constraints.values()), "error": t.user_attrs.get("error", "")}
               for t in opt.trials]
-    finite = [t for t in trials if math.isfinite(t["value"])]
+    finite = [t for t in trials if math.isfinite(t["value"]) and t["feasible"]]
     best = min(finite, key=lambda t: (t["value"], t["number"])) if finite else None
     best_values = {p.name: best[p.name] for p in params} if best else dict(shipped)
     settings = {p.key: p.setting(best_values[p.name], config) for p in params}
     return TuneResult(params=params, shipped=shipped, shipped_value=shipped_value,
                       best=best_values, best_value=best["value"] if best else math.inf, best_settings=settings,
-                      trials=trials, timing={"tuning_wall_s": time.perf_counter() - t0})
+                      trials=trials, hold=tuple(hold), shipped_held=shipped_held, timing={"tuning_wall_s": time.perf_counter() - t0})
 
 
 # ---------------------------------------------------------------------------------------------------- outputs
 
+def statistic(columns: dict, name: str, objective: Objective) -> float:
+    """The objective's statistic of one column of a study (a diverged sample: infinite)."""
+    values = np.asarray(columns[name], dtype=float)
+    values[np.asarray(columns["diverged"], dtype=bool)] = np.inf
+    return objective(values)
+
+
 def write_trials(result: TuneResult, path: Path) -> None:
-    names = ["number", *(p.name for p in result.params), "value", "error"]
+    names = ["number", *(p.name for p in result.params), "value", *result.hold, "feasible", "error"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(names)
@@ -272,14 +288,9 @@ def compare(columns_before: dict, columns_after: dict, objective: Objective, met
         ratio = f"{b / a:.3f}" if a and math.isfinite(a) and math.isfinite(b) else "-"
         rows.append(f"| {label} | {a * scale:.4g}{unit} | {b * scale:.4g}{unit} | {ratio} |")
 
-    def objective_of(cols):
-        x = np.asarray(cols[metric], dtype=float)
-        x[np.asarray(cols["diverged"], dtype=bool)] = np.inf
-        return objective(x)
-
     mm = metric.startswith(("e", "eF", "ez"))
-    row(f"**objective: {objective.spec()} of {metric}**", objective_of(columns_before), objective_of(columns_after),
-        1e3 if mm else 1.0, " mm" if mm else "")
+    row(f"**objective: {objective.spec()} of {metric}**", statistic(columns_before, metric, objective),
+        statistic(columns_after, metric, objective), 1e3 if mm else 1.0, " mm" if mm else "")
     row("diverged samples", float(sum(columns_before["diverged"])), float(sum(columns_after["diverged"])))
     for name in STAT_COLUMNS:
         scale, unit = (1.0, " rad") if name == "alpha_max" else (1.0, " N/s") if name == "u1_tv" else (1e3, " mm")
@@ -321,7 +332,7 @@ def cmd_tune(args) -> int:
             print(f"tune: {text}", file=sys.stderr, flush=True)
 
         result = tune(base, varied, args.samples, args.budget, objective, args.metric, args.seed, client,
-                      args.duration, log if args.progress != "off" else None)
+                      args.duration, log if args.progress != "off" else None, tuple(args.hold))
         eval_samples = args.eval_samples or args.samples
         tuned_base = st.Base(base.path, _apply(base, result.best_settings))
         t_eval = time.perf_counter()
@@ -341,7 +352,7 @@ def cmd_tune(args) -> int:
         [f"--config {args.config}", *(f"--set '{k}={_toml_value(v)}'" for k, v in args.overrides), *(f"--vary {v.spec()}" for v in
          varied), f"--objective {objective.spec()}", f"--metric {args.metric}", f"--budget {args.budget}",
          f"--samples {args.samples}", f"--seed {args.seed}"]
-        + ([f"--duration {args.duration:g}"] if args.duration is not None else []))
+        + [f"--hold {h}" for h in args.hold] + ([f"--duration {args.duration:g}"] if args.duration is not None else []))
     write_tuned(base, args.overrides, result.best_settings, out / "tuned.toml",
                 f"tuned by: {command}; {objective.spec()} {args.metric} {result.shipped_value:.6g} -> "
                 f"{result.best_value:.6g} on the tuning draws")
@@ -350,7 +361,9 @@ def cmd_tune(args) -> int:
         f"# Gain tuning of {args.config}", "", f"`{command}`", "",
         f"Objective: {objective.spec()} of `{args.metric}` over {args.samples} samples (seed {args.seed}) of "
         + ", ".join(f"`{v.spec()}`" for v in varied) + f"; {args.budget} trials of optuna's TPE sampler "
-        f"(seed {args.seed}); a diverged sample counts as infinite.", "",
+        f"(seed {args.seed}); a diverged sample counts as infinite."
+        + (f" Held (not above the shipped gains' {objective.spec()}): " + ", ".join(
+            f"`{h}` ({result.shipped_held[h]:.6g})" for h in result.hold) + "." if result.hold else ""), "",
         "## Tuned parameters", "", "| parameter | key | bounds | shipped | tuned |", "|---|---|---|---|---|",
         *(f"| {p.name} | `{p.key}`{' (every pole at -value)' if p.pole else ''} | [{p.lo:g}, {p.hi:g}] "
           f"{p.unit}{' log' if p.log else ''} | {result.shipped[p.name]:g} | {result.best[p.name]:g} |"
@@ -388,6 +401,9 @@ def add_parser(sub) -> None:
                                                          "default worst")
     s.add_argument("--metric", default="e_F_rms_m", help="the samples.csv column the objective is taken over "
                                                           "(default e_F_rms_m, rms e_F of the whole run)")
+    s.add_argument("--hold", action="append", default=[], metavar="COLUMN",
+                   help="a samples.csv column whose statistic may not get worse than the shipped gains' (e.g. "
+                        "ez_rms); repeatable")
     s.add_argument("--budget", type=_positive_int, required=True, help="number of trials")
     s.add_argument("--samples", type=_positive_int, default=32, help="samples per trial (default 32)")
     s.add_argument("--seed", type=int, default=0, help="seed of the trials' draws and of the sampler")
