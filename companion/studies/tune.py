@@ -172,10 +172,9 @@ def tune(base, varied, samples: int, budget: int, objective: Objective, metric: 
     except ImportError:
         raise MissingExtraError("companion tune", "optuna", "study") from None
     from companion.studies import study as st
+    from companion.studies.batch import METRICS
     from companion.studies.study import _value_at
     from slungload.io import config as scenario_files
-
-    from companion.studies.batch import METRICS
 
     config = scenario_files.validate(base.document, base.path)
     params = parameters_of(config)
@@ -232,11 +231,12 @@ def tune(base, varied, samples: int, budget: int, objective: Objective, metric: 
               for t in opt.trials]
     finite = [t for t in trials if math.isfinite(t["value"]) and t["feasible"]]
     best = min(finite, key=lambda t: (t["value"], t["number"])) if finite else None
+    # No finite feasible trial: the shipped config as it is (tuned.toml sets nothing).
     best_values = {p.name: best[p.name] for p in params} if best else dict(shipped)
-    settings = {p.key: p.setting(best_values[p.name], config) for p in params}
-    return TuneResult(params=params, shipped=shipped, shipped_value=shipped_value,
-                      best=best_values, best_value=best["value"] if best else math.inf, best_settings=settings,
-                      trials=trials, hold=tuple(hold), shipped_held=shipped_held, timing={"tuning_wall_s": time.perf_counter() - t0})
+    settings = {p.key: p.setting(best_values[p.name], config) for p in params} if best else {}
+    return TuneResult(params=params, shipped=shipped, shipped_value=shipped_value, best=best_values,
+                      best_value=best["value"] if best else math.inf, best_settings=settings, trials=trials,
+                      hold=tuple(hold), shipped_held=shipped_held, timing={"tuning_wall_s": time.perf_counter() - t0})
 
 
 # ---------------------------------------------------------------------------------------------------- outputs
@@ -303,6 +303,7 @@ def compare(columns_before: dict, columns_after: dict, objective: Objective, met
 
 def cmd_tune(args) -> int:
     from companion.studies import study as st
+    from slungload.io import config as scenario_files
     from slungload.io.config import _toml_value
 
     objective = parse_objective(args.objective)
@@ -334,7 +335,7 @@ def cmd_tune(args) -> int:
         result = tune(base, varied, args.samples, args.budget, objective, args.metric, args.seed, client,
                       args.duration, log if args.progress != "off" else None, tuple(args.hold))
         eval_samples = args.eval_samples or args.samples
-        tuned_base = st.Base(base.path, _apply(base, result.best_settings))
+        tuned_base = st.Base(base.path, scenario_files.apply_overrides(base.document, result.best_settings))
         t_eval = time.perf_counter()
         before = st.run_study(base, varied, eval_samples, eval_seed, client, args.duration)
         after = st.run_study(tuned_base, varied, eval_samples, eval_seed, client, args.duration)
@@ -349,10 +350,10 @@ def cmd_tune(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_trials(result, out / "trials.csv")
     command = "companion tune " + " ".join(
-        [f"--config {args.config}", *(f"--set '{k}={_toml_value(v)}'" for k, v in args.overrides), *(f"--vary {v.spec()}" for v in
-         varied), f"--objective {objective.spec()}", f"--metric {args.metric}", f"--budget {args.budget}",
-         f"--samples {args.samples}", f"--seed {args.seed}"]
-        + [f"--hold {h}" for h in args.hold] + ([f"--duration {args.duration:g}"] if args.duration is not None else []))
+        [f"--config {args.config}", *(f"--set '{k}={_toml_value(v)}'" for k, v in args.overrides),
+         *(f"--vary {v.spec()}" for v in varied), f"--objective {objective.spec()}", f"--metric {args.metric}",
+         *(f"--hold {h}" for h in args.hold), f"--budget {args.budget}", f"--samples {args.samples}",
+         f"--seed {args.seed}", *([f"--duration {args.duration:g}"] if args.duration is not None else [])])
     write_tuned(base, args.overrides, result.best_settings, out / "tuned.toml",
                 f"tuned by: {command}; {objective.spec()} {args.metric} {result.shipped_value:.6g} -> "
                 f"{result.best_value:.6g} on the tuning draws")
@@ -370,7 +371,7 @@ def cmd_tune(args) -> int:
           for p in result.params), "",
         f"On the tuning draws: {objective.spec()} {args.metric} {result.shipped_value:.6g} (shipped) -> "
         f"{result.best_value:.6g} (tuned)." if math.isfinite(result.best_value) else
-        "No trial gave a finite objective: tuned.toml keeps the shipped gains.", "",
+        "No trial gave a finite objective (within the held columns): tuned.toml keeps the shipped gains.", "",
         f"## Shipped against tuned on fresh draws ({eval_samples} samples, seed {eval_seed})", "", *table, "",
         f"Wall time: {wall:.1f} s on {workers} worker(s) (tuning {result.timing['tuning_wall_s']:.1f} s, the two "
         f"fresh studies {eval_wall:.1f} s).", "",
@@ -379,12 +380,6 @@ def cmd_tune(args) -> int:
     print("\n".join(table))
     print(f"wrote {out}/tuned.toml, report.md, trials.csv  ({wall:.1f} s)")
     return 0
-
-
-def _apply(base, settings: dict) -> dict:
-    from slungload.io import config as scenario_files
-
-    return scenario_files.apply_overrides(base.document, settings)
 
 
 def add_parser(sub) -> None:
