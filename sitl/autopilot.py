@@ -108,7 +108,7 @@ class Autopilot:
             "RC_CHANNELS_OVERRIDE": (COMPONENT, self._on_rc_override),
             "TIMESYNC": (ANY, self._on_timesync),
             "SETUP_SIGNING": (COMPONENT, self._on_setup_signing),
-            "HEARTBEAT": (ANY, _ignore), "SYSTEM_TIME": (ANY, _ignore), "PING": (ANY, _ignore),
+            "HEARTBEAT": (ANY, self._on_heartbeat), "SYSTEM_TIME": (ANY, _ignore), "PING": (ANY, _ignore),
         }
         self.signing = None  # a sitl.signing.SitlSigning when the SITL has a key (set by the server)
         self.steps = 0
@@ -375,6 +375,11 @@ class Autopilot:
 
     def _on_rc_override(self, sess, msg) -> bool:
         self.vehicle.rc_override(msg.chan3_raw)  # the throttle stick, for the arming check
+        self.vehicle.gcs_seen(msg.get_srcSystem())
+        return False
+
+    def _on_heartbeat(self, sess, msg) -> bool:
+        self.vehicle.gcs_seen(msg.get_srcSystem())  # for ArduPilot's GCS failsafe
         return False
 
     def _on_mission_list(self, sess, msg) -> bool:

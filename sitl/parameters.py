@@ -125,6 +125,10 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             v.refresh_loops()
         return Param(name, ptype, lambda: getattr(obj, a) * scale, put, lo, hi)
 
+    def integer(name, ptype, obj, a, lo, hi):
+        """An integer setting (an enum or an id): stored as an int."""
+        return Param(name, ptype, lambda: float(getattr(obj, a)), lambda x: setattr(obj, a, int(x)), lo, hi)
+
     def ro(name, ptype, getter, why="read-only"):
         return Param(name, ptype, getter, None, why_readonly=why)
 
@@ -177,6 +181,7 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             ro("MAV_COMP_ID", INT32, lambda: float(compid)),
             p("COM_OF_LOSS_T", REAL32, f, "offboard_loss_s", 0.01, 60.0),
             p("COM_FAIL_ACT_T", REAL32, f, "hold_before_land_s", 0.0, 600.0),
+            integer("COM_OBL_RC_ACT", INT32, f, "offboard_loss_action", 0, 7),
             p("COM_DISARM_LAND", REAL32, f, "disarm_after_land_s", 0.0, 600.0),
             p("COM_DISARM_PRFLT", REAL32, f, "disarm_preflight_s", 0.0, 600.0),
             hover("MPC_THR_HOVER"),
@@ -191,6 +196,9 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
         out += [
             ro("SYSID_THISMAV", INT16, lambda: float(sysid), "set by --sysid"),
             p("GUID_TIMEOUT", REAL32, f, "guided_timeout_s", 0.1, 60.0),
+            integer("FS_GCS_ENABLE", INT8, f, "gcs_action", 0, 7),
+            p("FS_GCS_TIMEOUT", REAL32, f, "gcs_timeout_s", 2.0, 120.0),
+            integer("MAV_GCS_SYSID", INT16, f, "gcs_sysid", 1, 255),
             Param("GUID_OPTIONS", INT32, lambda: float(hold.guid_options),
                   lambda x: setattr(hold, "guid_options", int(x)), 0, 2**31 - 1),
             hover("MOT_THST_HOVER"),

@@ -121,8 +121,11 @@ class Vehicle:
         self.took_off = False  # since arming
         self.landed_at: float | None = None  # boot time of the last touchdown (None: never, or flying)
         self.armed_at = 0.0
-        self.failsafe = ""  # "" | "offboard_hold" | "offboard_land"
-        self.failsafe_land_at = math.inf
+        self.failsafe = ""  # "" | "offboard_hold" | "offboard_land" | "offboard_rtl" | "offboard_stop" | "gcs"
+        self.failsafe_land_at = math.inf  # PX4: when the hold after an offboard loss ends in failsafe_then
+        self.failsafe_then = ""  # PX4: the mode that follows that hold ("": none, hold on)
+        self.failsafe_at: float | None = None  # boot time the last failsafe acted (None: never)
+        self.gcs_seen_at: float | None = None  # ArduPilot: boot time of the last heartbeat from gcs_sysid
         self.guided_sub = "position"  # ArduPilot GUIDED: position | takeoff | attitude | level
         self.target_x = 0.0  # the held position: north [m]
         self.target_e = 0.0  # east [m]
@@ -303,7 +306,7 @@ class Vehicle:
         old = self.mode
         self.mode = mode
         if not internal:
-            self.failsafe = ""
+            self.failsafe = "gcs" if self.failsafe == "gcs" else ""  # ArduPilot's clears only with the GCS back
             self.failsafe_land_at = math.inf
         if mode.kind in ("hold", "guided", "land"):
             self._capture_hold()
@@ -546,23 +549,33 @@ class Vehicle:
 
     # --- one tick ------------------------------------------------------------------------------------------------
 
+    def gcs_seen(self, sysid: int) -> None:
+        """A heartbeat (or an RC override) from `sysid`: ArduPilot's GCS failsafe counts those of MAV_GCS_SYSID."""
+        if sysid != self.settings.failsafe.gcs_sysid:
+            return
+        self.gcs_seen_at = self.t_boot
+        if self.failsafe == "gcs":
+            self.failsafe = ""  # the mode the failsafe chose stays, as ArduCopter's
+            self.event(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe Cleared")
+
     def _supervise(self) -> None:
         """Failsafes, takeoff completion, auto-disarm: what the autopilot decides between control steps."""
         t = self.t_boot
         f = self.settings.failsafe
         kind = self.mode.kind
         if kind == "offboard" and self.armed and t - self.sp_last_accepted > f.offboard_loss_s + 1e-9:
-            self.set_mode(self.pers.by_name(self.pers.hold_mode), internal=True)
-            self.failsafe = "offboard_hold"
-            self.failsafe_land_at = t + f.hold_before_land_s
-            self.event(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe: offboard lost for {f.offboard_loss_s:g} s, hold")
-        elif self.failsafe == "offboard_hold" and t >= self.failsafe_land_at - 1e-9:
-            self.set_mode(self.pers.by_name("AUTO.LAND"), internal=True)
-            self.failsafe = "offboard_land"
-            self.event(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: landing")
+            self._offboard_lost(t)
+        elif self.failsafe == "offboard_hold" and self.failsafe_then and t >= self.failsafe_land_at - 1e-9:
+            then = self.failsafe_then
+            self.set_mode(self.pers.by_name(then), internal=True)
+            self.failsafe = "offboard_land" if then == "AUTO.LAND" else "offboard_rtl"
+            self.failsafe_at = t
+            self.event(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: landing" if then == "AUTO.LAND" else
+                       "Failsafe: returning")
         if kind == "guided" and self.guided_sub == "attitude" and \
                 t - self.sp_last_accepted > f.guided_timeout_s + 1e-9:
             self.guided_sub = "level"
+            self.failsafe_at = t
             self.event(mavlink.MAV_SEVERITY_WARNING,
                        f"Guided: no attitude target for {f.guided_timeout_s:g} s, level, climb rate 0")
         if kind == "guided" and self.guided_sub == "target" and t - self.sp_last_accepted > f.guided_timeout_s + 1e-9:
@@ -572,8 +585,12 @@ class Vehicle:
                        vd if d is not None else None)
             if stopped != self.pos_target:
                 self.pos_target = stopped
+                self.failsafe_at = t
                 self.event(mavlink.MAV_SEVERITY_WARNING,
                            f"Guided: no velocity target for {f.guided_timeout_s:g} s, stop")
+        if self.pers.name == "ardupilot" and f.gcs_action and self.gcs_seen_at is not None and \
+                self.failsafe != "gcs" and t - self.gcs_seen_at > f.gcs_timeout_s + 1e-9:
+            self._gcs_lost(t)
         b = self.body
         if kind == "takeoff" and not self.landed and b.altitude >= self.takeoff_z - 0.05:
             self.set_mode(self.pers.by_name("AUTO.LOITER"), internal=True)
@@ -588,13 +605,67 @@ class Vehicle:
                 b.horizontal_speed() < 0.2:
             self.rtl_phase = "land"
         if self.armed and self.landed:
-            if self.landed_at is not None:
+            if self.landed_at is not None and not self._land_complete():
+                self.landed_at = t  # ArduCopter's auto-disarm timer restarts while the land detector says flying
+            elif self.landed_at is not None:
                 delay = 0.0 if (self.pers.name == "ardupilot" and kind == "land") else f.disarm_after_land_s
                 if t - self.landed_at >= delay - 1e-9:
                     self.disarm(True, "landed")
             elif not self.took_off and kind not in ("takeoff", "offboard", "guided") and \
                     t - self.armed_at >= f.disarm_preflight_s - 1e-9:
                 self.disarm(True, "no takeoff")
+
+    def _offboard_lost(self, t: float) -> None:
+        """PX4's offboard loss (commander's failsafe, no RC): COM_OBL_RC_ACT's action, delayed by a hold of
+        COM_FAIL_ACT_T unless it stops the motors.  Position, altitude and stabilized mode need a pilot's
+        sticks, so without RC they fall through to hold, as PX4's fallback chain does."""
+        f = self.settings.failsafe
+        act = f.offboard_loss_action
+        lost = f"Failsafe: offboard lost for {f.offboard_loss_s:g} s"
+        self.failsafe_at = t
+        if act in (6, 7):
+            self.failsafe = "offboard_stop"
+            self.event(mavlink.MAV_SEVERITY_CRITICAL, f"{lost}, {'terminate' if act == 6 else 'disarm'}")
+            self.disarm(True, "offboard lost")
+            return
+        self.set_mode(self.pers.by_name(self.pers.hold_mode), internal=True)
+        self.failsafe = "offboard_hold"
+        self.failsafe_then = {3: "AUTO.RTL", 4: "AUTO.LAND"}.get(act, "")
+        self.failsafe_land_at = t + f.hold_before_land_s if self.failsafe_then else math.inf
+        self.event(mavlink.MAV_SEVERITY_CRITICAL, f"{lost}, hold")
+
+    def _gcs_lost(self, t: float) -> None:
+        """ArduCopter's GCS failsafe (`failsafe_gcs_on_event`): disarmed, nothing; landed, disarm; else FS_GCS_ENABLE's
+        action, RTL falling back to LAND where it cannot run (no position)."""
+        self.failsafe = "gcs"
+        self.failsafe_at = t
+        if not self.armed:
+            self.event(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe")
+            return
+        if self.landed:
+            self.event(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe - Disarming")
+            self.disarm(True, "GCS failsafe")
+            return
+        self.event(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe")
+        if self.settings.failsafe.gcs_action in (1, 2, 3, 6):
+            if self.set_mode(self.pers.by_name("RTL"), internal=True)[0]:
+                return
+        self.set_mode(self.pers.by_name("LAND"), internal=True)
+
+    def _land_complete(self) -> bool:
+        """On the ground, whether the autopilot's land detector calls it landed (what its auto-disarm waits for).
+
+        ArduCopter's needs the throttle at its lower limit: in GUIDED, a climb rate of 0 (the level hold after
+        GUID_TIMEOUT) or more keeps the throttle near hover against the ground, so the vehicle stays armed, its
+        motors spinning, as ArduCopter 4.7 measured; a sinking or zero-thrust target lets it land.  PX4's land
+        detector and ArduCopter's other modes: landed on touchdown."""
+        if self.pers.name != "ardupilot" or self.mode.kind != "guided":
+            return True
+        if self.guided_sub == "level":
+            return False
+        if self.guided_sub == "attitude" and self.cmd_kind is not None:
+            return self.cmd_climb < 0.0 if self.cmd_climb is not None else self.cmd[1] <= 0.0
+        return True
 
     def _request(self) -> tuple:
         """What the autopilot asks of the inner loop this tick: (mode, the body's command, u1) (`sitl.body`)."""
@@ -615,11 +686,12 @@ class Vehicle:
                 u1 = b.position(self.pos, dt, NO_GOAL, None, self.cmd_climb, integrate, NO_GOAL, self.target_yaw)[2]
                 u1 /= max(0.3, b.cos_tilt(self.cmd_kind, cmd))
             return self.cmd_kind, cmd, u1
+        if kind == "guided" and self.guided_sub == "level":  # no horizontal goal: level, at the held heading
+            # On the ground too: climb rate 0 holds the throttle near hover against the ground (`_land_complete`).
+            return b.position(self.pos, dt, NO_GOAL, None, 0.0, integrate, NO_GOAL, self.target_yaw)
         if self.landed and kind not in ("takeoff",) and not (kind == "guided" and self.guided_sub == "takeoff"):
             return self._idle  # idle on the ground
         here = (self.target_x, self.target_e)
-        if kind == "guided" and self.guided_sub == "level":  # no horizontal goal: level, at the held heading
-            return b.position(self.pos, dt, NO_GOAL, None, 0.0, integrate, NO_GOAL, self.target_yaw)
         if kind == "takeoff" or (kind == "guided" and self.guided_sub == "takeoff"):
             if b.altitude < self.takeoff_z - 0.3:
                 return b.position(self.pos, dt, here, None, self.settings.hold.takeoff_speed, integrate, NO_GOAL,

@@ -889,6 +889,19 @@ class Failsafe(Table):
                                      ge=0, le=600.0)
     disarm_preflight_s: float = num(10.0, "s", "PX4 COM_DISARM_PRFLT: armed on the ground without taking off",
                                     ge=0, le=600.0)
+    offboard_loss_action: int = num(4, doc="PX4 COM_OBL_RC_ACT, what follows the offboard loss: 0 position, "
+                                    "1 altitude, 2 stabilized mode (each falls back to hold: there is no RC), "
+                                    "3 return, 4 land (each after hold_before_land_s of hold), 5 hold, 6 terminate, "
+                                    "7 disarm (at once); PX4's default is 0, 4 keeps this SITL's older hold-then-land",
+                                    ge=0, le=7)
+    gcs_action: int = num(0, doc="ArduPilot FS_GCS_ENABLE, the GCS failsafe: 0 off (ArduCopter's default), 1 RTL, "
+                          "2 RTL (continue a mission: there is none), 3 SmartRTL or RTL, 4 SmartRTL or LAND (no "
+                          "SmartRTL here: RTL, LAND), 5 LAND, 6 DO_LAND_START or RTL (no mission: RTL), 7 BRAKE or "
+                          "LAND (LAND); landed, it disarms", ge=0, le=7)
+    gcs_timeout_s: float = num(5.0, "s", "ArduPilot FS_GCS_TIMEOUT: no heartbeat from gcs_sysid this long with "
+                               "gcs_action set triggers the GCS failsafe", ge=2.0, le=120.0)
+    gcs_sysid: int = num(255, doc="ArduPilot MAV_GCS_SYSID (SYSID_MYGCS before 4.7): whose heartbeats (and RC "
+                         "overrides) count as the ground station's", ge=1, le=255)
 
 
 class Motors(Table):
