@@ -212,6 +212,7 @@ class Server:
                 "t_boot": v.t_boot, "t_world": v.t_world, "mode": v.mode.name, "armed": v.armed,
                 "landed": v.landed, "crashed": v.crashed, "crash_reason": v.crash_reason,
                 "state": [float(x) for x in v.state], "vehicle": dict(v.counters), "autopilot": dict(ap.counters),
+                "failsafe": v.failsafe_record,
                 "links": [{"endpoint": lk.endpoint.text, **lk.stats.as_dict(), "peer_left": lk.peer_left,
                            **self._faults(sess)} for lk, sess in zip(self.links, ap.sessions)],
                 **({"signing": ap.signing.status()} if ap.signing is not None else {}),

@@ -124,7 +124,9 @@ class Vehicle:
         self.failsafe = ""  # "" | "offboard_hold" | "offboard_land" | "offboard_rtl" | "offboard_stop" | "gcs"
         self.failsafe_land_at = math.inf  # PX4: when the hold after an offboard loss ends in failsafe_then
         self.failsafe_then = ""  # PX4: the mode that follows that hold ("": none, hold on)
-        self.failsafe_at: float | None = None  # boot time the last failsafe acted (None: never)
+        # The last loss of setpoints or of the ground station acted on: {"what", "at": boot time [s], "since": the
+        # last setpoint (or GCS heartbeat) [s], "timeout" [s]} (status.json); None: none yet.
+        self.failsafe_record: dict | None = None
         self.gcs_seen_at: float | None = None  # ArduPilot: boot time of the last heartbeat from gcs_sysid
         self.guided_sub = "position"  # ArduPilot GUIDED: position | takeoff | attitude | level
         self.target_x = 0.0  # the held position: north [m]
@@ -200,7 +202,9 @@ class Vehicle:
         """
         m = self.settings.motors
         e, ec = m.thrust_expo, m.compensation
-        c = throttle if ec == 0.0 else (-(1.0 - ec) + math.sqrt((1.0 - ec) ** 2 + 4.0 * ec * throttle)) / (2.0 * ec)
+        # The root of ec c^2 + (1 - ec) c = throttle, in the form that stays exact as ec -> 0 (the textbook one
+        # cancels to c = 0 for a tiny ec, which the fuzzing found: a zero division).
+        c = 2.0 * throttle / ((1.0 - ec) + math.sqrt((1.0 - ec) ** 2 + 4.0 * ec * throttle))
         h = (1.0 - e) * c + e * c * c
         u1_max = self.hover_thrust / h
         self.norm = Normalization(u1_max=u1_max, tau_max=self.norm.tau_max)
@@ -291,6 +295,12 @@ class Vehicle:
         self.target_x, self.target_e, self.target_z = b.north, b.east, b.altitude
         self.target_yaw = b.yaw
 
+    def _taken_over(self) -> None:
+        """A client chose the mode: the failsafe's pending action is off (ArduPilot's GCS failsafe stays until
+        the ground station is back)."""
+        self.failsafe = "gcs" if self.failsafe == "gcs" else ""
+        self.failsafe_land_at = math.inf
+
     def set_mode(self, mode: Mode, internal: bool = False) -> tuple[bool, str]:
         """Change mode; (False, reason) if refused."""
         if self.crashed:
@@ -300,14 +310,14 @@ class Vehicle:
         if mode.kind == "manual" and not self.landed:
             return False, f"{mode.name} refused in flight: no RC input"
         if mode is self.mode and not internal:
+            self._taken_over()  # a client's request of the mode in force is a takeover too
             return True, ""
         if mode.needs_position and not internal and not self.warmed_up:
             return False, f"Mode change to {mode.name} failed: requires position"  # ArduCopter's words
+        if not internal:
+            self._taken_over()
         old = self.mode
         self.mode = mode
-        if not internal:
-            self.failsafe = "gcs" if self.failsafe == "gcs" else ""  # ArduPilot's clears only with the GCS back
-            self.failsafe_land_at = math.inf
         if mode.kind in ("hold", "guided", "land"):
             self._capture_hold()
         if mode.kind == "guided":
@@ -569,13 +579,12 @@ class Vehicle:
             then = self.failsafe_then
             self.set_mode(self.pers.by_name(then), internal=True)
             self.failsafe = "offboard_land" if then == "AUTO.LAND" else "offboard_rtl"
-            self.failsafe_at = t
             self.event(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: landing" if then == "AUTO.LAND" else
                        "Failsafe: returning")
         if kind == "guided" and self.guided_sub == "attitude" and \
                 t - self.sp_last_accepted > f.guided_timeout_s + 1e-9:
             self.guided_sub = "level"
-            self.failsafe_at = t
+            self._acted("guided_level", t, self.sp_last_accepted, f.guided_timeout_s)
             self.event(mavlink.MAV_SEVERITY_WARNING,
                        f"Guided: no attitude target for {f.guided_timeout_s:g} s, level, climb rate 0")
         if kind == "guided" and self.guided_sub == "target" and t - self.sp_last_accepted > f.guided_timeout_s + 1e-9:
@@ -585,7 +594,7 @@ class Vehicle:
                        vd if d is not None else None)
             if stopped != self.pos_target:
                 self.pos_target = stopped
-                self.failsafe_at = t
+                self._acted("guided_stop", t, self.sp_last_accepted, f.guided_timeout_s)
                 self.event(mavlink.MAV_SEVERITY_WARNING,
                            f"Guided: no velocity target for {f.guided_timeout_s:g} s, stop")
         if self.pers.name == "ardupilot" and f.gcs_action and self.gcs_seen_at is not None and \
@@ -622,7 +631,7 @@ class Vehicle:
         f = self.settings.failsafe
         act = f.offboard_loss_action
         lost = f"Failsafe: offboard lost for {f.offboard_loss_s:g} s"
-        self.failsafe_at = t
+        self._acted("offboard_lost", t, self.sp_last_accepted, f.offboard_loss_s)
         if act in (6, 7):
             self.failsafe = "offboard_stop"
             self.event(mavlink.MAV_SEVERITY_CRITICAL, f"{lost}, {'terminate' if act == 6 else 'disarm'}")
@@ -634,11 +643,14 @@ class Vehicle:
         self.failsafe_land_at = t + f.hold_before_land_s if self.failsafe_then else math.inf
         self.event(mavlink.MAV_SEVERITY_CRITICAL, f"{lost}, hold")
 
+    def _acted(self, what: str, t: float, since: float, timeout: float) -> None:
+        self.failsafe_record = {"what": what, "at": t, "since": since, "timeout": timeout}
+
     def _gcs_lost(self, t: float) -> None:
         """ArduCopter's GCS failsafe (`failsafe_gcs_on_event`): disarmed, nothing; landed, disarm; else FS_GCS_ENABLE's
         action, RTL falling back to LAND where it cannot run (no position)."""
         self.failsafe = "gcs"
-        self.failsafe_at = t
+        self._acted("gcs_lost", t, self.gcs_seen_at, self.settings.failsafe.gcs_timeout_s)
         if not self.armed:
             self.event(mavlink.MAV_SEVERITY_WARNING, "GCS Failsafe")
             return
