@@ -10,6 +10,8 @@ during the flight: the autopilot time of a sample is the companion's last log.cs
 time).  After the warm-up (the first `--warmup` of the samples: caches, the reference table, the queues
 filling to their bound), growth = (median of the last tenth of the samples - median of the first tenth)
 / the first, per process; the Theil-Sen slope of RSS against flight time says whether it grows linearly.
+The companion keeps its whole flight log (and per-step loop statistics) in memory for the summary's
+metrics, so it grows by that much by design; the figure it is compared with is printed too.
 Prints the samples and the figures; exit 1 if a process grew 5 % or more, or the flight did not complete.
 For docs/reliability.md; tests/test_reliability.py runs a bounded version (60 s).
 """
@@ -57,7 +59,18 @@ def growth(samples: list[tuple[float, int]], warmup: float) -> dict:
     t = [s[0] for s in kept]
     slope = theilslopes([s[1] for s in kept], t)[0] if len(kept) >= 3 and t[-1] > t[0] else 0.0
     return {"first_mb": first / 1e6, "last_mb": last / 1e6, "growth": (last - first) / first,
-            "slope_per_hour": slope * 3600.0 / first, "samples": len(kept)}
+            "slope_per_hour": slope * 3600.0 / first, "slope_bytes_per_s": slope, "samples": len(kept)}
+
+
+def log_bytes_per_s(config: str) -> float:
+    """What the companion keeps in memory by design per second of flight: a row of its flight log (float64 per
+    column, `companion.flightlog.FlightLog`) and three floats of its loop statistics (latency, state age,
+    prediction horizon: `companion.mavlink.flight.LoopStats`, 32 bytes each in a list) per control step."""
+    from companion.config import load as load_scenario
+    from companion.flightlog import FLIGHT_COLUMNS
+
+    rate = load_scenario(str(shipped_config(config))).build_controller().rate_hz
+    return rate * (8 * len(FLIGHT_COLUMNS) + 3 * 32)
 
 
 def soak(seconds: float, config: str, every: float, run_dir: Path, warmup: float = 0.1, echo=print) -> dict:
@@ -95,6 +108,7 @@ def soak(seconds: float, config: str, every: float, run_dir: Path, warmup: float
            "flight_s": last_row_t(run_dir / "log.csv"), "samples": samples}
     for name, s in samples.items():
         out[name] = growth(s, warmup) if len(s) >= 2 else None
+    out["log_bytes_per_s"] = log_bytes_per_s(config)
     return out
 
 
@@ -122,6 +136,9 @@ def main() -> int:
               f"{g['growth'] * 100:+.2f} % (Theil-Sen slope {g['slope_per_hour'] * 100:+.2f} %/h, {g['samples']} "
               f"samples)")
         bad |= g["growth"] >= LIMIT
+    print(f"the companion's flight log and loop statistics, kept in memory for the summary: "
+          f"{r['log_bytes_per_s'] * 3600 / 1e6:.0f} MB an hour by design; its measured slope "
+          f"{r['companion']['slope_bytes_per_s'] * 3600 / 1e6:.0f} MB an hour" if r["companion"] else "")
     if r["code"] != 0:
         print(r["stderr"])
     return 1 if bad else 0

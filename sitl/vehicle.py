@@ -647,8 +647,8 @@ class Vehicle:
         self.failsafe_record = {"what": what, "at": t, "since": since, "timeout": timeout}
 
     def _gcs_lost(self, t: float) -> None:
-        """ArduCopter's GCS failsafe (`failsafe_gcs_on_event`): disarmed, nothing; landed, disarm; else FS_GCS_ENABLE's
-        action, RTL falling back to LAND where it cannot run (no position)."""
+        """ArduCopter's GCS failsafe (`failsafe_gcs_on_event`): disarmed, nothing; landed, disarm; else
+        FS_GCS_ENABLE's action: RTL, or LAND (SmartRTL, BRAKE and missions are not in the SITL: their fallbacks)."""
         self.failsafe = "gcs"
         self._acted("gcs_lost", t, self.gcs_seen_at, self.settings.failsafe.gcs_timeout_s)
         if not self.armed:

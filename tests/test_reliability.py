@@ -214,14 +214,15 @@ def test_a_sigkilled_companion_leaves_the_autopilot_its_timeout(tmp_path, name):
 
 
 def test_a_short_soak_does_not_grow_linearly(tmp_path):
-    """benchmarks/soak.py, 60 s of flight: after the warm-up, the Theil-Sen slope of each process's resident
-    memory, over flight time, projects to under 5 % an hour."""
+    """benchmarks/soak.py, 60 s of flight: after the warm-up, the Theil-Sen slope of the SITL's resident
+    memory over flight time projects to under 5 % an hour; the companion's is no more than its flight log
+    and loop statistics, which it keeps in memory by design (1.5 times that: pages come in chunks)."""
     r = soak.soak(60.0, "px4", 1.0, tmp_path, warmup=0.3, echo=lambda s: None)
     assert r["code"] == 0, r["stderr"]
     for name in ("sitl", "companion"):
-        g = r[name]
-        assert g is not None and g["samples"] >= 5, r
-        assert g["slope_per_hour"] < soak.LIMIT, (name, g)
+        assert r[name] is not None and r[name]["samples"] >= 5, r
+    assert r["sitl"]["slope_per_hour"] < soak.LIMIT, r["sitl"]
+    assert r["companion"]["slope_bytes_per_s"] < 1.5 * r["log_bytes_per_s"], (r["companion"], r["log_bytes_per_s"])
 
 
 def test_hover_throttle_written_with_a_tiny_motor_compensation_is_exact():
