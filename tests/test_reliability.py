@@ -216,7 +216,8 @@ def test_a_sigkilled_companion_leaves_the_autopilot_its_timeout(tmp_path, name):
 def test_a_short_soak_does_not_grow_linearly(tmp_path):
     """benchmarks/soak.py, 60 s of flight: after the warm-up, the Theil-Sen slope of the SITL's resident
     memory over flight time projects to under 5 % an hour; the companion's is no more than its flight log
-    and loop statistics, which it keeps in memory by design (1.5 times that: pages come in chunks)."""
+    and loop statistics, which it keeps in memory by design (1.5 times that: pages come in chunks; a leak of
+    more than half as much again fails it)."""
     r = soak.soak(60.0, "px4", 1.0, tmp_path, warmup=0.3, echo=lambda s: None)
     assert r["code"] == 0, r["stderr"]
     for name in ("sitl", "companion"):
