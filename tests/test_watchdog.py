@@ -528,3 +528,21 @@ def test_a_3d_state_is_judged_per_channel_and_on_the_whole_tilt():
     wd.on_state3d(1.0, north, east)
     wd.on_state3d(1.01, north, east + np.array([0, 0, 0, 0, 0, 0, 0.8, 0]))
     assert type(verdict(wd)) is ImplausibleState
+
+
+@pytest.mark.parametrize("wall_per_tick", [0.0005, 0.05])
+def test_lockstep_timesync_runs_on_the_autopilot_clock(wall_per_tick):
+    # However fast the wall clock runs against the SITL's ticks, TIMESYNC goes out once a second of autopilot time,
+    # at the same ticks: the round trips, and the predictor's delay taken from them, are the same on every run.
+    link, now = FakeLink(), [0.0]
+    session = Session(link, MavlinkSettings(link_lost_s=1e9), clock=lambda: now[0], lockstep=True)
+    link.inbox.append(heartbeat("OFFBOARD"))
+    session.pump()
+    stamps = []
+    for t_ms in range(1000, 5000, 4):
+        link.inbox.append(parsed(AP.system_time_encode(0, t_ms)))
+        now[0] += wall_per_tick
+        before = len(link.sent)
+        session.pump()
+        stamps += [m.ts1 for m in link.sent[before:] if m.get_type() == "TIMESYNC"]
+    assert stamps == [t * 1_000_000 for t in (1000, 2000, 3000, 4000)]

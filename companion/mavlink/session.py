@@ -233,9 +233,14 @@ class Session:
             self._next_heartbeat = now + 1.0
             self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                                 0, 0, mavlink.MAV_STATE_ACTIVE))
-        clock_known = not self.lockstep or self.assembler.tick is not None  # lockstep: the tick is our clock
-        if self.heartbeat is not None and now >= self._next_timesync and clock_known:
-            self._next_timesync = now + 1.0
+        # Lockstep: the tick is our clock, and TIMESYNC runs on it (once a second of autopilot time), so the round
+        # trips measured, and the predictor's delay taken from them, are the same on every run however the wall
+        # clock went.
+        tick = self.assembler.tick
+        clock_known = not self.lockstep or tick is not None
+        sync_now = tick.t_ap if self.lockstep and tick is not None else now
+        if self.heartbeat is not None and clock_known and sync_now >= self._next_timesync:
+            self._next_timesync = sync_now + 1.0
             self.send(self.timesync.request(self.mav, self.now_ns()))
         if self._chunks:
             self._flush_chunks(now)
