@@ -374,5 +374,5 @@ def test_results_groups_configs_by_their_resolved_documents():
     groups = {}
     for name in sorted(SHIPPED):
         groups.setdefault(_scenario_key(ROOT / "configs" / f"{name}.toml"), []).append(name)
-    assert sorted(groups.values()) == [["ardupilot"], ["cascade"], ["demo"], ["improved", "lqr", "paper"],
+    assert sorted(groups.values()) == [["ardupilot"], ["cascade"], ["demo"], ["demo3d"], ["improved", "lqr", "paper"],
                                        ["mismatch"], ["px4"], ["transport"], ["wind"]]
