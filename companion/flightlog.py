@@ -18,7 +18,7 @@ the payload north or east of the vehicle: -alpha and 0) and, with the swing esti
 
 A 3D flight (`[world] model = "3d"`) logs `FLIGHT3D_COLUMNS`: the planar columns hold the North channel
 (x = p_n, z = -p_d, theta = theta_n the thrust's tilt toward North, alpha = alpha_pn = atan2(-c_n, c_d), F the
-North flat output, theta_sp and q_sp its tilt setpoint and rate feedforward; SPEC in docs/mavlink.md), then the
+North flat output, theta_sp and q_sp its tilt setpoint and rate feedforward; docs/mavlink.md, "State"), then the
 East channel the same way (`p_e`, `v_e`, `theta_e`, `thetad_e`, `alpha_pe`, `alphad_pe`, `F_e`, `e_Fe`, its tilt
 setpoint `theta_e_sp`), the heading `yaw` and its reference `yaw_d` [rad], the attitude setpoint as Euler angles
 `roll_sp`, `pitch_sp`, `yaw_sp` [rad], the body rates sent or fed forward `p_cmd`, `q_cmd`, `r_cmd` [rad/s], the

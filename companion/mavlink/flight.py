@@ -215,19 +215,39 @@ class FlightLoop:
             self.wall_end = t_sent
         return latency, period
 
-    def __call__(self, t_ap: float, t_rx: float, state: np.ndarray | None, ages: tuple = ()) -> None:
+    def _judge(self, t_ap: float, state: np.ndarray) -> None:
+        """The watchdog's look at the state about to be acted on."""
+        self.watchdog.on_state(t_ap, state)
+
+    def _predicted(self, state: np.ndarray, t_f: float, t_act: float) -> np.ndarray:
+        return self.predictor.predict(state, t_f, t_act)
+
+    def _state_to_act_on(self, t_ap: float, state: np.ndarray | None, ages: tuple) -> tuple | None:
+        """(flight time, the state to act on, newest sample time, acting time, its flight time), or None: the loop
+        stops (or stopped) on this state."""
         t = self._admit(t_ap, state)
         if t is None:
-            return
-        wd = self.watchdog
-        wd.on_state(t_ap, state)
-        if wd.tripped:
-            self.stop_reason = str(wd.verdict)
-            return
+            return None
+        self._judge(t_ap, state)
+        if self.watchdog.tripped:
+            self.stop_reason = str(self.watchdog.verdict)
+            return None
         t_f, t_act, t_ctrl = self._acting_time(t_ap, ages)
-        pred = self.predictor
-        if pred is not None:
-            state = pred.predict(state, t_f, t_act)
+        if self.predictor is not None:
+            state = self._predicted(state, t_f, t_act)
+        return t, state, t_f, t_act, t_ctrl
+
+    def _refused(self, exc: SetpointError) -> None:
+        """A setpoint the adapter would not build: nothing sent, and the loop stops."""
+        self.stats.refused_setpoints += 1
+        self.stop_reason = f"setpoint refused: {exc}"
+
+    def __call__(self, t_ap: float, t_rx: float, state: np.ndarray | None, ages: tuple = ()) -> None:
+        step = self._state_to_act_on(t_ap, state, ages)
+        if step is None:
+            return
+        t, state, t_f, t_act, t_ctrl = step
+        wd, pred = self.watchdog, self.predictor
         ref = self.reference.sample(t_ctrl)
         out = self.controller.compute(t_ctrl, state, ref)
         attitude_level = self.adapter.attitude_level
@@ -238,8 +258,7 @@ class FlightLoop:
         try:
             msg = self.adapter.build(int(round(t_ap * 1000)), out, state, thetad_ff=float(self._xref[5]))
         except SetpointError as exc:
-            self.stats.refused_setpoints += 1
-            self.stop_reason = f"setpoint refused: {exc}"
+            self._refused(exc)
             return
         self.session.send(msg)
         if pred is not None:
@@ -269,22 +288,21 @@ class FlightLoop3D(FlightLoop):
         self._north = np.zeros(8)
         self._east = np.zeros(8)
 
+    def _judge(self, t_ap: float, state: np.ndarray) -> None:
+        frames.channels_into(state, self._north, self._east)
+        self.watchdog.on_state3d(t_ap, self._north, self._east)
+
+    def _predicted(self, state: np.ndarray, t_f: float, t_act: float) -> np.ndarray:
+        state = self.predictor.predict(state, t_f, t_act)
+        frames.channels_into(state, self._north, self._east)  # the log's channels are those acted on
+        return state
+
     def __call__(self, t_ap: float, t_rx: float, state: np.ndarray | None, ages: tuple = ()) -> None:
-        t = self._admit(t_ap, state)
-        if t is None:
+        step = self._state_to_act_on(t_ap, state, ages)
+        if step is None:
             return
-        wd = self.watchdog
-        north, east = self._north, self._east
-        frames.channels_into(state, north, east)
-        wd.on_state3d(t_ap, north, east)
-        if wd.tripped:
-            self.stop_reason = str(wd.verdict)
-            return
-        t_f, t_act, t_ctrl = self._acting_time(t_ap, ages)
+        t, state, t_f, t_act, t_ctrl = step
         pred = self.predictor
-        if pred is not None:
-            state = pred.predict(state, t_f, t_act)
-            frames.channels_into(state, north, east)
         ref = self.reference.sample(t_ctrl)
         est = self.session.assembler.swing_estimate
         force = (est.force_n, est.force_e) if est is not None and self.controller.settings.body_force else None
@@ -292,8 +310,7 @@ class FlightLoop3D(FlightLoop):
         try:
             target = self.adapter.target3d(out, state)
         except SetpointError as exc:
-            self.stats.refused_setpoints += 1
-            self.stop_reason = f"setpoint refused: {exc}"
+            self._refused(exc)
             return
         self.session.send(self.adapter.encode3d(int(round(t_ap * 1000)), target))
         self.session.assembler.thrust = float(out[OUT3_U1])

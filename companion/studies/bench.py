@@ -104,62 +104,24 @@ def bench_simulate(args) -> int:
 TARGETS["simulate"] = bench_simulate
 
 
-def bench_telemetry(args) -> int:
-    """Telemetry publishing inside a 250 Hz control loop (companion/studies/telemetry_bench.py)."""
-    from companion.studies.telemetry_bench import run
-
-    return run(args)
-
-
-TARGETS["telemetry"] = bench_telemetry
-
-
-def _flight(name):
+def _elsewhere(module: str, function: str, what: str):
+    """A target whose code lives in `module` (imported only when the target runs)."""
     def target(args) -> int:
-        from companion.studies import bench_flight
+        import importlib
 
-        return getattr(bench_flight, f"bench_{name}")(args)
+        return getattr(importlib.import_module(f"companion.studies.{module}"), function)(args)
 
-    target.__doc__ = f"The MAVLink path: {name} (companion/studies/bench_flight.py)."
+    target.__doc__ = f"{what} (companion/studies/{module}.py)."
     return target
 
 
+TARGETS["telemetry"] = _elsewhere("telemetry_bench", "run", "Telemetry publishing inside a 250 Hz control loop")
 for _name in ("lockstep", "realtime", "demo"):
-    TARGETS[_name] = _flight(_name)
-
-
-def bench_link(args) -> int:
-    """The controllers through a real autopilot's link and loops (companion/studies/bench_link.py)."""
-    from companion.studies.bench_link import bench_link as run
-
-    return run(args)
-
-
-TARGETS["link"] = bench_link
-
-
-def bench_demo3d(args) -> int:
-    """Issue 11's 3D targets on the SITL's truth (companion/studies/bench_demo3d.py)."""
-    from companion.studies.bench_demo3d import bench_demo3d as run
-
-    return run(args)
-
-
-TARGETS["demo3d"] = bench_demo3d
-
-
-def bench_studies(name):
-    def target(args) -> int:
-        from companion.studies import study
-
-        return getattr(study, f"bench_{name}")(args)
-
-    target.__doc__ = f"Studies: {name} (companion/studies/study.py)."
-    return target
-
-
+    TARGETS[_name] = _elsewhere("bench_flight", f"bench_{_name}", f"The MAVLink path: {_name}")
+TARGETS["link"] = _elsewhere("bench_link", "bench_link", "The controllers through a real autopilot's link and loops")
+TARGETS["demo3d"] = _elsewhere("bench_demo3d", "bench_demo3d", "Issue 11's 3D targets on the SITL's truth")
 for _name in ("batch", "study"):
-    TARGETS[_name] = bench_studies(_name)
+    TARGETS[_name] = _elsewhere("study", f"bench_{_name}", f"Studies: {_name}")
 
 
 def add_parser(sub) -> None:
