@@ -121,7 +121,7 @@ def scaled(gains: np.ndarray, factor: float) -> np.ndarray:
     return g
 
 
-@njit
+@njit(refcount=False)
 def _alpha(dt, hz):
     """ArduPilot's low-pass coefficient (calc_lowpass_alpha_dt); 0 Hz: no filter."""
     if hz <= 0.0:
@@ -129,7 +129,7 @@ def _alpha(dt, hz):
     return dt / (dt + 1.0 / (2.0 * math.pi * hz))
 
 
-@njit
+@njit(refcount=False)
 def _motor_thrust(w, curve, comp):
     """Thrust fraction of a motor pair asked for fraction `w`: compensated by `comp`, made by `curve` (both odd
     in w: the plant's own limits stand for the motors' saturation)."""
@@ -146,7 +146,7 @@ def hover_demand(h: float, curve: float, comp: float) -> float:
     return (1.0 - comp) * c + comp * c * c
 
 
-@njit
+@njit(refcount=False)
 def motors(u1_sp, tau_sp, gains):
     """(u1, tau) the motors deliver for a demand, before their lag (the mixer and the thrust curve)."""
     curve = gains[AP_CURVE]
@@ -162,7 +162,7 @@ def motors(u1_sp, tau_sp, gains):
     return 0.5 * u1_max * (front + back), tau_max * (front - back)
 
 
-@njit
+@njit(refcount=False)
 def _lag(u1_d, tau_d, gains, mem, dt):
     tc = gains[AP_MOTOR_TC]
     k = 1.0 - math.exp(-dt / tc) if tc > 0.0 else 1.0  # exact first-order step for inputs held over dt
@@ -171,7 +171,7 @@ def _lag(u1_d, tau_d, gains, mem, dt):
     return mem[AM_U1], mem[AM_TAU]
 
 
-@njit
+@njit(refcount=False)
 def _shaped_rate(e, b, gains):
     """The attitude loop of one axis: the sqrt controller of the angle error `e` plus the feedforward `b`."""
     kp = gains[AP_ATT_P]
@@ -182,7 +182,7 @@ def _shaped_rate(e, b, gains):
     return kp * e + b
 
 
-@njit
+@njit(refcount=False)
 def _rate_limited(q_sp, gains):
     rate_max = gains[AP_RATE_MAX]
     if rate_max > 0.0:
@@ -193,13 +193,13 @@ def _rate_limited(q_sp, gains):
     return q_sp
 
 
-@njit
+@njit(refcount=False)
 def _rate_setpoint(s, mode, a, b, gains):
     q_sp = _shaped_rate(a - s[4], b, gains) if mode == ATTITUDE else a
     return _rate_limited(q_sp, gains)
 
 
-@njit
+@njit(refcount=False)
 def _px4_rate(q_sp, q, gains, mem, dt):
     e = q_sp - q
     q_dot = (q - mem[AM_Q_PREV]) / dt  # D on the measured rate, as PX4 (no setpoint kick)
@@ -219,7 +219,7 @@ def _px4_rate(q_sp, q, gains, mem, dt):
     return u
 
 
-@njit
+@njit(refcount=False)
 def _arducopter_rate(q_sp, q, gains, mem, dt, reset):
     if reset:  # AC_PID's filter reset: the filters start on the values they receive
         mem[AM_TARGET] = q_sp
@@ -250,7 +250,7 @@ def _arducopter_rate(q_sp, q, gains, mem, dt, reset):
     return u
 
 
-@njit
+@njit(refcount=False)
 def inner_step(s, mode, a, b, u1_sp, gains, mem, dt):
     """(u1, tau) the motors deliver over the next plant step of `dt` for a RATE or ATTITUDE request.
 
@@ -541,7 +541,7 @@ def advance3d(s, mode, cmd, u_ext, p, dt, n, u1_max, tau_max, gains3, mem3, work
     return t_min
 
 
-@njit
+@njit(refcount=False)
 def link_send(buf, head, count, arrival, theta_sp, q_ff, u1_sp):
     """Queue a command arriving at plant step `arrival` (not before the previous one); returns the new count."""
     cap = buf.shape[0]
@@ -556,7 +556,7 @@ def link_send(buf, head, count, arrival, theta_sp, q_ff, u1_sp):
     return head, count + 1
 
 
-@njit
+@njit(refcount=False)
 def link_receive(buf, head, count, now, held):
     """Take every command arrived by plant step `now` into `held` (theta_sp, q_ff, u1_sp); returns (head, count)."""
     cap = buf.shape[0]

@@ -25,7 +25,7 @@ from slungload.params import P_G, P_I, P_L, P_M, P_MC, PhysicalParams
 N_STATE = 8
 
 
-@njit
+@njit(refcount=False)
 def cable_tension(s, u1, fx, fz, p):
     """Cable tension [N] for the taut-cable model; negative means the cable would go slack."""
     M = p[P_M]
@@ -37,7 +37,7 @@ def cable_tension(s, u1, fx, fz, p):
     return mc * (u1 * math.cos(th - al) + f_e + M * p[P_L] * ald * ald) / (M + mc)
 
 
-@njit
+@njit(refcount=False)
 def derivatives(s, u1, tau, fx, fz, tq, p, out):
     """Write ds/dt into `out` for state `s`, inputs held constant."""
     M = p[P_M]
@@ -61,7 +61,7 @@ def derivatives(s, u1, tau, fx, fz, tq, p, out):
     out[7] = (u1 * (sin_th * cos_al - cos_th * sin_al) + fx * cos_al - fz * sin_al) / (M * l)
 
 
-@njit
+@njit(refcount=False)
 def rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work):
     """Advance `s` in place by `n` RK4 steps of `dt`; `work` is a (5, 8) scratch array."""
     k1 = work[0]
@@ -84,7 +84,7 @@ def rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work):
             s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@njit
+@njit(refcount=False)
 def clamp_inputs(u1, tau, u1_max, tau_max):
     """Actuator limits: 0 <= u1 <= u1_max, |tau| <= tau_max.  Non-finite inputs become 0 thrust, 0 torque."""
     if not (math.isfinite(u1) and math.isfinite(tau)):

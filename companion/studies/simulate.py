@@ -59,7 +59,7 @@ def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_e
     return k_end
 
 
-@njit
+@njit(refcount=False)
 def state_finite(s):
     for i in range(8):
         if not math.isfinite(s[i]):
@@ -67,7 +67,7 @@ def state_finite(s):
     return True
 
 
-@njit
+@njit(refcount=False)
 def control_step(kernel_id, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_max, tau_max,
                  row, sat, inner, ap_gains, ap_mem, link, link_at, arrival, held, work, out, rk):
     """Controller step k of `closed_loop` (and of the batch, `companion.studies.batch`): its log row (LOG_COLUMNS)
