@@ -41,27 +41,11 @@ def test_batch_equals_single_runs_bit_for_bit():
     assert len({tuple(r) for r in result.metrics[:6].tolist()}) == 6  # the keys made a difference
 
 
-def _streamed(values, planned):
-    pi = np.zeros((1, batch.PI_STACK + batch.PW_DEPTH), dtype=np.int64)
-    pf = np.zeros((1, 2, batch.PF_STACK + batch.PW_DEPTH))
-    batch._pw_start(pi, pf, 0, planned)
-    for x in values:
-        batch._pw_add(pi, pf, 0, x, -x)
-    return batch._pw_total(pi, pf, 0, 0), batch._pw_total(pi, pf, 0, 1)
-
-
 @pytest.mark.parametrize("n", [*range(0, 140), 255, 256, 257, 1000, 4099, 20001])
-def test_streamed_pairwise_sum_is_numpys(n):
+def test_pairwise_sum_is_numpys(n):
     x = np.random.default_rng(n).standard_normal(n) * 10.0 ** np.random.default_rng(n + 1).uniform(-6, 6, n)
-    a, b = _streamed(x, n)
-    assert a == np.sum(x) and b == np.sum(-x)
-
-
-def test_streamed_sum_of_a_shorter_run_is_close():
-    x = np.random.default_rng(3).uniform(0.0, 1.0, 5000)
-    for stop in (0, 7, 130, 777, 4999):
-        a, _ = _streamed(x[:stop], 5000)
-        assert a == pytest.approx(np.sum(x[:stop]), rel=1e-13, abs=0.0)
+    terms = np.stack([np.r_[x, 1.0, 2.0], np.r_[3.0, -x, 4.0]])  # a row and an offset of the others
+    assert batch.pairwise_sum(terms, 0, 0, n) == np.sum(x) and batch.pairwise_sum(terms, 1, 1, n) == np.sum(-x)
 
 
 ARGS = ["study", "--config", "improved", "--vary", "plant.m_c=uniform:0.15:0.25",

@@ -5,15 +5,13 @@ references, disturbances, link delay and inner loops may all differ.  `prepare` 
 per-sample parameter arrays (reference tables, disturbance signals and arrival tables shared by the samples whose
 configs give the same ones); `run_batch` flies every sample with the very step of `companion simulate`
 (`simulate.control_step`, the same floating-point operations in the same order), the samples shared out
-among numba's threads (`prange`), and keeps no log: it accumulates the metrics of
-`companion.metrics.summarize` step by step.
+among numba's threads (`prange`), and keeps no log: it computes the metrics of `companion.metrics.summarize`
+as it goes (maxima, minima, counts) and keeps only the terms of the sums (e_F^2, e_z^2, the steps of u1 and tau).
 
 Bit for bit: numpy sums an array pairwise (blocks of 128 summed with 8 accumulators, halves added up;
-`numpy/_core/src/umath/loops_utils.h.src`), so the sums of squares and the total variations are
-accumulated here in that same tree, which a streaming sum can do when the length is known at the start
-(`_pw_*`).  A sample whose state stops being finite ends early, on a tree planned for the full length:
-its sums then match summarize's of its shorter log to rounding (about 1e-16 relative), not bit for bit;
-its maxima, minima, counts and times are exact in every case.
+`numpy/_core/src/umath/loops_utils.h.src`), and so does `pairwise_sum` over the kept terms at the end of a
+sample, whether it ran to its end or stopped early (its state no longer finite).  (Summing the terms as they
+come, in that tree, cost 12 % of the kernel's time.)
 """
 
 from __future__ import annotations
@@ -53,105 +51,87 @@ F_DT_CTRL, F_DT_PLANT, F_U1_MAX, F_TAU_MAX, F_DIST_START, F_RATE = range(6)
 N_FLOATS = 6
 CP_MAX = 32  # longer than every controller's parameter array
 
-# ---------------------------------------------------------------------------------- numpy's pairwise sum, streamed
-# A sum's state: integers [leaf length (-1 once done), position in the leaf, depth, the stack: the length of the
-# right half still to come, or -1 once the left half's value is on the float stack]; floats per lane [the 8
-# accumulators, the leaf's result (the total once done), the stack of left halves' values].  Two lanes (e_F and
-# e_z, u1 and tau) share one tree.
+# --------------------------------------------------------------------------------------------- numpy's pairwise sum
 PW_BLOCK = 128  # numpy's PW_BLOCKSIZE
-PW_DEPTH = 48  # log2 of any length that fits in memory
-PI_LEN, PI_POS, PI_DEPTH, PI_STACK = 0, 1, 2, 3
-PF_RES, PF_STACK = 8, 9
+PW_DEPTH = 64  # more than log2 of any length that fits in memory
 
 
 @njit(refcount=False)
-def _pw_descend(pi, j, m):
-    while m > PW_BLOCK:
-        n2 = m // 2
-        n2 -= n2 % 8
-        pi[j, PI_STACK + pi[j, PI_DEPTH]] = m - n2
-        pi[j, PI_DEPTH] += 1
-        m = n2
-    pi[j, PI_LEN] = m
-    pi[j, PI_POS] = 0
-
-
-@njit(refcount=False)
-def _pw_start(pi, pf, j, m):
-    """Plan sum `j` (row j of `pi`, `pf`) of `m` values."""
-    pi[j, PI_DEPTH] = 0
-    pf[j, 0, PF_RES] = 0.0
-    pf[j, 1, PF_RES] = 0.0
-    _pw_descend(pi, j, m)
-
-
-@njit(refcount=False)
-def _pw_leaf_done(pi, pf, j):
-    v0 = pf[j, 0, PF_RES]
-    v1 = pf[j, 1, PF_RES]
-    d = pi[j, PI_DEPTH]
-    while d > 0:
-        top = PI_STACK + d - 1
-        if pi[j, top] > 0:  # this was a left half: keep it, start on the right half
-            right = pi[j, top]
-            pi[j, top] = -1
-            pf[j, 0, PF_STACK + d - 1] = v0
-            pf[j, 1, PF_STACK + d - 1] = v1
-            pf[j, 0, PF_RES] = 0.0
-            pf[j, 1, PF_RES] = 0.0
-            _pw_descend(pi, j, right)
-            return
-        v0 = pf[j, 0, PF_STACK + d - 1] + v0
-        v1 = pf[j, 1, PF_STACK + d - 1] + v1
-        d -= 1
-        pi[j, PI_DEPTH] = d
-    pf[j, 0, PF_RES] = v0
-    pf[j, 1, PF_RES] = v1
-    pi[j, PI_LEN] = -1
-
-
-@njit(refcount=False)
-def _pw_add(pi, pf, j, x0, x1):
-    """The next value of each lane of sum `j`.  (Whole arrays and an index, not views: a view per step would
-    count references.)"""
-    n = pi[j, PI_LEN]
-    p = pi[j, PI_POS]
+def _pw_block(a, row, lo, n):
+    """a[row, lo:lo + n].sum() of n <= PW_BLOCK values, as numpy adds them."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[row, i]
+        return res
+    r0 = a[row, lo]
+    r1 = a[row, lo + 1]
+    r2 = a[row, lo + 2]
+    r3 = a[row, lo + 3]
+    r4 = a[row, lo + 4]
+    r5 = a[row, lo + 5]
+    r6 = a[row, lo + 6]
+    r7 = a[row, lo + 7]
     body = n - n % 8
-    if n < 8 or p >= body:
-        pf[j, 0, PF_RES] += x0
-        pf[j, 1, PF_RES] += x1
-    elif p < 8:
-        pf[j, 0, p] = x0
-        pf[j, 1, p] = x1
-    else:
-        pf[j, 0, p % 8] += x0
-        pf[j, 1, p % 8] += x1
-    p += 1
-    pi[j, PI_POS] = p
-    if n >= 8 and p == body:
-        for lane in range(2):
-            pf[j, lane, PF_RES] = (((pf[j, lane, 0] + pf[j, lane, 1]) + (pf[j, lane, 2] + pf[j, lane, 3]))
-                                   + ((pf[j, lane, 4] + pf[j, lane, 5]) + (pf[j, lane, 6] + pf[j, lane, 7])))
-    if p == n:
-        _pw_leaf_done(pi, pf, j)
+    for i in range(lo + 8, lo + body, 8):
+        r0 += a[row, i]
+        r1 += a[row, i + 1]
+        r2 += a[row, i + 2]
+        r3 += a[row, i + 3]
+        r4 += a[row, i + 4]
+        r5 += a[row, i + 5]
+        r6 += a[row, i + 6]
+        r7 += a[row, i + 7]
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    for i in range(lo + body, lo + n):
+        res += a[row, i]
+    return res
 
 
 @njit(refcount=False)
-def _pw_total(pi, pf, j, lane):
-    """Sum `j`: numpy's when all the planned values came; else the partial sums added up (a diverged sample)."""
-    if pi[j, PI_LEN] == -1:
-        return pf[j, lane, PF_RES]
-    n = pi[j, PI_LEN]
-    p = pi[j, PI_POS]
-    v = pf[j, lane, PF_RES]
-    if n >= 8 and p < n - n % 8:
-        v = 0.0
-        for a in range(min(p, 8)):
-            v += pf[j, lane, a]
-    for d in range(pi[j, PI_DEPTH] - 1, -1, -1):
-        if pi[j, PI_STACK + d] == -1:
-            v = pf[j, lane, PF_STACK + d] + v
-    return v
+def _pw_half(n):
+    n2 = n // 2
+    return n2 - n2 % 8
+
+
+@njit
+def pairwise_sum(a, row, lo, n):
+    """a[row, lo:lo + n].sum() as numpy adds it up: blocks of at most 128 values summed with 8 accumulators,
+    longer runs split in halves (the first a multiple of 8) whose sums are added
+    (`numpy/_core/src/umath/loops_utils.h.src`).  The recursion walked with a stack of its own (numba's disk
+    cache does not keep a recursive kernel reliably): each frame is a run (start, length) and, once its left half
+    is summed, that half's sum."""
+    if n <= PW_BLOCK:
+        return _pw_block(a, row, lo, n)
+    f_lo = np.empty(PW_DEPTH, dtype=np.int64)
+    f_n = np.empty(PW_DEPTH, dtype=np.int64)
+    f_left_done = np.zeros(PW_DEPTH, dtype=np.bool_)
+    f_left = np.empty(PW_DEPTH)
+    d = 0
+    f_lo[0] = lo
+    f_n[0] = n
+    while True:
+        m = f_n[d]
+        if m > PW_BLOCK:  # descend into the left half
+            f_left_done[d] = False
+            d += 1
+            f_lo[d] = f_lo[d - 1]
+            f_n[d] = _pw_half(m)
+            continue
+        v = _pw_block(a, row, f_lo[d], m)
+        while True:  # hand v up: to a parent still on its left half, or add it to the parent's left sum
+            d -= 1
+            if d < 0:
+                return v
+            if not f_left_done[d]:
+                f_left_done[d] = True
+                f_left[d] = v
+                n2 = _pw_half(f_n[d])
+                d += 1
+                f_lo[d] = f_lo[d - 1] + n2
+                f_n[d] = f_n[d - 1] - n2
+                break
+            v = f_left[d] + v
 
 
 @njit(refcount=False)
@@ -169,9 +149,9 @@ def _min_nan(m, x):
     return m
 
 
-@njit(refcount=False)
-def _rms(pi, pf, j, lane, count):
-    return math.sqrt(_pw_total(pi, pf, j, lane) / count) if count > 0 else np.nan
+@njit
+def _rms(terms, row, lo, count):
+    return math.sqrt(pairwise_sum(terms, row, lo, count) / count) if count > 0 else np.nan
 
 
 # ---------------------------------------------------------------------------------------------------- the kernel
@@ -219,13 +199,8 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signal
         n_before = 0
         while n_before < n and n_before * dt_ctrl < start:
             n_before += 1
-        # The sums: of squares over the whole run, before and after the disturbance start; total variations.
-        pi = np.zeros((4, PI_STACK + PW_DEPTH), dtype=np.int64)
-        pf = np.zeros((4, 2, PF_STACK + PW_DEPTH))
-        _pw_start(pi, pf, 0, n)
-        _pw_start(pi, pf, 1, n_before)
-        _pw_start(pi, pf, 2, n - n_before)
-        _pw_start(pi, pf, 3, max(n - 1, 0))
+        # The terms of the sums, summed at the end as numpy sums them: e_F^2, e_z^2, |u1 step|, |tau step|.
+        terms = np.empty((4, n))
         ef_max_b = ef_max_a = ez_max_b = ez_max_a = al_max = th_max = tau_max = 0.0
         u1_min = np.inf
         u1_max = -np.inf
@@ -256,17 +231,17 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signal
             ez = row[18]
             u1 = row[9]
             tau = row[10]
-            _pw_add(pi, pf, 0, ef * ef, ez * ez)
+            terms[0, k] = ef * ef
+            terms[1, k] = ez * ez
             if row[0] < start:
-                _pw_add(pi, pf, 1, ef * ef, ez * ez)
                 ef_max_b = _max_nan(ef_max_b, abs(ef))
                 ez_max_b = _max_nan(ez_max_b, abs(ez))
             else:
-                _pw_add(pi, pf, 2, ef * ef, ez * ez)
                 ef_max_a = _max_nan(ef_max_a, abs(ef))
                 ez_max_a = _max_nan(ez_max_a, abs(ez))
             if k > 0:
-                _pw_add(pi, pf, 3, abs(u1 - u1_prev), abs(tau - tau_prev))
+                terms[2, k - 1] = abs(u1 - u1_prev)
+                terms[3, k - 1] = abs(tau - tau_prev)
             u1_prev = u1
             tau_prev = tau
             al_max = _max_nan(al_max, abs(row[7]))
@@ -293,26 +268,26 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signal
         span = (k - 1) * dt_ctrl
         o[M_SAMPLES] = k
         o[M_DURATION] = span
-        o[M_EF_RMS_B] = _rms(pi, pf, 1, 0, nb)
-        o[M_EZ_RMS_B] = _rms(pi, pf, 1, 1, nb)
-        o[M_EF_RMS_A] = _rms(pi, pf, 2, 0, na)
-        o[M_EZ_RMS_A] = _rms(pi, pf, 2, 1, na)
+        o[M_EF_RMS_B] = _rms(terms, 0, 0, nb)
+        o[M_EZ_RMS_B] = _rms(terms, 1, 0, nb)
+        o[M_EF_RMS_A] = _rms(terms, 0, nb, na)
+        o[M_EZ_RMS_A] = _rms(terms, 1, nb, na)
         if nb > 0:
             o[M_EF_MAX_B] = ef_max_b
             o[M_EZ_MAX_B] = ez_max_b
         if na > 0:
             o[M_EF_MAX_A] = ef_max_a
             o[M_EZ_MAX_A] = ez_max_a
-        o[M_EF_RMS] = _rms(pi, pf, 0, 0, k)
-        o[M_EZ_RMS] = _rms(pi, pf, 0, 1, k)
+        o[M_EF_RMS] = _rms(terms, 0, 0, k)
+        o[M_EZ_RMS] = _rms(terms, 1, 0, k)
         o[M_ALPHA_MAX] = al_max
         o[M_THETA_MAX] = th_max
         o[M_U1_MIN] = u1_min
         o[M_U1_MAX] = u1_max
         o[M_TAU_MAX] = tau_max
         if span > 0.0:
-            o[M_U1_TV] = _pw_total(pi, pf, 3, 0) / span
-            o[M_TAU_TV] = _pw_total(pi, pf, 3, 1) / span
+            o[M_U1_TV] = pairwise_sum(terms, 2, 0, k - 1) / span
+            o[M_TAU_TV] = pairwise_sum(terms, 3, 0, k - 1) / span
 
 
 # ------------------------------------------------------------------------------------------- from the scenarios
