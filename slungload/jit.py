@@ -23,17 +23,18 @@ if not DISABLED_BY_ENV:
         _numba = None
 
 
-def njit(fn=None, *, refcount: bool = True, parallel: bool = False):
+def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool = False):
     """Compile `fn` with numba when it is available and enabled, else return it.
 
-    ``@njit(parallel=True)`` runs the kernel's `prange` loops on numba's threads (`set_threads`).
+    ``@njit(parallel=True)`` runs the kernel's `prange` loops on numba's threads (`set_threads`);
+    ``@njit(nogil=True)`` releases the interpreter's lock while the kernel runs (other Python threads go on).
 
     ``@njit(refcount=False)`` is for kernels that create no arrays: numba then counts no references to the
     arrays they take (its ``_nrt`` flag), which otherwise costs two atomic operations per array argument
     whenever such a kernel calls a helper that LLVM does not inline.
     """
     if fn is None:
-        return lambda f: njit(f, refcount=refcount, parallel=parallel)
+        return lambda f: njit(f, refcount=refcount, parallel=parallel, nogil=nogil)
     if ENABLED:
         # fastmath stays off: IEEE semantics keep the JIT and Python paths equal.
         if not refcount:
@@ -41,7 +42,7 @@ def njit(fn=None, *, refcount: bool = True, parallel: bool = False):
                 return _numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)(fn)
             except (KeyError, TypeError):  # a private flag: a numba without it compiles the same code counting
                 pass
-        return _numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=parallel)(fn)
+        return _numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=parallel, nogil=nogil)(fn)
     return fn
 
 

@@ -29,7 +29,7 @@ from slungload.scenario import DIVIDE, MULTIPLY, disturbance_input, disturbance_
 from companion.config import Scenario
 from companion.controllers.base import MEM_SIZE, OUT_SIZE, WORK_SIZE
 from companion.metrics import LOG_COLUMNS
-from companion.studies.simulate import control_step, inner_loop, kernel_id, state_finite
+from companion.studies.simulate import arrival_table, control_step, inner_loop, kernel_id, state_finite
 
 # What the batch returns per sample: summarize's metrics (same names, same order) and the run's own.
 SUMMARY_METRICS = (
@@ -156,138 +156,159 @@ def _rms(terms, row, lo, count):
 
 # ---------------------------------------------------------------------------------------------------- the kernel
 
-@njit(parallel=True)
-def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signals, sources, source_scale,
-              arrivals, arrival_of, ints, floats, ap_gains, ap_mem0, out):
+@njit
+def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signals, sources, source_scale,
+               arrivals, arrival_of, ints, floats, ap_gains, ap_mem0, out):
     """Fly sample i (row i of every per-sample array; `*_of[i]` its row of a shared table) to its end or its
     divergence; its metrics (METRICS) into out[i].
 
     The disturbance inputs of each step are made from the sources' `signals` (rows shared by the samples),
     `sources[i, j]` = (row of `signals`, column, AS_IS | DIVIDE | MULTIPLY; row -1 past the last source) and
     `source_scale[i, j]`: the operations of `slungload.scenario.disturbance_table`, one step at a time."""
-    for i in prange(kernel_ids.shape[0]):
-        n = ints[i, I_STEPS]
-        dt_ctrl = floats[i, F_DT_CTRL]
-        start = floats[i, F_DIST_START]
-        # Private copies: a view of an array the threads share would count references on it at every step,
-        # from every thread (an atomic operation on one cache line).
-        s = s0[i].copy()
-        mem = mem0[i].copy()
-        ap_mem = ap_mem0[i].copy()
-        cp = cps[i].copy()
-        p_ctrl = p_ctrls[i].copy()
-        p_plant = p_plants[i].copy()
-        gains = ap_gains[i].copy()
-        r_i = ref_of[i]
-        a_i = arrival_of[i]
-        ref = np.zeros(refs.shape[2])
-        dist = np.zeros(3)
-        link = np.zeros((ints[i, I_LINK_CAP], LINK_WIDTH))
-        link_at = np.zeros(2, dtype=np.int64)
-        held = np.zeros(3)
-        work = np.zeros(WORK_SIZE)
-        ctrl_out = np.zeros(OUT_SIZE)
-        rk = np.zeros((5, 8))
-        row = np.zeros(len(LOG_COLUMNS))
-        sat = np.zeros(2)
-        kid = kernel_ids[i]
-        n_sub = ints[i, I_SUB]
-        inner = ints[i, I_INNER]
-        dt_plant = floats[i, F_DT_PLANT]
-        u1_lim = floats[i, F_U1_MAX]
-        tau_lim = floats[i, F_TAU_MAX]
-        n_before = 0
-        while n_before < n and n_before * dt_ctrl < start:
-            n_before += 1
-        # The terms of the sums, summed at the end as numpy sums them: e_F^2, e_z^2, |u1 step|, |tau step|.
-        terms = np.empty((4, n))
-        ef_max_b = ef_max_a = ez_max_b = ez_max_a = al_max = th_max = tau_max = 0.0
-        u1_min = np.inf
-        u1_max = -np.inf
-        u1_prev = tau_prev = 0.0
-        sat_u1 = sat_tau = 0.0
-        k = 0
-        while k < n:
-            if not state_finite(s):
+    n = ints[i, I_STEPS]
+    dt_ctrl = floats[i, F_DT_CTRL]
+    start = floats[i, F_DIST_START]
+    # Private copies: a view of an array the threads share would count references on it at every step,
+    # from every thread (an atomic operation on one cache line).
+    s = s0[i].copy()
+    mem = mem0[i].copy()
+    ap_mem = ap_mem0[i].copy()
+    cp = cps[i].copy()
+    p_ctrl = p_ctrls[i].copy()
+    p_plant = p_plants[i].copy()
+    gains = ap_gains[i].copy()
+    r_i = ref_of[i]
+    a_i = arrival_of[i]
+    ref = np.zeros(refs.shape[2])
+    dist = np.zeros(3)
+    link = np.zeros((ints[i, I_LINK_CAP], LINK_WIDTH))
+    link_at = np.zeros(2, dtype=np.int64)
+    held = np.zeros(3)
+    work = np.zeros(WORK_SIZE)
+    ctrl_out = np.zeros(OUT_SIZE)
+    rk = np.zeros((5, 8))
+    row = np.zeros(len(LOG_COLUMNS))
+    sat = np.zeros(2)
+    kid = kernel_ids[i]
+    n_sub = ints[i, I_SUB]
+    inner = ints[i, I_INNER]
+    dt_plant = floats[i, F_DT_PLANT]
+    u1_lim = floats[i, F_U1_MAX]
+    tau_lim = floats[i, F_TAU_MAX]
+    n_before = 0
+    while n_before < n and n_before * dt_ctrl < start:
+        n_before += 1
+    # The terms of the sums, summed at the end as numpy sums them: e_F^2, e_z^2, |u1 step|, |tau step|.
+    terms = np.empty((4, n))
+    ef_max_b = ef_max_a = ez_max_b = ez_max_a = al_max = th_max = tau_max = 0.0
+    u1_min = np.inf
+    u1_max = -np.inf
+    u1_prev = tau_prev = 0.0
+    sat_u1 = sat_tau = 0.0
+    k = 0
+    while k < n:
+        if not state_finite(s):
+            break
+        for j in range(ref.size):
+            ref[j] = refs[r_i, k, j]
+        dist[0] = 0.0
+        dist[1] = 0.0
+        dist[2] = 0.0
+        for j in range(sources.shape[1]):
+            row_j = sources[i, j, 0]
+            if row_j < 0:
                 break
-            for j in range(ref.size):
-                ref[j] = refs[r_i, k, j]
-            dist[0] = 0.0
-            dist[1] = 0.0
-            dist[2] = 0.0
-            for j in range(sources.shape[1]):
-                row_j = sources[i, j, 0]
-                if row_j < 0:
-                    break
-                v = signals[row_j, k]
-                if sources[i, j, 2] == DIVIDE:
-                    v = v / source_scale[i, j]
-                elif sources[i, j, 2] == MULTIPLY:
-                    v = source_scale[i, j] * v
-                dist[sources[i, j, 1]] += v
-            control_step(kid, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_lim, tau_lim,
-                         row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out, rk)
-            ef = row[17]
-            ez = row[18]
-            u1 = row[9]
-            tau = row[10]
-            terms[0, k] = ef * ef
-            terms[1, k] = ez * ez
-            if row[0] < start:
-                ef_max_b = _max_nan(ef_max_b, abs(ef))
-                ez_max_b = _max_nan(ez_max_b, abs(ez))
-            else:
-                ef_max_a = _max_nan(ef_max_a, abs(ef))
-                ez_max_a = _max_nan(ez_max_a, abs(ez))
-            if k > 0:
-                terms[2, k - 1] = abs(u1 - u1_prev)
-                terms[3, k - 1] = abs(tau - tau_prev)
-            u1_prev = u1
-            tau_prev = tau
-            al_max = _max_nan(al_max, abs(row[7]))
-            th_max = _max_nan(th_max, abs(row[5]))
-            tau_max = _max_nan(tau_max, abs(tau))
-            u1_min = _min_nan(u1_min, u1)
-            u1_max = _max_nan(u1_max, u1)
-            sat_u1 += sat[0]
-            sat_tau += sat[1]
-            k += 1
-        o = out[i]
-        o[:] = np.nan
-        rate = floats[i, F_RATE]
-        o[M_SIMULATED] = k / rate
-        if k < n:
-            o[M_DIVERGED_AT] = k / rate
+            v = signals[row_j, k]
+            if sources[i, j, 2] == DIVIDE:
+                v = v / source_scale[i, j]
+            elif sources[i, j, 2] == MULTIPLY:
+                v = source_scale[i, j] * v
+            dist[sources[i, j, 1]] += v
+        control_step(kid, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_lim, tau_lim,
+                     row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out, rk)
+        ef = row[17]
+        ez = row[18]
+        u1 = row[9]
+        tau = row[10]
+        terms[0, k] = ef * ef
+        terms[1, k] = ez * ez
+        if row[0] < start:
+            ef_max_b = _max_nan(ef_max_b, abs(ef))
+            ez_max_b = _max_nan(ez_max_b, abs(ez))
+        else:
+            ef_max_a = _max_nan(ef_max_a, abs(ef))
+            ez_max_a = _max_nan(ez_max_a, abs(ez))
         if k > 0:
-            o[M_U1_SAT] = sat_u1 / k
-            o[M_TAU_SAT] = sat_tau / k
-        if k <= 1:  # as `simulate.run`: no summary of a run that did not get past its first step
-            continue
-        nb = min(k, n_before)
-        na = k - nb
-        span = (k - 1) * dt_ctrl
-        o[M_SAMPLES] = k
-        o[M_DURATION] = span
-        o[M_EF_RMS_B] = _rms(terms, 0, 0, nb)
-        o[M_EZ_RMS_B] = _rms(terms, 1, 0, nb)
-        o[M_EF_RMS_A] = _rms(terms, 0, nb, na)
-        o[M_EZ_RMS_A] = _rms(terms, 1, nb, na)
-        if nb > 0:
-            o[M_EF_MAX_B] = ef_max_b
-            o[M_EZ_MAX_B] = ez_max_b
-        if na > 0:
-            o[M_EF_MAX_A] = ef_max_a
-            o[M_EZ_MAX_A] = ez_max_a
-        o[M_EF_RMS] = _rms(terms, 0, 0, k)
-        o[M_EZ_RMS] = _rms(terms, 1, 0, k)
-        o[M_ALPHA_MAX] = al_max
-        o[M_THETA_MAX] = th_max
-        o[M_U1_MIN] = u1_min
-        o[M_U1_MAX] = u1_max
-        o[M_TAU_MAX] = tau_max
-        if span > 0.0:
-            o[M_U1_TV] = pairwise_sum(terms, 2, 0, k - 1) / span
-            o[M_TAU_TV] = pairwise_sum(terms, 3, 0, k - 1) / span
+            terms[2, k - 1] = abs(u1 - u1_prev)
+            terms[3, k - 1] = abs(tau - tau_prev)
+        u1_prev = u1
+        tau_prev = tau
+        al_max = _max_nan(al_max, abs(row[7]))
+        th_max = _max_nan(th_max, abs(row[5]))
+        tau_max = _max_nan(tau_max, abs(tau))
+        u1_min = _min_nan(u1_min, u1)
+        u1_max = _max_nan(u1_max, u1)
+        sat_u1 += sat[0]
+        sat_tau += sat[1]
+        k += 1
+    o = out[i]
+    o[:] = np.nan
+    rate = floats[i, F_RATE]
+    o[M_SIMULATED] = k / rate
+    if k < n:
+        o[M_DIVERGED_AT] = k / rate
+    if k > 0:
+        o[M_U1_SAT] = sat_u1 / k
+        o[M_TAU_SAT] = sat_tau / k
+    if k <= 1:  # as `simulate.run`: no summary of a run that did not get past its first step
+        return
+    nb = min(k, n_before)
+    na = k - nb
+    span = (k - 1) * dt_ctrl
+    o[M_SAMPLES] = k
+    o[M_DURATION] = span
+    o[M_EF_RMS_B] = _rms(terms, 0, 0, nb)
+    o[M_EZ_RMS_B] = _rms(terms, 1, 0, nb)
+    o[M_EF_RMS_A] = _rms(terms, 0, nb, na)
+    o[M_EZ_RMS_A] = _rms(terms, 1, nb, na)
+    if nb > 0:
+        o[M_EF_MAX_B] = ef_max_b
+        o[M_EZ_MAX_B] = ez_max_b
+    if na > 0:
+        o[M_EF_MAX_A] = ef_max_a
+        o[M_EZ_MAX_A] = ez_max_a
+    o[M_EF_RMS] = _rms(terms, 0, 0, k)
+    o[M_EZ_RMS] = _rms(terms, 1, 0, k)
+    o[M_ALPHA_MAX] = al_max
+    o[M_THETA_MAX] = th_max
+    o[M_U1_MIN] = u1_min
+    o[M_U1_MAX] = u1_max
+    o[M_TAU_MAX] = tau_max
+    if span > 0.0:
+        o[M_U1_TV] = pairwise_sum(terms, 2, 0, k - 1) / span
+        o[M_TAU_TV] = pairwise_sum(terms, 3, 0, k - 1) / span
+
+
+
+
+@njit(parallel=True)
+def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signals, sources, source_scale,
+              arrivals, arrival_of, ints, floats, ap_gains, ap_mem0, out):
+    """Every sample (`fly_sample`), shared out among numba's threads."""
+    for i in prange(kernel_ids.shape[0]):
+        fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signals, sources, source_scale,
+                   arrivals, arrival_of, ints, floats, ap_gains, ap_mem0, out)
+
+
+@njit(nogil=True)
+def run_batch_serial(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signals, sources, source_scale,
+                     arrivals, arrival_of, ints, floats, ap_gains, ap_mem0, out):
+    """Every sample one after the other on the calling thread, without the interpreter's lock (Dask's threads
+    fly their chunks side by side) and without numba's thread pool (whose default layer cannot be entered from
+    two threads at once)."""
+    for i in range(kernel_ids.shape[0]):
+        fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signals, sources, source_scale,
+                   arrivals, arrival_of, ints, floats, ap_gains, ap_mem0, out)
 
 
 # ------------------------------------------------------------------------------------------- from the scenarios
@@ -322,19 +343,18 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
     source_scale = np.zeros((size, max(most, 1)))
     of = {name: np.zeros(size, dtype=np.int64) for name in ("ref", "arrival")}
     simulated = 0.0
+    grids = {}  # the time grids of the tables, by (steps, rate)
     for i, scn in enumerate(scenarios):
         ctrl = scn.build_controller()
         rate = scn.controller.rate_hz
         n = int(round((scn.duration if duration is None else duration) * rate))
         n_sub = int(round(scn.plant_rate_hz / rate))
         kid = kernel_id(ctrl)
-        t = None
 
         def grid():
-            nonlocal t
-            if t is None:
-                t = np.arange(n) / rate
-            return t
+            if (n, rate) not in grids:
+                grids[n, rate] = np.arange(n) / rate
+            return grids[n, rate]
 
         of["ref"][i] = _shared(tables["ref"], (scn.reference, n, rate),
                                lambda: np.ascontiguousarray(scn.reference.table(grid())))
@@ -343,10 +363,10 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
             sources[i, j] = (_shared(tables["signal"], (d, n, rate), lambda: disturbance_signal(d, grid())), column,
                              how)
             source_scale[i, j] = scale
-        inner, gains, ap_mem, link, _, arrival, _ = inner_loop(scn, kid, n, n_sub)
+        inner, gains, ap_mem, link, _, _, _ = inner_loop(scn, kid, 0, n_sub)  # the arrivals: once per link
         sim = scn.config.simulation
         of["arrival"][i] = _shared(tables["arrival"], (n, n_sub, sim.delay_s, sim.jitter_s, sim.jitter_seed,
-                                                       scn.plant_rate_hz), lambda: arrival)
+                                                       scn.plant_rate_hz), lambda: arrival_table(scn, n, n_sub))
         kernel_ids[i] = kid
         cps[i, :ctrl.cp.size] = ctrl.cp
         p_ctrls[i] = ctrl.p
@@ -392,12 +412,14 @@ class BatchResult:
 
 
 def run(scenarios: list[Scenario], duration: float | None = None, threads: int | None = None) -> BatchResult:
-    """Fly `scenarios` in one batch on `threads` of numba's threads (default: all)."""
+    """Fly `scenarios` in one batch on `threads` of numba's threads (default: all; 1: on the calling thread,
+    `run_batch_serial`, which other threads may run at the same time)."""
     batch = prepare(scenarios, duration)
-    used = set_threads(threads if threads is not None else 1 << 30)
+    serial = threads == 1
+    used = 1 if serial else set_threads(threads if threads is not None else 1 << 30)
     out = np.zeros((batch.size, len(METRICS)))
     t0 = time.perf_counter()
-    run_batch(*batch.args, out)
+    (run_batch_serial if serial else run_batch)(*batch.args, out)
     wall = time.perf_counter() - t0
     simulated = float(np.nansum(out[:, M_SIMULATED]))
     return BatchResult(metrics=out, simulated_s=simulated, wall_s=wall, threads=used)

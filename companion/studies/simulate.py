@@ -141,14 +141,24 @@ def inner_loop(scn: Scenario, kernel_id: int, n: int, n_sub: int) -> tuple:
     if not attitude_level and sim.inner_loop != "none":
         raise ConfigError("simulation.inner_loop", f"controller {scn.controller.type} outputs a torque: it flies "
                                                    "with inner_loop = \"none\"")
-    plant_hz = scn.plant_rate_hz
-    delay = int(round(sim.delay_s * plant_hz))
-    jitter = int(round(sim.jitter_s * plant_hz))
+    delay, jitter = _link_steps(scn)
     gains = px4_gains(scn, sim.px4.bandwidth_scale)
     capacity = (delay + jitter) // n_sub + 2
     return (INNER_LOOPS[sim.inner_loop], gains, np.zeros(autopilot_loops.AM_SIZE),
             np.zeros((capacity, autopilot_loops.LINK_WIDTH)), np.zeros(2, dtype=np.int64),
-            autopilot_loops.arrivals(n, n_sub, delay, jitter, sim.jitter_seed), np.zeros(3))
+            arrival_table(scn, n, n_sub), np.zeros(3))
+
+
+def _link_steps(scn: Scenario) -> tuple[int, int]:
+    """The link's delay and jitter in plant steps."""
+    sim = scn.config.simulation
+    return int(round(sim.delay_s * scn.plant_rate_hz)), int(round(sim.jitter_s * scn.plant_rate_hz))
+
+
+def arrival_table(scn: Scenario, n: int, n_sub: int) -> np.ndarray:
+    """The plant step each of `n` commands arrives at through the scenario's link (`inner_loop`'s `arrival`)."""
+    delay, jitter = _link_steps(scn)
+    return autopilot_loops.arrivals(n, n_sub, delay, jitter, scn.config.simulation.jitter_seed)
 
 
 @dataclass
