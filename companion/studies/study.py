@@ -350,7 +350,10 @@ def plot(result: StudyResult, out: Path) -> list[str]:
     names = list(HEADLINE_UNITS)
     written = []
     for kind in ("histograms", "cdfs"):
-        fig, axes = plt.subplots(2, 3, figsize=(11, 6), constrained_layout=True)
+        # Margins set by hand: a layout engine (constrained, tight) measures every tick label first, which took
+        # as long as drawing the figures.
+        fig, axes = plt.subplots(2, 3, figsize=(11, 6))
+        fig.subplots_adjust(left=0.065, right=0.985, bottom=0.085, top=0.92, wspace=0.3, hspace=0.32)
         for ax, name in zip(axes.flat, names):
             label, scale, unit = HEADLINE_UNITS[name]
             x = scale * np.asarray(result.columns[name], dtype=float)[~diverged]
@@ -370,8 +373,10 @@ def plot(result: StudyResult, out: Path) -> list[str]:
         fig.savefig(out / f"{kind}.png", dpi=100)
         plt.close(fig)
         written.append(f"{kind}.png")
-    fig, axes = plt.subplots(1, max(1, len(result.varied)), figsize=(4.5 * max(1, len(result.varied)), 3.5),
-                             constrained_layout=True, squeeze=False)
+    panels = max(1, len(result.varied))
+    fig, axes = plt.subplots(1, panels, figsize=(4.5 * panels, 3.5), squeeze=False)
+    fig.subplots_adjust(left=0.8 / (4.5 * panels), right=1.0 - 0.2 / (4.5 * panels), bottom=0.16, top=0.95,
+                        wspace=0.35)
     for ax, v in zip(axes.flat, result.varied):
         keys = result.columns[v.key]
         if v.kind == "choice":
