@@ -130,6 +130,8 @@ def add_parser(sub) -> None:
     b.add_argument("--repeat", type=int, default=5, help="timed repetitions")
     b.add_argument("--config", help="link, demo3d: the scenario (default px4, demo3d)")
     b.add_argument("--duration", type=float, default=100.0, help="link, demo3d: flight length [s] (default 100)")
+    b.add_argument("--samples", type=int, default=1000, help="batch: samples in the batch (default 1000; with "
+                                                            "NUMBA_NUM_THREADS=1, the per-sample figure)")
     b.add_argument("--controllers", nargs="*", default=["paper", "lqr"],
                    help="link: also fly these through the same link (default paper lqr)")
     b.add_argument("--out", help="link: also write the table to this file (docs/results/link-CONFIG.md, which "

@@ -572,8 +572,10 @@ BENCH_VARY = ["plant.m_c=uniform:0.1:0.3", "plant.l=uniform:0.21:0.39", "disturb
 
 
 def bench_batch(args) -> int:
-    """`companion bench batch`: 1000 samples of the 100 s scenario (--config, default paper; its flat-output gain
-    varied +-20 %) in one batch call on all cores: simulated seconds per wall second of the kernel."""
+    """`companion bench batch`: 1000 (--samples) samples of the 100 s scenario (--config, default paper; its
+    flat-output gain varied +-20 %) in one batch call on all cores: simulated seconds per wall second of the
+    kernel, and per CPU second (with NUMBA_NUM_THREADS=1 the per-sample figure, the one a loaded machine
+    hides least)."""
     import statistics as stats_
 
     from companion.studies import batch
@@ -583,11 +585,12 @@ def bench_batch(args) -> int:
     scn = scenario_of(base, {})
     key = {"paper": "controller.paper.rho1", "improved": "controller.improved.flat.rho"}.get(scn.controller.type)
     gain = _value_at(scn.config, key) if key else None
-    samples = 1000
+    samples = getattr(args, "samples", 1000)
     values = np.random.default_rng(0).uniform(0.8, 1.2, samples) * gain if gain else [None] * samples
     scenarios = [scenario_of(base, {key: float(v)} if key else {}) for v in values]
     batch.run(scenarios[:2], duration=0.01)  # compile or load the cache, not timed
-    print(f"# companion bench batch --config {args.config or 'paper'} --repeat {args.repeat}  ({backend()})")
+    print(f"# companion bench batch --config {args.config or 'paper'} --samples {samples} --repeat {args.repeat}  "
+          f"({backend()})")
     rates = []
     for _ in range(args.repeat):
         cpu = time.process_time()
