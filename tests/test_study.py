@@ -80,6 +80,19 @@ def test_study_on_the_embedded_cluster_and_in_process(tmp_path):
     assert _rows(tmp_path / "c" / "samples.csv")[1:] != rows[1:]
 
 
+def test_the_embedded_cluster_listens_on_loopback_only():
+    import psutil
+
+    cluster, client = study.start_cluster(2)
+    try:
+        assert len(client.scheduler_info()["workers"]) == 2
+        listening = [c.laddr.ip for c in psutil.Process().net_connections(kind="inet") if c.status == "LISTEN"]
+    finally:
+        client.close()
+        cluster.close()
+    assert listening and set(listening) == {"127.0.0.1"}, listening
+
+
 def test_study_on_a_scheduler_the_test_starts(tmp_path):
     from distributed import LocalCluster
 

@@ -418,7 +418,7 @@ def print_statistics(stats: dict) -> None:
 # ---------------------------------------------------------------------------------------------------- the CLI
 
 def start_cluster(workers: int):
-    """An embedded LocalCluster without a network or a dashboard: `workers` workers of one thread
+    """An embedded LocalCluster in this process, its HTTP servers on loopback only: `workers` workers of one thread
     each in this process, each flying its chunks on one core (`batch.run_batch_serial` lets go of the
     interpreter's lock).  Threads, not processes: a worker process costs its start, its imports and its load of
     the compiled kernels (about 2 s on an idle machine, several under load), and every chunk's samples and
@@ -427,9 +427,11 @@ def start_cluster(workers: int):
         from distributed import Client, LocalCluster
     except ImportError:
         raise MissingExtraError("companion study", "dask[distributed]", "study") from None
-    # In-process comms (inproc://, no socket at all) and no dashboard.
-    cluster = LocalCluster(dashboard_address=None, n_workers=workers, threads_per_worker=1, processes=False,
-                           silence_logs=logging.ERROR, preload=["companion.studies.batch"])
+    # In-process comms (inproc://, no socket for them).  The scheduler's and the workers' HTTP servers (the
+    # dashboard, metrics) would listen on every interface by default: on a random loopback port instead.
+    cluster = LocalCluster(dashboard_address="127.0.0.1:0", worker_dashboard_address="127.0.0.1:0",
+                           n_workers=workers, threads_per_worker=1, processes=False, silence_logs=logging.ERROR,
+                           preload=["companion.studies.batch"])
     return cluster, Client(cluster)
 
 
