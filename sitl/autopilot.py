@@ -91,7 +91,8 @@ class Autopilot:
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: lambda: sensors.autopilot_version(self.px4),
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
             mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION:
-                lambda: sensors.flight_information(self.vehicle, self.unix_at_boot_us, self.t_us)})
+                lambda: sensors.flight_information(self.vehicle, self.unix_at_boot_us, self.t_us),
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: lambda: sensors.gps_global_origin(s.home, self.t_us)})
         # Message type -> (whom it must be addressed to, handler(sess, msg) -> True if it was a setpoint).
         self._handlers = {
             "SET_ACTUATOR_CONTROL_TARGET": (COMPONENT, self._on_actuator),

@@ -59,7 +59,7 @@ CAP_ARDUPILOT = (CAPABILITIES | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
 VERSION_PX4 = (1 << 24) | (14 << 16) | (0 << 8) | 255
 VERSION_ARDUPILOT = (4 << 24) | (7 << 16) | (0 << 8) | 255
 PRODUCT_ID = 0x534954  # "SIT"
-EARTH_RADIUS_M = 6378137.0  # WGS-84 equatorial radius, the flat-earth map's scale
+EARTH_RADIUS_M = frames.EARTH_RADIUS_M  # the flat-earth map's scale (slungload/frames.py)
 SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
            | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
@@ -379,9 +379,7 @@ def autopilot_version(px4: bool):
 def geodetic(home, n: float, e: float, d: float) -> tuple[float, float, float]:
     """(lat [deg], lon [deg], alt AMSL [m]) of the local NED position (n, e, d) [m], flat-earth about `home`
     ([sitl.home], the local origin)."""
-    lat = home.lat + math.degrees(n / EARTH_RADIUS_M)
-    lon = home.lon + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(home.lat))))
-    return lat, lon, home.alt - d
+    return frames.geodetic_from_ned(home.lat, home.lon, home.alt, n, e, d)
 
 
 def _e7(deg: float) -> int:
@@ -418,6 +416,13 @@ def gps_raw_int(home, lpos, fix: bool):
         lpos.time_boot_ms * 1000, mavlink.GPS_FIX_TYPE_3D_FIX if fix else mavlink.GPS_FIX_TYPE_NO_FIX, _e7(lat),
         _e7(lon), int(round(alt * 1000)), 80, 120, int(round(speed * 100)), cog, 12 if fix else 0,
         int(round(alt * 1000)), 300, 500, 100, 0, 0)
+
+
+def gps_global_origin(home, t_us: int):
+    """GPS_GLOBAL_ORIGIN: the local NED frame's geodetic origin ([sitl.home]), as PX4 and ArduPilot send it on
+    request: what a client needs to put GLOBAL_POSITION_INT reports (the payload system's) into the local frame."""
+    return mavlink.MAVLink_gps_global_origin_message(_e7(home.lat), _e7(home.lon), int(round(home.alt * 1000)),
+                                                     t_us)
 
 
 def home_position(home, vehicle, t_us: int):

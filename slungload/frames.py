@@ -28,6 +28,11 @@ North-Down plane is the planar state (`state3d_from_planar` and back)::
 
 Quaternions are (w, x, y, z), Hamilton, as MAVLink's: `dcm_from_quaternion`
 maps body vectors to NED.
+
+Geodetic positions (GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN, HOME_POSITION) and local NED meet in
+`geodetic_from_ned` and `ned_from_geodetic`: a flat-earth map about the local origin, scaled by the WGS-84
+equatorial radius (ArduPilot's Location::offset / get_distance_NED; within a kilometre of the origin it differs
+from PX4's azimuthal projection by less than a millimetre), used by the SITL to send and by the companion to read.
 """
 
 from __future__ import annotations
@@ -428,3 +433,24 @@ def cable_from_angles(alpha_n: float, alpha_e: float, rate_n: float, rate_e: flo
     cd_n, cd_e = math.cos(alpha_n) * rate_n, math.cos(alpha_e) * rate_e
     cd_d = -(c_n * cd_n + c_e * cd_e) / c_d if c_d > 0.0 else 0.0
     return (c_n, c_e, c_d), (cd_n, cd_e, cd_d)
+
+
+EARTH_RADIUS_M = 6378137.0  # WGS-84 equatorial radius, the flat-earth map's scale
+
+
+def geodetic_from_ned(origin_lat: float, origin_lon: float, origin_alt: float, n: float, e: float,
+                      d: float) -> tuple[float, float, float]:
+    """(lat [deg], lon [deg], alt AMSL [m]) of the local NED position (n, e, d) [m] about the origin
+    (origin_lat, origin_lon [deg], origin_alt AMSL [m]), flat-earth."""
+    lat = origin_lat + math.degrees(n / EARTH_RADIUS_M)
+    lon = origin_lon + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(origin_lat))))
+    return lat, lon, origin_alt - d
+
+
+def ned_from_geodetic(origin_lat: float, origin_lon: float, origin_alt: float, lat: float, lon: float,
+                      alt: float) -> tuple[float, float, float]:
+    """The local NED position [m] of (lat, lon [deg], alt AMSL [m]) about the origin: `geodetic_from_ned`'s
+    inverse."""
+    n = math.radians(lat - origin_lat) * EARTH_RADIUS_M
+    e = math.radians(lon - origin_lon) * EARTH_RADIUS_M * math.cos(math.radians(origin_lat))
+    return n, e, origin_alt - alt

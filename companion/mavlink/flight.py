@@ -549,6 +549,18 @@ def request_streams(session: Session, rates_hz: dict, swing: str = "sensor", wor
         session.request_data_stream(legacy, rate_hz)
 
 
+def request_origin(session: Session, payload_system: int, timeout: float) -> None:
+    """Take the payload system's position reports: the local frame's origin (GPS_GLOBAL_ORIGIN, asked for) puts
+    them in the vehicle's frame; raise if the autopilot has none."""
+    session.payload_system = payload_system
+    result = session.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise Refused(f"the autopilot refused to send GPS_GLOBAL_ORIGIN (result {result}): without the local "
+                      f"origin the payload's position reports (estimator.payload_system_id = {payload_system}) "
+                      "cannot be used; set it to 0 to fly without them")
+    session.wait(lambda: session.assembler.origin is not None, timeout, "GPS_GLOBAL_ORIGIN")
+
+
 def link_plan(rate_hz: float, setpoint: str, swing: str = "sensor", rates_hz: dict | None = None) -> budget.Plan:
     """The link's traffic: the setpoint and the state streams at `rate_hz`, except those `rates_hz` (message
     name -> Hz) asks at another rate (position at 50 Hz), which count at theirs."""
@@ -805,6 +817,8 @@ class Flight:
         if est.swing == "imu":
             session.assembler.swing = Swing3DEstimator.from_config(scn.model.as_array(), est) if self.world3d else \
                 SwingEstimator(scn.model.as_array(), est.accel_noise, est.process_noise, est.bias_noise)
+        if self.world3d and est.swing == "imu" and est.fuse_position and est.payload_system_id:
+            request_origin(session, est.payload_system_id, ms.state_timeout_s)
         request_streams(session, self.stream_rates(), est.swing, self.world3d)
         wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
@@ -1049,6 +1063,7 @@ class Flight:
             "thrust_saturated": self.adapter.thrust_saturated if self.adapter is not None else None,
             "t0_autopilot_s": loop.t0 if loop is not None else None,  # the log's t = 0 on the autopilot's clock
             "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
+            "payload_reports": dict(session.assembler.payload_reports),  # the payload system's, fused or dropped
             "timesync_offset_ns": session.timesync.offset_ns,
             "flight_s": float(flown[-1, 0]) if len(flown) else 0.0,
             "wall_time_s": wall,

@@ -81,6 +81,9 @@ class Session:
         self.assembler = StateAssembler(max_age_s=settings.stale_after_s, lockstep=lockstep)
         self.target_system = settings.target_system
         self.target_component = settings.target_component
+        # The system whose GLOBAL_POSITION_INT is the payload's position (`[estimator] payload_system_id`, 0: none):
+        # handed to the assembler past the other-system filter; the rest of what it sends is dropped.
+        self.payload_system = 0
         self.heartbeat = None
         self.autopilot: str | None = None
         self.last_rx = None
@@ -167,6 +170,10 @@ class Session:
             self.counts["bad_data"] += 1
             return
         if self.target_system and m.get_srcSystem() != self.target_system:
+            if self.payload_system and m.get_srcSystem() == self.payload_system and mtype == "GLOBAL_POSITION_INT":
+                self.counts["payload_position"] += 1
+                self.assembler.on_payload_position(m)
+                return
             self.counts["other_system"] += 1
             return
         self.last_rx = now

@@ -11,7 +11,10 @@ Sources (the SITL's documented contract, docs/mavlink.md):
 In a 3D world (`world3d`) the same sources carry the whole state and `take` fuses the 19-vector of
 `slungload.plant3d`: position LOCAL_POSITION_NED (x, y, z, vx, vy, vz); attitude ATTITUDE_QUATERNION (q, body
 rates) or ATTITUDE (Euler angles, body rates); payload DEBUG_VECT "PAYLOAD" (asin of the cable vector's north and
-east components) with "PAYLOAD_R" (their rates), the contract of slungload/contract.py, or the 3D swing estimator.
+east components) with "PAYLOAD_R" (their rates), the contract of slungload/contract.py, or the 3D swing estimator,
+which also fuses the payload's own position reports when a payload system sends them (GLOBAL_POSITION_INT from
+`[estimator] payload_system_id`, as ArduPilot's SITL slung payload does), put in the local frame through the
+autopilot's GPS_GLOBAL_ORIGIN and taken relative to the vehicle's position at the report's time.
 
 Each source keeps its newest sample with its autopilot timestamp [s] and the local receive time (monotonic).
 Real autopilots stream them at different rates and phases (PX4: position from the EKF at 30-100 Hz, attitude
@@ -30,6 +33,7 @@ state.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +45,10 @@ SOURCES = ("position", "attitude", "payload")
 # A sample at most this much older than the one its source holds came late (overtaken on a link that reorders,
 # as UDP may): dropped, as the newest is kept.  Older still, it is taken and the watchdog judges the clock.
 LATE_MAX_S = 0.5
+# The vehicle's positions kept to take a payload report against (LOCAL_POSITION_NED at 30-100 Hz: 0.6-2 s), and
+# how far from the report's time the nearest may be.
+POSITION_HISTORY = 64
+POSITION_MATCH_S = 0.1
 
 
 @dataclass
@@ -65,12 +73,22 @@ class StateAssembler:
     _used_t: float = -math.inf
     _payload_rates: tuple = (math.nan, math.nan, -math.inf)  # 3D: the newest PAYLOAD_R (rate n, rate e, time)
     thrust: float = math.nan  # 3D: the thrust last commanded [N], the swing estimator's input (NaN: unknown)
+    # 3D payload position reports: the local origin (lat, lon [deg], alt AMSL [m]) from GPS_GLOBAL_ORIGIN, the
+    # vehicle's recent positions to take them against, and what became of the reports.
+    origin: tuple | None = None
+    _positions: deque = field(default_factory=lambda: deque(maxlen=POSITION_HISTORY))
+    payload_reports: dict = field(default_factory=lambda: {"fused": 0, "dropped": 0})
 
     def on_message(self, msg, t_rx: float) -> str | None:
         """Take a message if it is a state source (or the lockstep clock); return the source name it updated."""
         mtype = msg.get_type()
         if mtype == "SYSTEM_TIME":
             self.tick = Sample((), msg.time_boot_ms * 1e-3, t_rx)
+            return None
+        if mtype == "GPS_GLOBAL_ORIGIN":
+            origin = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+            if abs(origin[0]) <= 90.0 and abs(origin[1]) <= 180.0 and math.isfinite(origin[2]):
+                self.origin = origin
             return None
         if mtype == "HIGHRES_IMU" and self.swing is not None:
             if self._late("payload", msg.time_usec * 1e-6):
@@ -111,6 +129,8 @@ class StateAssembler:
             t_ap = msg.time_boot_ms * 1e-3
             if self.swing is not None and all(math.isfinite(v) for v in (msg.vx, msg.vy, msg.vz)):
                 self.swing.fuse_velocity(t_ap, (msg.vx, msg.vy, msg.vz))  # the IMU's bias shows in the velocity
+                if self.origin is not None:
+                    self._positions.append((t_ap, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
             return "position", (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz), t_ap
         if mtype == "ATTITUDE_QUATERNION" or mtype == "ATTITUDE":
             if mtype == "ATTITUDE":
@@ -158,6 +178,27 @@ class StateAssembler:
         e = self.swing_estimate = self.swing.estimate()
         self.samples["payload"] = Sample((e.alpha_n, e.alpha_e, e.alphad_n, e.alphad_e), t, t_rx)
         return "payload"
+
+    def on_payload_position(self, msg) -> bool:
+        """A payload system's GLOBAL_POSITION_INT: its position relative to the vehicle's at the report's time,
+        fused into the 3D swing estimator; False (counted as dropped) without an estimator, the local origin,
+        a vehicle position within POSITION_MATCH_S of it, or a finite position."""
+        r = self._payload_offset(msg)
+        ok = r is not None and self.swing.fuse_payload_position(msg.time_boot_ms * 1e-3, r)
+        self.payload_reports["fused" if ok else "dropped"] += 1
+        return ok
+
+    def _payload_offset(self, msg) -> tuple | None:
+        if self.swing is None or not self.world3d or self.origin is None or not self._positions:
+            return None
+        t = msg.time_boot_ms * 1e-3
+        near = min(self._positions, key=lambda p: abs(p[0] - t))
+        dt = t - near[0]
+        if abs(dt) > POSITION_MATCH_S:
+            return None
+        pay = frames.ned_from_geodetic(*self.origin, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+        r = tuple(pay[i] - (near[1 + i] + near[4 + i] * dt) for i in range(3))
+        return r if all(math.isfinite(v) for v in r) else None
 
     def _late(self, src: str, t_ap: float) -> bool:
         """A sample of `src` at `t_ap` came after a newer one (`LATE_MAX_S`): counted, to be dropped."""

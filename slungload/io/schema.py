@@ -585,6 +585,10 @@ class Estimator(Table):
                                 ge=0, le=1.0)
     fuse_position: bool = num(True, doc="3d: fuse the payload's position reports (the second system) when they "
                               "come")
+    payload_system_id: int = num(0, doc="3d: the MAVLink system id whose GLOBAL_POSITION_INT is the payload's "
+                                 "position (ArduPilot's SITL slung payload: SIM_SLUP_SYSID, 2; the SITL's "
+                                 "[sitl.payload_position] system_id); the companion then asks for GPS_GLOBAL_ORIGIN "
+                                 "to put it in the local frame; 0: no payload reports", ge=0, le=255)
     position_noise: float = num(0.01, "m", "3d: 1-sigma of the payload's position relative to the vehicle", gt=0,
                                 le=10.0)
     position_delay_s: float = num(0.0, "s", "3d: the payload position reports' latency that their time stamp does "
