@@ -19,6 +19,7 @@ from typing import Callable
 
 from sitl import sensors
 from sitl.streams import Session, Streams
+from slungload import frames
 from slungload.io.dialect import mavlink
 
 # MAV_CMD_COMPONENT_ARM_DISARM param2 = 21196 forces arming or disarming past the checks (common.xml, PX4);
@@ -190,8 +191,11 @@ class Commands:
         self._result(sess, msg, cmd, ok, reason)
 
     def _takeoff(self, sess, msg, cmd, p) -> None:
-        alt = None if math.isnan(p[6]) else p[6]  # param7: altitude, up; NaN: the default
-        ok, reason = self.vehicle.takeoff(alt)
+        v = self.vehicle
+        # param7: AMSL on PX4, above home on ArduCopter (slungload.frames.takeoff_z_up); NaN: the default.
+        alt = None if math.isnan(p[6]) else frames.takeoff_z_up(self.pers.name, p[6], v.settings.home.alt,
+                                                                v.home_ned[2])
+        ok, reason = v.takeoff(alt)
         self._result(sess, msg, cmd, ok, reason)
 
     def _land(self, sess, msg, cmd, p) -> None:

@@ -454,3 +454,23 @@ def ned_from_geodetic(origin_lat: float, origin_lon: float, origin_alt: float, l
     n = math.radians(lat - origin_lat) * EARTH_RADIUS_M
     e = math.radians(lon - origin_lon) * EARTH_RADIUS_M * math.cos(math.radians(origin_lat))
     return n, e, origin_alt - alt
+
+
+def takeoff_param7(autopilot: str, z_up: float, home_alt_amsl: float, home_d: float) -> float:
+    """MAV_CMD_NAV_TAKEOFF's param7 (altitude [m]) for a climb to `z_up`, up from the local origin [m], given
+    HOME_POSITION's altitude AMSL [m] and local down [m].  ArduCopter reads a height above home
+    (ModeGuided::do_user_takeoff_start: Location::AltFrame::ABOVE_HOME); PX4, and the MAVLink default for a
+    COMMAND_LONG without a frame, an altitude AMSL (Navigator's takeoff triplet; FlightTaskTakeoff: "for command
+    long without frame the takeoff altitude is currently AMSL").  Home's AMSL altitude is the origin's minus its
+    down coordinate."""
+    if autopilot == "ardupilot":
+        return z_up + home_d
+    return home_alt_amsl + home_d + z_up
+
+
+def takeoff_z_up(autopilot: str, param7: float, origin_alt_amsl: float, home_d: float) -> float:
+    """The local altitude [m, up from the origin] that MAV_CMD_NAV_TAKEOFF's param7 asks for (`takeoff_param7`'s
+    inverse): above home (ArduCopter) or AMSL (PX4) about the origin's AMSL altitude and home's down [m]."""
+    if autopilot == "ardupilot":
+        return param7 - home_d
+    return param7 - origin_alt_amsl

@@ -30,6 +30,7 @@ from slungload.io.dialect import mavlink
 from slungload.io.ports import free_udp_port
 from tests.procs import companion, sitl
 
+ORIGIN_ALT = 488.0  # the local origin's altitude AMSL [m]
 GROUND_Z = 0.3  # the vehicle on the ground, as the SITL places it: the cable length above the payload
 AP = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "LAND": 9, "BRAKE": 17}
 PX4 = {"LOITER": (4, 3), "OFFBOARD": (6, 0), "TAKEOFF": (4, 2), "LAND": (4, 6)}
@@ -132,10 +133,15 @@ class FakeAutopilot:
             if self.kind == "ardupilot" and (self.mode != "GUIDED" or not self.armed):
                 self.say("Takeoff: not in GUIDED")
                 return mavlink.MAV_RESULT_FAILED
-            self.target_z = msg.param7
+            # param7 is above home on ArduCopter (home: where it stands), AMSL on PX4.
+            self.target_z = msg.param7 + GROUND_Z if self.kind == "ardupilot" else msg.param7 - ORIGIN_ALT
             if self.kind == "px4":
                 self.mode = "TAKEOFF"
             return mavlink.MAV_RESULT_ACCEPTED
+        if c == mavlink.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            # Home on the ground below the origin's vertical: down -GROUND_Z, GROUND_Z above the origin's AMSL.
+            self.emit(self._ap.home_position_encode(473977420, 85455940, round((ORIGIN_ALT + GROUND_Z) * 1e3), 0.0,
+                                                    0.0, -GROUND_Z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0))
         return mavlink.MAV_RESULT_ACCEPTED  # SET_MESSAGE_INTERVAL and the like
 
     def _set_mode(self, msg):

@@ -258,3 +258,11 @@ def test_in_the_plane_the_channels_are_the_planar_state():
         rest = np.array([0.0, 0.0, s[2], s[3], 0.0, 0.0, 0.0, 0.0])
         np.testing.assert_allclose(frames.state3d_from_channels(s, rest, 0.0, 0.0), frames.state3d_from_planar(s),
                                    atol=1e-15, rtol=1e-15)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_the_takeoff_altitude_is_amsl_on_px4_and_above_home_on_ardupilot(autopilot):
+    # The origin at 488 m AMSL; home 0.3 m above it (down -0.3), so at 488.3 m AMSL; a climb to 2 m above the origin.
+    p7 = frames.takeoff_param7(autopilot, 2.0, 488.3, -0.3)
+    assert p7 == pytest.approx(490.0 if autopilot == "px4" else 1.7)
+    assert frames.takeoff_z_up(autopilot, p7, 488.0, -0.3) == pytest.approx(2.0)

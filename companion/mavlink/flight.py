@@ -549,6 +549,20 @@ def request_streams(session: Session, rates_hz: dict, swing: str = "sensor", wor
         session.request_data_stream(legacy, rate_hz)
 
 
+def takeoff_altitude(session: Session, z_up: float, timeout: float) -> float:
+    """MAV_CMD_NAV_TAKEOFF's param7 for a climb to `z_up` [m, up from the local origin]: the autopilot's home
+    (HOME_POSITION, asked for now that it is armed: home is set at arming) makes it AMSL for PX4 or above home for
+    ArduCopter (slungload.frames.takeoff_param7)."""
+    session.home = None
+    result = session.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise Refused(f"the autopilot refused to send HOME_POSITION ({ACK_NAMES.get(result, result)}): the takeoff "
+                      "altitude is above home or AMSL, so it cannot be given without it")
+    session.wait(lambda: session.home is not None, timeout, "HOME_POSITION")
+    home = session.home
+    return frames.takeoff_param7(session.autopilot, z_up, home.altitude * 1e-3, home.z)
+
+
 def request_origin(session: Session, payload_system: int, timeout: float) -> None:
     """Take the payload system's position reports: the local frame's origin (GPS_GLOBAL_ORIGIN, asked for) puts
     them in the vehicle's frame; raise if the autopilot has none."""
@@ -930,8 +944,9 @@ class Flight:
             return vert is not None and abs(frames.z_from_down(vert[0]) - altitude) < 0.1 and abs(vert[1]) < 0.1
 
         try:
+            param7 = takeoff_altitude(session, altitude, mission.takeoff_timeout_s)
             sent = session.clock()
-            result = session.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude)
+            result = session.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, param7)
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 raise Refused(f"takeoff refused ({ACK_NAMES.get(result, result)}) in {session.mode}: "
                               f"{session.reason_since(sent)}")

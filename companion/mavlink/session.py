@@ -85,6 +85,7 @@ class Session:
         # handed to the assembler past the other-system filter; the rest of what it sends is dropped.
         self.payload_system = 0
         self.heartbeat = None
+        self.home = None  # the autopilot's newest HOME_POSITION
         self.autopilot: str | None = None
         self.last_rx = None
         self.acks: dict[int, Ack] = {}
@@ -193,6 +194,8 @@ class Session:
             self.acks[m.command] = Ack(m.result, now)
         elif mtype == "STATUSTEXT":
             self._on_statustext(m, now)
+        elif mtype == "HOME_POSITION":
+            self.home = m  # NAV_TAKEOFF's altitude is above home or AMSL (slungload.frames.takeoff_param7)
         elif mtype == "EXTENDED_SYS_STATE":
             if wd is not None:
                 wd.on_landed_state(m.landed_state)
