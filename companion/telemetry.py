@@ -18,11 +18,11 @@ import math
 import time
 from typing import NamedTuple
 
-from slungload.frames import dcm_from_quaternion
+from slungload.frames import euler_from_quaternion
 
 from slungload.io.telemetry import (
     DEFAULT_RATES, PACES, SCHEMA, Decimator, PublisherBase, Sender, TelemetryConfig, check_extra, control_body,
-    json_number, reference_body, state_body,
+    json_number, reference_body, state3d_fields, state_body,
 )
 
 __all__ = ["LoopTiming", "TelemetryPublisher"]
@@ -234,12 +234,6 @@ def _numbers(values) -> list:
     return [json_number(v) for v in values]
 
 
-def euler(q) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) [rad], ZYX, of a (w, x, y, z) body-to-NED quaternion."""
-    r = dcm_from_quaternion(q)
-    return (math.atan2(r[2, 1], r[2, 2]), math.asin(max(-1.0, min(1.0, -r[2, 0]))), math.atan2(r[1, 0], r[0, 0]))
-
-
 _LENGTH = {f.name: f.length for topic in ("state", "reference", "control") for f in SCHEMA[topic]}
 ESTIMATE_KEYS = ("alpha_n", "alpha_e", "alpha_n_sigma", "alpha_e_sigma", "m_c", "f_n", "f_e")
 REFERENCE_KEYS = {"F_n": "F_d", "F_e": "F_e_d", "z": "z_d", "yaw": "yaw_d"}  # -> the reference topic's field
@@ -254,14 +248,7 @@ def state3d_body(s3, north, east, yaw, yawd, estimate) -> dict:
                          f"{len(east)}")
     est = _take(estimate, "estimate", ESTIMATE_KEYS)
     body = state_body(north)
-    q = s3[6:10]
-    roll, pitch, _ = euler(q)
-    c_n, c_e = s3[13], s3[14]
-    body.update(p_n=json_number(s3[0]), p_e=json_number(s3[1]), p_d=json_number(s3[2]), v_n=json_number(s3[3]),
-                v_e=json_number(s3[4]), v_d=json_number(s3[5]), q=_numbers(q), roll=json_number(roll),
-                pitch=json_number(pitch), yaw=json_number(yaw), yawd=json_number(yawd), w=_numbers(s3[10:13]),
-                c=_numbers(s3[13:16]), alpha_n=json_number(math.asin(max(-1.0, min(1.0, c_n)))),
-                alpha_e=json_number(math.asin(max(-1.0, min(1.0, c_e)))), east=_numbers(east))
+    body.update(state3d_fields(s3, east, yaw, yawd))
     body.update({f"{k}_est" if not k.endswith("_sigma") else k: json_number(est.get(k)) for k in ESTIMATE_KEYS})
     return body
 
@@ -280,7 +267,7 @@ def control3d_body(command, errors) -> dict:
     rates = cmd.get("rates")
     if q_sp is not None and len(q_sp) != 4 or rates is not None and len(rates) != 3:
         raise ValueError("publish_step3d command: q_sp has 4 values (w, x, y, z), rates 3 (p, q, r)")
-    roll, pitch, yaw = euler(q_sp) if q_sp is not None else (None, None, None)
+    roll, pitch, yaw = euler_from_quaternion(*q_sp) if q_sp is not None else (None, None, None)
     return {"u1": json_number(cmd.get("thrust")), "tau": None, "s": None, "sigma": None, "e_F": e_n,
             "e_z": json_number(err.get("e_z")), "sat_u1": bool(cmd.get("sat_thrust", False)), "sat_tau": False,
             "e_Fe": e_e, "e_h": math.hypot(e_n, e_e) if e_n is not None and e_e is not None else None,

@@ -252,7 +252,7 @@ class Autopilot:
         if (log is not None or pub is not None) and v.world_running and not v.crashed:
             # The state at the start of the step, with the inputs and disturbance applied over it.
             t0 = v.t_world
-            s0 = v.state.copy()
+            s0 = v.state3d.copy() if v.is_3d else v.state.copy()  # the truth topic's (the 3D log keeps a trace)
             moved = v.tick()
         else:
             v.tick()

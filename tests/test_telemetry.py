@@ -621,3 +621,17 @@ def test_docs_list_every_schema_field_and_config_key():
     expected = {f.name for f in fields(TelemetryConfig) if f.name != "rates"} | \
         {f"rates.{t}" for t in TelemetryConfig().rates}
     assert keys == expected
+
+
+def test_the_3d_truth_carries_the_north_channel_and_the_3d_fields():
+    # A 3D truth sample: the vehicle 1 m north, 2 m up, pitched nose down by 0.1 rad (thrust toward North), the
+    # payload swung 0.05 rad toward the South; 0.2 N on the body toward the East, a 0.01 N m yaw torque.
+    planar = np.array([1.0, 0.5, 2.0, 0.0, 0.1, 0.0, 0.05, 0.0])
+    s3 = frames.state3d_from_planar(planar)
+    d = roundtrip("truth", truth_body((s3.tolist(), [0.0, 0.2, 0.0, 0.0, 0.0, 0.01])))
+    assert (d["x"], d["z"], d["theta"]) == pytest.approx((1.0, 2.0, 0.1))
+    assert d["alpha"] == pytest.approx(0.05) and d["alpha_n"] == pytest.approx(-0.05)  # asin c_n, c_n = -sin alpha
+    assert (d["p_n"], d["p_d"], d["pitch"]) == pytest.approx((1.0, -2.0, -0.1))
+    assert d["dist_e"] == 0.2 and d["dist_fx"] == 0.0 and d["dist_tau_frd"] == [0.0, 0.0, 0.01]
+    with pytest.raises(ValueError):
+        truth_body((s3.tolist(), [0.0, 0.2, 0.0]))  # a planar disturbance with a 3D state

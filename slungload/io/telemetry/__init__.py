@@ -21,8 +21,8 @@ from slungload.io.telemetry.config import (
 from slungload.io.telemetry.publisher import PublisherBase, TruthPublisher
 from slungload.io.telemetry.schema import (
     DIST_FIELDS, EVENT_HISTORY, HEADER, KEY_PREFIX, ORIGINS, QUERYABLE_TOPICS, SCHEMA, SCHEMA_VERSION, SEVERITIES,
-    SOURCES, STATE_FIELDS, TOPICS, Field, Kind, PayloadError, check_extra, control_body, decode, encode, json_number, key_expr, reference_body, state_body,
-    truth_body,
+    SOURCES, STATE_FIELDS, TOPICS, Field, Kind, PayloadError, check_extra, control_body, decode, encode, json_number, key_expr, reference_body, state3d_fields,
+    state_body, truth_body,
 )
 from slungload.io.telemetry.sender import Decimator, Sender
 from slungload.io.telemetry.session import RETRY_S, error_text, zenoh_config
@@ -33,7 +33,7 @@ __all__ = [
     "PublisherBase", "TruthPublisher",
     "DIST_FIELDS", "EVENT_HISTORY", "HEADER", "KEY_PREFIX", "ORIGINS", "QUERYABLE_TOPICS", "SCHEMA", "SCHEMA_VERSION",
     "SEVERITIES", "SOURCES", "STATE_FIELDS", "TOPICS", "Field", "Kind", "PayloadError", "check_extra", "control_body", "decode", "encode", "json_number",
-    "key_expr", "reference_body", "state_body", "truth_body",
+    "key_expr", "reference_body", "state3d_fields", "state_body", "truth_body",
     "Decimator", "Sender",
     "RETRY_S", "error_text", "zenoh_config",
 ]

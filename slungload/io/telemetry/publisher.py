@@ -73,7 +73,9 @@ class TruthPublisher(PublisherBase):
         self._last_t = None
 
     def publish(self, t: float, state, disturbance=None) -> None:
-        """`state` = [x, xd, z, zd, theta, thetad, alpha, alphad] (paper frame, SI); `disturbance` = [fx N, fz N, tau N m] or None."""
+        """`state` = [x, xd, z, zd, theta, thetad, alpha, alphad] (paper frame, SI) and `disturbance` = [fx N, fz N,
+        tau N m] or None; in a 3D world the 19-vector (slungload.plant3d, NED / FRD) and [f_n, f_e, f_d N, tau_x,
+        tau_y, tau_z N m] or None."""
         if self._sender is None or not self._truth.due(time.monotonic() if self._wall_paced else t):
             return
         self._last_t = t

@@ -9,6 +9,7 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+from slungload import frames
 from slungload.references import F_ORDER, REF_F, REF_Z, Z_ORDER
 
 SCHEMA_VERSION = 1
@@ -115,6 +116,13 @@ STATE3D = (
     Field("f_n_est", NUMBER, "N", "swing estimator: force on the body, North", optional=True),
     Field("f_e_est", NUMBER, "N", "swing estimator: force on the body, East", optional=True),
 )
+# The SITL's truth in a 3D world: the state's 3D fields (no estimator's) and the disturbance in NED / FRD.
+TRUTH3D = tuple(f for f in STATE3D if not f.name.endswith(("_est", "_sigma"))) + (
+    Field("dist_n", NUMBER, "N", "disturbance force on the body, North (null if not given)", optional=True),
+    Field("dist_e", NUMBER, "N", "disturbance force on the body, East", optional=True),
+    Field("dist_d", NUMBER, "N", "disturbance force on the body, Down", optional=True),
+    Field("dist_tau_frd", NUMBER, "N m", "disturbance torque on the body (x, y, z), FRD", length=3, optional=True),
+)
 REFERENCE3D = (
     Field("F_e_d", NUMBER, "m, m/s, ..., m/s^6", "East flat-output reference and its derivatives 1..6 (null where "
                                                    "not given)", length=F_ORDER + 1, optional=True),
@@ -187,7 +195,7 @@ SCHEMA = {
         Field("dist_fx", NUMBER, "N", "disturbance force along x on the body (null if not given)"),
         Field("dist_fz", NUMBER, "N", "disturbance force along z on the body (null if not given)"),
         Field("dist_tau", NUMBER, "N m", "disturbance pitch torque (null if not given)"),
-    ),
+    ) + TRUTH3D,
 }
 HEADER_NAMES = frozenset(f.name for f in HEADER)
 
@@ -221,8 +229,26 @@ def control_body(cmd) -> dict:
             "sat_u1": bool(cmd.sat_u1), "sat_tau": bool(cmd.sat_tau)}
 
 
+def state3d_fields(s3, east, yaw, yawd) -> dict:
+    """The 3D fields of a state or truth sample (STATE3D, no estimator's) of the 19-vector `s3` (slungload.plant3d
+    layout), its East channel `east` (8) and its yaw and yaw rate [rad, rad/s]."""
+    q = s3[6:10]
+    roll, pitch, _ = frames.euler_from_quaternion(*q)
+    c_n, c_e = s3[13], s3[14]
+    num = json_number
+    return {"p_n": num(s3[0]), "p_e": num(s3[1]), "p_d": num(s3[2]), "v_n": num(s3[3]), "v_e": num(s3[4]),
+            "v_d": num(s3[5]), "q": [num(v) for v in q], "roll": num(roll), "pitch": num(pitch), "yaw": num(yaw),
+            "yawd": num(yawd), "w": [num(v) for v in s3[10:13]], "c": [num(v) for v in s3[13:16]],
+            "alpha_n": num(math.asin(max(-1.0, min(1.0, c_n)))), "alpha_e": num(math.asin(max(-1.0, min(1.0, c_e)))),
+            "east": [num(v) for v in east]}
+
+
 def truth_body(raw) -> dict:
+    """(state, disturbance): planar, the paper-frame 8-vector and [fx, fz, tau]; 3D, the 19-vector and
+    [f_n, f_e, f_d, tau_x, tau_y, tau_z] (NED / FRD), the planar fields then carrying the North channel."""
     values, dist = raw
+    if len(values) == 19:
+        return _truth3d_body(values, dist)
     body = state_body(values)
     if dist is not None and len(dist) != len(DIST_FIELDS):
         raise ValueError(f"a disturbance has {len(DIST_FIELDS)} values [fx, fz, tau], got {len(dist)}")
@@ -290,3 +316,17 @@ def decode(key: str, payload: bytes) -> dict:
         if d["origin"] is not None and d["origin"] not in ORIGINS:
             raise PayloadError(f"events.origin {d['origin']!r} is not one of {', '.join(ORIGINS)}")
     return d
+
+
+def _truth3d_body(s3, dist) -> dict:
+    north, east, yaw, yawd = frames.channels_from_state3d(s3)
+    body = state_body(north.tolist())
+    body.update(state3d_fields(s3, east.tolist(), yaw, yawd))
+    if dist is not None and len(dist) != 6:
+        raise ValueError(f"a 3D disturbance has 6 values [f_n, f_e, f_d, tau_x, tau_y, tau_z], got {len(dist)}")
+    d = dist if dist is not None else (None,) * 6
+    planar = (None, None, None) if dist is None else (d[0], frames.z_from_down(d[2]), frames.tau_from_body_moment(d[4]))
+    body.update(zip(DIST_FIELDS, map(json_number, planar)))
+    body.update(dist_n=json_number(d[0]), dist_e=json_number(d[1]), dist_d=json_number(d[2]),
+                dist_tau_frd=[json_number(v) for v in d[3:6]])
+    return body
