@@ -332,6 +332,33 @@ def test_the_3d_rates_close_the_attitude_loop_per_axis():
         no_gains.target3d(out3_of(7.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), s3)
 
 
+class _Params:
+    """A session that answers parameter reads from a dict (what `inner_loop_model` asks of one)."""
+
+    autopilot = "px4"
+
+    def __init__(self, params):
+        self.params = params
+
+    def read_param(self, name):
+        return self.params.get(name)
+
+
+def test_the_3d_attitude_gains_are_the_autopilots_or_the_companions_own():
+    from companion.mavlink.flight import SessionError, inner_loop_model
+    session = _Params({"MC_PITCH_P": 6.5, "MC_ROLL_P": 6.0, "MC_YAW_P": 2.8})
+    scn = scenario()
+    ms = scn.config.mavlink
+    assert inner_loop_model(session, scn, ms, False).attitude_gains == (6.0, 6.5, 2.8)  # read from the autopilot
+    own = scenario(**{"mavlink.attitude_gains_3d": [9.0, 10.0, 3.0]})
+    inner = inner_loop_model(session, own, own.config.mavlink, False, "rates")
+    assert inner.attitude_gains == (9.0, 10.0, 3.0) and inner.attitude_bandwidth == 6.5
+    with pytest.raises(SessionError, match="only with rates"):  # through attitude setpoints the autopilot's loop
+        inner_loop_model(session, own, own.config.mavlink, False, "attitude")
+    with pytest.raises(ConfigError, match="attitude_gains_3d"):
+        scenario(**{"mavlink.attitude_gains_3d": [9.0, 0.0, 3.0]})
+
+
 # ------------------------------------------------------------------------------------------ the predictor
 
 @pytest.mark.parametrize("axis", ["north", "east"])

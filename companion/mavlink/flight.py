@@ -512,9 +512,11 @@ def leave_safe(session: Session, action: str, modes: dict, keep_streaming) -> st
         return f"could not switch to {target}: {exc}"
 
 
-def inner_loop_model(session: Session, scn, ms, need_rate: bool) -> InnerLoopModel:
+def inner_loop_model(session: Session, scn, ms, need_rate: bool, setpoint: str = "rates") -> InnerLoopModel:
     """The autopilot's loops as the companion models them: the attitude gain from the config or the autopilot's
-    parameter; the rate-loop bandwidth, which no autopilot reports, from the config (when `need_rate`)."""
+    parameter; the rate-loop bandwidth, which no autopilot reports, from the config (when `need_rate`).  In the
+    3D world through `rates` setpoints the attitude loop is the companion's: `mavlink.attitude_gains_3d` when
+    set, else the autopilot's own gains."""
     att = ms.attitude_loop_bandwidth or session.read_param(ATTITUDE_GAIN_PARAM.get(session.autopilot, "")) or 0.0
     rate = ms.rate_loop_bandwidth
     if not att > 0:
@@ -526,7 +528,12 @@ def inner_loop_model(session: Session, scn, ms, need_rate: bool) -> InnerLoopMod
                            "autopilot's rate loop: set mavlink.rate_loop_bandwidth [rad/s], measured on the vehicle "
                            "(no autopilot reports one)")
     gains3d = None
-    if scn.config.world.model == "3d":
+    if scn.config.world.model == "3d" and ms.attitude_gains_3d is not None:
+        if setpoint != "rates":
+            raise SessionError("mavlink.attitude_gains_3d are the companion's own attitude loop: only with rates "
+                               f"setpoints (this flight sends {setpoint}: the autopilot closes that loop)")
+        gains3d = tuple(float(g) for g in ms.attitude_gains_3d)  # the companion's own: a rates loop is ours
+    elif scn.config.world.model == "3d":
         names = ATTITUDE_GAIN_PARAMS_3D.get(session.autopilot, ())
         gains3d = tuple(session.read_param(n) for n in names)
         if len(gains3d) != 3 or not all(g is not None and g > 0 for g in gains3d):
@@ -786,7 +793,7 @@ class Flight:
             # attitude command through it.  The cascade sent as attitude or rates needs at most the attitude gain.
             need_rate = (self.setpoint != "actuator" and not self.attitude_level) or \
                 (predicting and self.attitude_level)
-            inner = inner_loop_model(session, scn, ms, need_rate)
+            inner = inner_loop_model(session, scn, ms, need_rate, self.setpoint)
             say(f"autopilot loops: attitude {inner.attitude_bandwidth:g} rad/s" +
                 (f", rate {inner.rate_bandwidth:g} rad/s" if need_rate else ""))
         if self.setpoint != "actuator":

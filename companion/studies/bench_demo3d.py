@@ -40,11 +40,15 @@ def metrics(run: Path, summary: dict, scn) -> dict:
 
 
 def cases() -> list[Case]:
+    # demo3d.toml feeds the swing estimator's body force forward; the other two fly without it (the cable sensor
+    # replaces the IMU estimator, so there is no force estimate to feed).
     return [
-        Case("no cable sensor (IMU estimate)", {}, e_F_max=E_H_MAX),
-        Case("no cable sensor, body force fed forward", {"controller.cascade.body_force": "estimate"},
+        Case("no cable sensor, body force fed forward (demo3d.toml)", {}, e_F_max=E_H_MAX),
+        Case("no cable sensor, no body force fed forward", {"controller.cascade.body_force": "none"},
              e_F_max=E_H_MAX),
-        Case("cable sensor", {"sitl.payload_sensor.enabled": True, "estimator.swing": "sensor"},
+        Case("cable sensor (no body force fed forward)", {"sitl.payload_sensor.enabled": True,
+                                                          "estimator.swing": "sensor",
+                                                          "controller.cascade.body_force": "none"},
              e_F_max=E_H_MAX_SENSOR),
     ]
 

@@ -633,6 +633,12 @@ class MavlinkSettings(Table):
                                      "autopilot reports one: measure it on the vehicle", ge=0)
     attitude_loop_bandwidth: float = num(0.0, "rad/s", "the autopilot's attitude loop; 0 = read its P gain "
                                          "(PX4 MC_PITCH_P, ArduPilot ATC_ANG_PIT_P)", ge=0)
+    attitude_gains_3d: Inertia | None = num(None, "1/s", "3D world, rates setpoints: the attitude gains [roll, "
+                                            "pitch, yaw] the companion closes its attitude loop with (the "
+                                            "autopilot's attitude P is not in a rates loop); default: the "
+                                            "autopilot's (PX4 MC_ROLL_P, MC_PITCH_P, MC_YAW_P; ArduPilot "
+                                            "ATC_ANG_RLL_P, ATC_ANG_PIT_P, ATC_ANG_YAW_P)", min_length=3,
+                                            max_length=3)
     predictor: Predictor = num(default_factory=Predictor, doc="the delay predictor")
 
 
