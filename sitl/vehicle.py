@@ -111,7 +111,9 @@ class Vehicle:
         self.world_ticks = 0
         self.events: list[tuple[int, str]] = []
         self.counters = {"setpoints_accepted": 0, "setpoints_ignored_mode": 0, "setpoints_rejected": 0,
-                         "slack_cable": 0}
+                         "setpoints_unapplied": 0, "slack_cable": 0}
+        # [sitl.faults] ignore_attitude_target_as = "hold": the position held while attitude targets go unapplied.
+        self.unapplied_hold = False
         self._dist_table = None
         self._dist_k0 = 0
 
@@ -318,6 +320,7 @@ class Vehicle:
             self._taken_over()
         old = self.mode
         self.mode = mode
+        self.unapplied_hold = False
         if mode.kind in ("hold", "guided", "land"):
             self._capture_hold()
         if mode.kind == "guided":
@@ -523,6 +526,8 @@ class Vehicle:
             if not math.isfinite(thrust) or not (0.0 <= thrust <= 1.0):
                 return self._reject(f"attitude setpoint: thrust {thrust:g} out of [0, 1]")
         self._note_valid_setpoint()
+        if self._unapplied_attitude():
+            return self._take_unapplied()
         last_u1 = self.cmd[1] if self.cmd_kind is not None else self.hover_thrust
         climb = None
         if self.pers.name == "ardupilot" and not (self.settings.hold.guid_options & GUID_OPTIONS_THRUST):
@@ -537,6 +542,22 @@ class Vehicle:
         self.cmd = (cmd, u1)
         self.cmd_climb = climb
         self.pos_target = None
+        return self._take()
+
+    def _unapplied_attitude(self) -> bool:
+        """[sitl.faults] ignore_attitude_target_from_s: an attitude target the mode would fly, from then on not
+        applied."""
+        f = self.settings.faults
+        return (f.ignore_attitude_target_from_s is not None and self._accepts_setpoints() and self.world_running
+                and self.t_world >= f.ignore_attitude_target_from_s - 1e-9)
+
+    def _take_unapplied(self) -> tuple[str, str]:
+        """Accepted as any setpoint is (counted, the mode kept, its loss timer fed), but the command in force stays
+        (`last`) or the vehicle holds where it is (`hold`)."""
+        self.counters["setpoints_unapplied"] += 1
+        if self.settings.faults.ignore_attitude_target_as == "hold" and not self.unapplied_hold:
+            self.unapplied_hold = True
+            self._capture_hold()
         return self._take()
 
     def _reject(self, reason: str) -> tuple[str, str]:
@@ -691,6 +712,9 @@ class Vehicle:
                 self.pos_target is not None:
             return self._fly_position_target(dt, integrate)
         if kind == "offboard" or (kind == "guided" and self.guided_sub == "attitude"):
+            if self.unapplied_hold:  # the attitude targets go unapplied: the position hold, as a hold mode's
+                return b.position(self.pos, dt, (self.target_x, self.target_e), self.target_z, 0.0, integrate,
+                                  NO_GOAL, self.target_yaw)
             if self.cmd_kind is None:
                 return self._idle
             cmd, u1 = self.cmd

@@ -45,7 +45,7 @@ from slungload.references import REF3_FE, REF3_FN, REF3_YAW, REF3_Z, REF_F, REF_
 
 from companion.controllers.cascade3d import (
     OUT3_EFE, OUT3_EFN, OUT3_EZ, OUT3_Q_SP, OUT3_SAT_U1, OUT3_SIZE, OUT3_THETA_E_SP, OUT3_THETA_N_SP,
-    OUT3_THETAD_N_FF, OUT3_TILT_SAT, OUT3_U1,
+    OUT3_THETAD_E_FF, OUT3_THETAD_N_FF, OUT3_TILT_SAT, OUT3_U1,
 )
 from companion.controllers.base import (
     OUT_EF, OUT_EZ, OUT_Q_SP, OUT_S, OUT_SIGMA, OUT_SIZE, OUT_TAU, OUT_THETA_SP, OUT_U1, Controller, command_from,
@@ -216,8 +216,10 @@ class FlightLoop:
         return latency, period
 
     def _judge(self, t_ap: float, state: np.ndarray) -> None:
-        """The watchdog's look at the state about to be acted on."""
+        """The watchdog's look at the state about to be acted on (and the tilt as reported, for the attitude response
+        check once the command is sent)."""
         self.watchdog.on_state(t_ap, state)
+        self._tilts = (float(state[4]),)
 
     def _predicted(self, state: np.ndarray, t_f: float, t_act: float) -> np.ndarray:
         return self.predictor.predict(state, t_f, t_act)
@@ -261,6 +263,8 @@ class FlightLoop:
             self._refused(exc)
             return
         self.session.send(msg)
+        if attitude_level:  # the response check judges the attitude commanded
+            wd.on_attitude_command(t_ap, self._tilts, (float(out[OUT_THETA_SP]),), (float(out[OUT_Q_SP]),))
         if pred is not None:
             pred.record(t_ap, u1, tau, float(out[OUT_THETA_SP]), float(out[OUT_Q_SP]))
         latency, period = self._account(t, t_rx, ages, t_act - t_f)
@@ -291,6 +295,7 @@ class FlightLoop3D(FlightLoop):
     def _judge(self, t_ap: float, state: np.ndarray) -> None:
         frames.channels_into(state, self._north, self._east)
         self.watchdog.on_state3d(t_ap, self._north, self._east)
+        self._tilts = (float(self._north[4]), float(self._east[4]))
 
     def _predicted(self, state: np.ndarray, t_f: float, t_act: float) -> np.ndarray:
         state = self.predictor.predict(state, t_f, t_act)
@@ -314,6 +319,9 @@ class FlightLoop3D(FlightLoop):
             return
         self.session.send(self.adapter.encode3d(int(round(t_ap * 1000)), target))
         self.session.assembler.thrust = float(out[OUT3_U1])
+        self.watchdog.on_attitude_command(t_ap, self._tilts,
+                                          (float(out[OUT3_THETA_N_SP]), float(out[OUT3_THETA_E_SP])),
+                                          (float(out[OUT3_THETAD_N_FF]), float(out[OUT3_THETAD_E_FF])))
         if pred is not None:
             pred.record(t_ap, out)
         latency, period = self._account(t, t_rx, ages, t_act - t_f)
@@ -996,6 +1004,8 @@ class Flight:
     def fly_scenario(self) -> None:
         """Until the scenario's duration is flown; raise if the loop stopped first (stale state, a bad setpoint)."""
         session, loop = self.session, self.loop
+        if self.attitude_level:
+            session.watchdog.expect_attitude(*self._attitude_model())
         session.watchdog.engage(self.modes["offboard"])  # the mode request was accepted (engage)
         # Wall-clock deadline: real time takes the flight's length; lockstep as long as the link allows.
         budget_s = 30.0 + (self.duration * self.rate * 0.02 if self.options.lockstep else 1.5 * self.duration)
@@ -1003,6 +1013,19 @@ class Flight:
         session.wait(lambda: progress(self) or loop.finished(session.clock()), budget_s, "the flight to end")
         if loop.stop_reason:
             raise SessionError(f"flight stopped: {loop.stop_reason}")
+
+    def _attitude_model(self) -> tuple[float, float]:
+        """(bandwidth [1/s], delay [s]) of the autopilot's attitude loop as the watchdog's response check models it:
+        its attitude P gain (3D: the mean of roll's and pitch's), behind the TIMESYNC round trip and the rate loop's
+        lag 1/w_r when `mavlink.rate_loop_bandwidth` is known."""
+        inner = self.inner
+        gains = inner.attitude_gains
+        w = 0.5 * (gains[0] + gains[1]) if self.world3d and gains else inner.attitude_bandwidth
+        rtt = self.session.timesync.round_trip_ns
+        delay = rtt * 1e-9 if rtt is not None else 0.0
+        if inner.rate_bandwidth:
+            delay += 1.0 / inner.rate_bandwidth
+        return w, delay
 
     def leave(self) -> None:
         """`mission.on_complete`: hold, or land and wait for the disarm; raise if the autopilot refuses."""

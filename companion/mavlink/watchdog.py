@@ -16,8 +16,10 @@ What is judged, and from when:
   (backwards, a uint32 wrap, a jump ahead, a stall);
 * while engaged (`engage(mode)` .. `disengage()`, i.e. flying the scenario): taken over (a heartbeat
   in another mode), disarmed or on the ground in flight (crashed), setpoints ignored (a refusal
-  STATUSTEXT, or the pitch response that does not follow the commanded torque over
-  `response_window_s`), pronounced only on a heartbeat that still shows the engaged mode, so that a
+  STATUSTEXT; the pitch response that does not follow the commanded torque over `response_window_s`;
+  with attitude-level commands (the cascade, planar and 3D), the reported tilt off the tilt the commanded
+  one should give through the autopilot's attitude loop by more than `attitude_error_max_rad` rms over
+  `attitude_window_s`), pronounced only on a heartbeat that still shows the engaged mode, so that a
   takeover or a failsafe is never mistaken for it;
 * real time, in the loop: degraded loop or link (missed periods, latency p99, message loss per
   `degraded_window_s`): a warning at the first bad window, the verdict after `degraded_windows`.
@@ -103,6 +105,8 @@ class Watchdog:
         self._clock: dict = {}  # source -> [last t_ap, the largest t_ap - t_rx, t_rx when t_ap last advanced]
         self._prev: dict = {}  # channel -> (t_ap, state) of the last state judged
         self._response = _Response(settings.response_window_s)
+        self._tilt_model: tuple[float, float] | None = None  # (attitude-loop bandwidth [1/s], delay [s])
+        self._tilt: _TiltResponse | None = None
         self._loop = _LoopWindow()
         self.missed_warned = False
         self.degraded_run = 0
@@ -131,6 +135,13 @@ class Watchdog:
         """The autopilot accepted `mode` for our setpoints: from now on another mode is someone else's."""
         self.engaged_mode = mode
         self._response = _Response(self.s.response_window_s)
+        self._tilt = _TiltResponse(*self._tilt_model, self.s.attitude_window_s) if self._tilt_model is not None \
+            else None
+
+    def expect_attitude(self, bandwidth: float, delay_s: float) -> None:
+        """The flight commands attitudes: the autopilot's attitude loop as the response check models it, a
+        first-order lag of `bandwidth` [1/s] behind `delay_s` [s] (the link's round trip and the rate loop's lag)."""
+        self._tilt_model = (float(bandwidth), float(delay_s))
 
     def disengage(self) -> None:
         self.engaged_mode = None
@@ -260,6 +271,20 @@ class Watchdog:
             self._ignored = (f"the pitch responds to {gain[0]:.2f} +- {gain[1]:.2f} of the commanded torque over "
                              f"{self.s.response_window_s:g} s (response_gain_min = {self.s.response_gain_min:g})")
 
+    def on_attitude_command(self, t_ap: float, tilts: tuple, tilts_sp: tuple, rates_ff: tuple) -> None:
+        """The tilts [rad] of the state acted on (as reported: planar the pitch, 3D the North and East tilts) and
+        the tilt setpoints [rad] and their rate feedforward [rad/s] then commanded: the attitude response check
+        (engaged)."""
+        if self.engaged_mode is None or self._ignored is not None or self._tilt is None:
+            return
+        s = self.s
+        rms = self._tilt.add(t_ap, tilts, tilts_sp, rates_ff)
+        if rms is not None and rms > s.attitude_error_max_rad:
+            self._ignored = (f"the tilt is {rms:.2f} rad rms off what the commanded attitude gives through the "
+                             f"autopilot's attitude loop over {s.attitude_window_s:g} s (attitude_error_max_rad = "
+                             f"{s.attitude_error_max_rad:g})")
+
+
     # --- the loop and the link (real time) -------------------------------------------------------------------------
     def on_step(self, t_rx: float, latency: float, missed: int) -> None:
         """One control step: its receive time, receive-to-send latency and the periods missed before it."""
@@ -303,7 +328,12 @@ class Watchdog:
             self._warn(text)
 
     def as_dict(self) -> dict:
-        return {"verdict": type(self.verdict).__name__ if self.verdict else None, "warnings": self.warnings}
+        d = {"verdict": type(self.verdict).__name__ if self.verdict else None, "warnings": self.warnings}
+        if self._tilt is not None:
+            # How close the attitude response check came (a healthy flight: far below the bound).
+            d["attitude_error_max_rad"] = self._tilt.error_max
+            d["attitude_error_rms_max_rad"] = self._tilt.rms_max
+        return d
 
 
 class _LoopWindow:
@@ -360,3 +390,59 @@ class _Response:
         resid = m - m.mean() - gain * dc
         se = math.sqrt(float(resid @ resid) / (len(c) - 2) / var)
         return gain, se
+
+
+class _TiltResponse:
+    """The tilt the autopilot's attitude loop should give, per channel (planar: the pitch; 3D: the tilts toward
+    North and East), against the reported one.
+
+    The loop is modelled as it is designed, a first-order lag of bandwidth `w` (its attitude P gain, the rate
+    loop ideal) behind `delay` (the link's round trip, plus the rate loop's lag 1/w_r when it is known)::
+
+        theta_e' = w (theta_sp(t - delay) - theta_e) + q_ff(t - delay)
+
+    started on the reported tilt, the commands held between steps (the exact step of the lag).  Its error
+    against the reported tilt is the unmodelled part filtered by 1 / (s + w): millirads for an autopilot that
+    flies the setpoints, the whole difference between the commanded and the flown tilt for one that does not.
+    `add` returns that error's rms (its norm over the channels) over the last `window` [s] once a window has
+    passed, else None."""
+
+    def __init__(self, w: float, delay: float, window: float):
+        self.w = w
+        self.delay = delay
+        self.window = window
+        self.errors: deque = deque()  # (t, squared error) over the window
+        self.sum2 = 0.0
+        self.rms_max = 0.0
+        self.expected: list | None = None
+        self.t = 0.0
+        self.target: tuple | None = None  # the command in force, as the lag's equilibrium sp + ff / w
+        self.pending: deque = deque()  # (when it acts, its equilibrium)
+        self.error_max = 0.0
+
+    def add(self, t: float, tilts, tilts_sp, rates_ff) -> float | None:
+        if self.expected is None:
+            self.t0 = t
+            self.expected = [float(v) for v in tilts]
+        else:
+            target = self.target
+            if target is not None and t > self.t:
+                k = math.exp(-self.w * (t - self.t))
+                self.expected = [c + (e - c) * k for e, c in zip(self.expected, target)]
+        self.t = t
+        pending = self.pending
+        while pending and pending[0][0] <= t + 1e-9:
+            self.target = pending.popleft()[1]
+        pending.append((t + self.delay, tuple(float(sp) + float(ff) / self.w for sp, ff in zip(tilts_sp, rates_ff))))
+        err2 = sum((float(v) - e) ** 2 for v, e in zip(tilts, self.expected))
+        self.error_max = max(self.error_max, math.sqrt(err2))
+        errors = self.errors
+        errors.append((t, err2))
+        self.sum2 += err2
+        while errors[0][0] <= t - self.window + 1e-9:
+            self.sum2 -= errors.popleft()[1]
+        if t - self.t0 < self.window - 1e-9:
+            return None
+        rms = math.sqrt(max(self.sum2, 0.0) / len(errors))
+        self.rms_max = max(self.rms_max, rms)
+        return rms

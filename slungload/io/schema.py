@@ -679,6 +679,12 @@ class WatchdogSettings(Table):
                                    "confidence): setpoints ignored", gt=0, le=1.0)
     response_excitation_min: float = num(0.01, "rad/s^2", "rms commanded pitch acceleration needed to judge the "
                                          "response", gt=0)
+    attitude_error_max_rad: float = num(0.05, "rad", "attitude-level commands (the cascade): the reported tilt "
+                                        "off what the commanded one gives through the autopilot's modelled attitude "
+                                        "loop by more than this rms over attitude_window_s (3D: the norm over North "
+                                        "and East): setpoints ignored", gt=0, le=math.pi / 2)
+    attitude_window_s: float = num(0.5, "s", "autopilot time over which the tilt error's rms is judged", gt=0,
+                                   le=60.0)
     degraded_window_s: float = num(1.0, "s", "real time: the loop and link are judged over windows this long",
                                    gt=0)
     missed_warn_fraction: float = num(0.01, "", "warn once when more than this share of control periods are "
@@ -870,6 +876,14 @@ class Faults(LinkFaults):
                           "from the world's start")
     links: dict[str, LinkFaults] = num({}, doc="per link index (\"0\", \"1\", ... in --mavlink order): that "
                                        "link's faults, replacing up and down")
+    ignore_attitude_target_from_s: float | None = num(
+        None, "s", "a test autopilot that silently ignores SET_ATTITUDE_TARGET: from this world time on (truth.csv's "
+        "t; an airborne start: 0 at the engagement) each valid one is accepted as before (counted as accepted, "
+        "OFFBOARD/GUIDED kept, its loss failsafe fed, no STATUSTEXT) but not applied (counted as "
+        "setpoints_unapplied); default: off", ge=0)
+    ignore_attitude_target_as: Literal["hold", "last"] = num(
+        "hold", doc="what the vehicle does meanwhile: hold, hold its position where it was (its own position "
+        "control, as a hold mode); last, fly on the last setpoint it applied")
 
     @field_validator("links")
     @classmethod

@@ -1,0 +1,120 @@
+"""The watchdog's attitude response check (attitude-level commands: the cascade, planar and 3D) and the SITL's
+autopilot that accepts SET_ATTITUDE_TARGET without applying it ([sitl.faults] ignore_attitude_target_from_s).
+
+In process: the check fed a synthetic autopilot that flies the commanded tilts (never judged) or holds level (judged
+ignored, named); the SITL vehicle counting unapplied setpoints as accepted while it holds.  End to end, in lockstep:
+a planar and a 3D cascade flight against that autopilot end with exit 9 and the check's reason, where without the
+check they were flown to exit 0 (the healthy flights of both are tests/test_real_link.py's and test_flight3d.py's).
+"""
+
+import math
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import pytest
+
+from companion.mission import Outcome
+from companion.mavlink.watchdog import SetpointsIgnored, Watchdog
+from sitl.config import load as load_sitl
+from sitl.vehicle import Vehicle
+from slungload.io.dialect import mavlink
+from slungload.io.schema import WatchdogSettings
+from tests.test_real_link import CONFIGS, fly
+from tests.test_watchdog import P
+
+W_A, DELAY, DT = 6.5, 0.08, 0.004  # the modelled attitude loop [1/s], its delay [s], the control period [s]
+
+
+def judged(flies: bool, channels: int = 1, seconds: float = 4.0, start_ignoring: float = 1.0, **settings):
+    """A watchdog fed a vehicle whose tilts follow the commanded ones through the modelled loop (or, with `flies`
+    False, stay where they are from `start_ignoring` on), under a commanded tilt that moves as the cascade's does;
+    returns (the watchdog, the time it was told to end the flight or None)."""
+    wd = Watchdog(WatchdogSettings(**settings), P, True)
+    wd.expect_attitude(W_A, DELAY)
+    wd.engage("OFFBOARD")
+    tilt = [0.0] * channels
+    queue = []  # (when it acts, setpoints, feedforwards): the vehicle's own delay, a little off the model's
+    cmd = None
+    for k in range(int(seconds / DT)):
+        t = k * DT
+        sp = [0.1 * math.sin(2 * math.pi * t / (3.0 + i)) for i in range(channels)]
+        ff = [0.1 * 2 * math.pi / (3.0 + i) * math.cos(2 * math.pi * t / (3.0 + i)) for i in range(channels)]
+        while queue and queue[0][0] <= t:
+            cmd = queue.pop(0)[1:]
+        if cmd is not None and (flies or t < start_ignoring):
+            tilt = [th + DT * (W_A * (s - th) + f) for th, s, f in zip(tilt, *cmd)]
+        wd.on_attitude_command(t, tuple(tilt), tuple(sp), tuple(ff))
+        queue.append((t + DELAY * 1.2, sp, ff))
+        if k % 250 == 0:
+            wd.on_heartbeat("OFFBOARD", True, mavlink.MAV_STATE_ACTIVE)
+            if wd.tripped:
+                return wd, t
+    return wd, None
+
+
+@pytest.mark.parametrize("channels", [1, 2], ids=["planar", "3d"])
+def test_an_autopilot_that_flies_the_tilts_is_not_judged(channels):
+    wd, t = judged(True, channels)
+    assert t is None and not wd.tripped
+    assert wd.as_dict()["attitude_error_max_rad"] < 0.01  # the model's own error: a fifth of the bound
+
+
+@pytest.mark.parametrize("channels", [1, 2], ids=["planar", "3d"])
+def test_an_autopilot_that_holds_the_tilt_is_setpoints_ignored(channels):
+    wd, t = judged(False, channels)
+    assert isinstance(wd.verdict, SetpointsIgnored) and "attitude_error_max_rad = 0.05" in str(wd.verdict)
+    assert 1.0 < t <= 3.0  # the error's rms over attitude_window_s beyond the bound, then the next heartbeat
+
+
+def test_the_tilt_error_is_judged_over_its_window():
+    # The autopilot that stops flying the tilts, judged over a window longer than the flight: no verdict yet.
+    wd, t = judged(False, 1, attitude_window_s=10.0)
+    assert t is None and wd.as_dict()["attitude_error_max_rad"] > 0.05
+    # A short error (a gust, a glitch of the estimator: 0.15 rad for 40 ms) is no autopilot ignoring the setpoints.
+    wd = Watchdog(WatchdogSettings(), P, True)
+    wd.expect_attitude(W_A, 0.0)
+    wd.engage("OFFBOARD")
+    for k in range(500):
+        wd.on_attitude_command(k * DT, (0.15 if 200 <= k < 210 else 0.0,), (0.0,), (0.0,))
+    wd.on_heartbeat("OFFBOARD", True, mavlink.MAV_STATE_ACTIVE)
+    assert not wd.tripped and 0.03 < wd.as_dict()["attitude_error_rms_max_rad"] < 0.05
+
+
+# --- the SITL's autopilot that accepts attitude targets without applying them --------------------------------------
+
+@pytest.mark.parametrize("as_", ["hold", "last"])
+def test_the_sitl_accepts_unapplied_attitude_targets(as_):
+    cfg = load_sitl("paper", {"sitl.start": "airborne", "sitl.faults.ignore_attitude_target_from_s": 0.2,
+                              "sitl.faults.ignore_attitude_target_as": as_})
+    v = Vehicle(cfg.world, cfg.settings, 250.0)
+    level = (1.0, 0.0, 0.0, 0.0)
+    assert v.offer_attitude(0, level, (0.0, 0.0, 0.0), v.hover_throttle)[0] == "ignored"  # LOITER: as ever
+    assert v.set_mode(v.pers.by_name("OFFBOARD"))[0]
+    for _ in range(100):  # 0.4 s: applied for 0.2 s, then accepted but not applied
+        assert v.offer_attitude(0, level, (0.0, 0.0, 0.0), v.hover_throttle)[0] == "applied"
+        v.tick()
+    cmd = v.cmd
+    pitched = (math.cos(0.15), 0.0, math.sin(0.15), 0.0)  # nose up 0.3 rad
+    for _ in range(250):
+        assert v.offer_attitude(0, pitched, (0.0, 0.0, 0.0), v.hover_throttle)[0] == "applied"
+        v.tick()
+    assert v.mode.name == "OFFBOARD" and v.counters["setpoints_accepted"] == 350
+    assert v.counters["setpoints_unapplied"] == 300 and v.cmd is cmd  # the last applied setpoint is in force
+    assert abs(v.state[4]) < 0.05 and not v.crashed  # the vehicle did not pitch to 0.3 rad
+    assert v.unapplied_hold == (as_ == "hold")
+
+
+# --- end to end: exit 9 where the flight was flown to exit 0 --------------------------------------------------------
+
+FAULT = ("sitl.faults.ignore_attitude_target_from_s=0.3", "mission.preroll_s=1.05")
+
+
+@pytest.mark.parametrize("config,duration", [("px4.toml", 5.0), ("demo3d.toml", 5.0)], ids=["planar", "3d"])
+def test_e2e_a_cascade_flight_against_an_autopilot_that_ignores_it_is_setpoints_ignored(tmp_path, config, duration):
+    r, s = fly(CONFIGS / config, tmp_path, *FAULT, duration=duration)
+    assert r.returncode == Outcome.SETPOINTS_IGNORED.exit_code, r.stderr[-2000:]
+    assert s["outcome"]["name"] == "SETPOINTS_IGNORED", s["outcome"]
+    assert "attitude_error_max_rad" in s["outcome"]["reason"], s["outcome"]
+    assert s["flight_s"] < duration - 1.0  # ended by the verdict, not flown out
+    assert "switched to" in s["left_vehicle"]  # mission.on_error
