@@ -44,7 +44,7 @@ def judged(flies: bool, channels: int = 1, seconds: float = 4.0, start_ignoring:
             cmd = queue.pop(0)[1:]
         if cmd is not None and (flies or t < start_ignoring):
             tilt = [th + DT * (W_A * (s - th) + f) for th, s, f in zip(tilt, *cmd)]
-        wd.on_attitude_command(t, tuple(tilt), tuple(sp), tuple(ff))
+        wd.on_attitude_command(t, t, tuple(tilt), tuple(sp), tuple(ff))
         queue.append((t + DELAY * 1.2, sp, ff))
         if k % 250 == 0:
             wd.on_heartbeat("OFFBOARD", True, mavlink.MAV_STATE_ACTIVE)
@@ -76,7 +76,7 @@ def test_the_tilt_error_is_judged_over_its_window():
     wd.expect_attitude(W_A, 0.0)
     wd.engage("OFFBOARD")
     for k in range(500):
-        wd.on_attitude_command(k * DT, (0.15 if 200 <= k < 210 else 0.0,), (0.0,), (0.0,))
+        wd.on_attitude_command(k * DT, k * DT, (0.15 if 200 <= k < 210 else 0.0,), (0.0,), (0.0,))
     wd.on_heartbeat("OFFBOARD", True, mavlink.MAV_STATE_ACTIVE)
     assert not wd.tripped and 0.03 < wd.as_dict()["attitude_error_rms_max_rad"] < 0.05
 

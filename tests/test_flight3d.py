@@ -42,3 +42,5 @@ def test_the_3d_flight_log_has_both_channels(flown3d):
     sigma = [float(row["alpha_sigma"]) for row in rows]
     assert all(0.0 < s < 0.05 for s in sigma[100:])  # the swing estimator's 1-sigma, finite once it runs
     assert summary["e_H_rms_m"] is not None and summary["yaw_error_max_abs_rad"] < 0.02
+    # The watchdog's attitude response check judged the flight, far inside its bound (0.05 rad rms).
+    assert summary["watchdog"]["verdict"] is None and summary["watchdog"]["attitude_error_rms_max_rad"] < 0.01

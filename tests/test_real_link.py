@@ -91,6 +91,8 @@ def test_the_cascade_flies_the_px4_link(tmp_path):
     assert 0.5 <= m["u1_lo"] and m["u1_hi"] <= 2.0, m
     log = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)
     assert np.nanmax(log["age_position_s"]) > 0.02  # 50 Hz, delayed and jittered: the fusion carried them
+    # The watchdog's attitude response check judged the flight, far inside its bound (0.05 rad rms).
+    assert s["watchdog"]["verdict"] is None and s["watchdog"]["attitude_error_rms_max_rad"] < 0.01
 
 
 @pytest.mark.parametrize("sets", [("sitl.link.up_delay_s=0.03", "sitl.link.down_delay_s=0.03"),

@@ -264,7 +264,7 @@ class FlightLoop:
             return
         self.session.send(msg)
         if attitude_level:  # the response check judges the attitude commanded
-            wd.on_attitude_command(t_ap, self._tilts, (float(out[OUT_THETA_SP]),), (float(out[OUT_Q_SP]),))
+            wd.on_attitude_command(t_ap, t_f, self._tilts, (float(out[OUT_THETA_SP]),), (float(out[OUT_Q_SP]),))
         if pred is not None:
             pred.record(t_ap, u1, tau, float(out[OUT_THETA_SP]), float(out[OUT_Q_SP]))
         latency, period = self._account(t, t_rx, ages, t_act - t_f)
@@ -319,7 +319,7 @@ class FlightLoop3D(FlightLoop):
             return
         self.session.send(self.adapter.encode3d(int(round(t_ap * 1000)), target))
         self.session.assembler.thrust = float(out[OUT3_U1])
-        self.watchdog.on_attitude_command(t_ap, self._tilts,
+        self.watchdog.on_attitude_command(t_ap, t_f, self._tilts,
                                           (float(out[OUT3_THETA_N_SP]), float(out[OUT3_THETA_E_SP])),
                                           (float(out[OUT3_THETAD_N_FF]), float(out[OUT3_THETAD_E_FF])))
         if pred is not None:
@@ -1016,13 +1016,15 @@ class Flight:
 
     def _attitude_model(self) -> tuple[float, float]:
         """(bandwidth [1/s], delay [s]) of the autopilot's attitude loop as the watchdog's response check models it:
-        its attitude P gain (3D: the mean of roll's and pitch's), behind the TIMESYNC round trip and the rate loop's
-        lag 1/w_r when `mavlink.rate_loop_bandwidth` is known."""
+        its attitude P gain (3D: the mean of roll's and pitch's), each setpoint acting after the setpoint delay (the
+        predictor's, else half the TIMESYNC round trip) and the rate loop's lag 1/w_r when
+        `mavlink.rate_loop_bandwidth` is known."""
         inner = self.inner
         gains = inner.attitude_gains
         w = 0.5 * (gains[0] + gains[1]) if self.world3d and gains else inner.attitude_bandwidth
         rtt = self.session.timesync.round_trip_ns
-        delay = rtt * 1e-9 if rtt is not None else 0.0
+        delay = self.loop.predictor.delay_s if self.loop.predictor is not None else \
+            0.5 * rtt * 1e-9 if rtt is not None else 0.0
         if inner.rate_bandwidth:
             delay += 1.0 / inner.rate_bandwidth
         return w, delay

@@ -3,7 +3,7 @@
 The session feeds it every HEARTBEAT (mode, armed, system_status), EXTENDED_SYS_STATE landed state,
 whole STATUSTEXT and state sample (its autopilot time); the flight tells it the mode our DO_SET_MODE
 was ACKed for (`engage`; a refused COMMAND_ACK is the verbs' `Refused`); the control loop feeds it each
-state it is about to act on, the torque it commanded and its timing.  A check that fails *trips* a
+state it is about to act on, the torque or attitude it commanded and its timing.  A check that fails *trips* a
 `Verdict` (the first one wins); the loop sends nothing more from then on and `check()`, run inside
 every `Session.pump`, raises it once, so it ends the flight through the mission's teardown with its
 outcome and exit code (companion.mission.Outcome, docs/mavlink.md "Exit codes").
@@ -271,19 +271,19 @@ class Watchdog:
             self._ignored = (f"the pitch responds to {gain[0]:.2f} +- {gain[1]:.2f} of the commanded torque over "
                              f"{self.s.response_window_s:g} s (response_gain_min = {self.s.response_gain_min:g})")
 
-    def on_attitude_command(self, t_ap: float, tilts: tuple, tilts_sp: tuple, rates_ff: tuple) -> None:
-        """The tilts [rad] of the state acted on (as reported: planar the pitch, 3D the North and East tilts) and
-        the tilt setpoints [rad] and their rate feedforward [rad/s] then commanded: the attitude response check
-        (engaged)."""
+    def on_attitude_command(self, t_ap: float, t_state: float, tilts: tuple, tilts_sp: tuple,
+                            rates_ff: tuple) -> None:
+        """The attitude response check (engaged): the tilts [rad] of the state acted on, as reported at `t_state`
+        (planar: the pitch; 3D: the North and East tilts), and the tilt setpoints [rad] and their rate feedforward
+        [rad/s] sent at `t_ap` [s, autopilot time]."""
         if self.engaged_mode is None or self._ignored is not None or self._tilt is None:
             return
         s = self.s
-        rms = self._tilt.add(t_ap, tilts, tilts_sp, rates_ff)
+        rms = self._tilt.add(t_ap, t_state, tilts, tilts_sp, rates_ff)
         if rms is not None and rms > s.attitude_error_max_rad:
             self._ignored = (f"the tilt is {rms:.2f} rad rms off what the commanded attitude gives through the "
                              f"autopilot's attitude loop over {s.attitude_window_s:g} s (attitude_error_max_rad = "
                              f"{s.attitude_error_max_rad:g})")
-
 
     # --- the loop and the link (real time) -------------------------------------------------------------------------
     def on_step(self, t_rx: float, latency: float, missed: int) -> None:
@@ -397,15 +397,16 @@ class _TiltResponse:
     North and East), against the reported one.
 
     The loop is modelled as it is designed, a first-order lag of bandwidth `w` (its attitude P gain, the rate
-    loop ideal) behind `delay` (the link's round trip, plus the rate loop's lag 1/w_r when it is known)::
+    loop ideal), each command acting `delay` after it is sent (the setpoint's link delay, plus the rate loop's lag
+    1/w_r when it is known)::
 
-        theta_e' = w (theta_sp(t - delay) - theta_e) + q_ff(t - delay)
+        theta_e' = w (theta_sp - theta_e) + q_ff
 
-    started on the reported tilt, the commands held between steps (the exact step of the lag).  Its error
-    against the reported tilt is the unmodelled part filtered by 1 / (s + w): millirads for an autopilot that
-    flies the setpoints, the whole difference between the commanded and the flown tilt for one that does not.
-    `add` returns that error's rms (its norm over the channels) over the last `window` [s] once a window has
-    passed, else None."""
+    started on the reported tilt, each command held until the next acts (the exact solution of the lag).  Its
+    error against the reported tilt, at the reported tilt's own time, is the unmodelled part filtered by
+    1 / (s + w): millirads for an autopilot that flies the setpoints, the whole difference between the commanded
+    and the flown tilt for one that does not.  `add` returns that error's rms (its norm over the channels) over
+    the last `window` [s] of states once a window has passed, else None."""
 
     def __init__(self, w: float, delay: float, window: float):
         self.w = w
@@ -414,35 +415,45 @@ class _TiltResponse:
         self.errors: deque = deque()  # (t, squared error) over the window
         self.sum2 = 0.0
         self.rms_max = 0.0
+        self.error_max = 0.0
         self.expected: list | None = None
-        self.t = 0.0
+        self.t0 = self.t = 0.0
         self.target: tuple | None = None  # the command in force, as the lag's equilibrium sp + ff / w
         self.pending: deque = deque()  # (when it acts, its equilibrium)
-        self.error_max = 0.0
+        self.rms: float | None = None
 
-    def add(self, t: float, tilts, tilts_sp, rates_ff) -> float | None:
-        if self.expected is None:
-            self.t0 = t
-            self.expected = [float(v) for v in tilts]
-        else:
-            target = self.target
-            if target is not None and t > self.t:
-                k = math.exp(-self.w * (t - self.t))
-                self.expected = [c + (e - c) * k for e, c in zip(self.expected, target)]
-        self.t = t
+    def _advance(self, t: float) -> None:
+        """The expected tilts carried to `t` under the command in force."""
+        if self.target is not None and t > self.t:
+            k = math.exp(-self.w * (t - self.t))
+            self.expected = [c + (e - c) * k for e, c in zip(self.expected, self.target)]
+        self.t = max(self.t, t)
+
+    def add(self, t_cmd: float, t_state: float, tilts, tilts_sp, rates_ff) -> float | None:
+        """The tilts reported at `t_state` and the command sent at `t_cmd` [s, autopilot time]."""
         pending = self.pending
-        while pending and pending[0][0] <= t + 1e-9:
-            self.target = pending.popleft()[1]
-        pending.append((t + self.delay, tuple(float(sp) + float(ff) / self.w for sp, ff in zip(tilts_sp, rates_ff))))
+        pending.append((t_cmd + self.delay, tuple(float(sp) + float(ff) / self.w
+                                                  for sp, ff in zip(tilts_sp, rates_ff))))
+        if self.expected is None:
+            self.t0 = self.t = t_state
+            self.expected = [float(v) for v in tilts]
+            return None
+        if t_state <= self.t:
+            return self.rms  # no newer attitude (a sample lost or late): nothing more to judge
+        while pending and pending[0][0] <= t_state:
+            t_act, target = pending.popleft()
+            self._advance(t_act)
+            self.target = target
+        self._advance(t_state)
         err2 = sum((float(v) - e) ** 2 for v, e in zip(tilts, self.expected))
         self.error_max = max(self.error_max, math.sqrt(err2))
         errors = self.errors
-        errors.append((t, err2))
+        errors.append((t_state, err2))
         self.sum2 += err2
-        while errors[0][0] <= t - self.window + 1e-9:
+        while errors[0][0] <= t_state - self.window + 1e-9:
             self.sum2 -= errors.popleft()[1]
-        if t - self.t0 < self.window - 1e-9:
+        if t_state - self.t0 < self.window - 1e-9:
             return None
-        rms = math.sqrt(max(self.sum2, 0.0) / len(errors))
-        self.rms_max = max(self.rms_max, rms)
-        return rms
+        self.rms = math.sqrt(max(self.sum2, 0.0) / len(errors))
+        self.rms_max = max(self.rms_max, self.rms)
+        return self.rms
