@@ -81,6 +81,17 @@ def test_the_tilt_error_is_judged_over_its_window():
     assert not wd.tripped and 0.03 < wd.as_dict()["attitude_error_rms_max_rad"] < 0.05
 
 
+def test_evidence_found_after_the_last_heartbeat_is_pronounced_when_the_flight_disengages():
+    # The autopilot stops flying the tilts late in the flight: the flight is over before another heartbeat.
+    wd, t = judged(False, 1, seconds=1.9, start_ignoring=1.0)
+    assert t is None and not wd.tripped
+    wd.disengage()  # Flight.leave, before its own mode change
+    assert isinstance(wd.verdict, SetpointsIgnored) and "attitude_error_max_rad" in str(wd.verdict)
+    wd, _ = judged(True, 1, seconds=1.9)
+    wd.disengage()
+    assert not wd.tripped
+
+
 # --- the SITL's autopilot that accepts attitude targets without applying them --------------------------------------
 
 @pytest.mark.parametrize("as_", ["hold", "last"])

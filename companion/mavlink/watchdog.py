@@ -20,7 +20,8 @@ What is judged, and from when:
   with attitude-level commands (the cascade, planar and 3D), the reported tilt off the tilt the commanded
   one should give through the autopilot's attitude loop by more than `attitude_error_max_rad` rms over
   `attitude_window_s`), pronounced only on a heartbeat that still shows the engaged mode, so that a
-  takeover or a failsafe is never mistaken for it;
+  takeover or a failsafe is never mistaken for it (or, found after the last one, which did, when the flight
+  disengages: a flight over before the next heartbeat does not end as flown);
 * real time, in the loop: degraded loop or link (missed periods, latency p99, message loss per
   `degraded_window_s`): a warning at the first bad window, the verdict after `degraded_windows`.
 """
@@ -101,6 +102,7 @@ class Watchdog:
         self.verdict: Verdict | None = None
         self._raised = False
         self.engaged_mode: str | None = None
+        self._mode: str | None = None  # the last heartbeat's
         self._ignored: str | None = None  # evidence of ignored setpoints, awaiting a heartbeat in the engaged mode
         self._clock: dict = {}  # source -> [last t_ap, the largest t_ap - t_rx, t_rx when t_ap last advanced]
         self._prev: dict = {}  # channel -> (t_ap, state) of the last state judged
@@ -144,6 +146,11 @@ class Watchdog:
         self._tilt_model = (float(bandwidth), float(delay_s))
 
     def disengage(self) -> None:
+        """The flight is over (our own mode change follows).  Evidence of ignored setpoints found since the last
+        heartbeat, which still showed the engaged mode, is pronounced now: the flight may end before another
+        heartbeat comes, and it must not end as flown."""
+        if self._ignored is not None and self.engaged_mode is not None and self._mode == self.engaged_mode:
+            self.trip(SetpointsIgnored(f"the autopilot does not fly our setpoints in {self._mode}: {self._ignored}"))
         self.engaged_mode = None
 
     def _warn(self, text: str) -> None:
@@ -152,6 +159,7 @@ class Watchdog:
 
     # --- what the autopilot says ---------------------------------------------------------------------------------
     def on_heartbeat(self, mode: str, armed: bool, system_status: int) -> None:
+        self._mode = mode
         if system_status == mavlink.MAV_STATE_EMERGENCY:
             self.trip(Crashed(f"the autopilot reports an emergency (system_status EMERGENCY, mode {mode})"))
         elif system_status == mavlink.MAV_STATE_CRITICAL:
@@ -281,7 +289,7 @@ class Watchdog:
         s = self.s
         rms = self._tilt.add(t_ap, t_state, tilts, tilts_sp, rates_ff)
         if rms is not None and rms > s.attitude_error_max_rad:
-            self._ignored = (f"the tilt is {rms:.2f} rad rms off what the commanded attitude gives through the "
+            self._ignored = (f"the tilt is {rms:.3f} rad rms off what the commanded attitude gives through the "
                              f"autopilot's attitude loop over {s.attitude_window_s:g} s (attitude_error_max_rad = "
                              f"{s.attitude_error_max_rad:g})")
 
