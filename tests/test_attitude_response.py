@@ -7,6 +7,7 @@ a planar and a 3D cascade flight against that autopilot end with exit 9 and the 
 check they were flown to exit 0 (the healthy flights of both are tests/test_real_link.py's and test_flight3d.py's).
 """
 
+import json
 import math
 import os
 
@@ -19,8 +20,11 @@ from companion.mavlink.watchdog import SetpointsIgnored, Watchdog
 from sitl.config import load as load_sitl
 from sitl.vehicle import Vehicle
 from slungload.io.dialect import mavlink
+from slungload.io.ports import free_udp_port
+from slungload.io.processes import stop
 from slungload.io.schema import WatchdogSettings
-from tests.test_real_link import CONFIGS, fly
+from tests.procs import companion, sitl
+from tests.test_real_link import CONFIGS
 from tests.test_watchdog import P
 
 W_A, DELAY, DT = 6.5, 0.08, 0.004  # the modelled attitude loop [1/s], its delay [s], the control period [s]
@@ -121,11 +125,28 @@ def test_the_sitl_accepts_unapplied_attitude_targets(as_):
 FAULT = ("sitl.faults.ignore_attitude_target_from_s=0.3", "mission.preroll_s=1.05")
 
 
-@pytest.mark.parametrize("config,duration", [("px4.toml", 5.0), ("demo3d.toml", 5.0)], ids=["planar", "3d"])
-def test_e2e_a_cascade_flight_against_an_autopilot_that_ignores_it_is_setpoints_ignored(tmp_path, config, duration):
-    r, s = fly(CONFIGS / config, tmp_path, *FAULT, duration=duration)
-    assert r.returncode == Outcome.SETPOINTS_IGNORED.exit_code, r.stderr[-2000:]
-    assert s["outcome"]["name"] == "SETPOINTS_IGNORED", s["outcome"]
-    assert "attitude_error_max_rad" in s["outcome"]["reason"], s["outcome"]
-    assert s["flight_s"] < duration - 1.0  # ended by the verdict, not flown out
-    assert "switched to" in s["left_vehicle"]  # mission.on_error
+def test_e2e_cascade_flights_against_an_autopilot_that_ignores_them_are_setpoints_ignored(tmp_path):
+    # The planar cascade (configs/px4.toml, rates setpoints) and the 3D one (demo3d.toml, with its swing estimated
+    # from the IMU), each against a SITL that accepts and does not apply SET_ATTITUDE_TARGET from 0.3 s on: flown at
+    # once, in lockstep (each on its own clock), to save the wall time of two start-ups.
+    args = [a for kv in FAULT for a in ("--set", kv)]
+    configs = {"planar": CONFIGS / "px4.toml", "3d": CONFIGS / "demo3d.toml"}
+    ports = {name: free_udp_port() for name in configs}
+    with sitl(configs["planar"], f"udpin:127.0.0.1:{ports['planar']}", extra=args), \
+            sitl(configs["3d"], f"udpin:127.0.0.1:{ports['3d']}", extra=args):
+        procs = {}
+        try:
+            for name, cfg in configs.items():
+                procs[name] = companion("run", "--connect", f"udpout:127.0.0.1:{ports[name]}", "--config", str(cfg),
+                                        "--lockstep", "--log", str(tmp_path / name), "--duration", "5", *args,
+                                        background=True)
+            errs = {name: p.communicate(timeout=120)[1] for name, p in procs.items()}
+        finally:
+            for p in procs.values():
+                stop(p)
+    for name, p in procs.items():
+        s = json.loads((tmp_path / name / "summary.json").read_text())
+        assert p.returncode == Outcome.SETPOINTS_IGNORED.exit_code, (name, errs[name][-2000:])
+        assert s["outcome"]["name"] == "SETPOINTS_IGNORED" and "attitude_error_max_rad" in s["outcome"]["reason"], \
+            (name, s["outcome"])
+        assert s["flight_s"] < 4.0 and "switched to" in s["left_vehicle"], (name, s)  # ended by the verdict
