@@ -264,7 +264,8 @@ class FlightLoop:
             return
         self.session.send(msg)
         if attitude_level:  # the response check judges the attitude commanded
-            wd.on_attitude_command(t_ap, t_f, self._tilts, (float(out[OUT_THETA_SP]),), (float(out[OUT_Q_SP]),))
+            wd.on_attitude_command(t_ap, t_f, self._tilts, (float(out[OUT_THETA_SP]),), (float(out[OUT_Q_SP]),),
+                                   t_ap - ages[2] if ages else None)
         if pred is not None:
             pred.record(t_ap, u1, tau, float(out[OUT_THETA_SP]), float(out[OUT_Q_SP]))
         latency, period = self._account(t, t_rx, ages, t_act - t_f)
@@ -321,7 +322,8 @@ class FlightLoop3D(FlightLoop):
         self.session.assembler.thrust = float(out[OUT3_U1])
         self.watchdog.on_attitude_command(t_ap, t_f, self._tilts,
                                           (float(out[OUT3_THETA_N_SP]), float(out[OUT3_THETA_E_SP])),
-                                          (float(out[OUT3_THETAD_N_FF]), float(out[OUT3_THETAD_E_FF])))
+                                          (float(out[OUT3_THETAD_N_FF]), float(out[OUT3_THETAD_E_FF])),
+                                          t_ap - ages[2] if ages else None)
         if pred is not None:
             pred.record(t_ap, out)
         latency, period = self._account(t, t_rx, ages, t_act - t_f)

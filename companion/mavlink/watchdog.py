@@ -142,7 +142,8 @@ class Watchdog:
 
     def expect_attitude(self, bandwidth: float, delay_s: float) -> None:
         """The flight commands attitudes: the autopilot's attitude loop as the response check models it, a
-        first-order lag of `bandwidth` [1/s] behind `delay_s` [s] (the link's round trip and the rate loop's lag)."""
+        first-order lag of `bandwidth` [1/s], each command acting `delay_s` [s] after it is sent (the setpoint's
+        link delay and the rate loop's lag)."""
         self._tilt_model = (float(bandwidth), float(delay_s))
 
     def disengage(self) -> None:
@@ -280,14 +281,15 @@ class Watchdog:
                              f"{self.s.response_window_s:g} s (response_gain_min = {self.s.response_gain_min:g})")
 
     def on_attitude_command(self, t_ap: float, t_state: float, tilts: tuple, tilts_sp: tuple,
-                            rates_ff: tuple) -> None:
+                            rates_ff: tuple, t_attitude: float | None = None) -> None:
         """The attitude response check (engaged): the tilts [rad] of the state acted on, as reported at `t_state`
         (planar: the pitch; 3D: the North and East tilts), and the tilt setpoints [rad] and their rate feedforward
-        [rad/s] sent at `t_ap` [s, autopilot time]."""
+        [rad/s] sent at `t_ap` [s, autopilot time]; `t_attitude`, the attitude sample's own time (default
+        `t_state`): a state whose attitude is no newer than the last judged adds nothing."""
         if self.engaged_mode is None or self._ignored is not None or self._tilt is None:
             return
         s = self.s
-        rms = self._tilt.add(t_ap, t_state, tilts, tilts_sp, rates_ff)
+        rms = self._tilt.add(t_ap, t_state, tilts, tilts_sp, rates_ff, t_attitude)
         if rms is not None and rms > s.attitude_error_max_rad:
             self._ignored = (f"the tilt is {rms:.3f} rad rms off what the commanded attitude gives through the "
                              f"autopilot's attitude loop over {s.attitude_window_s:g} s (attitude_error_max_rad = "
@@ -437,17 +439,22 @@ class _TiltResponse:
             self.expected = [c + (e - c) * k for e, c in zip(self.expected, self.target)]
         self.t = max(self.t, t)
 
-    def add(self, t_cmd: float, t_state: float, tilts, tilts_sp, rates_ff) -> float | None:
-        """The tilts reported at `t_state` and the command sent at `t_cmd` [s, autopilot time]."""
+    def add(self, t_cmd: float, t_state: float, tilts, tilts_sp, rates_ff, t_sample: float | None = None
+            ) -> float | None:
+        """The tilts reported at `t_state` (from an attitude sample of `t_sample`, default `t_state`) and the
+        command sent at `t_cmd` [s, autopilot time]."""
+        t_sample = t_state if t_sample is None else t_sample
         pending = self.pending
         pending.append((t_cmd + self.delay, tuple(float(sp) + float(ff) / self.w
                                                   for sp, ff in zip(tilts_sp, rates_ff))))
         if self.expected is None:
             self.t0 = self.t = t_state
+            self.t_sample = t_sample
             self.expected = [float(v) for v in tilts]
             return None
-        if t_state <= self.t:
+        if t_state <= self.t or t_sample <= self.t_sample:
             return self.rms  # no newer attitude (a sample lost or late): nothing more to judge
+        self.t_sample = t_sample
         while pending and pending[0][0] <= t_state:
             t_act, target = pending.popleft()
             self._advance(t_act)
