@@ -3,7 +3,7 @@
 The session feeds it every HEARTBEAT (mode, armed, system_status), EXTENDED_SYS_STATE landed state,
 whole STATUSTEXT and state sample (its autopilot time); the flight tells it the mode our DO_SET_MODE
 was ACKed for (`engage`; a refused COMMAND_ACK is the verbs' `Refused`); the control loop feeds it each
-state it is about to act on, the torque it commanded and its timing.  A check that fails *trips* a
+state it is about to act on, the torque or attitude it commanded and its timing.  A check that fails *trips* a
 `Verdict` (the first one wins); the loop sends nothing more from then on and `check()`, run inside
 every `Session.pump`, raises it once, so it ends the flight through the mission's teardown with its
 outcome and exit code (companion.mission.Outcome, docs/mavlink.md "Exit codes").
@@ -16,9 +16,12 @@ What is judged, and from when:
   (backwards, a uint32 wrap, a jump ahead, a stall);
 * while engaged (`engage(mode)` .. `disengage()`, i.e. flying the scenario): taken over (a heartbeat
   in another mode), disarmed or on the ground in flight (crashed), setpoints ignored (a refusal
-  STATUSTEXT, or the pitch response that does not follow the commanded torque over
-  `response_window_s`), pronounced only on a heartbeat that still shows the engaged mode, so that a
-  takeover or a failsafe is never mistaken for it;
+  STATUSTEXT; the pitch response that does not follow the commanded torque over `response_window_s`;
+  with attitude-level commands (the cascade, planar and 3D), the reported tilt off the tilt the commanded
+  one should give through the autopilot's attitude loop by more than `attitude_error_max_rad` rms over
+  `attitude_window_s`), pronounced only on a heartbeat that still shows the engaged mode, so that a
+  takeover or a failsafe is never mistaken for it (or, found after the last one, which did, when the flight
+  disengages: a flight over before the next heartbeat does not end as flown);
 * real time, in the loop: degraded loop or link (missed periods, latency p99, message loss per
   `degraded_window_s`): a warning at the first bad window, the verdict after `degraded_windows`.
 """
@@ -99,10 +102,13 @@ class Watchdog:
         self.verdict: Verdict | None = None
         self._raised = False
         self.engaged_mode: str | None = None
+        self._mode: str | None = None  # the last heartbeat's
         self._ignored: str | None = None  # evidence of ignored setpoints, awaiting a heartbeat in the engaged mode
         self._clock: dict = {}  # source -> [last t_ap, the largest t_ap - t_rx, t_rx when t_ap last advanced]
         self._prev: dict = {}  # channel -> (t_ap, state) of the last state judged
         self._response = _Response(settings.response_window_s)
+        self._tilt_model: tuple[float, float] | None = None  # (attitude-loop bandwidth [1/s], delay [s])
+        self._tilt: _TiltResponse | None = None
         self._loop = _LoopWindow()
         self.missed_warned = False
         self.degraded_run = 0
@@ -131,8 +137,21 @@ class Watchdog:
         """The autopilot accepted `mode` for our setpoints: from now on another mode is someone else's."""
         self.engaged_mode = mode
         self._response = _Response(self.s.response_window_s)
+        self._tilt = _TiltResponse(*self._tilt_model, self.s.attitude_window_s) if self._tilt_model is not None \
+            else None
+
+    def expect_attitude(self, bandwidth: float, delay_s: float) -> None:
+        """The flight commands attitudes: the autopilot's attitude loop as the response check models it, a
+        first-order lag of `bandwidth` [1/s], each command acting `delay_s` [s] after it is sent (the setpoint's
+        link delay and the rate loop's lag)."""
+        self._tilt_model = (float(bandwidth), float(delay_s))
 
     def disengage(self) -> None:
+        """The flight is over (our own mode change follows).  Evidence of ignored setpoints found since the last
+        heartbeat, which still showed the engaged mode, is pronounced now: the flight may end before another
+        heartbeat comes, and it must not end as flown."""
+        if self._ignored is not None and self.engaged_mode is not None and self._mode == self.engaged_mode:
+            self.trip(SetpointsIgnored(f"the autopilot does not fly our setpoints in {self._mode}: {self._ignored}"))
         self.engaged_mode = None
 
     def _warn(self, text: str) -> None:
@@ -141,6 +160,7 @@ class Watchdog:
 
     # --- what the autopilot says ---------------------------------------------------------------------------------
     def on_heartbeat(self, mode: str, armed: bool, system_status: int) -> None:
+        self._mode = mode
         if system_status == mavlink.MAV_STATE_EMERGENCY:
             self.trip(Crashed(f"the autopilot reports an emergency (system_status EMERGENCY, mode {mode})"))
         elif system_status == mavlink.MAV_STATE_CRITICAL:
@@ -260,6 +280,21 @@ class Watchdog:
             self._ignored = (f"the pitch responds to {gain[0]:.2f} +- {gain[1]:.2f} of the commanded torque over "
                              f"{self.s.response_window_s:g} s (response_gain_min = {self.s.response_gain_min:g})")
 
+    def on_attitude_command(self, t_ap: float, t_state: float, tilts: tuple, tilts_sp: tuple,
+                            rates_ff: tuple, t_attitude: float | None = None) -> None:
+        """The attitude response check (engaged): the tilts [rad] of the state acted on, as reported at `t_state`
+        (planar: the pitch; 3D: the North and East tilts), and the tilt setpoints [rad] and their rate feedforward
+        [rad/s] sent at `t_ap` [s, autopilot time]; `t_attitude`, the attitude sample's own time (default
+        `t_state`): a state whose attitude is no newer than the last judged adds nothing."""
+        if self.engaged_mode is None or self._ignored is not None or self._tilt is None:
+            return
+        s = self.s
+        rms = self._tilt.add(t_ap, t_state, tilts, tilts_sp, rates_ff, t_attitude)
+        if rms is not None and rms > s.attitude_error_max_rad:
+            self._ignored = (f"the tilt is {rms:.3f} rad rms off what the commanded attitude gives through the "
+                             f"autopilot's attitude loop over {s.attitude_window_s:g} s (attitude_error_max_rad = "
+                             f"{s.attitude_error_max_rad:g})")
+
     # --- the loop and the link (real time) -------------------------------------------------------------------------
     def on_step(self, t_rx: float, latency: float, missed: int) -> None:
         """One control step: its receive time, receive-to-send latency and the periods missed before it."""
@@ -303,7 +338,12 @@ class Watchdog:
             self._warn(text)
 
     def as_dict(self) -> dict:
-        return {"verdict": type(self.verdict).__name__ if self.verdict else None, "warnings": self.warnings}
+        d = {"verdict": type(self.verdict).__name__ if self.verdict else None, "warnings": self.warnings}
+        if self._tilt is not None:
+            # How close the attitude response check came (a healthy flight: far below the bound).
+            d["attitude_error_max_rad"] = self._tilt.error_max
+            d["attitude_error_rms_max_rad"] = self._tilt.rms_max
+        return d
 
 
 class _LoopWindow:
@@ -360,3 +400,75 @@ class _Response:
         resid = m - m.mean() - gain * dc
         se = math.sqrt(float(resid @ resid) / (len(c) - 2) / var)
         return gain, se
+
+
+class _TiltResponse:
+    """The tilt the autopilot's attitude loop should give, per channel (planar: the pitch; 3D: the tilts toward
+    North and East), against the reported one.
+
+    The loop is modelled as it is designed, a first-order lag of bandwidth `w` (its attitude P gain, the rate
+    loop ideal), each command acting `delay` after it is sent (the setpoint's link delay, plus the rate loop's lag
+    1/w_r when it is known)::
+
+        theta_e' = w (theta_sp - theta_e) + q_ff
+
+    started on the reported tilt, each command held until the next acts (the exact solution of the lag).  Its
+    error against the reported tilt, at the reported tilt's own time, is the unmodelled part filtered by
+    1 / (s + w): millirads for an autopilot that flies the setpoints, the whole difference between the commanded
+    and the flown tilt for one that does not.  `add` returns that error's rms (its norm over the channels) over
+    the last `window` [s] of states once a window has passed, else None."""
+
+    def __init__(self, w: float, delay: float, window: float):
+        self.w = w
+        self.delay = delay
+        self.window = window
+        self.errors: deque = deque()  # (t, squared error) over the window
+        self.sum2 = 0.0
+        self.rms_max = 0.0
+        self.error_max = 0.0
+        self.expected: list | None = None
+        self.t0 = self.t = 0.0
+        self.target: tuple | None = None  # the command in force, as the lag's equilibrium sp + ff / w
+        self.pending: deque = deque()  # (when it acts, its equilibrium)
+        self.rms: float | None = None
+
+    def _advance(self, t: float) -> None:
+        """The expected tilts carried to `t` under the command in force."""
+        if self.target is not None and t > self.t:
+            k = math.exp(-self.w * (t - self.t))
+            self.expected = [c + (e - c) * k for e, c in zip(self.expected, self.target)]
+        self.t = max(self.t, t)
+
+    def add(self, t_cmd: float, t_state: float, tilts, tilts_sp, rates_ff, t_sample: float | None = None
+            ) -> float | None:
+        """The tilts reported at `t_state` (from an attitude sample of `t_sample`, default `t_state`) and the
+        command sent at `t_cmd` [s, autopilot time]."""
+        t_sample = t_state if t_sample is None else t_sample
+        pending = self.pending
+        pending.append((t_cmd + self.delay, tuple(float(sp) + float(ff) / self.w
+                                                  for sp, ff in zip(tilts_sp, rates_ff))))
+        if self.expected is None:
+            self.t0 = self.t = t_state
+            self.t_sample = t_sample
+            self.expected = [float(v) for v in tilts]
+            return None
+        if t_state <= self.t or t_sample <= self.t_sample:
+            return self.rms  # no newer attitude (a sample lost or late): nothing more to judge
+        self.t_sample = t_sample
+        while pending and pending[0][0] <= t_state:
+            t_act, target = pending.popleft()
+            self._advance(t_act)
+            self.target = target
+        self._advance(t_state)
+        err2 = sum((float(v) - e) ** 2 for v, e in zip(tilts, self.expected))
+        self.error_max = max(self.error_max, math.sqrt(err2))
+        errors = self.errors
+        errors.append((t_state, err2))
+        self.sum2 += err2
+        while errors[0][0] <= t_state - self.window + 1e-9:
+            self.sum2 -= errors.popleft()[1]
+        if t_state - self.t0 < self.window - 1e-9:
+            return None
+        self.rms = math.sqrt(max(self.sum2, 0.0) / len(errors))
+        self.rms_max = max(self.rms_max, self.rms)
+        return self.rms
