@@ -1,11 +1,13 @@
 """The flight log of a companion run: rows appended in the control loop, streamed to log.csv as it flies.
 
-The loop only appends floats into preallocated chunks (no file I/O, no
-logging calls, no allocation but one chunk every `CHUNK` rows) and queues the
-row for a background writer (`companion.runlog.log_writer`): the file holds
-every row but those of the last flush interval, so a SIGKILL loses at most
-that; `close` writes the rest and fsyncs.  The chunks stay in memory for the
-summary's metrics, at full precision.  Columns are the
+The loop copies the row into one preallocated row (no file I/O, no logging
+calls, no allocation), adds it to the summary's streamed metrics
+(`companion.metrics.StreamedSummary`: sums and extrema, bounded) and queues it
+for a background writer (`companion.runlog.log_writer`): the file holds every
+row but those of the last flush interval, so a SIGKILL loses at most that;
+`close` writes the rest and fsyncs.  No row is kept in memory but the last: a
+flight of any length takes the same memory, and what needs the whole flight
+(`companion report`, its figures, the truth metrics) reads log.csv.  Columns are the
 offline simulator's (companion.metrics.LOG_COLUMNS) plus the receive-to-send
 latency, the loop period, the age of each state source at the step (autopilot time: the step's event
 minus the sample's timestamp), how far the predictor carried the state (0 without one), and an
@@ -30,7 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.metrics import LOG_COLUMNS
+from companion.metrics import LOG_COLUMNS, StreamedSummary
 from companion.runlog import log_writer
 
 FLIGHT_COLUMNS = LOG_COLUMNS + ("latency_s", "loop_period_s", "age_position_s", "age_attitude_s",
@@ -39,25 +41,26 @@ FLIGHT_COLUMNS = LOG_COLUMNS + ("latency_s", "loop_period_s", "age_position_s", 
 FLIGHT3D_COLUMNS = FLIGHT_COLUMNS + ("p_e", "v_e", "theta_e", "thetad_e", "alpha_pe", "alphad_pe", "F_e", "e_Fe",
                                      "theta_e_sp", "yaw", "yaw_d", "roll_sp", "pitch_sp", "yaw_sp", "p_cmd", "q_cmd",
                                      "r_cmd", "alpha_e_sigma", "m_c_est", "f_n_est", "f_e_est")
-CHUNK = 8192
 
 
 class FlightLog:
-    """The rows in memory and, given `path`, in that CSV (a new file) as they come; `close` ends the file."""
+    """The rows, given `path`, in that CSV (a new file) as they come, and given `summary` into its metrics;
+    only the last row in memory; `close` ends the file."""
 
-    def __init__(self, columns=FLIGHT_COLUMNS, path=None):
+    def __init__(self, columns=FLIGHT_COLUMNS, path=None, summary: StreamedSummary | None = None):
         self.columns = tuple(columns)
-        self._chunks = [np.full((CHUNK, len(self.columns)), np.nan)]
-        self._row = 0
+        self._last = np.full(len(self.columns), np.nan)
+        self._rows = 0
+        self.summary = summary
         self.out = log_writer(path, self.columns) if path is not None else None
 
     def append(self, values) -> None:
         """One row, in column order (a tuple of floats)."""
-        if self._row == CHUNK:
-            self._chunks.append(np.full((CHUNK, len(self.columns)), np.nan))
-            self._row = 0
-        self._chunks[-1][self._row] = values
-        self._row += 1
+        last = self._last
+        last[:] = values
+        self._rows += 1
+        if self.summary is not None:
+            self.summary.add(last)
         if self.out is not None:
             self.out.put(values)
 
@@ -67,12 +70,8 @@ class FlightLog:
             self.out.close()
 
     def __len__(self) -> int:
-        return (len(self._chunks) - 1) * CHUNK + self._row
+        return self._rows
 
     def last(self) -> np.ndarray:
-        """The latest row (a view; the log must not be empty)."""
-        return self._chunks[-1][self._row - 1]
-
-    def array(self) -> np.ndarray:
-        full = self._chunks[:-1] + [self._chunks[-1][: self._row]]
-        return np.concatenate(full, axis=0) if full else np.zeros((0, len(self.columns)))
+        """The latest row (overwritten by the next append; the log must not be empty)."""
+        return self._last

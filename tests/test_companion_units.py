@@ -10,7 +10,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.controllers.base import OUT_Q_SP, OUT_SIZE, OUT_THETA_SP, OUT_U1
-from companion.flightlog import CHUNK, FLIGHT_COLUMNS, FlightLog
+from companion.flightlog import FLIGHT_COLUMNS, FlightLog
+from companion.metrics import LOG_COLUMNS, StreamedSummary, summarize
 from companion.mavlink import budget
 from companion.mavlink.adapters import (
     IGNORE_ATTITUDE, ActuatorAdapter, AttitudeAdapter, InnerLoopModel, RatesAdapter, SetpointError,
@@ -191,11 +192,17 @@ def test_link_plan_counts_a_slower_stream_at_its_rate():
     assert link_plan(250, "rates", "imu").per_step_down[-1] == "HIGHRES_IMU"
 
 
-def test_flight_log_keeps_every_row_across_chunks():
-    log = FlightLog()
-    n = CHUNK + 10
-    for i in range(n):
-        log.append(tuple(float(i) for _ in FLIGHT_COLUMNS))
-    arr = log.array()
-    assert arr.shape == (n, len(FLIGHT_COLUMNS)) and len(log) == n
-    np.testing.assert_array_equal(arr[:, 0], np.arange(n))
+def test_flight_log_keeps_only_the_last_row_and_its_summary_equals_summarize_of_all_rows():
+    """A flight's log is never kept (bounded memory): the summary streamed from its rows is summarize's of
+    the rows flown (t <= duration), bit for bit when they come as planned, here 5003 rows of which 4998 flown."""
+    period, duration, start = 0.004, 20.0, 7.5
+    rows = np.random.default_rng(5).normal(size=(5003, len(FLIGHT_COLUMNS)))
+    rows[:, 0] = 0.012 + np.arange(len(rows)) * period
+    log = FlightLog(FLIGHT_COLUMNS, summary=StreamedSummary(FLIGHT_COLUMNS, duration, period, start))
+    for row in rows:
+        log.append(tuple(row))
+    assert len(log) == len(rows) and not hasattr(log, "array")
+    np.testing.assert_array_equal(log.last(), rows[-1])
+    flown = rows[rows[:, 0] <= duration + 1e-9]
+    assert log.summary.rows == len(flown) == 4998 and log.summary.last_t == flown[-1, 0]
+    assert log.summary.summary() == summarize(flown[:, :len(LOG_COLUMNS)], start)

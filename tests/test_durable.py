@@ -121,10 +121,9 @@ def test_a_streamed_flight_log_is_byte_identical_to_one_written_at_the_end(tmp_p
     for row in rows:
         log.append(tuple(row))
     log.close()
-    write_log(tmp_path / "at_once.csv", log.array(), FLIGHT_COLUMNS)
+    write_log(tmp_path / "at_once.csv", rows, FLIGHT_COLUMNS)
     assert (tmp_path / "streamed.csv").read_bytes() == (tmp_path / "at_once.csv").read_bytes()
     assert log.out.stats()["written"] == 300 and log.out.problem() is None
-    np.testing.assert_array_equal(log.array(), rows)  # the summary's copy, at full precision
 
 
 def test_the_truth_log_keeps_17_digits(tmp_path):

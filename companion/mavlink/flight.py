@@ -62,7 +62,7 @@ from companion.mavlink.session import ACK_NAMES, MODES, LinkLost, Refused, Sessi
 from companion.mavlink.state import SOURCES
 from companion.mavlink.watchdog import Crashed, TakenOver, Verdict, Watchdog
 from companion.outcome import Outcome
-from companion.metrics import LOG_COLUMNS, summarize, summarize3d
+from companion.metrics import StreamedSummary, StreamQuantiles
 from companion.runlog import params_dict, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
 
@@ -97,27 +97,28 @@ ATTITUDE_GAIN_PARAM = {"px4": "MC_PITCH_P", "ardupilot": "ATC_ANG_PIT_P"}
 
 @dataclass
 class LoopStats:
+    """The loop's counts and timing over the flight, in bounded memory (`companion.metrics.StreamQuantiles`)."""
+
     steps: int = 0
     skipped_stale: int = 0
     skipped_nonfinite: int = 0
     refused_setpoints: int = 0
     overruns: int = 0  # receive-to-send latency above one period
     missed: int = 0  # state sets arriving more than 1.5 periods apart (real time)
-    latencies: list = field(default_factory=list)
-    ages: list = field(default_factory=list)  # the oldest source's age at each step [s, autopilot time]
-    horizons: list = field(default_factory=list)  # how far the predictor carried the state [s]
+    latencies: StreamQuantiles = field(default_factory=StreamQuantiles)
+    ages: StreamQuantiles = field(default_factory=StreamQuantiles)  # the oldest source's age at each step [s]
+    horizons: StreamQuantiles = field(default_factory=StreamQuantiles)  # how far the predictor carried the state
 
     def as_dict(self) -> dict:
-        lat = np.array(self.latencies) if self.latencies else np.array([np.nan])
-        pct = lambda q: float(np.percentile(lat, q)) if self.latencies else None  # noqa: E731
-        pct_of = lambda v, q: float(np.percentile(v, q)) if v else None  # noqa: E731
-        return {"state_age_p50_s": pct_of(self.ages, 50), "state_age_p90_s": pct_of(self.ages, 90),
-                "state_age_max_s": max(self.ages) if self.ages else None,
-                "prediction_horizon_p50_s": pct_of(self.horizons, 50),"steps": self.steps, "skipped_stale": self.skipped_stale, "skipped_nonfinite": self.skipped_nonfinite,
+        lat, ages = self.latencies, self.ages
+        return {"state_age_p50_s": ages.percentile(50), "state_age_p90_s": ages.percentile(90),
+                "state_age_max_s": ages.max if ages.n else None,
+                "prediction_horizon_p50_s": self.horizons.percentile(50), "steps": self.steps,
+                "skipped_stale": self.skipped_stale, "skipped_nonfinite": self.skipped_nonfinite,
                 "refused_setpoints": self.refused_setpoints, "overruns": self.overruns, "missed_periods": self.missed,
                 "overrun_fraction": self.overruns / self.steps if self.steps else None,
-                "latency_p50_s": pct(50), "latency_p90_s": pct(90), "latency_p99_s": pct(99),
-                "latency_max_s": float(lat.max()) if self.latencies else None}
+                "latency_p50_s": lat.percentile(50), "latency_p90_s": lat.percentile(90),
+                "latency_p99_s": lat.percentile(99), "latency_max_s": lat.max if lat.n else None}
 
 
 class FlightLoop:
@@ -201,10 +202,10 @@ class FlightLoop:
         self.last_rx = t_rx
         st = self.stats
         st.steps += 1
-        st.latencies.append(latency)
+        st.latencies.add(latency)
         if ages:
-            st.ages.append(max(ages[1:]))
-        st.horizons.append(horizon)
+            st.ages.add(max(ages[1:]))
+        st.horizons.add(horizon)
         if latency > self.period:
             st.overruns += 1
         missed = int(round(period / self.period)) - 1 if not self.lockstep and period > 1.5 * self.period else 0
@@ -674,7 +675,7 @@ class Flight:
                 self.tele.close()
                 link.close()
                 raise ConfigError("--pin-cpu", f"cannot run on CPU {o.pin_cpu}: {exc}") from None
-        self.log = FlightLog(self.columns, self.out / "log.csv")
+        self.log = self._flight_log()
         self.session.assembler.world3d = self.world3d
         old_term = signal.signal(signal.SIGTERM, _on_signal)
         old_int = signal.signal(signal.SIGINT, _on_signal)
@@ -947,11 +948,16 @@ class Flight:
         except CompanionError as exc:
             say(f"takeoff failed, and the vehicle could not be made safe: {exc}")
 
+    def _flight_log(self) -> FlightLog:
+        """log.csv, streamed; in memory only the summary's metrics over the mission, accumulated as it flies."""
+        return FlightLog(self.columns, self.out / "log.csv",
+                         StreamedSummary(self.columns, self.duration, 1.0 / self.rate, self.scn.disturbance_start))
+
     def _new_loop(self) -> FlightLoop:
         """A fresh control loop, log and controller state: t = 0 at the first state after the mode request."""
         self.controller.reset()
         self.log.close()  # a new attempt's log replaces the last one's
-        self.log = FlightLog(self.columns, self.out / "log.csv")
+        self.log = self._flight_log()
         reference = GridReference(self.scn.reference3d if self.world3d else self.scn.reference, self.rate,
                                   self.duration + 5.0)
         # Telemetry off: the loop builds no samples at all for it.
@@ -1029,15 +1035,9 @@ class Flight:
         for log in (self.log.out, self.tlog):
             if log.problem():
                 say(f"warning: {log.problem()}")
-        arr = self.log.array()
         # Metrics over the mission (the log goes on while the mode change after it is pending).
-        flown = arr[arr[:, 0] <= self.duration + 1e-9] if len(arr) else arr
-        if len(flown) < 2:
-            summary = {}
-        elif self.world3d:
-            summary = summarize3d(flown, self.columns, scn.disturbance_start)
-        else:
-            summary = summarize(flown[:, : len(LOG_COLUMNS)], scn.disturbance_start)
+        flown = self.log.summary
+        summary = flown.summary()
         summary.update({
             "name": scn.name, "config": scn.path, "controller": scn.controller.type,
             "controller_rate_hz": scn.controller.rate_hz, "setpoint": self.setpoint, "autopilot": session.autopilot,
@@ -1050,9 +1050,9 @@ class Flight:
             "t0_autopilot_s": loop.t0 if loop is not None else None,  # the log's t = 0 on the autopilot's clock
             "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
             "timesync_offset_ns": session.timesync.offset_ns,
-            "flight_s": float(flown[-1, 0]) if len(flown) else 0.0,
+            "flight_s": flown.last_t if flown.rows else 0.0,
             "wall_time_s": wall,
-            "real_time_factor": (float(flown[-1, 0]) / wall) if wall and len(flown) else None,
+            "real_time_factor": (flown.last_t / wall) if wall and flown.rows else None,
             "logs": [self.log.out.stats(), self.tlog.stats()],  # rows and frames written, dropped, lost
         })
         write_summary(self.out / "summary.json", summary)

@@ -11,7 +11,7 @@ among numba's threads (`prange`), and keeps no log: it accumulates the metrics o
 Bit for bit: numpy sums an array pairwise (blocks of 128 summed with 8 accumulators, halves added up;
 `numpy/_core/src/umath/loops_utils.h.src`), so the sums of squares and the total variations are
 accumulated here in that same tree, which a streaming sum can do when the length is known at the start
-(`_pw_*`).  A sample whose state stops being finite ends early, on a tree planned for the full length:
+(`_pw_*` in companion.metrics, shared with a flown run's streamed summary).  A sample whose state stops being finite ends early, on a tree planned for the full length:
 its sums then match summarize's of its shorter log to rounding (about 1e-16 relative), not bit for bit;
 its maxima, minima, counts and times are exact in every case.
 """
@@ -30,16 +30,13 @@ from slungload.scenario import DIVIDE, MULTIPLY, disturbance_input, disturbance_
 
 from companion.config import Scenario
 from companion.controllers.base import MEM_SIZE, OUT_SIZE, WORK_SIZE
-from companion.metrics import LOG_COLUMNS
+from companion.metrics import (  # noqa: F401 (the streamed sums, for tests/test_study.py)
+    ACC_SIZE, LOG_COLUMNS, N_SUMS, PF_STACK, PI_STACK, PW_DEPTH, SUMMARY_METRICS, _pw_add, _pw_start, _pw_total,
+    metrics_out, metrics_row, metrics_start,
+)
 from companion.studies.simulate import control_step, inner_loop, kernel_id, state_finite
 
 # What the batch returns per sample: summarize's metrics (same names, same order) and the run's own.
-SUMMARY_METRICS = (
-    "samples", "duration_s", "e_F_rms_before_m", "e_F_max_before_m", "e_F_rms_after_m", "e_F_max_after_m",
-    "e_z_rms_before_m", "e_z_max_before_m", "e_z_rms_after_m", "e_z_max_after_m", "e_F_rms_m", "e_z_rms_m",
-    "alpha_max_abs_rad", "theta_max_abs_rad", "u1_min_N", "u1_max_N", "tau_max_abs_Nm",
-    "u1_total_variation_N_per_s", "tau_total_variation_Nm_per_s",
-)
 RUN_METRICS = ("simulated_s", "diverged_at_s", "u1_saturated_fraction", "tau_saturated_fraction")
 METRICS = SUMMARY_METRICS + RUN_METRICS
 (M_SAMPLES, M_DURATION, M_EF_RMS_B, M_EF_MAX_B, M_EF_RMS_A, M_EF_MAX_A, M_EZ_RMS_B, M_EZ_MAX_B, M_EZ_RMS_A,
@@ -52,127 +49,6 @@ N_INTS = 4
 F_DT_CTRL, F_DT_PLANT, F_U1_MAX, F_TAU_MAX, F_DIST_START, F_RATE = range(6)
 N_FLOATS = 6
 CP_MAX = 32  # longer than every controller's parameter array
-
-# ---------------------------------------------------------------------------------- numpy's pairwise sum, streamed
-# A sum's state: integers [leaf length (-1 once done), position in the leaf, depth, the stack: the length of the
-# right half still to come, or -1 once the left half's value is on the float stack]; floats per lane [the 8
-# accumulators, the leaf's result (the total once done), the stack of left halves' values].  Two lanes (e_F and
-# e_z, u1 and tau) share one tree.
-PW_BLOCK = 128  # numpy's PW_BLOCKSIZE
-PW_DEPTH = 48  # log2 of any length that fits in memory
-PI_LEN, PI_POS, PI_DEPTH, PI_STACK = 0, 1, 2, 3
-PF_RES, PF_STACK = 8, 9
-
-
-@njit(refcount=False)
-def _pw_descend(pi, j, m):
-    while m > PW_BLOCK:
-        n2 = m // 2
-        n2 -= n2 % 8
-        pi[j, PI_STACK + pi[j, PI_DEPTH]] = m - n2
-        pi[j, PI_DEPTH] += 1
-        m = n2
-    pi[j, PI_LEN] = m
-    pi[j, PI_POS] = 0
-
-
-@njit(refcount=False)
-def _pw_start(pi, pf, j, m):
-    """Plan sum `j` (row j of `pi`, `pf`) of `m` values."""
-    pi[j, PI_DEPTH] = 0
-    pf[j, 0, PF_RES] = 0.0
-    pf[j, 1, PF_RES] = 0.0
-    _pw_descend(pi, j, m)
-
-
-@njit(refcount=False)
-def _pw_leaf_done(pi, pf, j):
-    v0 = pf[j, 0, PF_RES]
-    v1 = pf[j, 1, PF_RES]
-    d = pi[j, PI_DEPTH]
-    while d > 0:
-        top = PI_STACK + d - 1
-        if pi[j, top] > 0:  # this was a left half: keep it, start on the right half
-            right = pi[j, top]
-            pi[j, top] = -1
-            pf[j, 0, PF_STACK + d - 1] = v0
-            pf[j, 1, PF_STACK + d - 1] = v1
-            pf[j, 0, PF_RES] = 0.0
-            pf[j, 1, PF_RES] = 0.0
-            _pw_descend(pi, j, right)
-            return
-        v0 = pf[j, 0, PF_STACK + d - 1] + v0
-        v1 = pf[j, 1, PF_STACK + d - 1] + v1
-        d -= 1
-        pi[j, PI_DEPTH] = d
-    pf[j, 0, PF_RES] = v0
-    pf[j, 1, PF_RES] = v1
-    pi[j, PI_LEN] = -1
-
-
-@njit(refcount=False)
-def _pw_add(pi, pf, j, x0, x1):
-    """The next value of each lane of sum `j`.  (Whole arrays and an index, not views: a view per step would
-    count references.)"""
-    n = pi[j, PI_LEN]
-    p = pi[j, PI_POS]
-    body = n - n % 8
-    if n < 8 or p >= body:
-        pf[j, 0, PF_RES] += x0
-        pf[j, 1, PF_RES] += x1
-    elif p < 8:
-        pf[j, 0, p] = x0
-        pf[j, 1, p] = x1
-    else:
-        pf[j, 0, p % 8] += x0
-        pf[j, 1, p % 8] += x1
-    p += 1
-    pi[j, PI_POS] = p
-    if n >= 8 and p == body:
-        for lane in range(2):
-            pf[j, lane, PF_RES] = (((pf[j, lane, 0] + pf[j, lane, 1]) + (pf[j, lane, 2] + pf[j, lane, 3]))
-                                   + ((pf[j, lane, 4] + pf[j, lane, 5]) + (pf[j, lane, 6] + pf[j, lane, 7])))
-    if p == n:
-        _pw_leaf_done(pi, pf, j)
-
-
-@njit(refcount=False)
-def _pw_total(pi, pf, j, lane):
-    """Sum `j`: numpy's when all the planned values came; else the partial sums added up (a diverged sample)."""
-    if pi[j, PI_LEN] == -1:
-        return pf[j, lane, PF_RES]
-    n = pi[j, PI_LEN]
-    p = pi[j, PI_POS]
-    v = pf[j, lane, PF_RES]
-    if n >= 8 and p < n - n % 8:
-        v = 0.0
-        for a in range(min(p, 8)):
-            v += pf[j, lane, a]
-    for d in range(pi[j, PI_DEPTH] - 1, -1, -1):
-        if pi[j, PI_STACK + d] == -1:
-            v = pf[j, lane, PF_STACK + d] + v
-    return v
-
-
-@njit(refcount=False)
-def _max_nan(m, x):
-    """max(m, x) that keeps a nan once seen, as numpy's max."""
-    if x > m or x != x:
-        return x
-    return m
-
-
-@njit(refcount=False)
-def _min_nan(m, x):
-    if x < m or x != x:
-        return x
-    return m
-
-
-@njit(refcount=False)
-def _rms(pi, pf, j, lane, count):
-    return math.sqrt(_pw_total(pi, pf, j, lane) / count) if count > 0 else np.nan
-
 
 # ---------------------------------------------------------------------------------------------------- the kernel
 
@@ -219,17 +95,11 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signal
         n_before = 0
         while n_before < n and n_before * dt_ctrl < start:
             n_before += 1
-        # The sums: of squares over the whole run, before and after the disturbance start; total variations.
-        pi = np.zeros((4, PI_STACK + PW_DEPTH), dtype=np.int64)
-        pf = np.zeros((4, 2, PF_STACK + PW_DEPTH))
-        _pw_start(pi, pf, 0, n)
-        _pw_start(pi, pf, 1, n_before)
-        _pw_start(pi, pf, 2, n - n_before)
-        _pw_start(pi, pf, 3, max(n - 1, 0))
-        ef_max_b = ef_max_a = ez_max_b = ez_max_a = al_max = th_max = tau_max = 0.0
-        u1_min = np.inf
-        u1_max = -np.inf
-        u1_prev = tau_prev = 0.0
+        # The sums and extrema of summarize (companion.metrics), row by row.
+        pi = np.zeros((N_SUMS, PI_STACK + PW_DEPTH), dtype=np.int64)
+        pf = np.zeros((N_SUMS, 2, PF_STACK + PW_DEPTH))
+        acc = np.zeros(ACC_SIZE)
+        metrics_start(pi, pf, acc, n, n_before, start)
         sat_u1 = sat_tau = 0.0
         k = 0
         while k < n:
@@ -252,28 +122,7 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signal
                 dist[sources[i, j, 1]] += v
             control_step(kid, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_lim, tau_lim,
                          row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out, rk)
-            ef = row[17]
-            ez = row[18]
-            u1 = row[9]
-            tau = row[10]
-            _pw_add(pi, pf, 0, ef * ef, ez * ez)
-            if row[0] < start:
-                _pw_add(pi, pf, 1, ef * ef, ez * ez)
-                ef_max_b = _max_nan(ef_max_b, abs(ef))
-                ez_max_b = _max_nan(ez_max_b, abs(ez))
-            else:
-                _pw_add(pi, pf, 2, ef * ef, ez * ez)
-                ef_max_a = _max_nan(ef_max_a, abs(ef))
-                ez_max_a = _max_nan(ez_max_a, abs(ez))
-            if k > 0:
-                _pw_add(pi, pf, 3, abs(u1 - u1_prev), abs(tau - tau_prev))
-            u1_prev = u1
-            tau_prev = tau
-            al_max = _max_nan(al_max, abs(row[7]))
-            th_max = _max_nan(th_max, abs(row[5]))
-            tau_max = _max_nan(tau_max, abs(tau))
-            u1_min = _min_nan(u1_min, u1)
-            u1_max = _max_nan(u1_max, u1)
+            metrics_row(pi, pf, acc, row)
             sat_u1 += sat[0]
             sat_tau += sat[1]
             k += 1
@@ -288,31 +137,7 @@ def run_batch(kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, signal
             o[M_TAU_SAT] = sat_tau / k
         if k <= 1:  # as `simulate.run`: no summary of a run that did not get past its first step
             continue
-        nb = min(k, n_before)
-        na = k - nb
-        span = (k - 1) * dt_ctrl
-        o[M_SAMPLES] = k
-        o[M_DURATION] = span
-        o[M_EF_RMS_B] = _rms(pi, pf, 1, 0, nb)
-        o[M_EZ_RMS_B] = _rms(pi, pf, 1, 1, nb)
-        o[M_EF_RMS_A] = _rms(pi, pf, 2, 0, na)
-        o[M_EZ_RMS_A] = _rms(pi, pf, 2, 1, na)
-        if nb > 0:
-            o[M_EF_MAX_B] = ef_max_b
-            o[M_EZ_MAX_B] = ez_max_b
-        if na > 0:
-            o[M_EF_MAX_A] = ef_max_a
-            o[M_EZ_MAX_A] = ez_max_a
-        o[M_EF_RMS] = _rms(pi, pf, 0, 0, k)
-        o[M_EZ_RMS] = _rms(pi, pf, 0, 1, k)
-        o[M_ALPHA_MAX] = al_max
-        o[M_THETA_MAX] = th_max
-        o[M_U1_MIN] = u1_min
-        o[M_U1_MAX] = u1_max
-        o[M_TAU_MAX] = tau_max
-        if span > 0.0:
-            o[M_U1_TV] = _pw_total(pi, pf, 3, 0) / span
-            o[M_TAU_TV] = _pw_total(pi, pf, 3, 1) / span
+        metrics_out(pi, pf, acc, (k - 1) * dt_ctrl, o)
 
 
 # ------------------------------------------------------------------------------------------- from the scenarios
