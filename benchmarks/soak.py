@@ -10,10 +10,9 @@ during the flight: the autopilot time of a sample is the companion's last log.cs
 time).  After the warm-up (the first `--warmup` of the samples: caches, the reference table, the queues
 filling to their bound), growth = (median of the last tenth of the samples - median of the first tenth)
 / the first, per process; the Theil-Sen slope of RSS against flight time says whether it grows linearly.
-The companion keeps its whole flight log (and per-step loop statistics) in memory for the summary's
-metrics, so it grows by that much by design; the figure it is compared with is printed too.
 Prints the samples and the figures; exit 1 if a process grew 5 % or more, or the flight did not complete.
-For docs/reliability.md; tests/test_reliability.py runs a bounded version (60 s).
+For docs/reliability.md.  `retained` is the bounded version tests/test_reliability.py runs: the companion
+in the test's process, its Python memory (tracemalloc) after N and 2N control steps of a lockstep flight.
 """
 
 from __future__ import annotations
@@ -62,15 +61,60 @@ def growth(samples: list[tuple[float, int]], warmup: float) -> dict:
             "slope_per_hour": slope * 3600.0 / first, "slope_bytes_per_s": slope, "samples": len(kept)}
 
 
-def log_bytes_per_s(config: str) -> float:
-    """What the companion keeps in memory by design per second of flight: a row of its flight log (float64 per
-    column, `companion.flightlog.FlightLog`) and three floats of its loop statistics (latency, state age,
-    prediction horizon: `companion.mavlink.flight.LoopStats`, 32 bytes each in a list) per control step."""
-    from companion.config import load as load_scenario
-    from companion.flightlog import FLIGHT_COLUMNS
+def retained(config: str, run_dir: Path, warmup_steps: int, n_steps: int, top: bool = False) -> dict:
+    """The Python memory the companion holds as a lockstep flight goes on: configs/`config`.toml flown with
+    the companion in this process (the SITL a child), tracemalloc started after `warmup_steps` control steps
+    (caches, tables, the bounded windows and queues filled), read after `n_steps` and 2 `n_steps` more, the
+    log writers' queues written out first (what they hold is at most a flush interval of the flight, not
+    growth).  {"steps": (at each reading), "bytes": (traced then), "per_step": growth between the last two /
+    steps, with `top` "top": the 5 biggest growths between them by traceback (slower)}."""
+    import dataclasses
+    import gc
+    import os
+    import tracemalloc
 
-    rate = load_scenario(str(shipped_config(config))).build_controller().rate_hz
-    return rate * (8 * len(FLIGHT_COLUMNS) + 3 * 32)
+    from companion.config import load as load_scenario
+    from companion.mission import RunOptions, fly
+
+    os.environ["MAVLINK20"] = "1"
+    cfg = str(shipped_config(config))
+    scn = load_scenario(cfg)
+    rate = scn.build_controller().rate_hz
+    port = free_udp_port()
+    marks = []
+
+    def reading(flight) -> None:
+        loop = flight.loop
+        due = warmup_steps + len(marks) * n_steps
+        if loop is None or len(marks) == 3 or loop.stats.steps < due:
+            return
+        flight.log.out.flush()
+        flight.tlog.flush()
+        gc.collect()
+        if not marks:
+            tracemalloc.start(8 if top else 1)
+        marks.append((loop.stats.steps, tracemalloc.get_traced_memory()[0], tracemalloc.take_snapshot() if top else None))
+
+    sitl = sitl_command(cfg, f"udpin:127.0.0.1:{port}", clock="lockstep", log_dir=run_dir / "sitl",
+                        extra=["--no-telemetry"])
+    options = RunOptions(connect=f"udpout:127.0.0.1:{port}", scenario=scn, lockstep=True, log_dir=run_dir,
+                         duration=(warmup_steps + 2 * n_steps) / rate + 1.0, progress=reading,
+                         telemetry=dataclasses.replace(scn.settings["telemetry"], enabled=False))
+    try:
+        with running(sitl, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL):
+            flown = fly(options)
+    finally:
+        tracemalloc.stop()
+    if len(marks) < 3:
+        return {"outcome": flown.outcome.name, "reason": flown.reason, "steps": [m[0] for m in marks]}
+    (_, _, _), (s1, b1, snap1), (s2, b2, snap2) = marks
+    out = {"outcome": flown.outcome.name, "reason": flown.reason, "steps": [m[0] for m in marks],
+           "bytes": [m[1] for m in marks], "per_step": (b2 - b1) / (s2 - s1)}
+    if top:
+        out["top"] = [f"{d.size_diff:+d} B: " + " < ".join(f"{f.filename.rsplit('/', 1)[-1]}:{f.lineno}"
+                                                          for f in d.traceback)
+                      for d in snap2.compare_to(snap1, "traceback")[:5]]
+    return out
 
 
 def soak(seconds: float, config: str, every: float, run_dir: Path, warmup: float = 0.1, echo=print) -> dict:
@@ -108,7 +152,6 @@ def soak(seconds: float, config: str, every: float, run_dir: Path, warmup: float
            "flight_s": last_row_t(run_dir / "log.csv"), "samples": samples}
     for name, s in samples.items():
         out[name] = growth(s, warmup) if len(s) >= 2 else None
-    out["log_bytes_per_s"] = log_bytes_per_s(config)
     return out
 
 
@@ -136,9 +179,7 @@ def main() -> int:
               f"{g['growth'] * 100:+.2f} % (Theil-Sen slope {g['slope_per_hour'] * 100:+.2f} %/h, {g['samples']} "
               f"samples)")
         bad |= g["growth"] >= LIMIT
-    print(f"the companion's flight log and loop statistics, kept in memory for the summary: "
-          f"{r['log_bytes_per_s'] * 3600 / 1e6:.0f} MB an hour by design; its measured slope "
-          f"{r['companion']['slope_bytes_per_s'] * 3600 / 1e6:.0f} MB an hour" if r["companion"] else "")
+        print(f"{name}: slope {g['slope_bytes_per_s'] * 3600 / 1e6:+.2f} MB an hour of flight")
     if r["code"] != 0:
         print(r["stderr"])
     return 1 if bad else 0

@@ -411,7 +411,7 @@ class StreamQuantiles:
     bin, clipped at the ends), the order statistic taken as its bin's geometric centre: within rel/2 of
     the exact one.  Non-finite values are counted apart (`nonfinite`) and left out of the rest."""
 
-    def __init__(self, distinct: int = 4096, lo: float = 1e-7, hi: float = 1e3, rel: float = 1e-3):
+    def __init__(self, distinct: int = 128, lo: float = 1e-7, hi: float = 1e3, rel: float = 1e-3):
         self.distinct, self.lo, self.rel = distinct, lo, rel
         self._scale = 1.0 / math.log1p(rel)
         self._bins = int(math.ceil(math.log(hi / lo) * self._scale)) + 2

@@ -1,6 +1,6 @@
 """Issue 12's reliability, bounded: the setpoint-loss rules of each personality (in process, on the
 autopilot's clock), the companion fuzzed (benchmarks/fuzz.py), companions SIGKILLed with the failsafe timed
-(benchmarks/kill_failsafe.py) and a short soak whose memory must not grow linearly (benchmarks/soak.py).
+(benchmarks/kill_failsafe.py) and a bounded soak: the companion's memory must not grow with the flight (benchmarks/soak.py).
 
 The vehicle tests step a `sitl.vehicle.Vehicle` tick by tick: a setpoint loss is the setpoints stopping
 while the clock runs, so every time asserted is a whole number of periods, exact."""
@@ -213,17 +213,16 @@ def test_a_sigkilled_companion_leaves_the_autopilot_its_timeout(tmp_path, name):
     assert 0.0 < r["error_s"] <= 0.004 + 1e-9
 
 
-def test_a_short_soak_does_not_grow_linearly(tmp_path):
-    """benchmarks/soak.py, 60 s of flight: after the warm-up, the Theil-Sen slope of the SITL's resident
-    memory over flight time projects to under 5 % an hour; the companion's is no more than its flight log
-    and loop statistics, which it keeps in memory by design (1.5 times that: pages come in chunks; a leak of
-    more than half as much again fails it)."""
-    r = soak.soak(60.0, "px4", 1.0, tmp_path, warmup=0.3, echo=lambda s: None)
-    assert r["code"] == 0, r["stderr"]
-    for name in ("sitl", "companion"):
-        assert r[name] is not None and r[name]["samples"] >= 5, r
-    assert r["sitl"]["slope_per_hour"] < soak.LIMIT, r["sitl"]
-    assert r["companion"]["slope_bytes_per_s"] < 1.5 * r["log_bytes_per_s"], (r["companion"], r["log_bytes_per_s"])
+def test_the_companion_holds_no_more_memory_after_2n_steps_than_after_n(tmp_path):
+    """benchmarks/soak.py's bounded version: a lockstep flight of configs/px4.toml (250 Hz), the companion in
+    this process; after a warm-up of 250 steps, the Python memory it holds (tracemalloc, the log writers'
+    queues written out) grows by less than 8 B a step between 500 and 1000 steps more: a flight of any length
+    takes the same memory.  A row of the flight log kept per step is 272 B, one float in a list 32 B; what is
+    left (some 5 B a step over 500 steps) is the bounded tables filling (the loop timing's distinct values)."""
+    r = soak.retained("px4", tmp_path, warmup_steps=250, n_steps=500)
+    assert r["outcome"] == "COMPLETED", r
+    assert r["steps"][2] - r["steps"][1] >= 500
+    assert r["per_step"] < 8.0, r
 
 
 def test_hover_throttle_written_with_a_tiny_motor_compensation_is_exact():

@@ -94,6 +94,10 @@ class DurableWriter:
             self._wake.set()
         return True
 
+    def flush(self) -> None:
+        """Write what is queued now, from the caller's thread (no fsync); the writer thread's next drain waits."""
+        self._drain()
+
     def close(self) -> None:
         """Write what is queued, fsync and close the file; later `put`s are dropped.  Idempotent."""
         if self._closing:

@@ -51,6 +51,10 @@ class TlogWriter:
         for frame in frames:
             put((stamp, frame))
 
+    def flush(self) -> None:
+        """Write what is queued now (`DurableWriter.flush`)."""
+        self._out.flush()
+
     def close(self) -> None:
         """Write what is queued, fsync, close."""
         self._out.close()
