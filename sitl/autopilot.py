@@ -379,7 +379,7 @@ class Autopilot:
         return False
 
     def _on_heartbeat(self, sess, msg) -> bool:
-        self.vehicle.gcs_seen(msg.get_srcSystem())  # for ArduPilot's GCS failsafe
+        self.vehicle.gcs_seen(msg.get_srcSystem(), msg.type)  # for ArduPilot's GCS failsafe, PX4's NAV_DLL_ACT
         return False
 
     def _on_mission_list(self, sess, msg) -> bool:

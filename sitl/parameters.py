@@ -182,6 +182,8 @@ def build_table(settings, vehicle, px4: bool, sysid: int, compid: int, counters:
             p("COM_OF_LOSS_T", REAL32, f, "offboard_loss_s", 0.01, 60.0),
             p("COM_FAIL_ACT_T", REAL32, f, "hold_before_land_s", 0.0, 600.0),
             integer("COM_OBL_RC_ACT", INT32, f, "offboard_loss_action", 0, 7),
+            integer("NAV_DLL_ACT", INT32, f, "dl_action", 0, 6),
+            p("COM_DL_LOSS_T", INT32, f, "dl_loss_s", 5.0, 300.0),
             p("COM_DISARM_LAND", REAL32, f, "disarm_after_land_s", 0.0, 600.0),
             p("COM_DISARM_PRFLT", REAL32, f, "disarm_preflight_s", 0.0, 600.0),
             hover("MPC_THR_HOVER"),

@@ -121,13 +121,18 @@ class Vehicle:
         self.took_off = False  # since arming
         self.landed_at: float | None = None  # boot time of the last touchdown (None: never, or flying)
         self.armed_at = 0.0
-        self.failsafe = ""  # "" | "offboard_hold" | "offboard_land" | "offboard_rtl" | "offboard_stop" | "gcs"
+        # "" | "offboard_hold" | "offboard_land" | "offboard_rtl" | "offboard_stop" | "gcs" (ArduPilot) | PX4's
+        # data link loss: "gcs_hold" | "gcs_land" | "gcs_rtl" | "gcs_stop"
+        self.failsafe = ""
         self.failsafe_land_at = math.inf  # PX4: when the hold after an offboard loss ends in failsafe_then
         self.failsafe_then = ""  # PX4: the mode that follows that hold ("": none, hold on)
         # The last loss of setpoints or of the ground station acted on: {"what", "at": boot time [s], "since": the
         # last setpoint (or GCS heartbeat) [s], "timeout" [s]} (status.json); None: none yet.
         self.failsafe_record: dict | None = None
         self.gcs_seen_at: float | None = None  # ArduPilot: boot time of the last heartbeat from gcs_sysid
+        self.dl_seen_at: float | None = None  # PX4: boot time of the last HEARTBEAT of type MAV_TYPE_GCS
+        self.dl_lost = False  # PX4 commander's gcs_connection_lost
+        self.dl_last = False  # what PX4's failsafe last saw of it (not looked at while disarmed or landing)
         self.guided_sub = "position"  # ArduPilot GUIDED: position | takeoff | attitude | level
         self.target_x = 0.0  # the held position: north [m]
         self.target_e = 0.0  # east [m]
@@ -559,8 +564,17 @@ class Vehicle:
 
     # --- one tick ------------------------------------------------------------------------------------------------
 
-    def gcs_seen(self, sysid: int) -> None:
-        """A heartbeat (or an RC override) from `sysid`: ArduPilot's GCS failsafe counts those of MAV_GCS_SYSID."""
+    def gcs_seen(self, sysid: int, mav_type: int | None = None) -> None:
+        """A heartbeat of `mav_type` (None: an RC override) from `sysid`: ArduPilot's GCS failsafe counts those of
+        MAV_GCS_SYSID; PX4's commander the heartbeats of type MAV_TYPE_GCS from any system (mavlink_receiver's
+        heartbeat_type_gcs: a companion's MAV_TYPE_ONBOARD_CONTROLLER is no ground station)."""
+        if self.pers.name == "px4":
+            if mav_type == mavlink.MAV_TYPE_GCS:
+                self.dl_seen_at = self.t_boot
+                if self.dl_lost:
+                    self.dl_lost = False
+                    self.event(mavlink.MAV_SEVERITY_INFO, "GCS connection regained")
+            return
         if sysid != self.settings.failsafe.gcs_sysid:
             return
         self.gcs_seen_at = self.t_boot
@@ -575,10 +589,11 @@ class Vehicle:
         kind = self.mode.kind
         if kind == "offboard" and self.armed and t - self.sp_last_accepted > f.offboard_loss_s + 1e-9:
             self._offboard_lost(t)
-        elif self.failsafe == "offboard_hold" and self.failsafe_then and t >= self.failsafe_land_at - 1e-9:
+        elif self.failsafe in ("offboard_hold", "gcs_hold") and self.failsafe_then and \
+                t >= self.failsafe_land_at - 1e-9:
             then = self.failsafe_then
             self.set_mode(self.pers.by_name(then), internal=True)
-            self.failsafe = "offboard_land" if then == "AUTO.LAND" else "offboard_rtl"
+            self.failsafe = self.failsafe[:-4] + ("land" if then == "AUTO.LAND" else "rtl")
             self.event(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: landing" if then == "AUTO.LAND" else
                        "Failsafe: returning")
         if kind == "guided" and self.guided_sub == "attitude" and \
@@ -597,6 +612,8 @@ class Vehicle:
                 self._acted("guided_stop", t, self.sp_last_accepted, f.guided_timeout_s)
                 self.event(mavlink.MAV_SEVERITY_WARNING,
                            f"Guided: no velocity target for {f.guided_timeout_s:g} s, stop")
+        if self.pers.name == "px4":
+            self._data_link(t)
         if self.pers.name == "ardupilot" and f.gcs_action and self.gcs_seen_at is not None and \
                 self.failsafe != "gcs" and t - self.gcs_seen_at > f.gcs_timeout_s + 1e-9:
             self._gcs_lost(t)
@@ -630,18 +647,52 @@ class Vehicle:
         sticks, so without RC they fall through to hold, as PX4's fallback chain does."""
         f = self.settings.failsafe
         act = f.offboard_loss_action
-        lost = f"Failsafe: offboard lost for {f.offboard_loss_s:g} s"
-        self._acted("offboard_lost", t, self.sp_last_accepted, f.offboard_loss_s)
-        if act in (6, 7):
-            self.failsafe = "offboard_stop"
-            self.event(mavlink.MAV_SEVERITY_CRITICAL, f"{lost}, {'terminate' if act == 6 else 'disarm'}")
-            self.disarm(True, "offboard lost")
+        self._px4_action("offboard", t, self.sp_last_accepted, f.offboard_loss_s,
+                         f"Failsafe: offboard lost for {f.offboard_loss_s:g} s", "offboard lost",
+                         {6: "terminate", 7: "disarm"}.get(act), {3: "AUTO.RTL", 4: "AUTO.LAND"}.get(act, ""))
+
+    def _px4_action(self, cause: str, t: float, since: float, timeout: float, lost: str, reason: str,
+                    stop: str | None, then: str) -> None:
+        """A PX4 failsafe's action on the loss of `cause` ("offboard" | "gcs"): `stop` (terminate, disarm,
+        lockdown) stops the motors at once; else hold (AUTO.LOITER), then after COM_FAIL_ACT_T `then` (AUTO.RTL,
+        AUTO.LAND; "": hold on)."""
+        self._acted(f"{cause}_lost", t, since, timeout)
+        if stop:
+            self.failsafe = f"{cause}_stop"
+            self.event(mavlink.MAV_SEVERITY_CRITICAL, f"{lost}, {stop}")
+            self.disarm(True, reason)
             return
         self.set_mode(self.pers.by_name(self.pers.hold_mode), internal=True)
-        self.failsafe = "offboard_hold"
-        self.failsafe_then = {3: "AUTO.RTL", 4: "AUTO.LAND"}.get(act, "")
-        self.failsafe_land_at = t + f.hold_before_land_s if self.failsafe_then else math.inf
+        self.failsafe = f"{cause}_hold"
+        self.failsafe_then = then
+        self.failsafe_land_at = t + self.settings.failsafe.hold_before_land_s if then else math.inf
         self.event(mavlink.MAV_SEVERITY_CRITICAL, f"{lost}, hold")
+
+    def _data_link(self, t: float) -> None:
+        """PX4's GCS connection loss: commander's datalink check (no MAV_TYPE_GCS heartbeat for COM_DL_LOSS_T after
+        one came: "Connection to ground station lost", whatever NAV_DLL_ACT) and the failsafe on it, which acts
+        when the loss is first seen armed and not in AUTO.LAND (an edge, as PX4's checkFailsafe: not again until
+        the link has been back), NAV_DLL_ACT not 0."""
+        f = self.settings.failsafe
+        if not self.dl_lost and self.dl_seen_at is not None and t - self.dl_seen_at > f.dl_loss_s + 1e-9:
+            self.dl_lost = True
+            self.event(mavlink.MAV_SEVERITY_INFO, "Connection to ground station lost")
+        if not f.dl_action or not self.armed or self.mode.kind == "land":
+            return  # ignored: PX4 does not look at the loss then
+        if self.dl_lost and not self.dl_last:
+            self._data_link_lost(t)
+        self.dl_last = self.dl_lost
+
+    def _data_link_lost(self, t: float) -> None:
+        """NAV_DLL_ACT (PX4's fromNavDllOrRclActParam): 1 hold; 2 return, 3 land after a hold of COM_FAIL_ACT_T;
+        5 terminate, 6 lockdown stop the motors at once (the vehicle falls); 4 (no PX4 value) nothing."""
+        f = self.settings.failsafe
+        act = f.dl_action
+        if act not in (1, 2, 3, 5, 6):
+            return
+        self._px4_action("gcs", t, self.dl_seen_at, f.dl_loss_s, f"Failsafe: no GCS heartbeat for {f.dl_loss_s:g} s",
+                         "GCS connection lost", {5: "terminate", 6: "lockdown"}.get(act),
+                         {2: "AUTO.RTL", 3: "AUTO.LAND"}.get(act, ""))
 
     def _acted(self, what: str, t: float, since: float, timeout: float) -> None:
         self.failsafe_record = {"what": what, "at": t, "since": since, "timeout": timeout}

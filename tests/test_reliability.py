@@ -13,6 +13,7 @@ from benchmarks import kill_failsafe, soak
 from benchmarks.fuzz import fuzz_companion
 from sitl.autopilot import Autopilot
 from sitl.config import load as load_sitl
+from sitl.parameters import encode
 from sitl.vehicle import Vehicle
 from slungload.io.dialect import mavlink as m
 
@@ -100,6 +101,85 @@ def test_a_client_mode_change_during_the_hold_cancels_the_landing():
     assert v.mode.name == "AUTO.LOITER" and v.armed and not v.landed
 
 
+# --- PX4: NAV_DLL_ACT after COM_DL_LOSS_T without a ground station ---------------------------------------------
+
+def gcs_heartbeat(sysid=255, mav_type=m.MAV_TYPE_GCS):
+    mav = m.MAVLink(None, srcSystem=sysid, srcComponent=190)
+    frame = m.MAVLink_heartbeat_message(mav_type, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(mav)
+    return m.MAVLink(None).parse_buffer(frame)[0]
+
+
+def streamed(v, seconds):
+    """Ticks with the companion's setpoints still coming (no offboard loss): only the GCS is gone."""
+    for _ in range(int(round(seconds * RATE))):
+        hover(v)
+        v.tick()
+
+
+@pytest.mark.parametrize("action,mode_after_hold,final_mode", [
+    (1, "AUTO.LOITER", "AUTO.LOITER"),  # hold
+    (2, "AUTO.LOITER", "AUTO.RTL"),  # return, after COM_FAIL_ACT_T of hold
+    (3, "AUTO.LOITER", "AUTO.LAND"),  # land, after the hold
+])
+def test_px4_nav_dll_act_after_com_dl_loss_t_without_a_gcs_heartbeat(action, mode_after_hold, final_mode):
+    v = engaged("px4", **{"sitl.failsafe.dl_action": action, "sitl.failsafe.hold_before_land_s": 2.0})
+    v.gcs_seen(255, m.MAV_TYPE_GCS)
+    seen = v.dl_seen_at
+    streamed(v, 10.0 + DT)  # the checks at 0 .. 10 s after it: COM_DL_LOSS_T = 10 s (PX4's default) not yet passed
+    assert v.mode.name == "OFFBOARD" and not v.failsafe and not v.dl_lost
+    streamed(v, DT)  # the first check past the timeout
+    assert v.dl_lost and v.mode.name == mode_after_hold and v.failsafe == "gcs_hold"
+    assert "Connection to ground station lost" in texts(v) and "Failsafe: no GCS heartbeat for 10 s, hold" in texts(v)
+    rec = v.failsafe_record
+    assert rec["what"] == "gcs_lost" and rec["since"] == seen and rec["timeout"] == 10.0
+    assert 0.0 < rec["at"] - (seen + 10.0) <= DT + 1e-9
+    streamed(v, 2.0 - DT)
+    assert v.mode.name == mode_after_hold
+    streamed(v, 2 * DT)
+    assert v.mode.name == final_mode and v.armed
+    v.gcs_seen(255, m.MAV_TYPE_GCS)
+    assert not v.dl_lost and "GCS connection regained" in texts(v) and v.mode.name == final_mode  # the action stays
+
+
+@pytest.mark.parametrize("action", [5, 6])
+def test_px4_nav_dll_act_terminate_and_lockdown_stop_the_motors_at_once(action):
+    v = engaged("px4", **{"sitl.failsafe.dl_action": action})
+    v.gcs_seen(255, m.MAV_TYPE_GCS)
+    streamed(v, 10.0 + 2 * DT)
+    assert not v.armed and v.failsafe == "gcs_stop"
+    assert f"Failsafe: no GCS heartbeat for 10 s, {'terminate' if action == 5 else 'lockdown'}" in texts(v)
+
+
+def test_px4_nav_dll_act_ignores_the_companion_a_gcs_never_seen_and_is_off_by_default():
+    v = engaged("px4", **{"sitl.failsafe.dl_action": 3})
+    v.gcs_seen(1, m.MAV_TYPE_ONBOARD_CONTROLLER)  # the companion's heartbeats: no ground station
+    streamed(v, 12.0)
+    assert v.dl_seen_at is None and not v.dl_lost and v.mode.name == "OFFBOARD"
+    v = engaged("px4")  # NAV_DLL_ACT = 0: the loss is reported, nothing done
+    v.gcs_seen(255, m.MAV_TYPE_GCS)
+    streamed(v, 10.0 + 2 * DT)
+    assert v.dl_lost and "Connection to ground station lost" in texts(v)
+    assert v.mode.name == "OFFBOARD" and not v.failsafe
+
+
+def test_px4_nav_dll_act_by_param_set_and_heartbeats_through_the_autopilot():
+    """A ground station sets NAV_DLL_ACT and COM_DL_LOSS_T, its HEARTBEATs count; a loss found disarmed acts
+    when the vehicle arms (PX4 looks at it only while armed), as in a flight."""
+    a = Autopilot(config("px4", "landed"), RATE, [], lockstep=True)
+    table = a.params.table
+    for name, value in (("NAV_DLL_ACT", 1.0), ("COM_DL_LOSS_T", 5.0)):  # INT32, on the wire bytewise as PX4's
+        assert table.set(table.params[table.index[name]], encode(value, m.MAV_PARAM_TYPE_INT32, table.bytewise)) == ""
+    v = a.vehicle
+    a.handle(None, gcs_heartbeat(mav_type=m.MAV_TYPE_ONBOARD_CONTROLLER))
+    assert v.dl_seen_at is None
+    a.handle(None, gcs_heartbeat())
+    ticks(v, 5.0 + 2 * DT)
+    assert v.dl_lost and not v.failsafe and not v.armed
+    assert v.set_mode(v.pers.by_name("AUTO.TAKEOFF"))[0] and v.arm(False)[0]
+    ticks(v, DT)
+    assert v.failsafe == "gcs_hold" and v.mode.name == "AUTO.LOITER" and v.failsafe_record["timeout"] == 5.0
+
+
 # --- ArduPilot: GUID_TIMEOUT, the ground, FS_GCS_ENABLE ------------------------------------------------------------
 
 def test_ardupilot_keeps_the_last_target_for_guid_timeout_then_levels():
@@ -136,10 +216,6 @@ def test_ardupilot_disarms_on_the_ground_when_its_target_sinks():
     assert not v.armed and "Disarmed: landed" in texts(v)
 
 
-def gcs_heartbeat(sysid=255):
-    mav = m.MAVLink(None, srcSystem=sysid, srcComponent=190)
-    frame = m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(mav)
-    return m.MAVLink(None).parse_buffer(frame)[0]
 
 
 def gcs_autopilot(action: int, start="airborne"):

@@ -900,6 +900,12 @@ class Failsafe(Table):
                                     "3 return, 4 land (each after hold_before_land_s of hold), 5 hold, 6 terminate, "
                                     "7 disarm (at once); PX4's default is 0, 4 keeps this SITL's older hold-then-land",
                                     ge=0, le=7)
+    dl_action: int = num(0, doc="PX4 NAV_DLL_ACT, the data link (GCS connection) loss failsafe, while armed and not "
+                         "landing: 0 disabled (PX4's default), 1 hold, 2 return, 3 land (each after "
+                         "hold_before_land_s of hold), 5 terminate, 6 lockdown (both: motors off at once); 4, "
+                         "not a PX4 value, does nothing", ge=0, le=6)
+    dl_loss_s: float = num(10.0, "s", "PX4 COM_DL_LOSS_T: no HEARTBEAT of type MAV_TYPE_GCS this long, after one "
+                           "came, is the GCS connection lost", ge=5.0, le=300.0)
     gcs_action: int = num(0, doc="ArduPilot FS_GCS_ENABLE, the GCS failsafe: 0 off (ArduCopter's default), 1 RTL, "
                           "2 RTL (continue a mission: there is none), 3 SmartRTL or RTL, 4 SmartRTL or LAND (no "
                           "SmartRTL here: RTL, LAND), 5 LAND, 6 DO_LAND_START or RTL (no mission: RTL), 7 BRAKE or "
