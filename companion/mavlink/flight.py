@@ -14,8 +14,8 @@ offboard vehicle never starves.
 The control loop is `FlightLoop.__call__`, run by `Session.pump` on each new
 complete state set: the same code in lockstep (one step per state set the SITL
 sends after each setpoint) and in real time (one step per state set the
-autopilot streams).  Its hot path appends to the flight log (in memory, and queued for
-its background writer) and a telemetry queue and hands the state, the command and its timing to the flight watchdog
+autopilot streams).  Its hot path appends to the flight log (into the summary's streamed metrics, and
+queued for its background writer) and a telemetry queue and hands the state, the command and its timing to the flight watchdog
 (companion.mavlink.watchdog), whose verdict ends the flight with its outcome;
 nothing else.
 """
