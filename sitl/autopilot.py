@@ -91,7 +91,8 @@ class Autopilot:
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: lambda: sensors.autopilot_version(self.px4),
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
             mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION:
-                lambda: sensors.flight_information(self.vehicle, self.unix_at_boot_us, self.t_us)})
+                lambda: sensors.flight_information(self.vehicle, self.unix_at_boot_us, self.t_us),
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: lambda: sensors.gps_global_origin(s.home, self.t_us)})
         # Message type -> (whom it must be addressed to, handler(sess, msg) -> True if it was a setpoint).
         self._handlers = {
             "SET_ACTUATOR_CONTROL_TARGET": (COMPONENT, self._on_actuator),
@@ -251,7 +252,7 @@ class Autopilot:
         if (log is not None or pub is not None) and v.world_running and not v.crashed:
             # The state at the start of the step, with the inputs and disturbance applied over it.
             t0 = v.t_world
-            s0 = v.state.copy()
+            s0 = v.state3d.copy() if v.is_3d else v.state.copy()  # the truth topic's (the 3D log keeps a trace)
             moved = v.tick()
         else:
             v.tick()
@@ -379,7 +380,7 @@ class Autopilot:
         return False
 
     def _on_heartbeat(self, sess, msg) -> bool:
-        self.vehicle.gcs_seen(msg.get_srcSystem())  # for ArduPilot's GCS failsafe
+        self.vehicle.gcs_seen(msg.get_srcSystem(), msg.type)  # for ArduPilot's GCS failsafe, PX4's NAV_DLL_ACT
         return False
 
     def _on_mission_list(self, sess, msg) -> bool:

@@ -1,6 +1,6 @@
 """Issue 12's reliability, bounded: the setpoint-loss rules of each personality (in process, on the
 autopilot's clock), the companion fuzzed (benchmarks/fuzz.py), companions SIGKILLed with the failsafe timed
-(benchmarks/kill_failsafe.py) and a short soak whose memory must not grow linearly (benchmarks/soak.py).
+(benchmarks/kill_failsafe.py) and a bounded soak: the companion's memory must not grow with the flight (benchmarks/soak.py).
 
 The vehicle tests step a `sitl.vehicle.Vehicle` tick by tick: a setpoint loss is the setpoints stopping
 while the clock runs, so every time asserted is a whole number of periods, exact."""
@@ -13,6 +13,7 @@ from benchmarks import kill_failsafe, soak
 from benchmarks.fuzz import fuzz_companion
 from sitl.autopilot import Autopilot
 from sitl.config import load as load_sitl
+from sitl.parameters import encode
 from sitl.vehicle import Vehicle
 from slungload.io.dialect import mavlink as m
 
@@ -100,6 +101,85 @@ def test_a_client_mode_change_during_the_hold_cancels_the_landing():
     assert v.mode.name == "AUTO.LOITER" and v.armed and not v.landed
 
 
+# --- PX4: NAV_DLL_ACT after COM_DL_LOSS_T without a ground station ---------------------------------------------
+
+def gcs_heartbeat(sysid=255, mav_type=m.MAV_TYPE_GCS):
+    mav = m.MAVLink(None, srcSystem=sysid, srcComponent=190)
+    frame = m.MAVLink_heartbeat_message(mav_type, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(mav)
+    return m.MAVLink(None).parse_buffer(frame)[0]
+
+
+def streamed(v, seconds):
+    """Ticks with the companion's setpoints still coming (no offboard loss): only the GCS is gone."""
+    for _ in range(int(round(seconds * RATE))):
+        hover(v)
+        v.tick()
+
+
+@pytest.mark.parametrize("action,mode_after_hold,final_mode", [
+    (1, "AUTO.LOITER", "AUTO.LOITER"),  # hold
+    (2, "AUTO.LOITER", "AUTO.RTL"),  # return, after COM_FAIL_ACT_T of hold
+    (3, "AUTO.LOITER", "AUTO.LAND"),  # land, after the hold
+])
+def test_px4_nav_dll_act_after_com_dl_loss_t_without_a_gcs_heartbeat(action, mode_after_hold, final_mode):
+    v = engaged("px4", **{"sitl.failsafe.dl_action": action, "sitl.failsafe.hold_before_land_s": 2.0})
+    v.gcs_seen(255, m.MAV_TYPE_GCS)
+    seen = v.dl_seen_at
+    streamed(v, 10.0 + DT)  # the checks at 0 .. 10 s after it: COM_DL_LOSS_T = 10 s (PX4's default) not yet passed
+    assert v.mode.name == "OFFBOARD" and not v.failsafe and not v.dl_lost
+    streamed(v, DT)  # the first check past the timeout
+    assert v.dl_lost and v.mode.name == mode_after_hold and v.failsafe == "gcs_hold"
+    assert "Connection to ground station lost" in texts(v) and "Failsafe: no GCS heartbeat for 10 s, hold" in texts(v)
+    rec = v.failsafe_record
+    assert rec["what"] == "gcs_lost" and rec["since"] == seen and rec["timeout"] == 10.0
+    assert 0.0 < rec["at"] - (seen + 10.0) <= DT + 1e-9
+    streamed(v, 2.0 - DT)
+    assert v.mode.name == mode_after_hold
+    streamed(v, 2 * DT)
+    assert v.mode.name == final_mode and v.armed
+    v.gcs_seen(255, m.MAV_TYPE_GCS)
+    assert not v.dl_lost and "GCS connection regained" in texts(v) and v.mode.name == final_mode  # the action stays
+
+
+@pytest.mark.parametrize("action", [5, 6])
+def test_px4_nav_dll_act_terminate_and_lockdown_stop_the_motors_at_once(action):
+    v = engaged("px4", **{"sitl.failsafe.dl_action": action})
+    v.gcs_seen(255, m.MAV_TYPE_GCS)
+    streamed(v, 10.0 + 2 * DT)
+    assert not v.armed and v.failsafe == "gcs_stop"
+    assert f"Failsafe: no GCS heartbeat for 10 s, {'terminate' if action == 5 else 'lockdown'}" in texts(v)
+
+
+def test_px4_nav_dll_act_ignores_the_companion_a_gcs_never_seen_and_is_off_by_default():
+    v = engaged("px4", **{"sitl.failsafe.dl_action": 3})
+    v.gcs_seen(1, m.MAV_TYPE_ONBOARD_CONTROLLER)  # the companion's heartbeats: no ground station
+    streamed(v, 12.0)
+    assert v.dl_seen_at is None and not v.dl_lost and v.mode.name == "OFFBOARD"
+    v = engaged("px4")  # NAV_DLL_ACT = 0: the loss is reported, nothing done
+    v.gcs_seen(255, m.MAV_TYPE_GCS)
+    streamed(v, 10.0 + 2 * DT)
+    assert v.dl_lost and "Connection to ground station lost" in texts(v)
+    assert v.mode.name == "OFFBOARD" and not v.failsafe
+
+
+def test_px4_nav_dll_act_by_param_set_and_heartbeats_through_the_autopilot():
+    """A ground station sets NAV_DLL_ACT and COM_DL_LOSS_T, its HEARTBEATs count; a loss found disarmed acts
+    when the vehicle arms (PX4 looks at it only while armed), as in a flight."""
+    a = Autopilot(config("px4", "landed"), RATE, [], lockstep=True)
+    table = a.params.table
+    for name, value in (("NAV_DLL_ACT", 1.0), ("COM_DL_LOSS_T", 5.0)):  # INT32, on the wire bytewise as PX4's
+        assert table.set(table.params[table.index[name]], encode(value, m.MAV_PARAM_TYPE_INT32, table.bytewise)) == ""
+    v = a.vehicle
+    a.handle(None, gcs_heartbeat(mav_type=m.MAV_TYPE_ONBOARD_CONTROLLER))
+    assert v.dl_seen_at is None
+    a.handle(None, gcs_heartbeat())
+    ticks(v, 5.0 + 2 * DT)
+    assert v.dl_lost and not v.failsafe and not v.armed
+    assert v.set_mode(v.pers.by_name("AUTO.TAKEOFF"))[0] and v.arm(False)[0]
+    ticks(v, DT)
+    assert v.failsafe == "gcs_hold" and v.mode.name == "AUTO.LOITER" and v.failsafe_record["timeout"] == 5.0
+
+
 # --- ArduPilot: GUID_TIMEOUT, the ground, FS_GCS_ENABLE ------------------------------------------------------------
 
 def test_ardupilot_keeps_the_last_target_for_guid_timeout_then_levels():
@@ -136,10 +216,6 @@ def test_ardupilot_disarms_on_the_ground_when_its_target_sinks():
     assert not v.armed and "Disarmed: landed" in texts(v)
 
 
-def gcs_heartbeat(sysid=255):
-    mav = m.MAVLink(None, srcSystem=sysid, srcComponent=190)
-    frame = m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(mav)
-    return m.MAVLink(None).parse_buffer(frame)[0]
 
 
 def gcs_autopilot(action: int, start="airborne"):
@@ -213,17 +289,16 @@ def test_a_sigkilled_companion_leaves_the_autopilot_its_timeout(tmp_path, name):
     assert 0.0 < r["error_s"] <= 0.004 + 1e-9
 
 
-def test_a_short_soak_does_not_grow_linearly(tmp_path):
-    """benchmarks/soak.py, 60 s of flight: after the warm-up, the Theil-Sen slope of the SITL's resident
-    memory over flight time projects to under 5 % an hour; the companion's is no more than its flight log
-    and loop statistics, which it keeps in memory by design (1.5 times that: pages come in chunks; a leak of
-    more than half as much again fails it)."""
-    r = soak.soak(60.0, "px4", 1.0, tmp_path, warmup=0.3, echo=lambda s: None)
-    assert r["code"] == 0, r["stderr"]
-    for name in ("sitl", "companion"):
-        assert r[name] is not None and r[name]["samples"] >= 5, r
-    assert r["sitl"]["slope_per_hour"] < soak.LIMIT, r["sitl"]
-    assert r["companion"]["slope_bytes_per_s"] < 1.5 * r["log_bytes_per_s"], (r["companion"], r["log_bytes_per_s"])
+def test_the_companion_holds_no_more_memory_after_2n_steps_than_after_n(tmp_path):
+    """benchmarks/soak.py's bounded version: a lockstep flight of configs/px4.toml (250 Hz), the companion in
+    this process; after a warm-up of 250 steps, the Python memory it holds (tracemalloc, the log writers'
+    queues written out) grows by less than 8 B a step between 500 and 1000 steps more: a flight of any length
+    takes the same memory.  A row of the flight log kept per step is 272 B, one float in a list 32 B; what is
+    left (some 5 B a step over 500 steps) is the bounded tables filling (the loop timing's distinct values)."""
+    r = soak.retained("px4", tmp_path, warmup_steps=250, n_steps=500)
+    assert r["outcome"] == "COMPLETED", r
+    assert r["steps"][2] - r["steps"][1] >= 500
+    assert r["per_step"] < 8.0, r
 
 
 def test_hover_throttle_written_with_a_tiny_motor_compensation_is_exact():

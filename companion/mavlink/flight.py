@@ -14,8 +14,8 @@ offboard vehicle never starves.
 The control loop is `FlightLoop.__call__`, run by `Session.pump` on each new
 complete state set: the same code in lockstep (one step per state set the SITL
 sends after each setpoint) and in real time (one step per state set the
-autopilot streams).  Its hot path appends to the flight log (in memory, and queued for
-its background writer) and a telemetry queue and hands the state, the command and its timing to the flight watchdog
+autopilot streams).  Its hot path appends to the flight log (into the summary's streamed metrics, and
+queued for its background writer) and a telemetry queue and hands the state, the command and its timing to the flight watchdog
 (companion.mavlink.watchdog), whose verdict ends the flight with its outcome;
 nothing else.
 """
@@ -45,7 +45,7 @@ from slungload.references import REF3_FE, REF3_FN, REF3_YAW, REF3_Z, REF_F, REF_
 
 from companion.controllers.cascade3d import (
     OUT3_EFE, OUT3_EFN, OUT3_EZ, OUT3_Q_SP, OUT3_SAT_U1, OUT3_SIZE, OUT3_THETA_E_SP, OUT3_THETA_N_SP,
-    OUT3_THETAD_N_FF, OUT3_TILT_SAT, OUT3_U1,
+    OUT3_THETAD_E_FF, OUT3_THETAD_N_FF, OUT3_TILT_SAT, OUT3_U1,
 )
 from companion.controllers.base import (
     OUT_EF, OUT_EZ, OUT_Q_SP, OUT_S, OUT_SIGMA, OUT_SIZE, OUT_TAU, OUT_THETA_SP, OUT_U1, Controller, command_from,
@@ -62,7 +62,7 @@ from companion.mavlink.session import ACK_NAMES, MODES, LinkLost, Refused, Sessi
 from companion.mavlink.state import SOURCES
 from companion.mavlink.watchdog import Crashed, TakenOver, Verdict, Watchdog
 from companion.outcome import Outcome
-from companion.metrics import LOG_COLUMNS, summarize, summarize3d
+from companion.metrics import StreamedSummary, StreamQuantiles
 from companion.runlog import params_dict, write_summary
 from companion.telemetry import LoopTiming, TelemetryPublisher
 
@@ -97,27 +97,28 @@ ATTITUDE_GAIN_PARAM = {"px4": "MC_PITCH_P", "ardupilot": "ATC_ANG_PIT_P"}
 
 @dataclass
 class LoopStats:
+    """The loop's counts and timing over the flight, in bounded memory (`companion.metrics.StreamQuantiles`)."""
+
     steps: int = 0
     skipped_stale: int = 0
     skipped_nonfinite: int = 0
     refused_setpoints: int = 0
     overruns: int = 0  # receive-to-send latency above one period
     missed: int = 0  # state sets arriving more than 1.5 periods apart (real time)
-    latencies: list = field(default_factory=list)
-    ages: list = field(default_factory=list)  # the oldest source's age at each step [s, autopilot time]
-    horizons: list = field(default_factory=list)  # how far the predictor carried the state [s]
+    latencies: StreamQuantiles = field(default_factory=StreamQuantiles)
+    ages: StreamQuantiles = field(default_factory=StreamQuantiles)  # the oldest source's age at each step [s]
+    horizons: StreamQuantiles = field(default_factory=StreamQuantiles)  # how far the predictor carried the state
 
     def as_dict(self) -> dict:
-        lat = np.array(self.latencies) if self.latencies else np.array([np.nan])
-        pct = lambda q: float(np.percentile(lat, q)) if self.latencies else None  # noqa: E731
-        pct_of = lambda v, q: float(np.percentile(v, q)) if v else None  # noqa: E731
-        return {"state_age_p50_s": pct_of(self.ages, 50), "state_age_p90_s": pct_of(self.ages, 90),
-                "state_age_max_s": max(self.ages) if self.ages else None,
-                "prediction_horizon_p50_s": pct_of(self.horizons, 50),"steps": self.steps, "skipped_stale": self.skipped_stale, "skipped_nonfinite": self.skipped_nonfinite,
+        lat, ages = self.latencies, self.ages
+        return {"state_age_p50_s": ages.percentile(50), "state_age_p90_s": ages.percentile(90),
+                "state_age_max_s": ages.max if ages.n else None,
+                "prediction_horizon_p50_s": self.horizons.percentile(50), "steps": self.steps,
+                "skipped_stale": self.skipped_stale, "skipped_nonfinite": self.skipped_nonfinite,
                 "refused_setpoints": self.refused_setpoints, "overruns": self.overruns, "missed_periods": self.missed,
                 "overrun_fraction": self.overruns / self.steps if self.steps else None,
-                "latency_p50_s": pct(50), "latency_p90_s": pct(90), "latency_p99_s": pct(99),
-                "latency_max_s": float(lat.max()) if self.latencies else None}
+                "latency_p50_s": lat.percentile(50), "latency_p90_s": lat.percentile(90),
+                "latency_p99_s": lat.percentile(99), "latency_max_s": lat.max if lat.n else None}
 
 
 class FlightLoop:
@@ -201,10 +202,10 @@ class FlightLoop:
         self.last_rx = t_rx
         st = self.stats
         st.steps += 1
-        st.latencies.append(latency)
+        st.latencies.add(latency)
         if ages:
-            st.ages.append(max(ages[1:]))
-        st.horizons.append(horizon)
+            st.ages.add(max(ages[1:]))
+        st.horizons.add(horizon)
         if latency > self.period:
             st.overruns += 1
         missed = int(round(period / self.period)) - 1 if not self.lockstep and period > 1.5 * self.period else 0
@@ -216,8 +217,10 @@ class FlightLoop:
         return latency, period
 
     def _judge(self, t_ap: float, state: np.ndarray) -> None:
-        """The watchdog's look at the state about to be acted on."""
+        """The watchdog's look at the state about to be acted on (and the tilt as reported, for the attitude response
+        check once the command is sent)."""
         self.watchdog.on_state(t_ap, state)
+        self._tilts = (float(state[4]),)
 
     def _predicted(self, state: np.ndarray, t_f: float, t_act: float) -> np.ndarray:
         return self.predictor.predict(state, t_f, t_act)
@@ -261,6 +264,9 @@ class FlightLoop:
             self._refused(exc)
             return
         self.session.send(msg)
+        if attitude_level:  # the response check judges the attitude commanded
+            wd.on_attitude_command(t_ap, t_f, self._tilts, (float(out[OUT_THETA_SP]),), (float(out[OUT_Q_SP]),),
+                                   t_ap - ages[2] if ages else None)
         if pred is not None:
             pred.record(t_ap, u1, tau, float(out[OUT_THETA_SP]), float(out[OUT_Q_SP]))
         latency, period = self._account(t, t_rx, ages, t_act - t_f)
@@ -291,6 +297,7 @@ class FlightLoop3D(FlightLoop):
     def _judge(self, t_ap: float, state: np.ndarray) -> None:
         frames.channels_into(state, self._north, self._east)
         self.watchdog.on_state3d(t_ap, self._north, self._east)
+        self._tilts = (float(self._north[4]), float(self._east[4]))
 
     def _predicted(self, state: np.ndarray, t_f: float, t_act: float) -> np.ndarray:
         state = self.predictor.predict(state, t_f, t_act)
@@ -314,6 +321,10 @@ class FlightLoop3D(FlightLoop):
             return
         self.session.send(self.adapter.encode3d(int(round(t_ap * 1000)), target))
         self.session.assembler.thrust = float(out[OUT3_U1])
+        self.watchdog.on_attitude_command(t_ap, t_f, self._tilts,
+                                          (float(out[OUT3_THETA_N_SP]), float(out[OUT3_THETA_E_SP])),
+                                          (float(out[OUT3_THETAD_N_FF]), float(out[OUT3_THETAD_E_FF])),
+                                          t_ap - ages[2] if ages else None)
         if pred is not None:
             pred.record(t_ap, out)
         latency, period = self._account(t, t_rx, ages, t_act - t_f)
@@ -512,9 +523,11 @@ def leave_safe(session: Session, action: str, modes: dict, keep_streaming) -> st
         return f"could not switch to {target}: {exc}"
 
 
-def inner_loop_model(session: Session, scn, ms, need_rate: bool) -> InnerLoopModel:
+def inner_loop_model(session: Session, scn, ms, need_rate: bool, setpoint: str = "rates") -> InnerLoopModel:
     """The autopilot's loops as the companion models them: the attitude gain from the config or the autopilot's
-    parameter; the rate-loop bandwidth, which no autopilot reports, from the config (when `need_rate`)."""
+    parameter; the rate-loop bandwidth, which no autopilot reports, from the config (when `need_rate`).  In the
+    3D world through `rates` setpoints the attitude loop is the companion's: `mavlink.attitude_gains_3d` when
+    set, else the autopilot's own gains."""
     att = ms.attitude_loop_bandwidth or session.read_param(ATTITUDE_GAIN_PARAM.get(session.autopilot, "")) or 0.0
     rate = ms.rate_loop_bandwidth
     if not att > 0:
@@ -526,7 +539,12 @@ def inner_loop_model(session: Session, scn, ms, need_rate: bool) -> InnerLoopMod
                            "autopilot's rate loop: set mavlink.rate_loop_bandwidth [rad/s], measured on the vehicle "
                            "(no autopilot reports one)")
     gains3d = None
-    if scn.config.world.model == "3d":
+    if scn.config.world.model == "3d" and ms.attitude_gains_3d is not None:
+        if setpoint != "rates":
+            raise SessionError("mavlink.attitude_gains_3d are the companion's own attitude loop: only with rates "
+                               f"setpoints (this flight sends {setpoint}: the autopilot closes that loop)")
+        gains3d = tuple(float(g) for g in ms.attitude_gains_3d)  # the companion's own: a rates loop is ours
+    elif scn.config.world.model == "3d":
         names = ATTITUDE_GAIN_PARAMS_3D.get(session.autopilot, ())
         gains3d = tuple(session.read_param(n) for n in names)
         if len(gains3d) != 3 or not all(g is not None and g > 0 for g in gains3d):
@@ -547,6 +565,32 @@ def request_streams(session: Session, rates_hz: dict, swing: str = "sensor", wor
         if legacy is None:
             raise Refused(f"the autopilot refused to stream {name} at {rate_hz:g} Hz (SET_MESSAGE_INTERVAL)")
         session.request_data_stream(legacy, rate_hz)
+
+
+def takeoff_altitude(session: Session, z_up: float, timeout: float) -> float:
+    """MAV_CMD_NAV_TAKEOFF's param7 for a climb to `z_up` [m, up from the local origin]: the autopilot's home
+    (HOME_POSITION, asked for now that it is armed: home is set at arming) makes it AMSL for PX4 or above home for
+    ArduCopter (slungload.frames.takeoff_param7)."""
+    session.home = None
+    result = session.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise Refused(f"the autopilot refused to send HOME_POSITION ({ACK_NAMES.get(result, result)}): the takeoff "
+                      "altitude is above home or AMSL, so it cannot be given without it")
+    session.wait(lambda: session.home is not None, timeout, "HOME_POSITION")
+    home = session.home
+    return frames.takeoff_param7(session.autopilot, z_up, home.altitude * 1e-3, home.z)
+
+
+def request_origin(session: Session, payload_system: int, timeout: float) -> None:
+    """Take the payload system's position reports: the local frame's origin (GPS_GLOBAL_ORIGIN, asked for) puts
+    them in the vehicle's frame; raise if the autopilot has none."""
+    session.payload_system = payload_system
+    result = session.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise Refused(f"the autopilot refused to send GPS_GLOBAL_ORIGIN (result {result}): without the local "
+                      f"origin the payload's position reports (estimator.payload_system_id = {payload_system}) "
+                      "cannot be used; set it to 0 to fly without them")
+    session.wait(lambda: session.assembler.origin is not None, timeout, "GPS_GLOBAL_ORIGIN")
 
 
 def link_plan(rate_hz: float, setpoint: str, swing: str = "sensor", rates_hz: dict | None = None) -> budget.Plan:
@@ -674,7 +718,7 @@ class Flight:
                 self.tele.close()
                 link.close()
                 raise ConfigError("--pin-cpu", f"cannot run on CPU {o.pin_cpu}: {exc}") from None
-        self.log = FlightLog(self.columns, self.out / "log.csv")
+        self.log = self._flight_log()
         self.session.assembler.world3d = self.world3d
         old_term = signal.signal(signal.SIGTERM, _on_signal)
         old_int = signal.signal(signal.SIGINT, _on_signal)
@@ -786,7 +830,7 @@ class Flight:
             # attitude command through it.  The cascade sent as attitude or rates needs at most the attitude gain.
             need_rate = (self.setpoint != "actuator" and not self.attitude_level) or \
                 (predicting and self.attitude_level)
-            inner = inner_loop_model(session, scn, ms, need_rate)
+            inner = inner_loop_model(session, scn, ms, need_rate, self.setpoint)
             say(f"autopilot loops: attitude {inner.attitude_bandwidth:g} rad/s" +
                 (f", rate {inner.rate_bandwidth:g} rad/s" if need_rate else ""))
         if self.setpoint != "actuator":
@@ -805,6 +849,8 @@ class Flight:
         if est.swing == "imu":
             session.assembler.swing = Swing3DEstimator.from_config(scn.model.as_array(), est) if self.world3d else \
                 SwingEstimator(scn.model.as_array(), est.accel_noise, est.process_noise, est.bias_noise)
+        if self.world3d and est.swing == "imu" and est.fuse_position and est.payload_system_id:
+            request_origin(session, est.payload_system_id, ms.state_timeout_s)
         request_streams(session, self.stream_rates(), est.swing, self.world3d)
         wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
@@ -916,8 +962,9 @@ class Flight:
             return vert is not None and abs(frames.z_from_down(vert[0]) - altitude) < 0.1 and abs(vert[1]) < 0.1
 
         try:
+            param7 = takeoff_altitude(session, altitude, mission.takeoff_timeout_s)
             sent = session.clock()
-            result = session.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, altitude)
+            result = session.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, param7)
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 raise Refused(f"takeoff refused ({ACK_NAMES.get(result, result)}) in {session.mode}: "
                               f"{session.reason_since(sent)}")
@@ -947,11 +994,16 @@ class Flight:
         except CompanionError as exc:
             say(f"takeoff failed, and the vehicle could not be made safe: {exc}")
 
+    def _flight_log(self) -> FlightLog:
+        """log.csv, streamed; in memory only the summary's metrics over the mission, accumulated as it flies."""
+        return FlightLog(self.columns, self.out / "log.csv",
+                         StreamedSummary(self.columns, self.duration, 1.0 / self.rate, self.scn.disturbance_start))
+
     def _new_loop(self) -> FlightLoop:
         """A fresh control loop, log and controller state: t = 0 at the first state after the mode request."""
         self.controller.reset()
         self.log.close()  # a new attempt's log replaces the last one's
-        self.log = FlightLog(self.columns, self.out / "log.csv")
+        self.log = self._flight_log()
         reference = GridReference(self.scn.reference3d if self.world3d else self.scn.reference, self.rate,
                                   self.duration + 5.0)
         # Telemetry off: the loop builds no samples at all for it.
@@ -996,6 +1048,8 @@ class Flight:
     def fly_scenario(self) -> None:
         """Until the scenario's duration is flown; raise if the loop stopped first (stale state, a bad setpoint)."""
         session, loop = self.session, self.loop
+        if self.attitude_level:
+            session.watchdog.expect_attitude(*self._attitude_model())
         session.watchdog.engage(self.modes["offboard"])  # the mode request was accepted (engage)
         # Wall-clock deadline: real time takes the flight's length; lockstep as long as the link allows.
         budget_s = 30.0 + (self.duration * self.rate * 0.02 if self.options.lockstep else 1.5 * self.duration)
@@ -1003,6 +1057,21 @@ class Flight:
         session.wait(lambda: progress(self) or loop.finished(session.clock()), budget_s, "the flight to end")
         if loop.stop_reason:
             raise SessionError(f"flight stopped: {loop.stop_reason}")
+
+    def _attitude_model(self) -> tuple[float, float]:
+        """(bandwidth [1/s], delay [s]) of the autopilot's attitude loop as the watchdog's response check models it:
+        its attitude P gain (3D: the mean of roll's and pitch's), each setpoint acting after the setpoint delay (the
+        predictor's, else half the TIMESYNC round trip) and the rate loop's lag 1/w_r when
+        `mavlink.rate_loop_bandwidth` is known."""
+        inner = self.inner
+        gains = inner.attitude_gains
+        w = 0.5 * (gains[0] + gains[1]) if self.world3d and gains else inner.attitude_bandwidth
+        rtt = self.session.timesync.round_trip_ns
+        delay = self.loop.predictor.delay_s if self.loop.predictor is not None else \
+            0.5 * rtt * 1e-9 if rtt is not None else 0.0
+        if inner.rate_bandwidth:
+            delay += 1.0 / inner.rate_bandwidth
+        return w, delay
 
     def leave(self) -> None:
         """`mission.on_complete`: hold, or land and wait for the disarm; raise if the autopilot refuses."""
@@ -1029,15 +1098,9 @@ class Flight:
         for log in (self.log.out, self.tlog):
             if log.problem():
                 say(f"warning: {log.problem()}")
-        arr = self.log.array()
         # Metrics over the mission (the log goes on while the mode change after it is pending).
-        flown = arr[arr[:, 0] <= self.duration + 1e-9] if len(arr) else arr
-        if len(flown) < 2:
-            summary = {}
-        elif self.world3d:
-            summary = summarize3d(flown, self.columns, scn.disturbance_start)
-        else:
-            summary = summarize(flown[:, : len(LOG_COLUMNS)], scn.disturbance_start)
+        flown = self.log.summary
+        summary = flown.summary()
         summary.update({
             "name": scn.name, "config": scn.path, "controller": scn.controller.type,
             "controller_rate_hz": scn.controller.rate_hz, "setpoint": self.setpoint, "autopilot": session.autopilot,
@@ -1049,10 +1112,11 @@ class Flight:
             "thrust_saturated": self.adapter.thrust_saturated if self.adapter is not None else None,
             "t0_autopilot_s": loop.t0 if loop is not None else None,  # the log's t = 0 on the autopilot's clock
             "link": session.link.stats.as_dict(), "session_counts": dict(session.counts),
+            "payload_reports": dict(session.assembler.payload_reports),  # the payload system's, fused or dropped
             "timesync_offset_ns": session.timesync.offset_ns,
-            "flight_s": float(flown[-1, 0]) if len(flown) else 0.0,
+            "flight_s": flown.last_t if flown.rows else 0.0,
             "wall_time_s": wall,
-            "real_time_factor": (float(flown[-1, 0]) / wall) if wall and len(flown) else None,
+            "real_time_factor": (flown.last_t / wall) if wall and flown.rows else None,
             "logs": [self.log.out.stats(), self.tlog.stats()],  # rows and frames written, dropped, lost
         })
         write_summary(self.out / "summary.json", summary)

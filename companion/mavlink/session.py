@@ -81,7 +81,11 @@ class Session:
         self.assembler = StateAssembler(max_age_s=settings.stale_after_s, lockstep=lockstep)
         self.target_system = settings.target_system
         self.target_component = settings.target_component
+        # The system whose GLOBAL_POSITION_INT is the payload's position (`[estimator] payload_system_id`, 0: none):
+        # handed to the assembler past the other-system filter; the rest of what it sends is dropped.
+        self.payload_system = 0
         self.heartbeat = None
+        self.home = None  # the autopilot's newest HOME_POSITION
         self.autopilot: str | None = None
         self.last_rx = None
         self.acks: dict[int, Ack] = {}
@@ -167,6 +171,10 @@ class Session:
             self.counts["bad_data"] += 1
             return
         if self.target_system and m.get_srcSystem() != self.target_system:
+            if self.payload_system and m.get_srcSystem() == self.payload_system and mtype == "GLOBAL_POSITION_INT":
+                self.counts["payload_position"] += 1
+                self.assembler.on_payload_position(m)
+                return
             self.counts["other_system"] += 1
             return
         self.last_rx = now
@@ -186,6 +194,8 @@ class Session:
             self.acks[m.command] = Ack(m.result, now)
         elif mtype == "STATUSTEXT":
             self._on_statustext(m, now)
+        elif mtype == "HOME_POSITION":
+            self.home = m  # NAV_TAKEOFF's altitude is above home or AMSL (slungload.frames.takeoff_param7)
         elif mtype == "EXTENDED_SYS_STATE":
             if wd is not None:
                 wd.on_landed_state(m.landed_state)

@@ -5,13 +5,15 @@ references, disturbances, link delay and inner loops may all differ.  `prepare` 
 per-sample parameter arrays (reference tables, disturbance signals and arrival tables shared by the samples whose
 configs give the same ones); `run_batch` flies every sample with the very step of `companion simulate`
 (`simulate.control_step`, the same floating-point operations in the same order), the samples shared out
-among numba's threads (`prange`), and keeps no log: it computes the metrics of `companion.metrics.summarize`
-as it goes (maxima, minima, counts) and keeps only the terms of the sums (e_F^2, e_z^2, the steps of u1 and tau).
+among numba's threads (`prange`), and keeps no log: it accumulates the metrics of
+`companion.metrics.summarize` step by step.
 
 Bit for bit: numpy sums an array pairwise (blocks of 128 summed with 8 accumulators, halves added up;
-`numpy/_core/src/umath/loops_utils.h.src`), and so does `pairwise_sum` over the kept terms at the end of a
-sample, whether it ran to its end or stopped early (its state no longer finite).  (Summing the terms as they
-come, in that tree, cost 12 % of the kernel's time.)
+`numpy/_core/src/umath/loops_utils.h.src`), so the sums of squares and the total variations are
+accumulated here in that same tree, which a streaming sum can do when the length is known at the start
+(`_pw_*` in companion.metrics, shared with a flown run's streamed summary).  A sample whose state stops being finite ends early, on a tree planned for the full length:
+its sums then match summarize's of its shorter log to rounding (about 1e-16 relative), not bit for bit;
+its maxima, minima, counts and times are exact in every case.
 """
 
 from __future__ import annotations
@@ -28,16 +30,13 @@ from slungload.scenario import DIVIDE, MULTIPLY, disturbance_input, disturbance_
 
 from companion.config import Scenario
 from companion.controllers.base import MEM_SIZE, OUT_SIZE, WORK_SIZE
-from companion.metrics import LOG_COLUMNS
+from companion.metrics import (  # noqa: F401 (the streamed sums, for tests/test_study.py)
+    ACC_SIZE, LOG_COLUMNS, N_SUMS, PF_STACK, PI_STACK, PW_DEPTH, SUMMARY_METRICS, _pw_add, _pw_start, _pw_total,
+    metrics_out, metrics_row, metrics_start,
+)
 from companion.studies.simulate import arrival_table, control_step, inner_loop, kernel_id, state_finite
 
 # What the batch returns per sample: summarize's metrics (same names, same order) and the run's own.
-SUMMARY_METRICS = (
-    "samples", "duration_s", "e_F_rms_before_m", "e_F_max_before_m", "e_F_rms_after_m", "e_F_max_after_m",
-    "e_z_rms_before_m", "e_z_max_before_m", "e_z_rms_after_m", "e_z_max_after_m", "e_F_rms_m", "e_z_rms_m",
-    "alpha_max_abs_rad", "theta_max_abs_rad", "u1_min_N", "u1_max_N", "tau_max_abs_Nm",
-    "u1_total_variation_N_per_s", "tau_total_variation_Nm_per_s",
-)
 RUN_METRICS = ("simulated_s", "diverged_at_s", "u1_saturated_fraction", "tau_saturated_fraction")
 METRICS = SUMMARY_METRICS + RUN_METRICS
 (M_SAMPLES, M_DURATION, M_EF_RMS_B, M_EF_MAX_B, M_EF_RMS_A, M_EF_MAX_A, M_EZ_RMS_B, M_EZ_MAX_B, M_EZ_RMS_A,
@@ -50,109 +49,6 @@ N_INTS = 4
 F_DT_CTRL, F_DT_PLANT, F_U1_MAX, F_TAU_MAX, F_DIST_START, F_RATE = range(6)
 N_FLOATS = 6
 CP_MAX = 32  # longer than every controller's parameter array
-
-# --------------------------------------------------------------------------------------------- numpy's pairwise sum
-PW_BLOCK = 128  # numpy's PW_BLOCKSIZE
-PW_DEPTH = 64  # more than log2 of any length that fits in memory
-
-
-@njit(refcount=False)
-def _pw_block(a, row, lo, n):
-    """a[row, lo:lo + n].sum() of n <= PW_BLOCK values, as numpy adds them."""
-    if n < 8:
-        res = 0.0
-        for i in range(lo, lo + n):
-            res += a[row, i]
-        return res
-    r0 = a[row, lo]
-    r1 = a[row, lo + 1]
-    r2 = a[row, lo + 2]
-    r3 = a[row, lo + 3]
-    r4 = a[row, lo + 4]
-    r5 = a[row, lo + 5]
-    r6 = a[row, lo + 6]
-    r7 = a[row, lo + 7]
-    body = n - n % 8
-    for i in range(lo + 8, lo + body, 8):
-        r0 += a[row, i]
-        r1 += a[row, i + 1]
-        r2 += a[row, i + 2]
-        r3 += a[row, i + 3]
-        r4 += a[row, i + 4]
-        r5 += a[row, i + 5]
-        r6 += a[row, i + 6]
-        r7 += a[row, i + 7]
-    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    for i in range(lo + body, lo + n):
-        res += a[row, i]
-    return res
-
-
-@njit(refcount=False)
-def _pw_half(n):
-    n2 = n // 2
-    return n2 - n2 % 8
-
-
-@njit
-def pairwise_sum(a, row, lo, n):
-    """a[row, lo:lo + n].sum() as numpy adds it up: blocks of at most 128 values summed with 8 accumulators,
-    longer runs split in halves (the first a multiple of 8) whose sums are added
-    (`numpy/_core/src/umath/loops_utils.h.src`).  The recursion walked with a stack of its own (numba's disk
-    cache does not keep a recursive kernel reliably): each frame is a run (start, length) and, once its left half
-    is summed, that half's sum."""
-    if n <= PW_BLOCK:
-        return _pw_block(a, row, lo, n)
-    f_lo = np.empty(PW_DEPTH, dtype=np.int64)
-    f_n = np.empty(PW_DEPTH, dtype=np.int64)
-    f_left_done = np.zeros(PW_DEPTH, dtype=np.bool_)
-    f_left = np.empty(PW_DEPTH)
-    d = 0
-    f_lo[0] = lo
-    f_n[0] = n
-    while True:
-        m = f_n[d]
-        if m > PW_BLOCK:  # descend into the left half
-            f_left_done[d] = False
-            d += 1
-            f_lo[d] = f_lo[d - 1]
-            f_n[d] = _pw_half(m)
-            continue
-        v = _pw_block(a, row, f_lo[d], m)
-        while True:  # hand v up: to a parent still on its left half, or add it to the parent's left sum
-            d -= 1
-            if d < 0:
-                return v
-            if not f_left_done[d]:
-                f_left_done[d] = True
-                f_left[d] = v
-                n2 = _pw_half(f_n[d])
-                d += 1
-                f_lo[d] = f_lo[d - 1] + n2
-                f_n[d] = f_n[d - 1] - n2
-                break
-            v = f_left[d] + v
-
-
-@njit(refcount=False)
-def _max_nan(m, x):
-    """max(m, x) that keeps a nan once seen, as numpy's max."""
-    if x > m or x != x:
-        return x
-    return m
-
-
-@njit(refcount=False)
-def _min_nan(m, x):
-    if x < m or x != x:
-        return x
-    return m
-
-
-@njit
-def _rms(terms, row, lo, count):
-    return math.sqrt(pairwise_sum(terms, row, lo, count) / count) if count > 0 else np.nan
-
 
 # ---------------------------------------------------------------------------------------------------- the kernel
 
@@ -198,12 +94,11 @@ def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, si
     n_before = 0
     while n_before < n and n_before * dt_ctrl < start:
         n_before += 1
-    # The terms of the sums, summed at the end as numpy sums them: e_F^2, e_z^2, |u1 step|, |tau step|.
-    terms = np.empty((4, n))
-    ef_max_b = ef_max_a = ez_max_b = ez_max_a = al_max = th_max = tau_max = 0.0
-    u1_min = np.inf
-    u1_max = -np.inf
-    u1_prev = tau_prev = 0.0
+    # The sums and extrema of summarize (companion.metrics), row by row.
+    pi = np.zeros((N_SUMS, PI_STACK + PW_DEPTH), dtype=np.int64)
+    pf = np.zeros((N_SUMS, 2, PF_STACK + PW_DEPTH))
+    acc = np.zeros(ACC_SIZE)
+    metrics_start(pi, pf, acc, n, n_before, start)
     sat_u1 = sat_tau = 0.0
     k = 0
     while k < n:
@@ -226,28 +121,7 @@ def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, si
             dist[sources[i, j, 1]] += v
         control_step(kid, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_lim, tau_lim,
                      row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out, rk)
-        ef = row[17]
-        ez = row[18]
-        u1 = row[9]
-        tau = row[10]
-        terms[0, k] = ef * ef
-        terms[1, k] = ez * ez
-        if row[0] < start:
-            ef_max_b = _max_nan(ef_max_b, abs(ef))
-            ez_max_b = _max_nan(ez_max_b, abs(ez))
-        else:
-            ef_max_a = _max_nan(ef_max_a, abs(ef))
-            ez_max_a = _max_nan(ez_max_a, abs(ez))
-        if k > 0:
-            terms[2, k - 1] = abs(u1 - u1_prev)
-            terms[3, k - 1] = abs(tau - tau_prev)
-        u1_prev = u1
-        tau_prev = tau
-        al_max = _max_nan(al_max, abs(row[7]))
-        th_max = _max_nan(th_max, abs(row[5]))
-        tau_max = _max_nan(tau_max, abs(tau))
-        u1_min = _min_nan(u1_min, u1)
-        u1_max = _max_nan(u1_max, u1)
+        metrics_row(pi, pf, acc, row)
         sat_u1 += sat[0]
         sat_tau += sat[1]
         k += 1
@@ -262,31 +136,7 @@ def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, si
         o[M_TAU_SAT] = sat_tau / k
     if k <= 1:  # as `simulate.run`: no summary of a run that did not get past its first step
         return
-    nb = min(k, n_before)
-    na = k - nb
-    span = (k - 1) * dt_ctrl
-    o[M_SAMPLES] = k
-    o[M_DURATION] = span
-    o[M_EF_RMS_B] = _rms(terms, 0, 0, nb)
-    o[M_EZ_RMS_B] = _rms(terms, 1, 0, nb)
-    o[M_EF_RMS_A] = _rms(terms, 0, nb, na)
-    o[M_EZ_RMS_A] = _rms(terms, 1, nb, na)
-    if nb > 0:
-        o[M_EF_MAX_B] = ef_max_b
-        o[M_EZ_MAX_B] = ez_max_b
-    if na > 0:
-        o[M_EF_MAX_A] = ef_max_a
-        o[M_EZ_MAX_A] = ez_max_a
-    o[M_EF_RMS] = _rms(terms, 0, 0, k)
-    o[M_EZ_RMS] = _rms(terms, 1, 0, k)
-    o[M_ALPHA_MAX] = al_max
-    o[M_THETA_MAX] = th_max
-    o[M_U1_MIN] = u1_min
-    o[M_U1_MAX] = u1_max
-    o[M_TAU_MAX] = tau_max
-    if span > 0.0:
-        o[M_U1_TV] = pairwise_sum(terms, 2, 0, k - 1) / span
-        o[M_TAU_TV] = pairwise_sum(terms, 3, 0, k - 1) / span
+    metrics_out(pi, pf, acc, (k - 1) * dt_ctrl, o)
 
 
 

@@ -585,6 +585,10 @@ class Estimator(Table):
                                 ge=0, le=1.0)
     fuse_position: bool = num(True, doc="3d: fuse the payload's position reports (the second system) when they "
                               "come")
+    payload_system_id: int = num(0, doc="3d: the MAVLink system id whose GLOBAL_POSITION_INT is the payload's "
+                                 "position (ArduPilot's SITL slung payload: SIM_SLUP_SYSID, 2; the SITL's "
+                                 "[sitl.payload_position] system_id); the companion then asks for GPS_GLOBAL_ORIGIN "
+                                 "to put it in the local frame; 0: no payload reports", ge=0, le=255)
     position_noise: float = num(0.01, "m", "3d: 1-sigma of the payload's position relative to the vehicle", gt=0,
                                 le=10.0)
     position_delay_s: float = num(0.0, "s", "3d: the payload position reports' latency that their time stamp does "
@@ -633,6 +637,12 @@ class MavlinkSettings(Table):
                                      "autopilot reports one: measure it on the vehicle", ge=0)
     attitude_loop_bandwidth: float = num(0.0, "rad/s", "the autopilot's attitude loop; 0 = read its P gain "
                                          "(PX4 MC_PITCH_P, ArduPilot ATC_ANG_PIT_P)", ge=0)
+    attitude_gains_3d: Inertia | None = num(None, "1/s", "3D world, rates setpoints: the attitude gains [roll, "
+                                            "pitch, yaw] the companion closes its attitude loop with (the "
+                                            "autopilot's attitude P is not in a rates loop); default: the "
+                                            "autopilot's (PX4 MC_ROLL_P, MC_PITCH_P, MC_YAW_P; ArduPilot "
+                                            "ATC_ANG_RLL_P, ATC_ANG_PIT_P, ATC_ANG_YAW_P)", min_length=3,
+                                            max_length=3)
     predictor: Predictor = num(default_factory=Predictor, doc="the delay predictor")
 
 
@@ -679,6 +689,12 @@ class WatchdogSettings(Table):
                                    "confidence): setpoints ignored", gt=0, le=1.0)
     response_excitation_min: float = num(0.01, "rad/s^2", "rms commanded pitch acceleration needed to judge the "
                                          "response", gt=0)
+    attitude_error_max_rad: float = num(0.05, "rad", "attitude-level commands (the cascade): the reported tilt "
+                                        "off what the commanded one gives through the autopilot's modelled attitude "
+                                        "loop by more than this rms over attitude_window_s (3D: the norm over North "
+                                        "and East): setpoints ignored", gt=0, le=math.pi / 2)
+    attitude_window_s: float = num(0.5, "s", "autopilot time over which the tilt error's rms is judged", gt=0,
+                                   le=60.0)
     degraded_window_s: float = num(1.0, "s", "real time: the loop and link are judged over windows this long",
                                    gt=0)
     missed_warn_fraction: float = num(0.01, "", "warn once when more than this share of control periods are "
@@ -870,6 +886,14 @@ class Faults(LinkFaults):
                           "from the world's start")
     links: dict[str, LinkFaults] = num({}, doc="per link index (\"0\", \"1\", ... in --mavlink order): that "
                                        "link's faults, replacing up and down")
+    ignore_attitude_target_from_s: float | None = num(
+        None, "s", "a test autopilot that silently ignores SET_ATTITUDE_TARGET: from this world time on (truth.csv's "
+        "t; an airborne start: 0 at the engagement) each valid one is accepted as before (counted as accepted, "
+        "OFFBOARD/GUIDED kept, its loss failsafe fed, no STATUSTEXT) but not applied (counted as "
+        "setpoints_unapplied); default: off", ge=0)
+    ignore_attitude_target_as: Literal["hold", "last"] = num(
+        "hold", doc="what the vehicle does meanwhile: hold, hold its position where it was (its own position "
+        "control, as a hold mode); last, fly on the last setpoint it applied")
 
     @field_validator("links")
     @classmethod
@@ -900,6 +924,12 @@ class Failsafe(Table):
                                     "3 return, 4 land (each after hold_before_land_s of hold), 5 hold, 6 terminate, "
                                     "7 disarm (at once); PX4's default is 0, 4 keeps this SITL's older hold-then-land",
                                     ge=0, le=7)
+    dl_action: int = num(0, doc="PX4 NAV_DLL_ACT, the data link (GCS connection) loss failsafe, while armed and not "
+                         "landing: 0 disabled (PX4's default), 1 hold, 2 return, 3 land (each after "
+                         "hold_before_land_s of hold), 5 terminate, 6 lockdown (both: motors off at once); 4, "
+                         "not a PX4 value, does nothing", ge=0, le=6)
+    dl_loss_s: float = num(10.0, "s", "PX4 COM_DL_LOSS_T: no HEARTBEAT of type MAV_TYPE_GCS this long, after one "
+                           "came, is the GCS connection lost", ge=5.0, le=300.0)
     gcs_action: int = num(0, doc="ArduPilot FS_GCS_ENABLE, the GCS failsafe: 0 off (ArduCopter's default), 1 RTL, "
                           "2 RTL (continue a mission: there is none), 3 SmartRTL or RTL, 4 SmartRTL or LAND (no "
                           "SmartRTL here: RTL, LAND), 5 LAND, 6 DO_LAND_START or RTL (no mission: RTL), 7 BRAKE or "
