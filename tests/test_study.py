@@ -141,3 +141,13 @@ def test_run_study_entry_point():
     assert res.rows == 3 and list(res.columns)[:2] == ["sample", "plant.l"]
     assert res.columns["diverged"] == [False] * 3
     assert res.timing["simulated_s"] == pytest.approx(1.5)
+
+
+def test_a_bad_sample_on_the_embedded_cluster_is_one_line_and_writes_nothing(tmp_path, capsys):
+    # The check of later chunks overlaps the flying of the first: a bad sample still stops the study.
+    assert main(["study", "--config", "improved", "--vary", "plant.m_c=normal:0.05:0.1", "--samples", "40",
+                 "--duration", "0.2", "--workers", "2", "--chunk", "4", "--progress", "off",
+                 "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("companion: error: plant.m_c") and "(sample " in err[0], err
+    assert not (tmp_path / "samples.csv").exists()

@@ -22,8 +22,27 @@ def _as_complex(value, key: str) -> complex:
         raise ConfigError(key, f"a pole must be a number or a complex string like '-2+1j', got {value!r}") from None
 
 
+# Designs already made, by their poles (a study builds thousands of configs that differ elsewhere: np.poly and
+# np.roots are deterministic, so a kept design is the same bits).  Only successful designs are kept.
+_DESIGNS: dict = {}
+
+
 def coefficients_from_poles(poles, key: str) -> np.ndarray:
     """c_0 .. c_(n-1) of prod (s - p_i); complex poles must come with their conjugates."""
+    try:
+        memo = (key, tuple((type(p), p) for p in poles))
+        hit = _DESIGNS.get(memo)
+    except TypeError:  # an unhashable pole: refused below
+        memo = hit = None
+    if hit is not None:
+        return hit.copy()
+    coeffs = _coefficients_from_poles(poles, key)
+    if memo is not None and len(_DESIGNS) < 4096:
+        _DESIGNS[memo] = coeffs.copy()
+    return coeffs
+
+
+def _coefficients_from_poles(poles, key: str) -> np.ndarray:
     roots = np.array([_as_complex(p, key) for p in poles])
     if roots.size == 0:
         raise ConfigError(key, "needs at least one pole")

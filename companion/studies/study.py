@@ -1,7 +1,9 @@
 """`companion study`: Monte-Carlo over any config key, the samples flown by the batch kernel on Dask.
 
 Each sample is the base config with the varied keys set (dotted names, as `--set`), validated by the schema
-before anything runs (a bad value is one error line naming the key and the sample).  The samples go to the
+once, in this process, before it is flown (a bad value is one error line naming the key and the sample, and
+stops the study before anything is written; on a cluster the check of the later chunks overlaps the flying of
+the first).  The samples go to the
 workers in chunks, each chunk one call of the batch kernel (`companion.studies.batch`), large enough that
 the scheduling costs little next to the flying.  The Python entry point is `run_study`; the command writes
 samples.csv and samples.parquet (one row per sample), summary.json and the figures.
@@ -140,7 +142,7 @@ def scenario_of(base: Base, overrides: dict, index: int | None = None):
     from slungload.io import config as scenario_files
 
     try:
-        doc = scenario_files.apply_overrides(base.document, overrides)
+        doc = scenario_files.apply_overrides(base.document, overrides, share=True)
         scn = config.build(scenario_files.Resolved(base.path, doc, scenario_files.validate(doc, base.path)))
     except ConfigError as exc:
         if index is None:
@@ -150,24 +152,38 @@ def scenario_of(base: Base, overrides: dict, index: int | None = None):
     return scn
 
 
-def check_samples(base: Base, overrides: list[dict]) -> None:
-    """Validate every sample's config and design its controller, before any is flown."""
+def checked_scenario(base: Base, overrides: dict, index: int):
+    """One sample's validated `Scenario`, its controller designed (a ConfigError names the key and the sample)."""
     from companion.studies.simulate import inner_loop, kernel_id
 
-    for i, o in enumerate(overrides):
-        scn = scenario_of(base, o, i)
-        try:
-            inner_loop(scn, kernel_id(scn.build_controller()), 0, 1)
-        except ConfigError as exc:
-            raise ConfigError(exc.key, f"{str(exc).removeprefix(exc.key + ': ')} (sample {i})") from None
+    scn = scenario_of(base, overrides, index)
+    try:
+        inner_loop(scn, kernel_id(scn.build_controller()), 0, 1)
+    except ConfigError as exc:
+        raise ConfigError(exc.key, f"{str(exc).removeprefix(exc.key + ': ')} (sample {index})") from None
+    return scn
 
 
-def simulate_chunk(base: Base, overrides: list[dict], duration: float | None) -> dict:
+def check_samples(base: Base, overrides: list[dict], first: int = 0) -> list:
+    """Validate every sample's config and design its controller, before any of them is flown: their scenarios."""
+    return [checked_scenario(base, o, first + i) for i, o in enumerate(overrides)]
+
+
+# The scenarios the client checked, handed to the workers of an embedded cluster (threads of this process) so
+# that they are not validated a second time: token -> scenarios.  A worker in another process (--scheduler)
+# does not find the token and validates the chunk's configs itself.
+_CHECKED: dict = {}
+
+
+def simulate_chunk(base: Base, overrides: list[dict], duration: float | None, token: str | None = None) -> dict:
     """A task: fly one chunk of samples in one batch call on one thread; its metrics and how long it took."""
     from companion.studies import batch
 
     t0 = time.perf_counter()
-    result = batch.run([scenario_of(base, o) for o in overrides], duration, threads=1)
+    scenarios = _CHECKED.pop(token, None) if token is not None else None
+    if scenarios is None:
+        scenarios = [scenario_of(base, o) for o in overrides]
+    result = batch.run(scenarios, duration, threads=1)
     return {"metrics": result.metrics, "kernel_s": result.wall_s, "task_s": time.perf_counter() - t0}
 
 
@@ -192,6 +208,10 @@ class StudyResult:
         return len(self.columns["sample"])
 
 
+# Samples flown at a time by the client's process while the embedded cluster starts (about 0.15 s each).
+LOCAL_CHUNK = 4
+
+
 def chunk_size(samples: int, workers: int) -> int:
     """Samples per task: about 8 tasks per worker (the last ones balance the load), at most 64 samples (a
     chunk's tables stay small), and at least what keeps a task's scheduling under 1 % of its time."""
@@ -200,9 +220,10 @@ def chunk_size(samples: int, workers: int) -> int:
 
 def run_study(base: Base | str, varied: list[Vary], samples: int, seed: int = 0, client=None,
               duration: float | None = None, progress=None, chunk: int | None = None) -> StudyResult:
-    """Draw `samples` configs of `base` (a Base, a path or a shipped name) with `varied` keys, validate them all,
-    fly them on the Dask `client` (in this process, on all cores, without one) and return one row per sample.
-    `client` may be a callable that returns the client: it is called once the samples are checked.
+    """Draw `samples` configs of `base` (a Base, a path or a shipped name) with `varied` keys, validate each one
+    once (chunk by chunk as they are submitted), fly them on the Dask `client` (in this process, on all cores,
+    without one) and return one row per sample.  `client` may be a callable that returns the client; if it has
+    a `ready()` that says whether the client is up, the first samples are flown here until it is.
 
     `progress` (companion.progress.Progress over the simulated seconds) is updated as chunks finish.
     """
@@ -213,32 +234,82 @@ def run_study(base: Base | str, varied: list[Vary], samples: int, seed: int = 0,
     t_start = time.perf_counter()
     values = draw(varied, samples, seed, scenario_files.validate(base.document, base.path))
     overrides = sample_overrides(values, samples)
-    check_samples(base, overrides)
-    if callable(client):
-        client = client()
-    t_checked = time.perf_counter()
-    workers = len(client.scheduler_info()["workers"]) if client is not None else 1
-    size = chunk or chunk_size(samples, workers)
-    chunks = [(i, overrides[i:i + size]) for i in range(0, samples, size)]
     metrics = np.full((samples, len(batch.METRICS)), np.nan)
-    task_s = kernel_s = 0.0
+    task_s = kernel_s = check_s = local_kernel_s = 0.0
     done_s = 0.0
+    flown = 0
     if client is None:
-        size, chunks = samples, [(0, overrides)]  # one batch call in this process, on all cores
-        res = batch.run([scenario_of(base, o) for o in overrides], duration)
+        scenarios = check_samples(base, overrides)
+        t_checked = time.perf_counter()
+        check_s = t_checked - t_start
+        workers, size, chunks = 1, samples, [(0, overrides)]  # one batch call in this process, on all cores
+        res = batch.run(scenarios, duration)
+        del scenarios
         metrics[:] = res.metrics
         kernel_s = res.wall_s
         task_s = time.perf_counter() - t_checked
         if progress is not None:
             progress.update(res.simulated_s)
     else:
+        # The check overlaps the flying: each chunk is checked by this process and submitted at once, its
+        # scenarios handed to the in-process workers (validated once).  At most `ahead` chunks wait or fly at a
+        # time, so that the checked scenarios in memory stay few; a bad sample stops the study (the chunks in
+        # flight are cancelled) with its one error line, and nothing is written.
+        import uuid
+
         from distributed import as_completed
 
+        flown = 0  # samples flown by this process while the cluster starts
+        if callable(client):
+            # While the cluster starts (`client.ready()` says when it is up, when the callable has one): check
+            # the first samples and fly them here, a few at a time on this thread (the kernel lets go of the
+            # interpreter's lock, so the cluster's start goes on beside it).
+            up = getattr(client, "ready", None)
+            while up is not None and flown < samples and not up():
+                stop = min(samples, flown + LOCAL_CHUNK)
+                c0 = time.perf_counter()
+                here = check_samples(base, overrides[flown:stop], flown)
+                check_s += time.perf_counter() - c0
+                res = batch.run(here, duration, threads=1)
+                metrics[flown:stop] = res.metrics
+                local_kernel_s += res.wall_s
+                flown = stop
+                done_s += res.simulated_s
+                if progress is not None:
+                    progress.update(done_s)
+            client = client()
+        t_checked = time.perf_counter()
+        workers = len(client.scheduler_info()["workers"])
+        size = chunk or chunk_size(samples - flown, workers)
+        chunks = [(i, overrides[i:min(i + size, samples)]) for i in range(flown, samples, size)]
+        ahead = max(2, 4 * workers)
         base_future = client.scatter(base, broadcast=True)
-        futures = {client.submit(simulate_chunk, base_future, part, duration, pure=False): start
-                   for start, part in chunks}
+        futures = {}
+        tokens = []
+        pending = as_completed()
+        queued = iter(chunks)
+
+        def submit_next() -> bool:
+            nonlocal check_s
+            item = next(queued, None)
+            if item is None:
+                return False
+            start, part = item
+            c0 = time.perf_counter()
+            scns = check_samples(base, part, start)
+            check_s += time.perf_counter() - c0
+            token = uuid.uuid4().hex
+            _CHECKED[token] = scns
+            tokens.append(token)
+            fut = client.submit(simulate_chunk, base_future, part, duration, token, pure=False)
+            futures[fut] = start
+            pending.add(fut)
+            return True
+
         try:
-            for fut in as_completed(futures):
+            while len(futures) < ahead and submit_next():
+                pass
+            for fut in pending:
                 out = fut.result()
                 start = futures[fut]
                 metrics[start:start + out["metrics"].shape[0]] = out["metrics"]
@@ -247,8 +318,11 @@ def run_study(base: Base | str, varied: list[Vary], samples: int, seed: int = 0,
                 done_s += float(np.nansum(out["metrics"][:, batch.M_SIMULATED]))
                 if progress is not None:
                     progress.update(done_s)
+                submit_next()
         finally:
             client.cancel(list(futures))
+            for token in tokens:
+                _CHECKED.pop(token, None)
     wall = time.perf_counter() - t_checked
     columns = {"sample": list(range(samples))}
     columns.update(values)
@@ -266,8 +340,10 @@ def run_study(base: Base | str, varied: list[Vary], samples: int, seed: int = 0,
     columns["samples"] = [int(v) if math.isfinite(v) else v for v in columns["samples"]]
     simulated = float(np.nansum(col["simulated_s"]))
     timing = {
-        "check_s": t_checked - t_start, "run_wall_s": wall, "workers": workers, "chunk_samples": size,
-        "tasks": len(chunks), "task_s": task_s, "kernel_s": kernel_s, "simulated_s": simulated,
+        # check_s: this process's validation of the samples (overlapped with the flying on a cluster); start_s:
+        # from the draws to the cluster's first use (the samples flown here meanwhile: local_samples).
+        "check_s": check_s, "run_wall_s": wall, "workers": workers, "chunk_samples": size,
+        "start_s": t_checked - t_start, "tasks": len(chunks), "local_samples": flown, "local_kernel_s": local_kernel_s, "task_s": task_s, "kernel_s": kernel_s, "simulated_s": simulated,
         "simulated_s_per_wall_s": simulated / wall if wall > 0 else None,
         # Share of the workers' wall time not spent in tasks: scheduling, transfers, idle at the end.
         "overhead_fraction": 1.0 - task_s / (workers * wall) if wall > 0 else None,
@@ -451,6 +527,9 @@ class Background:
         except BaseException as exc:  # handed to the caller by result()
             self.error = exc
 
+    def done(self) -> bool:
+        return not self._thread.is_alive()
+
     def result(self):
         self._thread.join()
         if self.error is not None:
@@ -480,6 +559,19 @@ def _close(started: Background) -> None:
         cluster.close()
 
 
+def _import_pyplot(started: Background) -> None:
+    """Import matplotlib for the figures once the cluster is up, while the workers fly (their kernel does not
+    hold the interpreter's lock): about half a second less after the flying."""
+    try:
+        started.result()
+    except Exception:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+
 def cmd_study(args) -> int:
     from companion.progress import Progress
 
@@ -495,6 +587,8 @@ def cmd_study(args) -> int:
         started = Background(lambda: (None, connect(args.scheduler)))
     elif args.workers != 0:
         started = Background(lambda: start_cluster(args.workers or os.cpu_count() or 1))
+    if started is not None and not args.no_plots:
+        Background(lambda: _import_pyplot(started))
     try:
         progress = None
         t0 = time.perf_counter()
@@ -505,7 +599,11 @@ def cmd_study(args) -> int:
             duration = args.duration if args.duration is not None else \
                 scenario_files.validate(base.document, base.path).simulation.duration
             progress = Progress("study", duration * args.samples, args.progress)
-            client = (lambda: started.result()[1]) if started is not None else None
+            client = None
+            if started is not None:
+                def client():
+                    return started.result()[1]
+                client.ready = started.done
             result = run_study(base, varied, args.samples, args.seed, client, args.duration, progress, args.chunk)
         finally:
             if progress is not None:

@@ -109,12 +109,14 @@ def merge(base: dict, over: dict) -> dict:
 _SEGMENT = re.compile(r"^(?P<name>[A-Za-z0-9_-]+)(?:\[(?P<index>[0-9]+)\])?$")
 
 
-def apply_overrides(doc: dict, overrides) -> dict:
+def apply_overrides(doc: dict, overrides, share: bool = False) -> dict:
     """A copy of `doc` with `overrides` set: a mapping (or pairs) of dotted keys to values.
 
-    ``{"controller.type": "lqr", "disturbance[0].seed": 3}``; missing tables are created.
+    ``{"controller.type": "lqr", "disturbance[0].seed": 3}``; missing tables are created.  With `share`, only
+    the tables and arrays on the overrides' paths are copied, the rest is shared with `doc` (a study's
+    thousands of samples; neither document may be changed afterwards).
     """
-    out = copy.deepcopy(doc)
+    out = dict(doc) if share else copy.deepcopy(doc)
     items = overrides.items() if isinstance(overrides, dict) else (overrides or ())
     for key, value in items:
         node = out
@@ -130,17 +132,25 @@ def apply_overrides(doc: dict, overrides) -> dict:
                 if last:
                     node[name] = value
                 else:
-                    node = node.setdefault(name, {})
+                    node = _own(node, name, share) if name in node else node.setdefault(name, {})
                 continue
-            items_ = node.get(name)
+            items_ = _own(node, name, share) if name in node else None
             if not isinstance(items_, list) or int(index) >= len(items_):
                 count = len(items_) if isinstance(items_, list) else 0
                 raise ConfigError(".".join((*parts[:depth], part)), f"no such element (the array has {count})")
             if last:
                 items_[int(index)] = value
             else:
-                node = items_[int(index)]
+                node = _own(items_, int(index), share)
     return out
+
+
+def _own(container, at, share: bool):
+    """`container[at]`, first replaced by a shallow copy of it when `share` (so that the shared original stays)."""
+    child = container[at]
+    if share and isinstance(child, (dict, list)):
+        child = container[at] = type(child)(child) if type(child) in (dict, list) else copy.copy(child)
+    return child
 
 
 def parse_override(text: str) -> tuple[str, object]:
