@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from companion import config
+from companion import config, metrics
 from companion.cli import main
 from companion.studies import batch, simulate, study
 
@@ -42,12 +42,12 @@ def test_batch_equals_single_runs_bit_for_bit():
 
 
 def _streamed(values, planned):
-    pi = np.zeros((1, batch.PI_STACK + batch.PW_DEPTH), dtype=np.int64)
-    pf = np.zeros((1, 2, batch.PF_STACK + batch.PW_DEPTH))
-    batch._pw_start(pi, pf, 0, planned)
+    pi = np.zeros((1, metrics.PI_STACK + metrics.PW_DEPTH), dtype=np.int64)
+    pf = np.zeros((1, 2, metrics.PF_STACK + metrics.PW_DEPTH))
+    metrics._pw_start(pi, pf, 0, planned)
     for x in values:
-        batch._pw_add(pi, pf, 0, x, -x)
-    return batch._pw_total(pi, pf, 0, 0), batch._pw_total(pi, pf, 0, 1)
+        metrics._pw_add(pi, pf, 0, x, -x)
+    return metrics._pw_total(pi, pf, 0, 0), metrics._pw_total(pi, pf, 0, 1)
 
 
 @pytest.mark.parametrize("n", [*range(0, 140), 255, 256, 257, 1000, 4099, 20001])

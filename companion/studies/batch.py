@@ -30,9 +30,9 @@ from slungload.scenario import DIVIDE, MULTIPLY, disturbance_input, disturbance_
 
 from companion.config import Scenario
 from companion.controllers.base import MEM_SIZE, OUT_SIZE, WORK_SIZE
-from companion.metrics import (  # noqa: F401 (the streamed sums, for tests/test_study.py)
-    ACC_SIZE, LOG_COLUMNS, N_SUMS, PF_STACK, PI_STACK, PW_DEPTH, SUMMARY_METRICS, _pw_add, _pw_start, _pw_total,
-    metrics_out, metrics_row, metrics_start,
+from companion.metrics import (
+    ACC_SIZE, LOG_COLUMNS, N_SUMS, PF_STACK, PI_STACK, PW_DEPTH, SUMMARY_METRICS, metrics_out, metrics_row,
+    metrics_start,
 )
 from companion.studies.simulate import arrival_table, control_step, inner_loop, kernel_id, state_finite
 

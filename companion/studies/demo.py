@@ -21,7 +21,6 @@ the same way.
 
 from __future__ import annotations
 
-import argparse
 import fcntl
 import os
 import signal
