@@ -138,7 +138,7 @@ def test_e2e_cascade_flights_against_an_autopilot_that_ignores_them_are_setpoint
         try:
             for name, cfg in configs.items():
                 procs[name] = companion("run", "--connect", f"udpout:127.0.0.1:{ports[name]}", "--config", str(cfg),
-                                        "--lockstep", "--log", str(tmp_path / name), "--duration", "5", *args,
+                                        "--lockstep", "--log", str(tmp_path / name), "--duration", "8", *args,
                                         background=True)
             errs = {name: p.communicate(timeout=120)[1] for name, p in procs.items()}
         finally:
@@ -149,4 +149,7 @@ def test_e2e_cascade_flights_against_an_autopilot_that_ignores_them_are_setpoint
         assert p.returncode == Outcome.SETPOINTS_IGNORED.exit_code, (name, errs[name][-2000:])
         assert s["outcome"]["name"] == "SETPOINTS_IGNORED" and "attitude_error_max_rad" in s["outcome"]["reason"], \
             (name, s["outcome"])
-        assert s["flight_s"] < 4.0 and "switched to" in s["left_vehicle"], (name, s)  # ended by the verdict
+        # Ended by the verdict, well before the 8 s asked for: it is found within a window of the fault (0.3 s) and
+        # pronounced at the next heartbeat in the engaged mode, which comes on the SITL's wall clock (1 Hz), so how
+        # much flight time that is depends on the lockstep's speed (4.2 s was seen on a quiet machine).
+        assert s["flight_s"] < 7.0 and "switched to" in s["left_vehicle"], (name, s)
