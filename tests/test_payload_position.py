@@ -1,11 +1,13 @@
 """The payload's position reports (a second MAVLink system, as ArduPilot's SITL slung payload sends them) fused
-by the companion's 3D swing estimator: the geodetic map, the offset to the vehicle, and a lockstep flight."""
+by the companion's 3D swing estimator: the geodetic map, the offset to the vehicle, and a lockstep flight; and a
+cable sensor's DEBUG_VECT fused by the same estimator."""
 
 import math
 import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -79,3 +81,15 @@ def test_the_companion_fuses_the_payload_systems_reports_in_flight(tmp_path):
     assert rep["fused"] >= 12 and rep["dropped"] <= 2, rep
     assert summary["session_counts"]["payload_position"] == rep["fused"] + rep["dropped"]
     assert summary["session_counts"]["GPS_GLOBAL_ORIGIN"] >= 1
+
+
+def test_the_imu_estimator_fuses_a_cable_sensor_when_the_autopilot_streams_one(tmp_path):
+    # demo3d's estimator is the IMU's; with the SITL's cable sensor on, the companion asks for DEBUG_VECT too
+    # (it used to turn it off) and fuses it.  Without it the angle's 1-sigma is 1.39 mrad after 2 s of this
+    # flight; the sensor's 250 Hz samples (1 mrad noise) take it to 0.34 mrad.
+    r, summary = fly(DEMO3D, tmp_path, "sitl.payload_sensor.enabled=true", duration=3.0)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert summary["session_counts"]["DEBUG_VECT"] >= 2 * 250 * 2.5  # PAYLOAD and PAYLOAD_R at 250 Hz
+    log = np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True)
+    late = log["t"] > 2.0
+    assert np.max(log["alpha_sigma"][late]) < 7e-4 and np.max(log["alpha_e_sigma"][late]) < 7e-4

@@ -86,9 +86,12 @@ def state_streams(swing: str, world3d: bool = False) -> tuple:
     return POSITION, ATTITUDE_Q if world3d else ATTITUDE, PAYLOAD[swing]
 
 
-def unused_streams(swing: str, world3d: bool = False) -> tuple:
-    """Streams a companion does not need at the control rate; turned off so neither side spends time on them."""
-    return ((ATTITUDE if world3d else ATTITUDE_Q)[1], PAYLOAD["sensor" if swing == "imu" else "imu"][1])
+def unused_streams(swing: str, world3d: bool = False, fuse_sensor: bool = False) -> tuple:
+    """Streams a companion does not need at the control rate; turned off so neither side spends time on them.
+    The 3D estimator fuses a cable sensor's DEBUG_VECT when one streams (`fuse_sensor`): that one stays on."""
+    other = PAYLOAD["sensor" if swing == "imu" else "imu"]
+    keep_sensor = fuse_sensor and world3d and swing == "imu"
+    return ((ATTITUDE if world3d else ATTITUDE_Q)[1],) + (() if keep_sensor else (other[1],))
 SETPOINT_MESSAGE = {"actuator": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATTITUDE_TARGET",
                     "attitude": "SET_ATTITUDE_TARGET"}
 # Attitude-loop gain parameters [1/s]: for a P attitude loop this is its bandwidth.
@@ -554,9 +557,12 @@ def inner_loop_model(session: Session, scn, ms, need_rate: bool, setpoint: str =
                           attitude_gains=gains3d)
 
 
-def request_streams(session: Session, rates_hz: dict, swing: str = "sensor", world3d: bool = False) -> None:
-    """The state streams at their rates (`rates_hz`: message name -> Hz), the unused ones off."""
-    for msg_id in unused_streams(swing, world3d):
+def request_streams(session: Session, rates_hz: dict, swing: str = "sensor", world3d: bool = False,
+                    fuse_sensor: bool = False) -> bool:
+    """The state streams at their rates (`rates_hz`: message name -> Hz), the unused ones off.  With the 3D
+    IMU estimator and `fuse_sensor`, a cable sensor's DEBUG_VECT is asked for too, as an extra: True if the
+    autopilot took that request (most have no cable sensor: a refusal is no error)."""
+    for msg_id in unused_streams(swing, world3d, fuse_sensor):
         session.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)  # a refusal changes nothing
     for name, msg_id, legacy in state_streams(swing, world3d):
         rate_hz = rates_hz[name]
@@ -565,6 +571,10 @@ def request_streams(session: Session, rates_hz: dict, swing: str = "sensor", wor
         if legacy is None:
             raise Refused(f"the autopilot refused to stream {name} at {rate_hz:g} Hz (SET_MESSAGE_INTERVAL)")
         session.request_data_stream(legacy, rate_hz)
+    if fuse_sensor and world3d and swing == "imu":
+        name, msg_id, _ = PAYLOAD["sensor"]
+        return session.request_message_interval(msg_id, rates_hz[name])
+    return False
 
 
 def takeoff_altitude(session: Session, z_up: float, timeout: float) -> float:
@@ -851,7 +861,8 @@ class Flight:
                 SwingEstimator(scn.model.as_array(), est.accel_noise, est.process_noise, est.bias_noise)
         if self.world3d and est.swing == "imu" and est.fuse_position and est.payload_system_id:
             request_origin(session, est.payload_system_id, ms.state_timeout_s)
-        request_streams(session, self.stream_rates(), est.swing, self.world3d)
+        if request_streams(session, self.stream_rates(), est.swing, self.world3d, est.fuse_sensor):
+            say("DEBUG_VECT PAYLOAD (a cable sensor) accepted too: the swing estimator fuses it when it streams")
         wait_state(session, ms.state_timeout_s)
         # Compile (or load from numba's cache) the controller kernel now: a first step that takes 0.2 s would
         # leave the state stale in real time.
