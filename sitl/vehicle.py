@@ -521,12 +521,15 @@ class Vehicle:
             if not all(math.isfinite(v) for v in qv) or abs(norm - 1.0) > 0.1:
                 return self._reject("attitude setpoint: quaternion not finite or not unit")
         rates = [None, None, None]
-        limits = self.rate_limits()
+        # PX4's rate controller takes an offboard rate as it comes (MulticopterRateControl: only a NaN is
+        # replaced; MC_*RATE_MAX limits its own attitude loop's output); ArduCopter limits it to
+        # ATC_RATE_*_MAX (AC_AttitudeControl::input_rate_bf_roll_pitch_yaw, ang_vel_limit).
+        limits = self.rate_limits() if self.pers.name != "px4" else (math.inf,) * 3
         for k in used:
             r = float(body_rates[k])
-            if not math.isfinite(r) or abs(r) > limits[k]:
-                return self._reject(f"attitude setpoint: {AXIS_NAMES[k]} rate {r:g} rad/s out of range")
-            rates[k] = r
+            if not math.isfinite(r):
+                return self._reject(f"attitude setpoint: {AXIS_NAMES[k]} rate {r:g} rad/s not finite")
+            rates[k] = min(limits[k], max(-limits[k], r))
         if use_thrust:
             if not math.isfinite(thrust) or not (0.0 <= thrust <= 1.0):
                 return self._reject(f"attitude setpoint: thrust {thrust:g} out of [0, 1]")

@@ -12,7 +12,8 @@ The attitude loop, both autopilots (PX4 mc_att_control; ArduCopter AC_AttitudeCo
     sqrt_controller(e; P, A) = P e  if A = 0 or |e| <= A / P^2,  else  sign(e) sqrt(2 A (|e| - A / (2 P^2)))
 
 P is MC_PITCH_P / ATC_ANG_PIT_P, A is ArduCopter's ATC_ACCEL_P_MAX (PX4: 0, a plain P).  A RATE request
-skips it (q_sp = the requested rate).  The rate loop, u PX4's or ArduCopter's normalized torque in [-1, 1]:
+skips it (q_sp = the requested rate: ArduCopter clips it to the rate limit, PX4 does not, its MC_*RATE_MAX
+being its attitude loop's alone).  The rate loop, u PX4's or ArduCopter's normalized torque in [-1, 1]:
 
 * PX4 (mc_rate_control): ``u = P e + i - D q'`` with e = q_sp - q, D on the measured rate (no setpoint
   kick), ``i' = I e`` only while u is not saturated, i clipped to MC_PR_INT_LIM.
@@ -183,9 +184,11 @@ def _shaped_rate(e, b, gains):
 
 
 @njit(refcount=False)
-def _rate_limited(q_sp, gains):
+def _rate_limited(q_sp, mode, gains):
+    """The rate limit: PX4's MC_*RATE_MAX bounds its attitude loop's output only (an offboard rate setpoint goes to
+    MulticopterRateControl as it comes); ArduCopter's ATC_RATE_*_MAX bounds every rate target."""
     rate_max = gains[AP_RATE_MAX]
-    if rate_max > 0.0:
+    if rate_max > 0.0 and (mode == ATTITUDE or gains[AP_PERSONALITY] == ARDUCOPTER):
         if q_sp > rate_max:
             q_sp = rate_max
         elif q_sp < -rate_max:
@@ -196,7 +199,7 @@ def _rate_limited(q_sp, gains):
 @njit(refcount=False)
 def _rate_setpoint(s, mode, a, b, gains):
     q_sp = _shaped_rate(a - s[4], b, gains) if mode == ATTITUDE else a
-    return _rate_limited(q_sp, gains)
+    return _rate_limited(q_sp, mode, gains)
 
 
 @njit(refcount=False)
@@ -446,7 +449,7 @@ def _axis_torque(s, mode, cmd, gains3, mem3, dt, reset, k, e):
     the rate limit, then its rate loop."""
     g = gains3[k]
     r_sp = _shaped_rate(e, cmd[C3_AXES + k], g) if mode == ATTITUDE else cmd[C3_AXES + k]
-    r_sp = _rate_limited(r_sp, g)
+    r_sp = _rate_limited(r_sp, mode, g)
     if g[AP_PERSONALITY] == ARDUCOPTER:
         u = _arducopter_rate(r_sp, s[10 + k], g, mem3[k], dt, reset)
     else:

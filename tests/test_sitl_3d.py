@@ -161,10 +161,9 @@ def test_a_yaw_rate_turns_it(personality):
     assert v.state3d[12] == pytest.approx(0.5, abs=0.02)  # the body yaw rate
     assert v.yaw == pytest.approx(1.0, abs=0.1)
     assert v.body.tilt() < 0.01 and abs(v.state3d[2] + 2.0) < 0.1
-    # Beyond the personality's yaw-rate limit: rejected, naming the axis.
-    if personality == "px4":
-        status, why = v.offer_attitude(RATES_ONLY, (1, 0, 0, 0), (0.0, 0.0, 4.0), 0.5)
-        assert status == "rejected" and "yaw rate" in why
+    # A rate that is no number: rejected, naming the axis (one beyond the limit is flown: the test below).
+    status, why = v.offer_attitude(RATES_ONLY, (1, 0, 0, 0), (0.0, 0.0, math.nan), 0.5)
+    assert status == "rejected" and "yaw rate" in why
 
 
 @pytest.mark.parametrize("personality", ["px4", "ardupilot"])
@@ -376,3 +375,17 @@ def test_a_cable_gone_slack_is_reported():
     fly_attitude(v, (1.0, 0.0, 0.0, 0.0), 0.5)
     assert v.counters["slack_cable"] == 1
     assert any(t.startswith("Limit: cable slack") for _, t in v.events)
+
+
+@pytest.mark.parametrize("personality, expected", [("px4", 2.5), ("ardupilot", 1.0)])
+def test_a_rate_setpoint_beyond_the_rate_limit_is_flown_as_each_autopilot_does(personality, expected):
+    """PX4's rate controller flies an offboard rate as it comes (MC_PITCHRATE_MAX limits only its attitude loop);
+    ArduCopter limits it to ATC_RATE_P_MAX.  Neither refuses it."""
+    # An inertia whose rate loop settles in 0.25 s (the paper's is 20 times larger and its torque too small).
+    v = vehicle(personality, **{"sitl.px4.mc_pitchrate_max": 1.0, "sitl.ardupilot.atc_rate_p_max": 1.0,
+                                "plant.J": [0.005, 0.005, 0.009], "plant.I_theta": 0.005})
+    engage(v)
+    for _ in range(int(0.25 * RATE)):
+        assert v.offer_attitude(RATES_ONLY, (1.0, 0.0, 0.0, 0.0), (0.0, 2.5, 0.0), hover_command(v))[0] == "applied"
+        v.tick()
+    assert v.state3d[11] == pytest.approx(expected, rel=0.05)
