@@ -21,15 +21,16 @@ def commands(n, seed=0):
                             0.1 * rng.standard_normal(n)])
 
 
-def fly_delayed(cmds, seconds, torque_of):
-    """The truth at every 1 ms: command k acts from k T + D on (before the first arrives, the first)."""
+def fly_delayed(cmds, seconds, torque_of, fx=0.0):
+    """The truth at every 1 ms: command k acts from k T + D on (before the first arrives, the first); `fx` [N]
+    a constant horizontal force on the body."""
     plant = Plant(P, 1000.0, LIM.u1_max, LIM.tau_max, SCN.initial_state())
     out = [plant.state.copy()]
     for i in range(int(round(seconds * 1000))):
         t = i * 1e-3
         k = max(0, int(np.floor((t - D) / T + 1e-9)))
         u1, tau = cmds[k, 0], torque_of(cmds[k], plant.state)
-        plant.step(u1, tau, n=1)
+        plant.step(u1, tau, fx, n=1)
         out.append(plant.state.copy())
     return np.array(out)
 
@@ -52,6 +53,20 @@ def test_prediction_from_an_old_sample_matches_the_delayed_truth(kind):
     np.testing.assert_allclose(got, truth[250], rtol=0, atol=1e-9)
     # Acting on the sample as it is would be off by far more: the prediction is what takes the delay out.
     assert np.abs(truth[233] - truth[250]).max() > 1e-3
+
+
+def test_a_known_force_on_the_body_is_carried_over_the_horizon():
+    # The wind the 3D swing estimator finds (0.2 N here) acts over the 17 ms too: given, the prediction is the
+    # truth; left out, it is off by its 0.2 N / M over the horizon, the error the 3D loop used to act on.
+    torque_of = lambda c, s: c[1]  # noqa: E731
+    cmds = commands(100, seed=1)
+    truth = fly_delayed(cmds, 0.3, torque_of, fx=0.2)
+    pred = Predictor(P.as_array(), "torque", D, LIM.u1_max, LIM.tau_max)
+    for k in range(60):
+        pred.record(k * T, *cmds[k])
+    np.testing.assert_allclose(pred.predict(truth[233], 0.233, 0.25, 0.2), truth[250], rtol=0, atol=1e-9)
+    blind = pred.predict(truth[233], 0.233, 0.25).copy()
+    assert abs(blind[1] - truth[250][1]) > 0.5 * 0.2 / (P.M + P.m_c) * 0.017
 
 
 def test_no_horizon_is_the_state_itself():

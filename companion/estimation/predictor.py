@@ -11,7 +11,8 @@ command, the first).  A torque-level command (paper, improved, lqr through the a
 torque (through the rates and attitude adapters too: they ask the autopilot for it); an attitude command
 (the cascade, sent as an attitude or as the rate its attitude loop asks) goes through the nominal model of
 the autopilot's loops, ``tau = I w_r (w_a (theta_sp - theta) + q_ff - thetad)``.  Thrust is the
-command's.  Disturbances are unknown and taken as zero.  The integration is
+command's.  Disturbances are unknown and taken as zero, but for a horizontal force on the body the caller
+knows (the 3D swing estimator's, when the cascade feeds it forward), held over the horizon.  The integration is
 `slungload.plant`'s RK4 (the same model the controller is designed on, with the controller's parameters),
 in equal steps of at most `dt_max`.
 
@@ -42,8 +43,9 @@ H_WIDTH = 5
 
 
 @njit
-def propagate(s, t0, t1, hist, n, delay, kind, w_a, w_r, inertia, u1_max, tau_max, p, dt_max, work):
-    """Advance `s` in place from `t0` to `t1` under the commands `hist[:n]` (oldest first) sent `delay` earlier."""
+def propagate(s, t0, t1, hist, n, delay, kind, w_a, w_r, inertia, u1_max, tau_max, p, dt_max, work, fx=0.0):
+    """Advance `s` in place from `t0` to `t1` under the commands `hist[:n]` (oldest first) sent `delay` earlier,
+    with a known horizontal force `fx` [N] on the body (0: none known)."""
     h = t1 - t0
     if h <= 0.0 or n == 0:
         return
@@ -60,7 +62,7 @@ def propagate(s, t0, t1, hist, n, delay, kind, w_a, w_r, inertia, u1_max, tau_ma
         else:
             tau = inertia * w_r * (w_a * (hist[j, H_THETA] - s[4]) + hist[j, H_Q] - s[5])
         u1, tau = clamp_inputs(u1, tau, u1_max, tau_max)
-        rk4_steps(s, u1, tau, 0.0, 0.0, 0.0, p, dt, 1, work)
+        rk4_steps(s, u1, tau, fx, 0.0, 0.0, p, dt, 1, work)
 
 
 class Predictor:
@@ -98,12 +100,13 @@ class Predictor:
         h[self.n] = (t_sent, u1, tau, theta_sp, q_sp)
         self.n += 1
 
-    def predict(self, state: np.ndarray, t_from: float, t_to: float) -> np.ndarray:
-        """The state at `t_to` from `state` at `t_from` (a new array, reused by the next call)."""
+    def predict(self, state: np.ndarray, t_from: float, t_to: float, fx: float = 0.0) -> np.ndarray:
+        """The state at `t_to` from `state` at `t_from` (a new array, reused by the next call), with a known
+        horizontal force `fx` [N] on the body held over the horizon."""
         s = self._s
         s[:] = state
         propagate(s, t_from, t_to, self.hist, self.n, self.delay_s, self.kind, self.w_a, self.w_r, self.p[P_I],
-                  self.u1_max, self.tau_max, self.p, self.dt_max, self._work)
+                  self.u1_max, self.tau_max, self.p, self.dt_max, self._work, fx)
         return s
 
 
@@ -136,10 +139,12 @@ class Predictor3D:
         self.north.record(t_sent, u1, 0.0, float(out3[OUT3_THETA_N_SP]), float(out3[OUT3_THETAD_N_FF]))
         self.east.record(t_sent, u1, 0.0, float(out3[OUT3_THETA_E_SP]), float(out3[OUT3_THETAD_E_FF]))
 
-    def predict(self, s3: np.ndarray, t_from: float, t_to: float) -> np.ndarray:
-        """The 3D state at `t_to` from `s3` at `t_from` (a new array)."""
+    def predict(self, s3: np.ndarray, t_from: float, t_to: float, force=None) -> np.ndarray:
+        """The 3D state at `t_to` from `s3` at `t_from` (a new array); `force`: a known horizontal force on the
+        body (North, East) [N], held over the horizon, or None."""
         north, east, yaw, yawd = frames.channels_from_state3d(s3)
-        pn = self.north.predict(north, t_from, t_to).copy()
-        pe = self.east.predict(east, t_from, t_to).copy()
+        f_n, f_e = (0.0, 0.0) if force is None else (float(force[0]), float(force[1]))
+        pn = self.north.predict(north, t_from, t_to, f_n).copy()
+        pe = self.east.predict(east, t_from, t_to, f_e).copy()
         pe[2:4] = pn[2:4]
         return frames.state3d_from_channels(pn, pe, yaw + yawd * max(t_to - t_from, 0.0), yawd)

@@ -303,7 +303,11 @@ class FlightLoop3D(FlightLoop):
         self._tilts = (float(self._north[4]), float(self._east[4]))
 
     def _predicted(self, state: np.ndarray, t_f: float, t_act: float) -> np.ndarray:
-        state = self.predictor.predict(state, t_f, t_act)
+        # The force the cascade takes as known (controller.cascade.body_force) acts over the horizon too: left
+        # out, the wind's 0.2 N puts 10 mm/s of error into the state acted on over its 35 ms.
+        est = self.session.assembler.swing_estimate
+        force = (est.force_n, est.force_e) if est is not None and self.controller.settings.body_force else None
+        state = self.predictor.predict(state, t_f, t_act, force)
         frames.channels_into(state, self._north, self._east)  # the log's channels are those acted on
         return state
 
