@@ -149,7 +149,9 @@ def test_e2e_cascade_flights_against_an_autopilot_that_ignores_them_are_setpoint
         assert p.returncode == Outcome.SETPOINTS_IGNORED.exit_code, (name, errs[name][-2000:])
         assert s["outcome"]["name"] == "SETPOINTS_IGNORED" and "attitude_error_max_rad" in s["outcome"]["reason"], \
             (name, s["outcome"])
-        # Ended by the verdict, well before the 8 s asked for: it is found within a window of the fault (0.3 s) and
-        # pronounced at the next heartbeat in the engaged mode, which comes on the SITL's wall clock (1 Hz), so how
-        # much flight time that is depends on the lockstep's speed (4.2 s was seen on a quiet machine).
-        assert s["flight_s"] < 7.0 and "switched to" in s["left_vehicle"], (name, s)
+        # Found within a window (0.5 s) of the fault (0.3 s), and pronounced at the next heartbeat in the engaged
+        # mode, which comes on the SITL's wall clock (1 Hz): how much flight time that takes depends on the lockstep's
+        # speed (4.2 to 7.4 s were seen), so the flight's end is bounded only by the 8 s asked for.
+        found = s["watchdog"]["attitude_ignored_at_s"] - s["t0_autopilot_s"]
+        assert 0.3 < found < 1.5, (name, found)
+        assert s["flight_s"] < 8.0 and "switched to" in s["left_vehicle"], (name, s)

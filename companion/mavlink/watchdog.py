@@ -109,6 +109,7 @@ class Watchdog:
         self._response = _Response(settings.response_window_s)
         self._tilt_model: tuple[float, float] | None = None  # (attitude-loop bandwidth [1/s], delay [s])
         self._tilt: _TiltResponse | None = None
+        self.attitude_ignored_at: float | None = None
         self._loop = _LoopWindow()
         self.missed_warned = False
         self.degraded_run = 0
@@ -291,6 +292,7 @@ class Watchdog:
         s = self.s
         rms = self._tilt.add(t_ap, t_state, tilts, tilts_sp, rates_ff, t_attitude)
         if rms is not None and rms > s.attitude_error_max_rad:
+            self.attitude_ignored_at = t_ap
             self._ignored = (f"the tilt is {rms:.3f} rad rms off what the commanded attitude gives through the "
                              f"autopilot's attitude loop over {s.attitude_window_s:g} s (attitude_error_max_rad = "
                              f"{s.attitude_error_max_rad:g})")
@@ -343,6 +345,8 @@ class Watchdog:
             # How close the attitude response check came (a healthy flight: far below the bound).
             d["attitude_error_max_rad"] = self._tilt.error_max
             d["attitude_error_rms_max_rad"] = self._tilt.rms_max
+            # When the evidence was found [s, autopilot time]: the verdict waits for the next heartbeat.
+            d["attitude_ignored_at_s"] = self.attitude_ignored_at
         return d
 
 
