@@ -40,15 +40,17 @@ def metrics(run: Path, summary: dict, scn) -> dict:
 
 
 def cases() -> list[Case]:
-    # demo3d.toml feeds the swing estimator's body force forward; the other two fly without it (the cable sensor
-    # replaces the IMU estimator, so there is no force estimate to feed).
+    # demo3d.toml feeds the swing estimator's body force forward; the second case flies without it.  With a
+    # cable sensor the IMU estimator fuses it (and still finds the body force); swing = "sensor" takes the sensor
+    # alone, so there is no force estimate to feed and the observer takes up the whole wind.
+    sensor = {"sitl.payload_sensor.enabled": True}
     return [
         Case("no cable sensor, body force fed forward (demo3d.toml)", {}, e_F_max=E_H_MAX),
         Case("no cable sensor, no body force fed forward", {"controller.cascade.body_force": "none"},
              e_F_max=E_H_MAX),
-        Case("cable sensor (no body force fed forward)", {"sitl.payload_sensor.enabled": True,
-                                                          "estimator.swing": "sensor",
-                                                          "controller.cascade.body_force": "none"},
+        Case("cable sensor fused by the IMU estimator, body force fed forward", sensor, e_F_max=E_H_MAX_SENSOR),
+        Case("cable sensor alone (swing = sensor: no body force to feed)",
+             {**sensor, "estimator.swing": "sensor", "controller.cascade.body_force": "none"},
              e_F_max=E_H_MAX_SENSOR),
     ]
 
@@ -59,7 +61,7 @@ def verdict(case: Case, m: dict) -> str:
     misses = []
     if m["e_H_rms_m"] > case.e_F_max:
         misses.append(f"e_H > {1e3 * case.e_F_max:g} mm")
-    if case.overrides.get("estimator.swing") != "sensor" and m["alpha_est_rms_rad"] > ALPHA_MAX:
+    if "sitl.payload_sensor.enabled" not in case.overrides and m["alpha_est_rms_rad"] > ALPHA_MAX:
         misses.append(f"angle estimate > {ALPHA_MAX:g} rad")
     if m["yaw_error_max_rad"] > YAW_MAX:
         misses.append(f"yaw > {YAW_MAX:g} rad")
