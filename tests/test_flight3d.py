@@ -45,3 +45,17 @@ def test_the_3d_flight_log_has_both_channels(flown3d):
     assert summary["e_H_rms_m"] is not None and summary["yaw_error_max_abs_rad"] < 0.02
     # The watchdog's attitude response check judged the flight, far inside its bound (0.05 rad rms).
     assert summary["watchdog"]["verdict"] is None and summary["watchdog"]["attitude_error_rms_max_rad"] < 0.01
+
+
+@pytest.mark.parametrize("tool", ["simulate", "study", "analyze"])
+def test_the_offline_tools_refuse_a_3d_world_naming_the_key(tool):
+    # They fly the planar model; given demo3d they used to fly its North channel and exit 0.
+    from companion.config import load
+    from companion.studies import analyze, batch, simulate
+    from slungload.errors import ConfigError
+    scn = load(str(DEMO3D), overrides={"simulation.inner_loop": "px4"})
+    call = {"simulate": lambda: simulate.run(scn, duration=0.1), "study": lambda: batch.prepare([scn], 0.1),
+            "analyze": lambda: analyze.analyze(scn)}[tool]
+    with pytest.raises(ConfigError) as err:
+        call()
+    assert err.value.key == "world.model" and f"companion {tool} flies the planar model only" in str(err.value)

@@ -37,7 +37,7 @@ from slungload.plant import clamp_inputs, rk4_steps
 from slungload.references import REF_F, REF_SIZE, REF_Z
 
 from companion.controllers import cascade, lqr, sliding
-from companion.studies.simulate import px4_gains
+from companion.studies.simulate import px4_gains, require_planar
 from companion.controllers.base import MEM_INIT, MEM_T_PREV, OUT_Q_SP, OUT_SIZE, OUT_TAU, OUT_THETA_SP, OUT_U1, \
     WORK_SIZE
 
@@ -296,6 +296,7 @@ def check_setpoint(scn, setpoint: str) -> None:
 
 def analyze(scn, setpoint: str | None = None) -> dict:
     """The numbers `companion analyze` prints for the controller of `scn` through `setpoint` (default the config's)."""
+    require_planar(scn, "analyze")
     setpoint = setpoint or default_setpoint(scn)
     check_setpoint(scn, setpoint)
     delay = int(round(scn.config.simulation.delay_s * scn.plant_rate_hz))

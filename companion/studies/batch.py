@@ -34,7 +34,9 @@ from companion.metrics import (
     ACC_SIZE, LOG_COLUMNS, N_SUMS, PF_STACK, PI_STACK, PW_DEPTH, SUMMARY_METRICS, metrics_out, metrics_row,
     metrics_start,
 )
-from companion.studies.simulate import arrival_table, control_step, inner_loop, kernel_id, state_finite
+from companion.studies.simulate import (
+    arrival_table, control_step, inner_loop, kernel_id, require_planar, state_finite,
+)
 
 # What the batch returns per sample: summarize's metrics (same names, same order) and the run's own.
 RUN_METRICS = ("simulated_s", "diverged_at_s", "u1_saturated_fraction", "tau_saturated_fraction")
@@ -176,6 +178,8 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
     """The per-sample arrays of `scenarios`, each flown for `duration` (default: its own), as `simulate.run`
     builds them; the reference tables, the disturbance sources' signals and the arrival tables are made once for
     the samples that share them."""
+    for scn in scenarios:
+        require_planar(scn, "study")
     size = len(scenarios)
     kernel_ids = np.zeros(size, dtype=np.int64)
     cps = np.zeros((size, CP_MAX))

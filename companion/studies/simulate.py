@@ -161,6 +161,15 @@ def arrival_table(scn: Scenario, n: int, n_sub: int) -> np.ndarray:
     return autopilot_loops.arrivals(n, n_sub, delay, jitter, scn.config.simulation.jitter_seed)
 
 
+def require_planar(scn: Scenario, command: str) -> None:
+    """The offline tools (simulate, study, tune, analyze, the batch kernel) fly the paper's planar model only: a 3D
+    world is flown through MAVLink (`companion demo`, `companion run` against the SITL), not silently as its
+    North channel."""
+    if scn.config.world.model != "planar":
+        raise ConfigError("world.model", f"companion {command} flies the planar model only (this config is "
+                          f"\"{scn.config.world.model}\"); fly a 3D world through MAVLink: companion demo --config ...")
+
+
 @dataclass
 class SimResult:
     log: np.ndarray  # rows as LOG_COLUMNS
@@ -172,6 +181,7 @@ class SimResult:
 
 def run(scn: Scenario, duration: float | None = None, progress: Progress | None = None) -> SimResult:
     """Simulate the scenario; `progress` (companion.progress) is updated between chunks."""
+    require_planar(scn, "simulate")
     duration = scn.duration if duration is None else duration
     ctrl = scn.build_controller()
     rate = scn.controller.rate_hz
