@@ -44,6 +44,9 @@ def cases() -> list[Case]:
     # cable sensor the IMU estimator fuses it (and still finds the body force); swing = "sensor" takes the sensor
     # alone, so there is no force estimate to feed and the observer takes up the whole wind.
     sensor = {"sitl.payload_sensor.enabled": True}
+    # px4.toml's link is a USB-serial adapter (10 + 0-5 ms each way); a companion on the flight controller's
+    # UART sees about 1 + 0-1 ms.  The wind's steps cannot be predicted, so this delay is what e_H is made of.
+    uart = {f"sitl.link.{way}_{what}_s": 0.001 for way in ("up", "down") for what in ("delay", "jitter")}
     return [
         Case("no cable sensor, body force fed forward (demo3d.toml)", {}, e_F_max=E_H_MAX),
         Case("no cable sensor, no body force fed forward", {"controller.cascade.body_force": "none"},
@@ -52,6 +55,8 @@ def cases() -> list[Case]:
         Case("cable sensor alone (swing = sensor: no body force to feed)",
              {**sensor, "estimator.swing": "sensor", "controller.cascade.body_force": "none"},
              e_F_max=E_H_MAX_SENSOR),
+        Case("demo3d.toml over a direct UART (1 + 0-1 ms each way)", uart, e_F_max=E_H_MAX),
+        Case("cable sensor fused, over a direct UART", {**sensor, **uart}, e_F_max=E_H_MAX_SENSOR),
     ]
 
 
