@@ -1,10 +1,11 @@
 """`companion bench demo3d`: issue 11's targets for the 3D world, measured on the SITL's truth.
 
 Each case flies configs/demo3d.toml (the 3D cascade through rates setpoints, the PX4-like link of px4.toml,
-no cable sensor, wind on the body from t = 20 s) in lockstep against `sitl --log`, with the case's overrides
+no cable sensor, wind on the body from t = 20 s), or `--config` (demo3d_uart: the same over a UART), in lockstep against `sitl --log`, with the case's overrides
 on both sides, and judges it with `companion.studies.truth3d` on the truth: the payload's horizontal error
 e_H (both axes together), the cable-angle estimate's error and the yaw error, over the whole flight and
-before and after the wind starts.  Targets: e_H rms <= 5 mm, angle estimate <= 0.005 rad, yaw within
+before and after the wind starts; and, where the config's link is a USB adapter's, the same over a direct
+UART (1 + 0-1 ms each way).  Targets: e_H rms <= 5 mm, angle estimate <= 0.005 rad, yaw within
 0.02 rad without a cable sensor; e_H rms <= 3 mm with one.  Lockstep makes every number reproducible.
 """
 
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.config import load as load_scenario
 from companion.studies.bench_link import Case, fly_case
 from companion.studies.truth3d import truth_metrics3d
 
@@ -39,7 +41,7 @@ def metrics(run: Path, summary: dict, scn) -> dict:
     return whole
 
 
-def cases() -> list[Case]:
+def cases(config: str = "demo3d") -> list[Case]:
     # demo3d.toml feeds the swing estimator's body force forward; the second case flies without it.  With a
     # cable sensor the IMU estimator fuses it (and still finds the body force); swing = "sensor" takes the sensor
     # alone, so there is no force estimate to feed and the observer takes up the whole wind.
@@ -47,17 +49,20 @@ def cases() -> list[Case]:
     # px4.toml's link is a USB-serial adapter (10 + 0-5 ms each way); a companion on the flight controller's
     # UART sees about 1 + 0-1 ms.  The wind's steps cannot be predicted, so this delay is what e_H is made of.
     uart = {f"sitl.link.{way}_{what}_s": 0.001 for way in ("up", "down") for what in ("delay", "jitter")}
+    link = load_scenario(config).config.sitl.link
+    slow = max(link.up_delay_s + link.up_jitter_s, link.down_delay_s + link.down_jitter_s) > 0.002
     return [
-        Case("no cable sensor, body force fed forward (demo3d.toml)", {}, e_F_max=E_H_MAX),
+        Case(f"no cable sensor, body force fed forward ({config}.toml)", {}, e_F_max=E_H_MAX),
         Case("no cable sensor, no body force fed forward", {"controller.cascade.body_force": "none"},
              e_F_max=E_H_MAX),
         Case("cable sensor fused by the IMU estimator, body force fed forward", sensor, e_F_max=E_H_MAX_SENSOR),
         Case("cable sensor alone (swing = sensor: no body force to feed)",
              {**sensor, "estimator.swing": "sensor", "controller.cascade.body_force": "none"},
              e_F_max=E_H_MAX_SENSOR),
-        Case("demo3d.toml over a direct UART (1 + 0-1 ms each way)", uart, e_F_max=E_H_MAX),
+    ] + ([
+        Case(f"{config}.toml over a direct UART (1 + 0-1 ms each way)", uart, e_F_max=E_H_MAX),
         Case("cable sensor fused, over a direct UART", {**sensor, **uart}, e_F_max=E_H_MAX_SENSOR),
-    ]
+    ] if slow else [])
 
 
 def verdict(case: Case, m: dict) -> str:
@@ -82,7 +87,7 @@ def bench_demo3d(args) -> int:
         print(line, flush=True)
     ok_all = True
     with tempfile.TemporaryDirectory() as tmp:
-        for i, case in enumerate(cases()):
+        for i, case in enumerate(cases(config)):
             m = fly_case(config, case, None, args.duration, Path(tmp) / f"run{i}", metrics=metrics)
             why = verdict(case, m)
             ok_all &= why == "ok"
