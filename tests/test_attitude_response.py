@@ -30,7 +30,8 @@ from tests.test_watchdog import P
 W_A, DELAY, DT = 6.5, 0.08, 0.004  # the modelled attitude loop [1/s], its delay [s], the control period [s]
 
 
-def judged(flies: bool, channels: int = 1, seconds: float = 4.0, start_ignoring: float = 1.0, **settings):
+def judged(flies: bool, channels: int = 1, seconds: float = 4.0, start_ignoring: float = 1.0, heartbeats: bool = True,
+           **settings):
     """A watchdog fed a vehicle whose tilts follow the commanded ones through the modelled loop (or, with `flies`
     False, stay where they are from `start_ignoring` on), under a commanded tilt that moves as the cascade's does;
     returns (the watchdog, the time it was told to end the flight or None)."""
@@ -50,7 +51,7 @@ def judged(flies: bool, channels: int = 1, seconds: float = 4.0, start_ignoring:
             tilt = [th + DT * (W_A * (s - th) + f) for th, s, f in zip(tilt, *cmd)]
         wd.on_attitude_command(t, t, tuple(tilt), tuple(sp), tuple(ff))
         queue.append((t + DELAY * 1.2, sp, ff))
-        if k % 250 == 0:
+        if heartbeats and k % 250 == 0:
             wd.on_heartbeat("OFFBOARD", True, mavlink.MAV_STATE_ACTIVE)
             if wd.tripped:
                 return wd, t
@@ -94,6 +95,16 @@ def test_evidence_found_after_the_last_heartbeat_is_pronounced_when_the_flight_d
     wd, _ = judged(True, 1, seconds=1.9)
     wd.disengage()
     assert not wd.tripped
+    # A lockstep flight so fast that no heartbeat came after the mode was accepted: the evidence still counts
+    # (the mode is the one accepted), where it was dropped and the flight ended with exit 0.
+    wd, _ = judged(False, 1, seconds=1.9, heartbeats=False)
+    wd.disengage()
+    assert isinstance(wd.verdict, SetpointsIgnored) and "in OFFBOARD" in str(wd.verdict)
+    # But a heartbeat in another mode is someone else's: that is a takeover, no evidence against the autopilot.
+    wd, _ = judged(False, 1, seconds=1.9, heartbeats=False)
+    wd.on_heartbeat("POSCTL", True, mavlink.MAV_STATE_ACTIVE)
+    wd.disengage()
+    assert not isinstance(wd.verdict, SetpointsIgnored)
 
 
 # --- the SITL's autopilot that accepts attitude targets without applying them --------------------------------------

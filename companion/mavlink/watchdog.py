@@ -103,6 +103,7 @@ class Watchdog:
         self._raised = False
         self.engaged_mode: str | None = None
         self._mode: str | None = None  # the last heartbeat's
+        self._heard_engaged = False  # a heartbeat has come since `engage`
         self._ignored: str | None = None  # evidence of ignored setpoints, awaiting a heartbeat in the engaged mode
         self._clock: dict = {}  # source -> [last t_ap, the largest t_ap - t_rx, t_rx when t_ap last advanced]
         self._prev: dict = {}  # channel -> (t_ap, state) of the last state judged
@@ -137,6 +138,7 @@ class Watchdog:
     def engage(self, mode: str) -> None:
         """The autopilot accepted `mode` for our setpoints: from now on another mode is someone else's."""
         self.engaged_mode = mode
+        self._heard_engaged = False  # no heartbeat since: the mode is the one the autopilot accepted
         self._response = _Response(self.s.response_window_s)
         self._tilt = _TiltResponse(*self._tilt_model, self.s.attitude_window_s) if self._tilt_model is not None \
             else None
@@ -149,10 +151,12 @@ class Watchdog:
 
     def disengage(self) -> None:
         """The flight is over (our own mode change follows).  Evidence of ignored setpoints found since the last
-        heartbeat, which still showed the engaged mode, is pronounced now: the flight may end before another
-        heartbeat comes, and it must not end as flown."""
-        if self._ignored is not None and self.engaged_mode is not None and self._mode == self.engaged_mode:
-            self.trip(SetpointsIgnored(f"the autopilot does not fly our setpoints in {self._mode}: {self._ignored}"))
+        heartbeat, which still showed the engaged mode (or, none having come since the mode was accepted, in the
+        mode accepted), is pronounced now: the flight may end before another heartbeat comes (a lockstep flight
+        of 8 s can take less than the heartbeats' 1 s of wall time), and it must not end as flown."""
+        mode = self.engaged_mode
+        if self._ignored is not None and mode is not None and (self._mode == mode or not self._heard_engaged):
+            self.trip(SetpointsIgnored(f"the autopilot does not fly our setpoints in {mode}: {self._ignored}"))
         self.engaged_mode = None
 
     def _warn(self, text: str) -> None:
@@ -162,6 +166,7 @@ class Watchdog:
     # --- what the autopilot says ---------------------------------------------------------------------------------
     def on_heartbeat(self, mode: str, armed: bool, system_status: int) -> None:
         self._mode = mode
+        self._heard_engaged = True
         if system_status == mavlink.MAV_STATE_EMERGENCY:
             self.trip(Crashed(f"the autopilot reports an emergency (system_status EMERGENCY, mode {mode})"))
         elif system_status == mavlink.MAV_STATE_CRITICAL:
