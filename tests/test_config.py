@@ -19,7 +19,7 @@ from slungload.io.config import (
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = {"paper", "improved", "lqr", "demo", "transport", "wind", "mismatch", "cascade", "px4", "ardupilot", "demo3d",
-           "demo3d_uart"}
+           "demo3d_usb"}
 
 
 def paper():
@@ -375,6 +375,6 @@ def test_results_groups_configs_by_their_resolved_documents():
     groups = {}
     for name in sorted(SHIPPED):
         groups.setdefault(_scenario_key(ROOT / "configs" / f"{name}.toml"), []).append(name)
-    assert sorted(groups.values()) == [["ardupilot"], ["cascade"], ["demo"], ["demo3d"], ["demo3d_uart"],
+    assert sorted(groups.values()) == [["ardupilot"], ["cascade"], ["demo"], ["demo3d"], ["demo3d_usb"],
                                        ["improved", "lqr", "paper"],
                                        ["mismatch"], ["px4"], ["transport"], ["wind"]]

@@ -1,7 +1,7 @@
 """`companion bench demo3d`: issue 11's targets for the 3D world, measured on the SITL's truth.
 
 Each case flies configs/demo3d.toml (the 3D cascade through rates setpoints, the PX4-like link of px4.toml,
-no cable sensor, wind on the body from t = 20 s), or `--config` (demo3d_uart: the same over a UART), in lockstep against `sitl --log`, with the case's overrides
+no cable sensor, wind on the body from t = 20 s), or `--config` (demo3d_usb: the same through a USB-serial adapter), in lockstep against `sitl --log`, with the case's overrides
 on both sides, and judges it with `companion.studies.truth3d` on the truth: the payload's horizontal error
 e_H (both axes together), the cable-angle estimate's error and the yaw error, over the whole flight and
 before and after the wind starts; and, where the config's link is a USB adapter's, the same over a direct
