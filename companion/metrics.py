@@ -217,13 +217,78 @@ def _min_nan(m, x):
 
 
 @njit(refcount=False)
+def _pw_leaf(a, lo, m):
+    """numpy's pairwise sum of a leaf (m <= PW_BLOCK): 8 accumulators, then the rest."""
+    res = 0.0
+    if m < 8:
+        for i in range(m):
+            res += a[lo + i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    body = m - m % 8
+    for i in range(8, body, 8):
+        b = lo + i
+        r0 += a[b]
+        r1 += a[b + 1]
+        r2 += a[b + 2]
+        r3 += a[b + 3]
+        r4 += a[b + 4]
+        r5 += a[b + 5]
+        r6 += a[b + 6]
+        r7 += a[b + 7]
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    for i in range(body, m):
+        res += a[lo + i]
+    return res
+
+
+@njit(refcount=False)
+def pairwise_sum(a, lo, m, stack):
+    """a[lo:lo + m] summed as numpy's pairwise sum (PW_BLOCK leaves of 8 accumulators, halves split on a
+    multiple of 8): np.sum of that slice bit for bit.  The batch kernel keeps its terms and sums them once at
+    the end with this, about 5 % of a sample faster than streaming each value through the tree.  The tree is
+    walked with an explicit stack, `stack` (4, PW_DEPTH) of scratch: numba's cached code of the recursive
+    version crashed when it was loaded, and this kernel allocates nothing."""
+    if m <= PW_BLOCK:
+        return _pw_leaf(a, lo, m)
+    # Each row of the stack: a node's start and length, its stage (0: start on its left half; 1: the left
+    # half's value is in row 3, start on the right half).  Integers held as floats: exact below 2^53.
+    top = 0
+    stack[0, 0], stack[1, 0], stack[2, 0] = lo, m, 0.0
+    while True:
+        n = int(stack[1, top])
+        n2 = n // 2
+        n2 -= n2 % 8
+        if stack[2, top] == 0.0:
+            child_lo, child_m = int(stack[0, top]), n2
+        else:
+            child_lo, child_m = int(stack[0, top]) + n2, n - n2
+        if child_m > PW_BLOCK:
+            top += 1
+            stack[0, top], stack[1, top], stack[2, top] = child_lo, child_m, 0.0
+            continue
+        v = _pw_leaf(a, child_lo, child_m)
+        # Hand the child's value up: a left half waits for its right half, a right half completes its node.
+        while True:
+            if stack[2, top] == 0.0:
+                stack[3, top] = v
+                stack[2, top] = 1.0
+                break
+            v = stack[3, top] + v
+            if top == 0:
+                return v
+            top -= 1
+
+
+@njit(refcount=False)
 def _pw_rms(pi, pf, j, lane, count):
     return math.sqrt(_pw_total(pi, pf, j, lane) / count) if count > 0 else np.nan
 
 
 # ---------------------------------------------------------------------------- summarize, streamed (bounded memory)
-# `summarize` of a log that is never kept: the offline batch (companion.studies.batch) and a flown run
-# (`StreamedSummary`) add its rows one at a time.  The accumulators of `metrics_row`, in `acc`:
+# `summarize` of a log that is never kept: a flown run (`StreamedSummary`) adds its rows one at a time (the
+# offline batch, companion.studies.batch, keeps the sums' terms instead: `metrics_row_kept`, below).  The accumulators of `metrics_row`, in `acc`:
 (A_K, A_NB, A_EF_MAX_B, A_EZ_MAX_B, A_EF_MAX_A, A_EZ_MAX_A, A_AL_MAX, A_TH_MAX, A_TAU_MAX, A_U1_MIN, A_U1_MAX,
  A_U1_PREV, A_TAU_PREV, A_START, A_T_FIRST, A_T_LAST,
  A_EH_MAX, A_YAW_MAX, A_TILT_MAX, A_SWING_MAX) = range(20)
@@ -308,6 +373,84 @@ def metrics_out(pi, pf, acc, span, o):
     o[M_TAU_MAX] = acc[A_TAU_MAX]
     o[M_U1_TV] = _pw_total(pi, pf, 3, 0) / span if span > 0.0 else np.nan
     o[M_TAU_TV] = _pw_total(pi, pf, 3, 1) / span if span > 0.0 else np.nan
+
+
+# The batch kernel's variant: the same extrema row by row (`metrics_row`'s), the sums' terms kept (`terms`, (4, n):
+# e_F^2, e_z^2, |du1|, |dtau|) and summed at the end by `pairwise_sum`, which is numpy's over the rows there are.
+@njit(refcount=False)
+def metrics_start_kept(acc, start):
+    """The extrema's accumulators of `metrics_row_kept`, the disturbance starting at `start` [s]."""
+    for a in range(ACC_SIZE):
+        acc[a] = 0.0
+    acc[A_U1_MIN] = np.inf
+    acc[A_U1_MAX] = -np.inf
+    acc[A_START] = start
+
+
+@njit(refcount=False)
+def metrics_row_kept(acc, terms, row):
+    """One row (LOG_COLUMNS first) into the extrema of `summarize` and its sums' terms."""
+    k = int(acc[A_K])
+    ef = row[_EF]
+    ez = row[_EZ]
+    u1 = row[_U1]
+    tau = row[_TAU]
+    terms[0, k] = ef * ef
+    terms[1, k] = ez * ez
+    if row[_T] < acc[A_START]:
+        acc[A_EF_MAX_B] = _max_nan(acc[A_EF_MAX_B], abs(ef))
+        acc[A_EZ_MAX_B] = _max_nan(acc[A_EZ_MAX_B], abs(ez))
+        acc[A_NB] += 1.0
+    else:
+        acc[A_EF_MAX_A] = _max_nan(acc[A_EF_MAX_A], abs(ef))
+        acc[A_EZ_MAX_A] = _max_nan(acc[A_EZ_MAX_A], abs(ez))
+    if k > 0:
+        terms[2, k - 1] = abs(u1 - acc[A_U1_PREV])
+        terms[3, k - 1] = abs(tau - acc[A_TAU_PREV])
+    else:
+        acc[A_T_FIRST] = row[_T]
+    acc[A_T_LAST] = row[_T]
+    acc[A_U1_PREV] = u1
+    acc[A_TAU_PREV] = tau
+    acc[A_AL_MAX] = _max_nan(acc[A_AL_MAX], abs(row[_ALPHA]))
+    acc[A_TH_MAX] = _max_nan(acc[A_TH_MAX], abs(row[_THETA]))
+    acc[A_TAU_MAX] = _max_nan(acc[A_TAU_MAX], abs(tau))
+    acc[A_U1_MIN] = _min_nan(acc[A_U1_MIN], u1)
+    acc[A_U1_MAX] = _max_nan(acc[A_U1_MAX], u1)
+    acc[A_K] += 1.0
+
+
+@njit(refcount=False)
+def _kept_rms(terms, row, lo, m, stack):
+    return math.sqrt(pairwise_sum(terms[row], lo, m, stack) / m) if m > 0 else np.nan
+
+
+@njit(refcount=False)
+def metrics_out_kept(acc, terms, span, o, stack):
+    """`metrics_out` of the rows `metrics_row_kept` took (the rows before the disturbance come first); `stack`
+    is `pairwise_sum`'s scratch."""
+    k = int(acc[A_K])
+    nb = int(acc[A_NB])
+    na = k - nb
+    o[M_SAMPLES] = k
+    o[M_DURATION] = span
+    o[M_EF_RMS_B] = _kept_rms(terms, 0, 0, nb, stack)
+    o[M_EZ_RMS_B] = _kept_rms(terms, 1, 0, nb, stack)
+    o[M_EF_RMS_A] = _kept_rms(terms, 0, nb, na, stack)
+    o[M_EZ_RMS_A] = _kept_rms(terms, 1, nb, na, stack)
+    o[M_EF_MAX_B] = acc[A_EF_MAX_B] if nb > 0 else np.nan
+    o[M_EZ_MAX_B] = acc[A_EZ_MAX_B] if nb > 0 else np.nan
+    o[M_EF_MAX_A] = acc[A_EF_MAX_A] if na > 0 else np.nan
+    o[M_EZ_MAX_A] = acc[A_EZ_MAX_A] if na > 0 else np.nan
+    o[M_EF_RMS] = _kept_rms(terms, 0, 0, k, stack)
+    o[M_EZ_RMS] = _kept_rms(terms, 1, 0, k, stack)
+    o[M_ALPHA_MAX] = acc[A_AL_MAX]
+    o[M_THETA_MAX] = acc[A_TH_MAX]
+    o[M_U1_MIN] = acc[A_U1_MIN]
+    o[M_U1_MAX] = acc[A_U1_MAX]
+    o[M_TAU_MAX] = acc[A_TAU_MAX]
+    o[M_U1_TV] = pairwise_sum(terms[2], 0, k - 1, stack) / span if span > 0.0 else np.nan
+    o[M_TAU_TV] = pairwise_sum(terms[3], 0, k - 1, stack) / span if span > 0.0 else np.nan
 
 
 @njit(refcount=False)

@@ -57,6 +57,14 @@ def test_streamed_pairwise_sum_is_numpys(n):
     assert a == np.sum(x) and b == np.sum(-x)
 
 
+@pytest.mark.parametrize("n", [*range(0, 140), 255, 256, 257, 1000, 4099, 20001])
+def test_the_batch_kernels_pairwise_sum_is_numpys(n):
+    x = np.random.default_rng(n).standard_normal(n + 5) * 10.0 ** np.random.default_rng(n + 1).uniform(-6, 6, n + 5)
+    stack = np.zeros((4, metrics.PW_DEPTH))
+    assert metrics.pairwise_sum(x, 0, n, stack) == np.sum(x[:n])
+    assert metrics.pairwise_sum(x, 5, n, stack) == np.sum(x[5:])
+
+
 def test_streamed_sum_of_a_shorter_run_is_close():
     x = np.random.default_rng(3).uniform(0.0, 1.0, 5000)
     for stop in (0, 7, 130, 777, 4999):

@@ -31,8 +31,7 @@ from slungload.scenario import DIVIDE, MULTIPLY, disturbance_input, disturbance_
 from companion.config import Scenario
 from companion.controllers.base import MEM_SIZE, OUT_SIZE, WORK_SIZE
 from companion.metrics import (
-    ACC_SIZE, LOG_COLUMNS, N_SUMS, PF_STACK, PI_STACK, PW_DEPTH, SUMMARY_METRICS, metrics_out, metrics_row,
-    metrics_start,
+    ACC_SIZE, LOG_COLUMNS, PW_DEPTH, SUMMARY_METRICS, metrics_out_kept, metrics_row_kept, metrics_start_kept,
 )
 from companion.studies.simulate import (
     arrival_table, control_step, inner_loop, kernel_id, require_planar, state_finite,
@@ -93,14 +92,11 @@ def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, si
     dt_plant = floats[i, F_DT_PLANT]
     u1_lim = floats[i, F_U1_MAX]
     tau_lim = floats[i, F_TAU_MAX]
-    n_before = 0
-    while n_before < n and n_before * dt_ctrl < start:
-        n_before += 1
-    # The sums and extrema of summarize (companion.metrics), row by row.
-    pi = np.zeros((N_SUMS, PI_STACK + PW_DEPTH), dtype=np.int64)
-    pf = np.zeros((N_SUMS, 2, PF_STACK + PW_DEPTH))
+    # The extrema of summarize (companion.metrics) row by row, its sums' terms kept and summed at the end.
+    terms = np.empty((4, max(n, 1)))
+    stack = np.zeros((4, PW_DEPTH))
     acc = np.zeros(ACC_SIZE)
-    metrics_start(pi, pf, acc, n, n_before, start)
+    metrics_start_kept(acc, start)
     sat_u1 = sat_tau = 0.0
     k = 0
     while k < n:
@@ -123,7 +119,7 @@ def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, si
             dist[sources[i, j, 1]] += v
         control_step(kid, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_lim, tau_lim,
                      row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out, rk)
-        metrics_row(pi, pf, acc, row)
+        metrics_row_kept(acc, terms, row)
         sat_u1 += sat[0]
         sat_tau += sat[1]
         k += 1
@@ -138,7 +134,7 @@ def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, si
         o[M_TAU_SAT] = sat_tau / k
     if k <= 1:  # as `simulate.run`: no summary of a run that did not get past its first step
         return
-    metrics_out(pi, pf, acc, (k - 1) * dt_ctrl, o)
+    metrics_out_kept(acc, terms, (k - 1) * dt_ctrl, o, stack)
 
 
 
