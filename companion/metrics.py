@@ -298,86 +298,6 @@ _T, _EF, _EZ, _U1, _TAU, _ALPHA, _THETA = (COL[c] for c in ("t", "e_F", "e_z", "
 
 
 @njit(refcount=False)
-def metrics_start(pi, pf, acc, n, n_before, start):
-    """Plan the sums for a log of `n` rows, `n_before` of them before the disturbance `start` [s]: numpy's
-    bit for bit when the rows come as planned, to rounding otherwise (more rows than planned are added on)."""
-    _pw_start(pi, pf, 0, n)
-    _pw_start(pi, pf, 1, n_before)
-    _pw_start(pi, pf, 2, n - n_before)
-    _pw_start(pi, pf, 3, max(n - 1, 0))
-    _pw_start(pi, pf, 4, n)
-    _pw_start(pi, pf, 5, n_before)
-    _pw_start(pi, pf, 6, n - n_before)
-    for a in range(ACC_SIZE):
-        acc[a] = 0.0
-    acc[A_U1_MIN] = np.inf
-    acc[A_U1_MAX] = -np.inf
-    acc[A_START] = start
-
-
-@njit(refcount=False)
-def metrics_row(pi, pf, acc, row):
-    """One row (LOG_COLUMNS first) into the sums and extrema of `summarize`."""
-    ef = row[_EF]
-    ez = row[_EZ]
-    u1 = row[_U1]
-    tau = row[_TAU]
-    _pw_add(pi, pf, 0, ef * ef, ez * ez)
-    if row[_T] < acc[A_START]:
-        _pw_add(pi, pf, 1, ef * ef, ez * ez)
-        acc[A_EF_MAX_B] = _max_nan(acc[A_EF_MAX_B], abs(ef))
-        acc[A_EZ_MAX_B] = _max_nan(acc[A_EZ_MAX_B], abs(ez))
-        acc[A_NB] += 1.0
-    else:
-        _pw_add(pi, pf, 2, ef * ef, ez * ez)
-        acc[A_EF_MAX_A] = _max_nan(acc[A_EF_MAX_A], abs(ef))
-        acc[A_EZ_MAX_A] = _max_nan(acc[A_EZ_MAX_A], abs(ez))
-    if acc[A_K] > 0.0:
-        _pw_add(pi, pf, 3, abs(u1 - acc[A_U1_PREV]), abs(tau - acc[A_TAU_PREV]))
-    else:
-        acc[A_T_FIRST] = row[_T]
-    acc[A_T_LAST] = row[_T]
-    acc[A_U1_PREV] = u1
-    acc[A_TAU_PREV] = tau
-    acc[A_AL_MAX] = _max_nan(acc[A_AL_MAX], abs(row[_ALPHA]))
-    acc[A_TH_MAX] = _max_nan(acc[A_TH_MAX], abs(row[_THETA]))
-    acc[A_TAU_MAX] = _max_nan(acc[A_TAU_MAX], abs(tau))
-    acc[A_U1_MIN] = _min_nan(acc[A_U1_MIN], u1)
-    acc[A_U1_MAX] = _max_nan(acc[A_U1_MAX], u1)
-    acc[A_K] += 1.0
-
-
-@njit(refcount=False)
-def metrics_out(pi, pf, acc, span, o):
-    """SUMMARY_METRICS into o[:len(SUMMARY_METRICS)] (nan where there is no value), of at least 2 rows spanning
-    `span` [s]."""
-    k = acc[A_K]
-    nb = acc[A_NB]
-    na = k - nb
-    o[M_SAMPLES] = k
-    o[M_DURATION] = span
-    o[M_EF_RMS_B] = _pw_rms(pi, pf, 1, 0, nb)
-    o[M_EZ_RMS_B] = _pw_rms(pi, pf, 1, 1, nb)
-    o[M_EF_RMS_A] = _pw_rms(pi, pf, 2, 0, na)
-    o[M_EZ_RMS_A] = _pw_rms(pi, pf, 2, 1, na)
-    o[M_EF_MAX_B] = acc[A_EF_MAX_B] if nb > 0 else np.nan
-    o[M_EZ_MAX_B] = acc[A_EZ_MAX_B] if nb > 0 else np.nan
-    o[M_EF_MAX_A] = acc[A_EF_MAX_A] if na > 0 else np.nan
-    o[M_EZ_MAX_A] = acc[A_EZ_MAX_A] if na > 0 else np.nan
-    o[M_EF_RMS] = _pw_rms(pi, pf, 0, 0, k)
-    o[M_EZ_RMS] = _pw_rms(pi, pf, 0, 1, k)
-    o[M_ALPHA_MAX] = acc[A_AL_MAX]
-    o[M_THETA_MAX] = acc[A_TH_MAX]
-    o[M_U1_MIN] = acc[A_U1_MIN]
-    o[M_U1_MAX] = acc[A_U1_MAX]
-    o[M_TAU_MAX] = acc[A_TAU_MAX]
-    o[M_U1_TV] = _pw_total(pi, pf, 3, 0) / span if span > 0.0 else np.nan
-    o[M_TAU_TV] = _pw_total(pi, pf, 3, 1) / span if span > 0.0 else np.nan
-
-
-# The batch kernel's variant: the same extrema row by row (`metrics_row`'s), the sums' terms kept (`terms`, (4, n):
-# e_F^2, e_z^2, |du1|, |dtau|) and summed at the end by `pairwise_sum`, which is numpy's over the rows there are.
-@njit(refcount=False)
 def metrics_start_kept(acc, start):
     """The extrema's accumulators of `metrics_row_kept`, the disturbance starting at `start` [s]."""
     for a in range(ACC_SIZE):
@@ -388,15 +308,26 @@ def metrics_start_kept(acc, start):
 
 
 @njit(refcount=False)
-def metrics_row_kept(acc, terms, row):
-    """One row (LOG_COLUMNS first) into the extrema of `summarize` and its sums' terms."""
-    k = int(acc[A_K])
+def metrics_start(pi, pf, acc, n, n_before, start):
+    """Plan the sums for a log of `n` rows, `n_before` of them before the disturbance `start` [s]: numpy's
+    bit for bit when the rows come as planned, to rounding otherwise (more rows than planned are added on)."""
+    _pw_start(pi, pf, 0, n)
+    _pw_start(pi, pf, 1, n_before)
+    _pw_start(pi, pf, 2, n - n_before)
+    _pw_start(pi, pf, 3, max(n - 1, 0))
+    _pw_start(pi, pf, 4, n)
+    _pw_start(pi, pf, 5, n_before)
+    _pw_start(pi, pf, 6, n - n_before)
+    metrics_start_kept(acc, start)
+
+
+@njit(refcount=False)
+def _row_extrema(acc, row):
+    """One row into the extrema, counts and previous values of `summarize` (after its sums took the row)."""
     ef = row[_EF]
     ez = row[_EZ]
     u1 = row[_U1]
     tau = row[_TAU]
-    terms[0, k] = ef * ef
-    terms[1, k] = ez * ez
     if row[_T] < acc[A_START]:
         acc[A_EF_MAX_B] = _max_nan(acc[A_EF_MAX_B], abs(ef))
         acc[A_EZ_MAX_B] = _max_nan(acc[A_EZ_MAX_B], abs(ez))
@@ -404,10 +335,7 @@ def metrics_row_kept(acc, terms, row):
     else:
         acc[A_EF_MAX_A] = _max_nan(acc[A_EF_MAX_A], abs(ef))
         acc[A_EZ_MAX_A] = _max_nan(acc[A_EZ_MAX_A], abs(ez))
-    if k > 0:
-        terms[2, k - 1] = abs(u1 - acc[A_U1_PREV])
-        terms[3, k - 1] = abs(tau - acc[A_TAU_PREV])
-    else:
+    if acc[A_K] == 0.0:
         acc[A_T_FIRST] = row[_T]
     acc[A_T_LAST] = row[_T]
     acc[A_U1_PREV] = u1
@@ -418,6 +346,70 @@ def metrics_row_kept(acc, terms, row):
     acc[A_U1_MIN] = _min_nan(acc[A_U1_MIN], u1)
     acc[A_U1_MAX] = _max_nan(acc[A_U1_MAX], u1)
     acc[A_K] += 1.0
+
+
+@njit(refcount=False)
+def metrics_row(pi, pf, acc, row):
+    """One row (LOG_COLUMNS first) into the sums and extrema of `summarize`."""
+    ef = row[_EF]
+    ez = row[_EZ]
+    _pw_add(pi, pf, 0, ef * ef, ez * ez)
+    _pw_add(pi, pf, 1 if row[_T] < acc[A_START] else 2, ef * ef, ez * ez)
+    if acc[A_K] > 0.0:
+        _pw_add(pi, pf, 3, abs(row[_U1] - acc[A_U1_PREV]), abs(row[_TAU] - acc[A_TAU_PREV]))
+    _row_extrema(acc, row)
+
+
+@njit(refcount=False)
+def _extrema_out(acc, span, o):
+    """The metrics of `_row_extrema`'s accumulators into o; returns (rows, rows before the disturbance)."""
+    k = acc[A_K]
+    nb = acc[A_NB]
+    na = k - nb
+    o[M_SAMPLES] = k
+    o[M_DURATION] = span
+    o[M_EF_MAX_B] = acc[A_EF_MAX_B] if nb > 0 else np.nan
+    o[M_EZ_MAX_B] = acc[A_EZ_MAX_B] if nb > 0 else np.nan
+    o[M_EF_MAX_A] = acc[A_EF_MAX_A] if na > 0 else np.nan
+    o[M_EZ_MAX_A] = acc[A_EZ_MAX_A] if na > 0 else np.nan
+    o[M_ALPHA_MAX] = acc[A_AL_MAX]
+    o[M_THETA_MAX] = acc[A_TH_MAX]
+    o[M_U1_MIN] = acc[A_U1_MIN]
+    o[M_U1_MAX] = acc[A_U1_MAX]
+    o[M_TAU_MAX] = acc[A_TAU_MAX]
+    return k, nb
+
+
+@njit(refcount=False)
+def metrics_out(pi, pf, acc, span, o):
+    """SUMMARY_METRICS into o[:len(SUMMARY_METRICS)] (nan where there is no value), of at least 2 rows spanning
+    `span` [s]."""
+    k, nb = _extrema_out(acc, span, o)
+    na = k - nb
+    o[M_EF_RMS_B] = _pw_rms(pi, pf, 1, 0, nb)
+    o[M_EZ_RMS_B] = _pw_rms(pi, pf, 1, 1, nb)
+    o[M_EF_RMS_A] = _pw_rms(pi, pf, 2, 0, na)
+    o[M_EZ_RMS_A] = _pw_rms(pi, pf, 2, 1, na)
+    o[M_EF_RMS] = _pw_rms(pi, pf, 0, 0, k)
+    o[M_EZ_RMS] = _pw_rms(pi, pf, 0, 1, k)
+    o[M_U1_TV] = _pw_total(pi, pf, 3, 0) / span if span > 0.0 else np.nan
+    o[M_TAU_TV] = _pw_total(pi, pf, 3, 1) / span if span > 0.0 else np.nan
+
+
+# The batch kernel's variant: the same extrema row by row (`metrics_row`'s), the sums' terms kept (`terms`, (4, n):
+# e_F^2, e_z^2, |du1|, |dtau|) and summed at the end by `pairwise_sum`, which is numpy's over the rows there are.
+@njit(refcount=False)
+def metrics_row_kept(acc, terms, row):
+    """One row (LOG_COLUMNS first) into the extrema of `summarize` and its sums' terms."""
+    k = int(acc[A_K])
+    ef = row[_EF]
+    ez = row[_EZ]
+    terms[0, k] = ef * ef
+    terms[1, k] = ez * ez
+    if k > 0:
+        terms[2, k - 1] = abs(row[_U1] - acc[A_U1_PREV])
+        terms[3, k - 1] = abs(row[_TAU] - acc[A_TAU_PREV])
+    _row_extrema(acc, row)
 
 
 @njit(refcount=False)
@@ -429,26 +421,15 @@ def _kept_rms(terms, row, lo, m, stack):
 def metrics_out_kept(acc, terms, span, o, stack):
     """`metrics_out` of the rows `metrics_row_kept` took (the rows before the disturbance come first); `stack`
     is `pairwise_sum`'s scratch."""
-    k = int(acc[A_K])
-    nb = int(acc[A_NB])
+    kf, nbf = _extrema_out(acc, span, o)
+    k, nb = int(kf), int(nbf)
     na = k - nb
-    o[M_SAMPLES] = k
-    o[M_DURATION] = span
     o[M_EF_RMS_B] = _kept_rms(terms, 0, 0, nb, stack)
     o[M_EZ_RMS_B] = _kept_rms(terms, 1, 0, nb, stack)
     o[M_EF_RMS_A] = _kept_rms(terms, 0, nb, na, stack)
     o[M_EZ_RMS_A] = _kept_rms(terms, 1, nb, na, stack)
-    o[M_EF_MAX_B] = acc[A_EF_MAX_B] if nb > 0 else np.nan
-    o[M_EZ_MAX_B] = acc[A_EZ_MAX_B] if nb > 0 else np.nan
-    o[M_EF_MAX_A] = acc[A_EF_MAX_A] if na > 0 else np.nan
-    o[M_EZ_MAX_A] = acc[A_EZ_MAX_A] if na > 0 else np.nan
     o[M_EF_RMS] = _kept_rms(terms, 0, 0, k, stack)
     o[M_EZ_RMS] = _kept_rms(terms, 1, 0, k, stack)
-    o[M_ALPHA_MAX] = acc[A_AL_MAX]
-    o[M_THETA_MAX] = acc[A_TH_MAX]
-    o[M_U1_MIN] = acc[A_U1_MIN]
-    o[M_U1_MAX] = acc[A_U1_MAX]
-    o[M_TAU_MAX] = acc[A_TAU_MAX]
     o[M_U1_TV] = pairwise_sum(terms[2], 0, k - 1, stack) / span if span > 0.0 else np.nan
     o[M_TAU_TV] = pairwise_sum(terms[3], 0, k - 1, stack) / span if span > 0.0 else np.nan
 
