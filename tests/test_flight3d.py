@@ -2,12 +2,14 @@
 3D world, without a cable sensor, and is judged on the SITL's truth (companion/studies/truth3d.py)."""
 
 import csv
+import math
+import shutil
 
 import pytest
 
 from companion.config import load as load_scenario
 from companion.flightlog import FLIGHT3D_COLUMNS
-from companion.studies.truth3d import truth_metrics3d
+from companion.studies.truth3d import TRUTH_COLUMNS, add_truth_to_log, truth_metrics3d
 from tests.test_real_link import CONFIGS, fly
 
 DEMO3D = CONFIGS / "demo3d.toml"
@@ -45,6 +47,27 @@ def test_the_3d_flight_log_has_both_channels(flown3d):
     assert summary["e_H_rms_m"] is not None and summary["yaw_error_max_abs_rad"] < 0.02
     # The watchdog's attitude response check judged the flight, far inside its bound (0.05 rad rms).
     assert summary["watchdog"]["verdict"] is None and summary["watchdog"]["attitude_error_rms_max_rad"] < 0.01
+
+
+def test_the_demo_puts_the_truth_beside_the_estimate_in_the_log(flown3d, tmp_path):
+    # What `companion demo` does after a 3D flight, on a copy of the flight (the other tests read its log as flown).
+    run, _, summary = flown3d
+    shutil.copytree(run, tmp_path / "run")
+    scn = load_scenario(str(DEMO3D))
+    assert add_truth_to_log(tmp_path / "run", summary, scn) and not add_truth_to_log(tmp_path / "run", summary, scn)
+    with open(tmp_path / "run" / "log.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    with open(run / "log.csv") as fh:
+        flown_rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == FLIGHT3D_COLUMNS + TRUTH_COLUMNS and len(rows) == len(flown_rows)
+    assert all({k: r[k] for k in f} == f for r, f in zip(rows, flown_rows))  # the flown columns as they were
+    # The truth columns are what the estimate is judged against: the same error as truth_metrics3d's.
+    m = truth_metrics3d(run, summary, scn)
+    kept = [r for r in rows if float(r["t"]) <= summary["flight_s"]]
+    da = [float(r["alpha_n_est"]) - float(r["alpha_n_true"]) for r in kept]
+    assert math.sqrt(sum(d * d for d in da) / len(da)) == pytest.approx(m["alpha_n_est_rms_rad"], rel=1e-6)
+    # And the payload is where the reference wants it, to the millimetres of the flight's error.
+    assert max(abs(float(r["F_n_true"]) - float(r["F_n_d"])) for r in kept[50:]) < 0.02
 
 
 @pytest.mark.parametrize("tool", ["simulate", "study", "analyze"])

@@ -179,6 +179,10 @@ def _run(args, out: Path) -> int:
         if router is not None:
             router.close()
     t_flight = time.perf_counter() - t0
+    if world3d and (flown.metrics.get("samples") or 0) > 1:
+        from companion.studies.truth3d import add_truth_to_log
+
+        add_truth_to_log(out, flown.metrics, scn)  # both sides flown here: log.csv gets the truth beside the estimate
     if flown.outcome is not Outcome.COMPLETED:
         if (flown.metrics.get("samples") or 0) > 1:
             report.render(out)  # what was flown: the figures say what went wrong

@@ -14,10 +14,12 @@ steps apart).
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
+from slungload.io.csvformat import format_rows
 from slungload.references import REF3_FE, REF3_FN, REF3_YAW
 
 
@@ -56,6 +58,47 @@ def truth_metrics3d(run: Path, summary: dict, scn) -> dict:
             "alpha_est_rms_rad": _rms(np.hypot(da_n, da_e)), "alpha_n_est_rms_rad": _rms(da_n),
             "alpha_e_est_rms_rad": _rms(da_e),
             "yaw_error_max_rad": float(np.max(np.abs(yaw_err))) if yaw_err.size else float("nan")}
+
+
+TRUTH_COLUMNS = ("F_n_true", "F_e_true", "alpha_n_true", "alpha_e_true")
+
+
+def truth_at_log(run: Path, summary: dict, scn) -> np.ndarray:
+    """TRUTH_COLUMNS at each row of log.csv: the payload's true horizontal position ``p + l c`` (North, East [m])
+    at the row's time, and the true ``asin c_n``, ``asin c_e`` [rad] at its payload sample's time (as the
+    estimate is judged in `truth_metrics3d`), interpolated in truth.csv; `scn` the scenario flown (its plant's l)."""
+    truth = _read(Path(run) / "sitl" / "truth.csv")
+    log = _read(Path(run) / "log.csv")
+    tb, l = truth["t_boot"], scn.plant.l
+    t_row = log["t"] + summary["t0_autopilot_s"]
+    t_est = t_row - np.nan_to_num(log["age_payload_s"])
+    out = np.empty((log["t"].size, len(TRUTH_COLUMNS)))
+    out[:, 0] = np.interp(t_row, tb, truth["p_n"] + l * truth["c_n"])
+    out[:, 1] = np.interp(t_row, tb, truth["p_e"] + l * truth["c_e"])
+    out[:, 2] = np.interp(t_est, tb, truth["alpha_n"])
+    out[:, 3] = np.interp(t_est, tb, truth["alpha_e"])
+    return out
+
+
+def add_truth_to_log(run: Path, summary: dict, scn) -> bool:
+    """Append TRUTH_COLUMNS to run/log.csv (a new file put in its place), where the SITL's truth is beside it
+    (`companion demo` flies both sides); False if there is no truth or the log has them already."""
+    log_path, truth_path = Path(run) / "log.csv", Path(run) / "sitl" / "truth.csv"
+    if not truth_path.exists() or not log_path.exists():
+        return False
+    lines = log_path.read_bytes().splitlines()
+    if not lines or TRUTH_COLUMNS[0].encode() in lines[0].split(b","):
+        return False
+    extra = format_rows(truth_at_log(run, summary, scn)).splitlines()
+    if len(extra) != len(lines) - 1:
+        raise ValueError(f"{log_path}: {len(lines) - 1} rows, {len(extra)} truth rows")
+    tmp = log_path.with_suffix(".csv.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(lines[0] + b"," + ",".join(TRUTH_COLUMNS).encode() + b"\n")
+        for row, more in zip(lines[1:], extra):
+            fh.write(row + b"," + more + b"\n")
+    os.replace(tmp, log_path)
+    return True
 
 
 def print_truth_metrics3d(m: dict) -> None:
