@@ -28,7 +28,8 @@ def test_the_3d_demo_tracks_both_axes_and_holds_the_yaw_on_the_truth(flown3d):
     assert summary["outcome"]["name"] == "COMPLETED"
     m = truth_metrics3d(run, summary, load_scenario(str(DEMO3D)))
     # The reference moves 1 m North and 0.5 m East: a controller flying one axis only would be off by ~0.3 m.
-    # Measured: 1.84 / 1.64 mm per axis, 2.46 mm together (the swing observer and the body force fed forward).
+    # Measured: 1.23 / 0.90 mm per axis, 1.52 mm together (demo3d.toml: the companion on the UART, the swing
+    # observer and the body force fed forward).
     assert m["e_Fn_rms_m"] < 3e-3 and m["e_Fe_rms_m"] < 3e-3, m
     assert m["e_H_rms_m"] < 4e-3, m
     assert m["alpha_est_rms_rad"] < 5e-3, m  # the swing from the IMU, no cable sensor
