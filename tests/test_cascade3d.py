@@ -18,7 +18,7 @@ from companion import config
 from companion.studies import analyze
 from companion.controllers.base import OUT_Q_SP, OUT_THETA_SP, OUT_U1
 from companion.controllers.cascade3d import (
-    OUT3_EFE, OUT3_EFN, OUT3_EZ, OUT3_Q_SP, OUT3_RATE_FF, OUT3_SAT_U1, OUT3_SIZE, OUT3_THETA_E_SP, OUT3_THETA_N_SP,
+    OUT3_Q_SP, OUT3_RATE_FF, OUT3_SAT_U1, OUT3_SIZE, OUT3_THETA_E_SP, OUT3_THETA_N_SP,
     OUT3_THETAD_E_FF, OUT3_THETAD_N_FF, OUT3_TILT_SAT, OUT3_U1, OUT3_YAW_SP, OUT3_YAWD_FF, f_z3, g_z3,
 )
 from companion.estimation.predictor import Predictor, Predictor3D

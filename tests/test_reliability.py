@@ -5,8 +5,6 @@ autopilot's clock), the companion fuzzed (benchmarks/fuzz.py), companions SIGKIL
 The vehicle tests step a `sitl.vehicle.Vehicle` tick by tick: a setpoint loss is the setpoints stopping
 while the clock runs, so every time asserted is a whole number of periods, exact."""
 
-import math
-
 import pytest
 
 from benchmarks import kill_failsafe, soak
