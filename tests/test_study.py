@@ -41,6 +41,22 @@ def test_batch_equals_single_runs_bit_for_bit():
     assert len({tuple(r) for r in result.metrics[:6].tolist()}) == 6  # the keys made a difference
 
 
+def test_the_reused_signal_buffer_flies_as_fresh_memory():
+    # batch.run keeps the disturbance signals in this thread's buffer from one batch to the next (fresh memory
+    # each time was 7 % of a study's task in page faults): a smaller batch after a bigger one, whose rows are
+    # still in the buffer, flies as on fresh memory.
+    batch.run([config.load("paper", overrides={"disturbance[0].seed": s}) for s in range(6)], duration=51.0)
+    holder = batch._thread_buffer()
+    filled = holder["flat"]
+    small = [config.load(name, overrides=o) for name, o in SAMPLES[:4]]
+    fresh = batch.prepare(small, 50.5)
+    expected = np.zeros((len(small), len(batch.METRICS)))
+    batch.run_batch_serial(*fresh.args, expected)
+    got = batch.run(small, duration=50.5, threads=1).metrics
+    assert holder["flat"] is filled  # the same memory, not a new array
+    assert np.array_equal(got, expected, equal_nan=True)
+
+
 def _streamed(values, planned):
     pi = np.zeros((1, metrics.PI_STACK + metrics.PW_DEPTH), dtype=np.int64)
     pf = np.zeros((1, 2, metrics.PF_STACK + metrics.PW_DEPTH))

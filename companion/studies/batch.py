@@ -19,6 +19,7 @@ its maxima, minima, counts and times are exact in every case.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -170,10 +171,13 @@ class Batch:
     simulated_s: float  # planned simulated time of all the samples [s]
 
 
-def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
+def prepare(scenarios: list[Scenario], duration: float | None = None, reuse: bool = False) -> Batch:
     """The per-sample arrays of `scenarios`, each flown for `duration` (default: its own), as `simulate.run`
     builds them; the reference tables, the disturbance sources' signals and the arrival tables are made once for
-    the samples that share them."""
+    the samples that share them.  `reuse`: the signals' table (one row of every step per varied seed, 51 MB for
+    a chunk of 63 samples of 100 s) goes into this thread's buffer, which the next `reuse` call on the thread
+    overwrites (for a batch flown at once, as `run` does: fresh memory each time cost a study's task 0.14 s
+    of page faults, 7 % of its time)."""
     for scn in scenarios:
         require_planar(scn, "study")
     size = len(scenarios)
@@ -229,7 +233,8 @@ def prepare(scenarios: list[Scenario], duration: float | None = None) -> Batch:
         ap_gains[i] = gains
         ap_mem0[i] = ap_mem
         simulated += n / rate
-    stacked = {name: _stack(list(table.values())) for name, table in tables.items()}
+    stacked = {name: _stack(list(table.values()), _thread_buffer() if reuse and name == "signal" else None)
+               for name, table in tables.items()}
     args = (kernel_ids, cps, p_ctrls, mem0, p_plants, s0, stacked["ref"], of["ref"], stacked["signal"], sources,
             source_scale, stacked["arrival"], of["arrival"], ints, floats, ap_gains, ap_mem0)
     return Batch(args=args, size=size, simulated_s=simulated)
@@ -242,14 +247,34 @@ def _shared(table: dict, key, make) -> int:
     return list(table).index(key)
 
 
-def _stack(arrays: list[np.ndarray]) -> np.ndarray:
-    """The arrays (rows of different lengths) as one zero-padded array (one row of zeros for none)."""
+_BUFFERS = threading.local()
+
+
+def _thread_buffer() -> dict:
+    """This thread's reusable memory for `_stack` (a holder of one flat array, grown as needed)."""
+    if not hasattr(_BUFFERS, "holder"):
+        _BUFFERS.holder = {"flat": np.empty(0)}
+    return _BUFFERS.holder
+
+
+def _stack(arrays: list[np.ndarray], holder: dict | None = None) -> np.ndarray:
+    """The arrays (rows of different lengths) as one zero-padded array (one row of zeros for none), in
+    `holder`'s flat array when given (grown when too small)."""
     if not arrays:
         return np.zeros((1, 1))
     rows = max(a.shape[0] for a in arrays)
-    out = np.zeros((len(arrays), rows, *arrays[0].shape[1:]))
+    shape = (len(arrays), rows, *arrays[0].shape[1:])
+    if holder is None:
+        out = np.zeros(shape)
+    else:
+        size = math.prod(shape)
+        if holder["flat"].size < size:
+            holder["flat"] = np.empty(size)
+        out = holder["flat"][:size].reshape(shape)
     for j, a in enumerate(arrays):
         out[j, :a.shape[0]] = a
+        if holder is not None:
+            out[j, a.shape[0]:] = 0.0
     return out
 
 
@@ -264,7 +289,7 @@ class BatchResult:
 def run(scenarios: list[Scenario], duration: float | None = None, threads: int | None = None) -> BatchResult:
     """Fly `scenarios` in one batch on `threads` of numba's threads (default: all; 1: on the calling thread,
     `run_batch_serial`, which other threads may run at the same time)."""
-    batch = prepare(scenarios, duration)
+    batch = prepare(scenarios, duration, reuse=True)  # flown at once, before this thread prepares another
     serial = threads == 1
     used = 1 if serial else set_threads(threads if threads is not None else 1 << 30)
     out = np.zeros((batch.size, len(METRICS)))
