@@ -147,18 +147,25 @@ def disturbance_input(d: Disturbance, plant: PhysicalParams) -> tuple[int, int, 
     return {"fx": 0, "fz": 1, "tau": 2}[d.channel], AS_IS, 1.0
 
 
-def disturbance_signal(d: Disturbance, t: np.ndarray) -> np.ndarray:
-    """One source's signal at the times `t`, in its channel's units, 0 outside [start, stop)."""
+def disturbance_signal(d: Disturbance, t: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """One source's signal at the times `t`, in its channel's units, 0 outside [start, stop); into `out` (a
+    contiguous float64 array of t's size) when given, which is returned."""
     active = (t >= d.start) & (t < d.stop)
     if d.kind == "uniform":
         # Sample k holds over [start + k hold, start + (k + 1) hold): the same values whatever the times asked.
         k = np.floor((t - d.start) / d.hold + 1e-9).astype(np.int64)
         n = int(k.max()) + 1 if t.size and k.max() >= 0 else 1
         values = np.random.default_rng(d.seed).uniform(d.low, d.high, max(n, 1))
-        sig = values[np.clip(k, 0, values.size - 1)]
+        k = np.clip(k, 0, values.size - 1)
+        sig = values[k] if out is None else np.take(values, k, out=out)
     elif d.kind == "constant":
         sig = np.full(t.size, d.value)
     else:  # gust: 1 - cos bump of peak `value` over `duration`
         phase = np.clip((t - d.start) / d.duration, 0.0, 1.0)
         sig = d.value * 0.5 * (1.0 - np.cos(2.0 * math.pi * phase))
-    return np.where(active, sig, 0.0)
+    if out is None:
+        return np.where(active, sig, 0.0)
+    if sig is not out:
+        out[:] = sig
+    out[~active] = 0.0
+    return out

@@ -57,6 +57,18 @@ def test_the_reused_signal_buffer_flies_as_fresh_memory():
     assert np.array_equal(got, expected, equal_nan=True)
 
 
+@pytest.mark.parametrize("name", ["paper", "wind", "mismatch"])  # uniform, constant and gust sources
+def test_a_signal_made_in_place_is_the_signal(name):
+    from slungload.scenario import disturbance_signal
+
+    t = np.arange(60_000) / 1000.0  # 60 s at 1 kHz: before and after every shipped source's start
+    for d in config.load(name).disturbances:
+        out = np.full(t.size + 3, 7.0)
+        made = disturbance_signal(d, t, out=out[1:-2])
+        assert made.base is out and np.array_equal(made, disturbance_signal(d, t)), (name, d)
+        assert out[0] == 7.0 and out[-2:].tolist() == [7.0, 7.0]  # nothing written outside the row
+
+
 def _streamed(values, planned):
     pi = np.zeros((1, metrics.PI_STACK + metrics.PW_DEPTH), dtype=np.int64)
     pf = np.zeros((1, 2, metrics.PF_STACK + metrics.PW_DEPTH))

@@ -214,8 +214,8 @@ def prepare(scenarios: list[Scenario], duration: float | None = None, reuse: boo
                                lambda: np.ascontiguousarray(scn.reference.table(grid())))
         for j, d in enumerate(scn.disturbances):
             column, how, scale = disturbance_input(d, scn.plant)
-            sources[i, j] = (_shared(tables["signal"], (d, n, rate), lambda: disturbance_signal(d, grid())), column,
-                             how)
+            # The signal itself is made into the stacked table at the end (`_stack_signals`): a recipe here.
+            sources[i, j] = (_shared(tables["signal"], (d, n, rate), lambda: (d, grid())), column, how)
             source_scale[i, j] = scale
         inner, gains, ap_mem, link, _, _, _ = inner_loop(scn, kid, 0, n_sub)  # the arrivals: once per link
         sim = scn.config.simulation
@@ -233,8 +233,8 @@ def prepare(scenarios: list[Scenario], duration: float | None = None, reuse: boo
         ap_gains[i] = gains
         ap_mem0[i] = ap_mem
         simulated += n / rate
-    stacked = {name: _stack(list(table.values()), _thread_buffer() if reuse and name == "signal" else None)
-               for name, table in tables.items()}
+    stacked = {"ref": _stack(list(tables["ref"].values())), "arrival": _stack(list(tables["arrival"].values())),
+               "signal": _stack_signals(list(tables["signal"].values()), _thread_buffer() if reuse else None)}
     args = (kernel_ids, cps, p_ctrls, mem0, p_plants, s0, stacked["ref"], of["ref"], stacked["signal"], sources,
             source_scale, stacked["arrival"], of["arrival"], ints, floats, ap_gains, ap_mem0)
     return Batch(args=args, size=size, simulated_s=simulated)
@@ -257,24 +257,33 @@ def _thread_buffer() -> dict:
     return _BUFFERS.holder
 
 
-def _stack(arrays: list[np.ndarray], holder: dict | None = None) -> np.ndarray:
-    """The arrays (rows of different lengths) as one zero-padded array (one row of zeros for none), in
-    `holder`'s flat array when given (grown when too small)."""
+def _stack(arrays: list[np.ndarray]) -> np.ndarray:
+    """The arrays (rows of different lengths) as one zero-padded array (one row of zeros for none)."""
     if not arrays:
         return np.zeros((1, 1))
     rows = max(a.shape[0] for a in arrays)
-    shape = (len(arrays), rows, *arrays[0].shape[1:])
+    out = np.zeros((len(arrays), rows, *arrays[0].shape[1:]))
+    for j, a in enumerate(arrays):
+        out[j, :a.shape[0]] = a
+    return out
+
+
+def _stack_signals(recipes: list[tuple], holder: dict | None = None) -> np.ndarray:
+    """The disturbance signals of `recipes` ((source, time grid) each) as the rows of one zero-padded table
+    (one row of zeros for none), made in place: in `holder`'s flat array when given (grown when too small)."""
+    if not recipes:
+        return np.zeros((1, 1))
+    shape = (len(recipes), max(t.size for _, t in recipes))
     if holder is None:
         out = np.zeros(shape)
     else:
-        size = math.prod(shape)
+        size = shape[0] * shape[1]
         if holder["flat"].size < size:
             holder["flat"] = np.empty(size)
         out = holder["flat"][:size].reshape(shape)
-    for j, a in enumerate(arrays):
-        out[j, :a.shape[0]] = a
-        if holder is not None:
-            out[j, a.shape[0]:] = 0.0
+    for j, (d, t) in enumerate(recipes):
+        disturbance_signal(d, t, out=out[j, :t.size])
+        out[j, t.size:] = 0.0
     return out
 
 
