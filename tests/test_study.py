@@ -21,6 +21,8 @@ SAMPLES = [
     ("paper", {"disturbance[0].seed": 7, "controller.paper.rho1": 2.0}),
     ("lqr", {"plant.l": 0.35, "controller.rate_hz": 500.0}),
     ("wind", {"disturbance[1].value": 0.7}),  # a constant force and a gust on the body
+    # The state stops being finite at 17.977 s: the sample ends there, its sums over the rows it flew.
+    ("paper", {"initial.mode": "state", "initial.state": [0.0, 0.0, 2.0, 1e307, 0.0, 0.0, 0.0, 0.0]}),
     # e_F and e_z overflow to inf and nan while the state stays finite: the metrics go missing alike.
     ("paper", {"initial.mode": "state", "initial.state": [0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1e150]}),
 ]
@@ -38,6 +40,7 @@ def test_batch_equals_single_runs_bit_for_bit():
         assert got.keys() <= single.keys()
         assert {k: got[k] for k in got if got[k] != single[k]} == {}, (name, o)
     assert not math.isfinite(result.metrics[-1, batch.M_EF_RMS]) and result.metrics[-1, batch.M_SAMPLES] == 50500
+    assert result.metrics[-2, batch.M_DIVERGED_AT] == pytest.approx(17.977)  # ended early, and still bit for bit
     assert len({tuple(r) for r in result.metrics[:6].tolist()}) == 6  # the keys made a difference
 
 

@@ -5,15 +5,14 @@ references, disturbances, link delay and inner loops may all differ.  `prepare` 
 per-sample parameter arrays (reference tables, disturbance signals and arrival tables shared by the samples whose
 configs give the same ones); `run_batch` flies every sample with the very step of `companion simulate`
 (`simulate.control_step`, the same floating-point operations in the same order), the samples shared out
-among numba's threads (`prange`), and keeps no log: it accumulates the metrics of
-`companion.metrics.summarize` step by step.
+among numba's threads (`prange`), and keeps no log: it takes the extrema of `companion.metrics.summarize`
+step by step and keeps only its sums' terms (e_F^2, e_z^2 and the thrust's and torque's |steps|: 4 doubles a
+step, `metrics_row_kept`).
 
 Bit for bit: numpy sums an array pairwise (blocks of 128 summed with 8 accumulators, halves added up;
-`numpy/_core/src/umath/loops_utils.h.src`), so the sums of squares and the total variations are
-accumulated here in that same tree, which a streaming sum can do when the length is known at the start
-(`_pw_*` in companion.metrics, shared with a flown run's streamed summary).  A sample whose state stops being finite ends early, on a tree planned for the full length:
-its sums then match summarize's of its shorter log to rounding (about 1e-16 relative), not bit for bit;
-its maxima, minima, counts and times are exact in every case.
+`numpy/_core/src/umath/loops_utils.h.src`), and so does `companion.metrics.pairwise_sum` over the kept terms at
+the end of each sample, over the rows it flew: every sample's metrics equal summarize's of its log, also for a
+sample whose state stopped being finite and ended early.
 """
 
 from __future__ import annotations
