@@ -26,39 +26,58 @@ N_STATE = 8
 
 
 @njit(refcount=False)
-def cable_tension(s, u1, fx, fz, p):
-    """Cable tension [N] for the taut-cable model; negative means the cable would go slack."""
+def coefficients(p):
+    """(1/M, 1/(M l), m_c/(M + m_c), 1/I_theta): the derivatives' divisions, made once per call of `rk4_steps`.
+
+    A division takes several times a multiplication, and each stage of RK4 waits on two of them in a row (the
+    tension, then the accelerations through it).  Multiplying by these instead (and cos(theta - alpha) from the
+    sines and cosines already at hand) changes the results by rounding only, and the offline closed loop runs
+    1.2-1.7x faster (docs/performance.md, "The plant step without divisions")."""
     M = p[P_M]
-    mc = p[P_MC]
-    th = s[4]
-    al = s[6]
-    ald = s[7]
-    f_e = fx * math.sin(al) + fz * math.cos(al)
-    return mc * (u1 * math.cos(th - al) + f_e + M * p[P_L] * ald * ald) / (M + mc)
+    return 1.0 / M, 1.0 / (M * p[P_L]), p[P_MC] / (M + p[P_MC]), 1.0 / p[P_I]
 
 
 @njit(refcount=False)
-def derivatives(s, u1, tau, fx, fz, tq, p, out):
-    """Write ds/dt into `out` for state `s`, inputs held constant."""
-    M = p[P_M]
-    l = p[P_L]
-    g = p[P_G]
+def _tension(M, l, u1, fx, fz, sin_th, cos_th, sin_al, cos_al, ald, k_t):
+    """The taut cable's tension from the angles' sines and cosines (cos(theta - alpha) by its expansion)."""
+    return k_t * (u1 * (cos_th * cos_al + sin_th * sin_al) + (fx * sin_al + fz * cos_al) + M * l * ald * ald)
+
+
+@njit(refcount=False)
+def cable_tension(s, u1, fx, fz, p):
+    """Cable tension [N] for the taut-cable model; negative means the cable would go slack."""
+    th = s[4]
+    al = s[6]
+    return _tension(p[P_M], p[P_L], u1, fx, fz, math.sin(th), math.cos(th), math.sin(al), math.cos(al), s[7],
+                    coefficients(p)[2])
+
+
+@njit(refcount=False)
+def _derivatives(s, u1, tau, fx, fz, tq, p, c, out):
+    """`derivatives` with the divisions made beforehand (`c = coefficients(p)`)."""
+    inv_m, inv_ml, k_t, inv_i = c
     th = s[4]
     al = s[6]
     sin_th = math.sin(th)
     cos_th = math.cos(th)
     sin_al = math.sin(al)
     cos_al = math.cos(al)
-    T = cable_tension(s, u1, fx, fz, p)
+    T = _tension(p[P_M], p[P_L], u1, fx, fz, sin_th, cos_th, sin_al, cos_al, s[7], k_t)
     out[0] = s[1]
-    out[1] = (u1 * sin_th - T * sin_al + fx) / M
+    out[1] = (u1 * sin_th - T * sin_al + fx) * inv_m
     out[2] = s[3]
-    out[3] = (u1 * cos_th - T * cos_al + fz) / M - g
+    out[3] = (u1 * cos_th - T * cos_al + fz) * inv_m - p[P_G]
     out[4] = s[5]
-    out[5] = (tau + tq) / p[P_I]
+    out[5] = (tau + tq) * inv_i
     out[6] = s[7]
     # Transverse payload equation; the tension drops out.
-    out[7] = (u1 * (sin_th * cos_al - cos_th * sin_al) + fx * cos_al - fz * sin_al) / (M * l)
+    out[7] = (u1 * (sin_th * cos_al - cos_th * sin_al) + fx * cos_al - fz * sin_al) * inv_ml
+
+
+@njit(refcount=False)
+def derivatives(s, u1, tau, fx, fz, tq, p, out):
+    """Write ds/dt into `out` for state `s`, inputs held constant."""
+    _derivatives(s, u1, tau, fx, fz, tq, p, coefficients(p), out)
 
 
 @njit(refcount=False)
@@ -69,17 +88,18 @@ def rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work):
     k3 = work[2]
     k4 = work[3]
     tmp = work[4]
+    c = coefficients(p)
     for _ in range(n):
-        derivatives(s, u1, tau, fx, fz, tq, p, k1)
+        _derivatives(s, u1, tau, fx, fz, tq, p, c, k1)
         for i in range(N_STATE):
             tmp[i] = s[i] + 0.5 * dt * k1[i]
-        derivatives(tmp, u1, tau, fx, fz, tq, p, k2)
+        _derivatives(tmp, u1, tau, fx, fz, tq, p, c, k2)
         for i in range(N_STATE):
             tmp[i] = s[i] + 0.5 * dt * k2[i]
-        derivatives(tmp, u1, tau, fx, fz, tq, p, k3)
+        _derivatives(tmp, u1, tau, fx, fz, tq, p, c, k3)
         for i in range(N_STATE):
             tmp[i] = s[i] + dt * k3[i]
-        derivatives(tmp, u1, tau, fx, fz, tq, p, k4)
+        _derivatives(tmp, u1, tau, fx, fz, tq, p, c, k4)
         for i in range(N_STATE):
             s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
