@@ -53,55 +53,53 @@ def cable_tension(s, u1, fx, fz, p):
 
 
 @njit(refcount=False)
-def _derivatives(s, u1, tau, fx, fz, tq, p, c, out):
-    """`derivatives` with the divisions made beforehand (`c = coefficients(p)`)."""
+def _rates(x0, x1, x2, x3, x4, x5, x6, x7, u1, tau, fx, fz, tq, p, c):
+    """ds/dt of the state (x0 .. x7) as a tuple, the divisions made beforehand (`c = coefficients(p)`)."""
     inv_m, inv_ml, k_t, inv_i = c
-    th = s[4]
-    al = s[6]
-    sin_th = math.sin(th)
-    cos_th = math.cos(th)
-    sin_al = math.sin(al)
-    cos_al = math.cos(al)
-    T = _tension(p[P_M], p[P_L], u1, fx, fz, sin_th, cos_th, sin_al, cos_al, s[7], k_t)
-    out[0] = s[1]
-    out[1] = (u1 * sin_th - T * sin_al + fx) * inv_m
-    out[2] = s[3]
-    out[3] = (u1 * cos_th - T * cos_al + fz) * inv_m - p[P_G]
-    out[4] = s[5]
-    out[5] = (tau + tq) * inv_i
-    out[6] = s[7]
-    # Transverse payload equation; the tension drops out.
-    out[7] = (u1 * (sin_th * cos_al - cos_th * sin_al) + fx * cos_al - fz * sin_al) * inv_ml
+    sin_th = math.sin(x4)
+    cos_th = math.cos(x4)
+    sin_al = math.sin(x6)
+    cos_al = math.cos(x6)
+    T = _tension(p[P_M], p[P_L], u1, fx, fz, sin_th, cos_th, sin_al, cos_al, x7, k_t)
+    return (x1, (u1 * sin_th - T * sin_al + fx) * inv_m, x3, (u1 * cos_th - T * cos_al + fz) * inv_m - p[P_G],
+            x5, (tau + tq) * inv_i, x7,
+            # Transverse payload equation; the tension drops out.
+            (u1 * (sin_th * cos_al - cos_th * sin_al) + fx * cos_al - fz * sin_al) * inv_ml)
 
 
 @njit(refcount=False)
 def derivatives(s, u1, tau, fx, fz, tq, p, out):
     """Write ds/dt into `out` for state `s`, inputs held constant."""
-    _derivatives(s, u1, tau, fx, fz, tq, p, coefficients(p), out)
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7] = _rates(
+        s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], u1, tau, fx, fz, tq, p, coefficients(p))
 
 
 @njit(refcount=False)
 def rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work):
-    """Advance `s` in place by `n` RK4 steps of `dt`; `work` is a (5, 8) scratch array."""
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    tmp = work[4]
+    """Advance `s` in place by `n` RK4 steps of `dt`; `work` is a (5, 8) scratch array (unused: the stages are
+    local scalars, which the compiler keeps in registers; the signature is the callers')."""
     c = coefficients(p)
+    h = 0.5 * dt
+    w = dt / 6.0
+    x0, x1, x2, x3, x4, x5, x6, x7 = s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]
     for _ in range(n):
-        _derivatives(s, u1, tau, fx, fz, tq, p, c, k1)
-        for i in range(N_STATE):
-            tmp[i] = s[i] + 0.5 * dt * k1[i]
-        _derivatives(tmp, u1, tau, fx, fz, tq, p, c, k2)
-        for i in range(N_STATE):
-            tmp[i] = s[i] + 0.5 * dt * k2[i]
-        _derivatives(tmp, u1, tau, fx, fz, tq, p, c, k3)
-        for i in range(N_STATE):
-            tmp[i] = s[i] + dt * k3[i]
-        _derivatives(tmp, u1, tau, fx, fz, tq, p, c, k4)
-        for i in range(N_STATE):
-            s[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        a0, a1, a2, a3, a4, a5, a6, a7 = _rates(x0, x1, x2, x3, x4, x5, x6, x7, u1, tau, fx, fz, tq, p, c)
+        b0, b1, b2, b3, b4, b5, b6, b7 = _rates(x0 + h * a0, x1 + h * a1, x2 + h * a2, x3 + h * a3, x4 + h * a4,
+                                                x5 + h * a5, x6 + h * a6, x7 + h * a7, u1, tau, fx, fz, tq, p, c)
+        d0, d1, d2, d3, d4, d5, d6, d7 = _rates(x0 + h * b0, x1 + h * b1, x2 + h * b2, x3 + h * b3, x4 + h * b4,
+                                                x5 + h * b5, x6 + h * b6, x7 + h * b7, u1, tau, fx, fz, tq, p, c)
+        e0, e1, e2, e3, e4, e5, e6, e7 = _rates(x0 + dt * d0, x1 + dt * d1, x2 + dt * d2, x3 + dt * d3,
+                                                x4 + dt * d4, x5 + dt * d5, x6 + dt * d6, x7 + dt * d7, u1, tau, fx,
+                                                fz, tq, p, c)
+        x0 += w * (a0 + 2.0 * b0 + 2.0 * d0 + e0)
+        x1 += w * (a1 + 2.0 * b1 + 2.0 * d1 + e1)
+        x2 += w * (a2 + 2.0 * b2 + 2.0 * d2 + e2)
+        x3 += w * (a3 + 2.0 * b3 + 2.0 * d3 + e3)
+        x4 += w * (a4 + 2.0 * b4 + 2.0 * d4 + e4)
+        x5 += w * (a5 + 2.0 * b5 + 2.0 * d5 + e5)
+        x6 += w * (a6 + 2.0 * b6 + 2.0 * d6 + e6)
+        x7 += w * (a7 + 2.0 * b7 + 2.0 * d7 + e7)
+    s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7] = x0, x1, x2, x3, x4, x5, x6, x7
 
 
 @njit(refcount=False)
