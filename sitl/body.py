@@ -43,7 +43,6 @@ class PlanarBody:
         self.params = world.plant
         self.plant = Plant(world.plant, world.plant_rate_hz, u1_max, tau_max)
         self._p = self.params.as_array()
-        self._work = np.zeros((5, 8))
         self._out = np.zeros(2)
         self._acc = np.zeros(8)
         self._sense = np.zeros(3)
@@ -59,7 +58,7 @@ class PlanarBody:
     def warm_up(self, u1_max: float, tau_max: float) -> None:
         """Load (or compile) the kernels on a scratch state."""
         advance(self.plant.state.copy(), DIRECT, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, self._p, self.plant.dt, 0,
-                u1_max, tau_max, self.gains, np.zeros(AM_SIZE), self._work, self._out)
+                u1_max, tau_max, self.gains, np.zeros(AM_SIZE), self._out)
         motors(0.0, 0.0, self.gains)
 
     # --- the state as the flight logic reads it --------------------------------------------------------------------
@@ -172,7 +171,7 @@ class PlanarBody:
     def advance(self, mode: int, cmd, u1: float, n: int, u1_max: float, tau_max: float) -> None:
         fx, fz, tq = self.dist
         advance(self.plant.state, mode, cmd[0], cmd[1], u1, fx, fz, tq, self._p, self.plant.dt, n, u1_max, tau_max,
-                self.gains, self._loops, self._work, self._out)
+                self.gains, self._loops, self._out)
         self.applied = (float(self._out[0]), float(self._out[1]))
 
     def tension(self) -> float:

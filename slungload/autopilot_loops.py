@@ -280,7 +280,7 @@ def inner_step(s, mode, a, b, u1_sp, gains, mem, dt):
 
 
 @njit
-def advance(s, mode, a, b, u1_cmd, fx, fz, tq, p, dt, n, u1_max, tau_max, gains, mem, work, out):
+def advance(s, mode, a, b, u1_cmd, fx, fz, tq, p, dt, n, u1_max, tau_max, gains, mem, out):
     """Integrate `n` plant steps under one request; out = (u1 applied, mean tau applied).
 
     DIRECT: thrust `u1_cmd`, torque `a`, through the motors only; RATE, ATTITUDE: as `inner_step`.
@@ -290,7 +290,7 @@ def advance(s, mode, a, b, u1_cmd, fx, fz, tq, p, dt, n, u1_max, tau_max, gains,
         mem[AM_RESET] = 1.0
         u1, tau = clamp_inputs(u1_cmd, a, u1_max, tau_max)
         if gains[AP_MOTOR_TC] == 0.0 and gains[AP_CURVE] == 0.0 and gains[AP_CURVE_COMP] == 0.0:
-            rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work)
+            rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n)
             out[0] = u1
             out[1] = tau
             return
@@ -307,7 +307,7 @@ def advance(s, mode, a, b, u1_cmd, fx, fz, tq, p, dt, n, u1_max, tau_max, gains,
         else:
             u1_m, tau_m = inner_step(s, mode, a, b, u1_cmd, gains, mem, dt)
         u1, tau = clamp_inputs(u1_m, tau_m, u1_max, tau_max)
-        rk4_steps(s, u1, tau, fx, fz, tq, p, dt, 1, work)
+        rk4_steps(s, u1, tau, fx, fz, tq, p, dt, 1)
         acc += tau
     out[0] = u1
     out[1] = acc / n

@@ -75,9 +75,9 @@ def derivatives(s, u1, tau, fx, fz, tq, p, out):
 
 
 @njit(refcount=False)
-def rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n, work):
-    """Advance `s` in place by `n` RK4 steps of `dt`; `work` is a (5, 8) scratch array (unused: the stages are
-    local scalars, which the compiler keeps in registers; the signature is the callers')."""
+def rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n):
+    """Advance `s` in place by `n` RK4 steps of `dt`.  The stages are local scalars, which the compiler keeps in
+    registers (rows of a scratch array it would store and load again)."""
     c = coefficients(p)
     h = 0.5 * dt
     w = dt / 6.0
@@ -135,7 +135,6 @@ class Plant:
         self.u1_max = float(u1_max)
         self.tau_max = float(tau_max)
         self._p = params.as_array()
-        self._work = np.zeros((5, N_STATE))
         self.state = np.zeros(N_STATE) if state is None else np.array(state, dtype=np.float64)
         self.t = 0.0
         self._steps = 0
@@ -151,7 +150,7 @@ class Plant:
         if n is None:
             n = 1 if duration is None else self.steps_for(duration)
         u1, tau = clamp_inputs(u1, tau, self.u1_max, self.tau_max)
-        rk4_steps(self.state, u1, tau, fx, fz, tq, self._p, self.dt, n, self._work)
+        rk4_steps(self.state, u1, tau, fx, fz, tq, self._p, self.dt, n)
         self._steps += n
         # Time from the step count, so long runs do not accumulate rounding.
         self.t = self._steps * self.dt

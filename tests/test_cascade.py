@@ -155,11 +155,11 @@ def test_px4_loops_settle_on_an_attitude_setpoint():
     gains = ap.px4_gains(0.1)
     s = np.array([0, 0, 2.0, 0, 0, 0, 0, 0])
     mem = np.zeros(ap.AM_SIZE)
-    work, out = np.zeros((5, 8)), np.zeros(2)
-    ap.advance(s, ap.ATTITUDE, 0.05, 0.0, 6.86, 0.0, 0.0, 0.0, p, 0.0005, 400, 20.0, 1.0, gains, mem, work, out)
+    out = np.zeros(2)
+    ap.advance(s, ap.ATTITUDE, 0.05, 0.0, 6.86, 0.0, 0.0, 0.0, p, 0.0005, 400, 20.0, 1.0, gains, mem, out)
     # After 0.2 s (1.3 attitude time constants) it is on its way, after 1 s it is there.
     assert 0.02 < s[4] < 0.05
-    ap.advance(s, ap.ATTITUDE, 0.05, 0.0, 6.86, 0.0, 0.0, 0.0, p, 0.0005, 1600, 20.0, 1.0, gains, mem, work, out)
+    ap.advance(s, ap.ATTITUDE, 0.05, 0.0, 6.86, 0.0, 0.0, 0.0, p, 0.0005, 1600, 20.0, 1.0, gains, mem, out)
     assert s[4] == pytest.approx(0.05, abs=1e-3)
 
 

@@ -83,7 +83,7 @@ def test_the_3d_kernel_restricted_to_the_plane_is_the_planar_kernel(personality,
                       0.3 * rng.normal(), rng.normal()])
         s3 = frames.state3d_from_planar(s)
         mem, mem3 = np.zeros(ap.AM_SIZE), np.zeros((3, ap.AM_SIZE))
-        work, work3, out, out3, u = np.zeros((5, 8)), np.zeros((5, N_STATE)), np.zeros(2), np.zeros(4), np.zeros(13)
+        work3, out, out3, u = np.zeros((5, N_STATE)), np.zeros(2), np.zeros(4), np.zeros(13)
         for k in range(30):
             mode = int(rng.integers(3)) if k else ap.ATTITUDE
             modes.add(mode)
@@ -91,7 +91,7 @@ def test_the_3d_kernel_restricted_to_the_plane_is_the_planar_kernel(personality,
             b = rng.normal() if mode == ap.ATTITUDE else 0.0
             u1 = 7.0 + rng.normal()
             fx, fz, tq = 0.2 * rng.normal(), 0.2 * rng.normal(), 0.05 * rng.normal()
-            ap.advance(s, mode, a, b, u1, fx, fz, tq, P.as_array(), 1 / 2000, 8, u1_max, tau_max, gp, mem, work, out)
+            ap.advance(s, mode, a, b, u1, fx, fz, tq, P.as_array(), 1 / 2000, 8, u1_max, tau_max, gp, mem, out)
             cmd = np.zeros(ap.C3_SIZE)
             cmd[ap.C3_U1] = u1
             if mode == ap.ATTITUDE:

@@ -138,10 +138,10 @@ def test_kernel_matches_the_plain_reference(personality):
 def rise_time(gains, step=0.01, duration=3.0):
     """Time to 63.2 % of a small pitch step on the paper's vehicle (linear: the torque far from its limit)."""
     s = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    mem, work, out = np.zeros(ap.AM_SIZE), np.zeros((5, 8)), np.zeros(2)
+    mem, out = np.zeros(ap.AM_SIZE), np.zeros(2)
     theta = []
     for _ in range(int(duration / DT)):
-        ap.advance(s, ap.ATTITUDE, step, 0.0, HOVER, 0.0, 0.0, 0.0, P, DT, 1, U1_MAX, TAU_MAX, gains, mem, work, out)
+        ap.advance(s, ap.ATTITUDE, step, 0.0, HOVER, 0.0, 0.0, 0.0, P, DT, 1, U1_MAX, TAU_MAX, gains, mem, out)
         theta.append(s[4])
     theta = np.array(theta)
     assert theta[-1] == pytest.approx(step, rel=0.03)  # it gets there
@@ -218,9 +218,9 @@ def kernel_pitch_after_step(theta_sp, steps, att_p):
     cfg = load_sitl("paper")
     s = cfg.world.initial_state()
     gains = ap.px4_gains(I_THETA, att_p=att_p, motor_tc=0.0)
-    mem, work, out = np.zeros(ap.AM_SIZE), np.zeros((5, 8)), np.zeros(2)
+    mem, out = np.zeros(ap.AM_SIZE), np.zeros(2)
     for _ in range(steps):
-        ap.advance(s, ap.ATTITUDE, theta_sp, 0.0, HOVER, 0.0, 0.0, 0.0, P, DT, 8, U1_MAX, TAU_MAX, gains, mem, work,
+        ap.advance(s, ap.ATTITUDE, theta_sp, 0.0, HOVER, 0.0, 0.0, 0.0, P, DT, 8, U1_MAX, TAU_MAX, gains, mem,
                    out)
     return s[4]
 
@@ -244,8 +244,8 @@ def settings(start="landed", **motors):
 
 def direct_thrust(gains, u1, tau=0.0, steps=1):
     s = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    mem, work, out = np.zeros(ap.AM_SIZE), np.zeros((5, 8)), np.zeros(2)
-    ap.advance(s, ap.DIRECT, tau, 0.0, u1, 0.0, 0.0, 0.0, P, DT, steps, U1_MAX, TAU_MAX, gains, mem, work, out)
+    mem, out = np.zeros(ap.AM_SIZE), np.zeros(2)
+    ap.advance(s, ap.DIRECT, tau, 0.0, u1, 0.0, 0.0, 0.0, P, DT, steps, U1_MAX, TAU_MAX, gains, mem, out)
     return out[0], out[1]
 
 

@@ -43,7 +43,7 @@ H_WIDTH = 5
 
 
 @njit
-def propagate(s, t0, t1, hist, n, delay, kind, w_a, w_r, inertia, u1_max, tau_max, p, dt_max, work, fx=0.0):
+def propagate(s, t0, t1, hist, n, delay, kind, w_a, w_r, inertia, u1_max, tau_max, p, dt_max, fx=0.0):
     """Advance `s` in place from `t0` to `t1` under the commands `hist[:n]` (oldest first) sent `delay` earlier,
     with a known horizontal force `fx` [N] on the body (0: none known)."""
     h = t1 - t0
@@ -62,7 +62,7 @@ def propagate(s, t0, t1, hist, n, delay, kind, w_a, w_r, inertia, u1_max, tau_ma
         else:
             tau = inertia * w_r * (w_a * (hist[j, H_THETA] - s[4]) + hist[j, H_Q] - s[5])
         u1, tau = clamp_inputs(u1, tau, u1_max, tau_max)
-        rk4_steps(s, u1, tau, fx, 0.0, 0.0, p, dt, 1, work)
+        rk4_steps(s, u1, tau, fx, 0.0, 0.0, p, dt, 1)
 
 
 class Predictor:
@@ -83,7 +83,6 @@ class Predictor:
         self.hist = np.zeros((capacity, H_WIDTH))
         self.n = 0
         self._s = np.zeros(8)
-        self._work = np.zeros((5, 8))
 
     def reset(self) -> None:
         self.n = 0
@@ -106,7 +105,7 @@ class Predictor:
         s = self._s
         s[:] = state
         propagate(s, t_from, t_to, self.hist, self.n, self.delay_s, self.kind, self.w_a, self.w_r, self.p[P_I],
-                  self.u1_max, self.tau_max, self.p, self.dt_max, self._work, fx)
+                  self.u1_max, self.tau_max, self.p, self.dt_max, fx)
         return s
 
 

@@ -143,7 +143,7 @@ class Loop:
         c0 = np.array([0.0, 0.0, hover]) if self.attitude else np.array([hover, 0.0])
         self.x0 = np.concatenate([self.s0, mem[list(self.slots)], self.ap0[list(AP_STATES)] if self.attitude
                                   else [], np.tile(c0, self.m)])
-        self._work, self._out, self._rk = np.zeros(WORK_SIZE), np.zeros(OUT_SIZE), np.zeros((5, 8))
+        self._work, self._out = np.zeros(WORK_SIZE), np.zeros(OUT_SIZE)
 
     def step(self, X: np.ndarray, w: float | None = None, channel: int = TAU) -> tuple[np.ndarray, float]:
         """(X after one period, the mean of plant input `channel` (THRUST, TAU) the loop would apply); with `w`,
@@ -173,7 +173,7 @@ class Loop:
             y += (tau if channel == TAU else u1) / self.n_sub
             if w is not None:
                 u1, tau = (u1, w) if channel == TAU else (w, tau)
-            rk4_steps(s, u1, tau, 0.0, 0.0, 0.0, self.p_plant, self.dt, 1, self._rk)
+            rk4_steps(s, u1, tau, 0.0, 0.0, 0.0, self.p_plant, self.dt, 1)
         parts = [s, mem[list(self.slots)]] + ([apm[list(AP_STATES)]] if self.attitude else []) + [H.ravel()]
         return np.concatenate(parts), y
 

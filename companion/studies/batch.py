@@ -83,7 +83,6 @@ def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, si
     held = np.zeros(3)
     work = np.zeros(WORK_SIZE)
     ctrl_out = np.zeros(OUT_SIZE)
-    rk = np.zeros((5, 8))
     row = np.zeros(len(LOG_COLUMNS))
     sat = np.zeros(2)
     kid = kernel_ids[i]
@@ -118,7 +117,7 @@ def fly_sample(i, kernel_ids, cps, p_ctrls, mem0, p_plants, s0, refs, ref_of, si
                 v = source_scale[i, j] * v
             dist[sources[i, j, 1]] += v
         control_step(kid, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_lim, tau_lim,
-                     row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out, rk)
+                     row, sat, inner, gains, ap_mem, link, link_at, arrivals[a_i, k], held, work, ctrl_out)
         metrics_row_kept(acc, terms, row)
         sat_u1 += sat[0]
         sat_tau += sat[1]

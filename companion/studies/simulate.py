@@ -50,12 +50,11 @@ def closed_loop(kernel_id, cp, p_ctrl, mem, p_plant, s, refs, dist, k_begin, k_e
     """
     work = np.zeros(WORK_SIZE)
     out = np.zeros(OUT_SIZE)
-    rk = np.zeros((5, 8))
     for k in range(k_begin, k_end):
         if not state_finite(s):
             return k
         control_step(kernel_id, cp, p_ctrl, mem, p_plant, s, refs[k], dist[k], k, dt_ctrl, n_sub, dt_plant, u1_max,
-                     tau_max, log[k], sat[k], inner, ap_gains, ap_mem, link, link_at, arrival[k], held, work, out, rk)
+                     tau_max, log[k], sat[k], inner, ap_gains, ap_mem, link, link_at, arrival[k], held, work, out)
     return k_end
 
 
@@ -69,10 +68,10 @@ def state_finite(s):
 
 @njit(refcount=False)
 def control_step(kernel_id, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, n_sub, dt_plant, u1_max, tau_max,
-                 row, sat, inner, ap_gains, ap_mem, link, link_at, arrival, held, work, out, rk):
+                 row, sat, inner, ap_gains, ap_mem, link, link_at, arrival, held, work, out):
     """Controller step k of `closed_loop` (and of the batch, `companion.studies.batch`): its log row (LOG_COLUMNS)
     into `row`, the saturation flags into `sat`; `ref`, `dist` are the step's reference and disturbance rows,
-    `arrival` the plant step its command arrives at; `work`, `out`, `rk` scratch."""
+    `arrival` the plant step its command arrives at; `work`, `out` scratch."""
     t = k * dt_ctrl
     if kernel_id == KERNEL_LQR:
         lqr_kernel(cp, p_ctrl, mem, t, s, ref, work, out)
@@ -105,7 +104,7 @@ def control_step(kernel_id, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, 
     sat[0] = out[OUT_SAT_U1]
     sat[1] = out[OUT_SAT_TAU]
     if inner != INNER_PX4:
-        rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, n_sub, rk)
+        rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, n_sub)
         return
     link_at[0], link_at[1] = link_send(link, link_at[0], link_at[1], arrival, out[OUT_THETA_SP], out[OUT_Q_SP],
                                        out[OUT_U1])
@@ -115,7 +114,7 @@ def control_step(kernel_id, cp, p_ctrl, mem, p_plant, s, ref, dist, k, dt_ctrl, 
         link_at[0], link_at[1] = link_receive(link, link_at[0], link_at[1], k * n_sub + j, held)
         u1_m, tau_m = inner_step(s, ATTITUDE, held[0], held[1], held[2], ap_gains, ap_mem, dt_plant)
         u1, tau = clamp_inputs(u1_m, tau_m, u1_max, tau_max)
-        rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, 1, rk)
+        rk4_steps(s, u1, tau, fx, fz, tq, p_plant, dt_plant, 1)
         row[9] += u1 / n_sub
         row[10] += tau / n_sub
 
