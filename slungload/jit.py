@@ -9,6 +9,7 @@ same results (tests compare them).
 
 from __future__ import annotations
 
+import math
 import os
 
 ENABLED = False
@@ -44,6 +45,49 @@ def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool 
                 pass
         return _numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=parallel, nogil=nogil)(fn)
     return fn
+
+
+def sincos(x: float) -> tuple[float, float]:
+    """(sin x, cos x).  Compiled, it is one call of the C library's ``sincos``, which shares the argument
+    reduction the two functions would each do; glibc's results are bit for bit those of ``sin`` and ``cos``
+    (tests check it), so only the time changes (docs/performance.md, "sin and cos in one call")."""
+    return math.sin(x), math.cos(x)
+
+
+if ENABLED:
+    import ctypes.util
+
+    from llvmlite import binding as _llvm
+    from llvmlite import ir as _ir
+    from numba.core import cgutils as _cgutils
+    from numba.core import types as _types
+    from numba.extending import intrinsic as _intrinsic
+    from numba.extending import overload as _overload
+
+    # The JIT resolves ``sincos`` among the process's symbols; the interpreter has loaded libm, but load it by
+    # name too in case an embedding did not.
+    _LIBM = ctypes.util.find_library("m")
+    if _LIBM:
+        _llvm.load_library_permanently(_LIBM)
+
+    @_intrinsic
+    def _libm_sincos(typingctx, x):
+        def codegen(context, builder, signature, args):
+            double = _ir.DoubleType()
+            fnty = _ir.FunctionType(_ir.VoidType(), [double, double.as_pointer(), double.as_pointer()])
+            fn = _cgutils.get_or_insert_function(builder.module, fnty, "sincos")
+            s = _cgutils.alloca_once(builder, double)
+            c = _cgutils.alloca_once(builder, double)
+            builder.call(fn, [args[0], s, c])
+            return context.make_tuple(builder, signature.return_type, [builder.load(s), builder.load(c)])
+
+        return _types.UniTuple(_types.float64, 2)(_types.float64), codegen
+
+    @_overload(sincos, jit_options={"cache": True})
+    def _sincos_compiled(x):
+        if isinstance(x, _types.Float):
+            return lambda x: _libm_sincos(float(x))
+        return None
 
 
 # A loop whose iterations a parallel kernel shares out among threads (a plain range without numba).

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from slungload.jit import njit
+from slungload.jit import njit, sincos
 from slungload.params import P_G, P_I, P_L, P_M, P_MC, PhysicalParams
 
 N_STATE = 8
@@ -56,10 +56,8 @@ def cable_tension(s, u1, fx, fz, p):
 def _rates(x0, x1, x2, x3, x4, x5, x6, x7, u1, tau, fx, fz, tq, p, c):
     """ds/dt of the state (x0 .. x7) as a tuple, the divisions made beforehand (`c = coefficients(p)`)."""
     inv_m, inv_ml, k_t, inv_i = c
-    sin_th = math.sin(x4)
-    cos_th = math.cos(x4)
-    sin_al = math.sin(x6)
-    cos_al = math.cos(x6)
+    sin_th, cos_th = sincos(x4)
+    sin_al, cos_al = sincos(x6)
     T = _tension(p[P_M], p[P_L], u1, fx, fz, sin_th, cos_th, sin_al, cos_al, x7, k_t)
     return (x1, (u1 * sin_th - T * sin_al + fx) * inv_m, x3, (u1 * cos_th - T * cos_al + fz) * inv_m - p[P_G],
             x5, (tau + tq) * inv_i, x7,

@@ -1,6 +1,7 @@
 """The SITL's plant: RK4 against a plain reference integrator, limits, disturbances, JIT = pure Python."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -99,3 +100,24 @@ def test_jit_and_pure_python_give_the_same_results(cfg):
                              text=True, check=True, timeout=300)
         logs.append(np.array(json.loads(out.stdout)))
     np.testing.assert_allclose(logs[0], logs[1], rtol=1e-9, atol=1e-12)
+
+
+def test_compiled_sincos_is_bit_for_bit_sin_and_cos():
+    """The plant's one-call sincos (the C library's) must give exactly math.sin and math.cos, so that taking it
+    changed no result; over the angles a flight sees, large arguments (other reductions) and tiny ones."""
+    import numba
+
+    from slungload.jit import sincos
+
+    @numba.njit(cache=False)
+    def table(xs, out):
+        for i in range(xs.size):
+            out[i, 0], out[i, 1] = sincos(xs[i])
+
+    rng = np.random.default_rng(13)
+    xs = np.concatenate([rng.normal(0.0, 0.5, 20000), rng.uniform(-1e4, 1e4, 5000), rng.normal(0.0, 1e-6, 2000),
+                         [0.0, -0.0, np.pi, 0.855469, 2.426265, 1e300]])
+    out = np.empty((xs.size, 2))
+    table(xs, out)
+    expected = np.array([(math.sin(x), math.cos(x)) for x in xs])
+    assert np.array_equal(out, expected)
