@@ -7,6 +7,7 @@ register their arguments, and import their heavy dependencies when they run.
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 
 from slungload.errors import CompanionError
@@ -31,6 +32,8 @@ COMMANDS = {
     "bench": ("companion.studies.bench", "benchmarks and target checks (docs/performance.md)"),
     "results": ("companion.studies.results", "regenerate docs/results.md: paper vs improved vs lqr"),
     "analyze": ("companion.studies.analyze", "margins, and the delay and inner-loop bandwidth a controller tolerates"),
+    "build-kernels": ("companion.studies.kernel_library",
+                      "compile companion simulate's kernels ahead of time: it then starts without numba"),
     "keygen": ("companion.keygen", "write a fresh MAVLink 2 signing key file (mode 0600)"),
 }
 
@@ -56,7 +59,30 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv_given = argv is not None
     argv = sys.argv[1:] if argv is None else list(argv)
+    # `companion simulate` as a process of its own (not a caller that goes on): a half-second run.
+    quick = _requested(argv) == "simulate" and not argv_given
+    if _requested(argv) == "simulate":
+        # Before the command's module defines its kernels: take them from the library compiled ahead of time
+        # for these sources, if one was built (`companion build-kernels`), and start without numba.
+        from companion.studies.kernel_library import activate
+
+        activate()
+    if quick:
+        # It makes few reference cycles, and the collector's passes over the modules' objects while they are
+        # imported cost about 0.03 s of it (docs/performance.md, "The kernel library").
+        gc.disable()
+    try:
+        return _run(argv)
+    finally:
+        if quick:
+            # The interpreter's exit would walk every object once more (0.04 s); frozen, they are freed
+            # without it.  The command's files are closed by then (with blocks): nothing is lost.
+            gc.freeze()
+
+
+def _run(argv: list[str]) -> int:
     args = build_parser(argv).parse_args(argv)
     if args.command in KERNEL_COMMANDS:
         from slungload.jit import slow_path_notice

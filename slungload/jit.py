@@ -5,23 +5,55 @@ Kernels are written in the subset of Python that numba compiles: scalars,
 compiled (and cached on disk); without it, or with ``SLUNGLOAD_JIT=0`` in the
 environment, the very same source runs as plain Python, so both paths give the
 same results (tests compare them).
+
+A third way serves the commands whose whole run is shorter than numba's start-up (about 0.4 s of importing
+numba and building its target, before any cached kernel loads): `use_library` hands this module an extension
+module of the same kernels compiled ahead of time (`companion.studies.kernel_library`).  The kernels it holds
+are then taken from it, without importing numba at all; any other kernel runs as plain Python.  It must be
+called before the kernels' modules are imported, since `njit` decides when a module defines its kernels.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 
-ENABLED = False
 DISABLED_BY_ENV = os.environ.get("SLUNGLOAD_JIT", "1") == "0"
+# Whether the kernels run compiled.  Deciding it does not import numba (about 0.2 s): that waits for the
+# first kernel a module defines.
+ENABLED = not DISABLED_BY_ENV and importlib.util.find_spec("numba") is not None
 
-if not DISABLED_BY_ENV:
-    try:
-        import numba as _numba
+_numba = None
+_library = None  # (extension module, {"module.function": exported name}) once `use_library` took one
+_library_name = ""
 
-        ENABLED = True
-    except ImportError:  # numba is an optional extra: pip install .[fast]
-        _numba = None
+
+def _load_numba():
+    """numba, imported on first need; registers the compiled `sincos` with it."""
+    global _numba
+    if _numba is None:
+        import numba
+
+        _numba = numba
+        _register_sincos()
+    return _numba
+
+
+def numba_in_use() -> bool:
+    """Whether numba compiles this process's kernels already (then `use_library` is too late)."""
+    return _numba is not None
+
+
+def use_library(module, exports: dict[str, str], name: str) -> None:
+    """Take the kernels named in `exports` ("package.module.function" -> their names in `module`, an extension
+    compiled ahead of time from this very source) from `module` instead of compiling them; run any other kernel
+    as plain Python, and never import numba.  `name` says what the library is, for `backend`."""
+    global _library, _library_name
+    if _numba is not None:
+        raise RuntimeError("use_library must come before any kernel is defined (numba is already in use)")
+    _library = (module, dict(exports))
+    _library_name = name
 
 
 def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool = False):
@@ -36,15 +68,27 @@ def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool 
     """
     if fn is None:
         return lambda f: njit(f, refcount=refcount, parallel=parallel, nogil=nogil)
-    if ENABLED:
-        # fastmath stays off: IEEE semantics keep the JIT and Python paths equal.
-        if not refcount:
-            try:
-                return _numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)(fn)
-            except (KeyError, TypeError):  # a private flag: a numba without it compiles the same code counting
-                pass
-        return _numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=parallel, nogil=nogil)(fn)
-    return fn
+    if not ENABLED:
+        return fn
+    if _library is not None:
+        module, exports = _library
+        exported = exports.get(f"{fn.__module__}.{fn.__qualname__}")
+        return getattr(module, exported) if exported else fn
+    numba = _load_numba()
+    # fastmath stays off: IEEE semantics keep the JIT and Python paths equal.
+    if not refcount:
+        try:
+            return numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)(fn)
+        except (KeyError, TypeError):  # a private flag: a numba without it compiles the same code counting
+            pass
+    return numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=parallel, nogil=nogil)(fn)
+
+
+def __getattr__(name: str):
+    # A loop whose iterations a parallel kernel shares out among threads (a plain range without numba).
+    if name == "prange":
+        return _load_numba().prange if ENABLED and _library is None else range
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def sincos(x: float) -> tuple[float, float]:
@@ -54,58 +98,58 @@ def sincos(x: float) -> tuple[float, float]:
     return math.sin(x), math.cos(x)
 
 
-if ENABLED:
+def _register_sincos() -> None:
+    """Compile `sincos` as one call of libm's ``sincos`` (a numba intrinsic)."""
     import ctypes.util
 
-    from llvmlite import binding as _llvm
-    from llvmlite import ir as _ir
-    from numba.core import cgutils as _cgutils
-    from numba.core import types as _types
-    from numba.extending import intrinsic as _intrinsic
-    from numba.extending import overload as _overload
+    from llvmlite import binding as llvm
+    from llvmlite import ir
+    from numba.core import cgutils, types
+    from numba.extending import intrinsic, overload
 
     # The JIT resolves ``sincos`` among the process's symbols; the interpreter has loaded libm, but load it by
     # name too in case an embedding did not.
-    _LIBM = ctypes.util.find_library("m")
-    if _LIBM:
-        _llvm.load_library_permanently(_LIBM)
+    libm = ctypes.util.find_library("m")
+    if libm:
+        llvm.load_library_permanently(libm)
 
-    @_intrinsic
+    @intrinsic
     def _libm_sincos(typingctx, x):
         def codegen(context, builder, signature, args):
-            double = _ir.DoubleType()
-            fnty = _ir.FunctionType(_ir.VoidType(), [double, double.as_pointer(), double.as_pointer()])
-            fn = _cgutils.get_or_insert_function(builder.module, fnty, "sincos")
-            s = _cgutils.alloca_once(builder, double)
-            c = _cgutils.alloca_once(builder, double)
+            double = ir.DoubleType()
+            fnty = ir.FunctionType(ir.VoidType(), [double, double.as_pointer(), double.as_pointer()])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "sincos")
+            s = cgutils.alloca_once(builder, double)
+            c = cgutils.alloca_once(builder, double)
             builder.call(fn, [args[0], s, c])
             return context.make_tuple(builder, signature.return_type, [builder.load(s), builder.load(c)])
 
-        return _types.UniTuple(_types.float64, 2)(_types.float64), codegen
+        return types.UniTuple(types.float64, 2)(types.float64), codegen
 
-    @_overload(sincos, jit_options={"cache": True})
+    @overload(sincos, jit_options={"cache": True})
     def _sincos_compiled(x):
-        if isinstance(x, _types.Float):
+        if isinstance(x, types.Float):
             return lambda x: _libm_sincos(float(x))
         return None
 
 
-# A loop whose iterations a parallel kernel shares out among threads (a plain range without numba).
-prange = _numba.prange if ENABLED else range
-
-
 def set_threads(n: int) -> int:
     """Use at most `n` of numba's threads for the parallel kernels called from this thread; returns how many."""
-    if not ENABLED:
+    if not ENABLED or _library is not None:
         return 1
-    n = max(1, min(int(n), _numba.config.NUMBA_NUM_THREADS))
-    _numba.set_num_threads(n)
+    numba = _load_numba()
+    n = max(1, min(int(n), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(n)
     return n
 
 
 def backend() -> str:
     """Name of the kernel backend in use, for reports and benchmarks."""
-    return f"numba {_numba.__version__}" if ENABLED else "python"
+    if not ENABLED:
+        return "python"
+    if _library is not None:
+        return _library_name
+    return f"numba {_load_numba().__version__}"
 
 
 def slow_path_notice() -> str | None:

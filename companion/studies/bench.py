@@ -6,6 +6,7 @@ produced it.  Other layers register more targets in `TARGETS`.
 
 from __future__ import annotations
 
+import json
 import platform
 import statistics
 import time
@@ -72,30 +73,45 @@ TARGETS = {"core": bench_core}
 
 def bench_simulate(args) -> int:
     """`companion simulate --no-plots` for the 100 s paper scenario as a whole process, run `--repeat` times
-    (after one untimed run that fills numba's cache); and what the lockstep CPU probe sees now."""
+    (after one untimed run that fills numba's cache), with its kernels from the kernel library (built first
+    when there is none for these sources: `companion build-kernels`) and, for comparison, compiled by numba;
+    and what the lockstep CPU probe sees now."""
+    import os
     import subprocess
     import sys
     import tempfile
 
+    from companion.studies import kernel_library
     from slungload.io import affinity
     from slungload.io.processes import lockstep_placement
 
     cmd = [sys.executable, "-m", "companion.cli", "simulate", "--config", "paper", "--no-plots", "--progress", "off"]
     cpus = sorted(affinity.usable_cpus() or ())
     print(f"# companion bench simulate --repeat {args.repeat}")
-    print(f"machine: {platform.machine()} python {platform.python_version()}, {len(cpus)} cores")
-    with tempfile.TemporaryDirectory() as tmp:
-        walls = []
-        for i in range(args.repeat + 1):
-            t0 = time.perf_counter()
-            subprocess.run(cmd + ["--out", f"{tmp}/run"], check=True, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
-            if i:
-                walls.append(time.perf_counter() - t0)
-    walls.sort()
-    p90 = walls[min(len(walls) - 1, int(round(0.9 * (len(walls) - 1))))]
-    print(f"companion simulate --no-plots, 100 s paper scenario, whole process: p50 {statistics.median(walls):.2f} s, "
-          f"p90 {p90:.2f} s, min {walls[0]:.2f} s   target <= 0.5 s")
+    print(f"machine: {platform.machine()} python {platform.python_version()}, {len(cpus)} cores"
+          + (", PYTHONDONTWRITEBYTECODE set (our modules compiled from source in every run)"
+             if os.environ.get("PYTHONDONTWRITEBYTECODE") else ""))
+    if not any(kernel_library.library_dir().glob(f"{kernel_library.MODULE_NAME}*")):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "companion.cli", "build-kernels"], check=True,
+                       stdout=subprocess.DEVNULL)
+        print(f"built the kernel library (companion build-kernels) in {time.perf_counter() - t0:.1f} s")
+    for label, env in (("kernel library", {}), ("numba JIT", {"SLUNGLOAD_KERNEL_LIBRARY": "0"})):
+        with tempfile.TemporaryDirectory() as tmp:
+            walls = []
+            for i in range(args.repeat + 1):
+                t0 = time.perf_counter()
+                subprocess.run(cmd + ["--out", f"{tmp}/run"], check=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL, env=dict(os.environ, **env))
+                if i:
+                    walls.append(time.perf_counter() - t0)
+            with open(f"{tmp}/run/summary.json") as fh:
+                backend = json.load(fh)["backend"]
+        walls.sort()
+        p90 = walls[min(len(walls) - 1, int(round(0.9 * (len(walls) - 1))))]
+        print(f"companion simulate --no-plots, 100 s paper scenario, whole process, {label}: "
+              f"p50 {statistics.median(walls):.2f} s, p90 {p90:.2f} s, min {walls[0]:.2f} s   target <= 0.5 s")
+        print(f"  backend: {backend}")
     shares = ", ".join(f"cpu {c} {affinity.cpu_share(c):.2f}" for c in cpus)
     print(f"lockstep CPU probe (share of a 50 ms spin): {shares}; placement: {lockstep_placement()}")
     return 0
