@@ -20,13 +20,29 @@ import math
 import os
 
 DISABLED_BY_ENV = os.environ.get("SLUNGLOAD_JIT", "1") == "0"
-# Whether the kernels run compiled.  Deciding it does not import numba (about 0.2 s): that waits for the
-# first kernel a module defines.
-ENABLED = not DISABLED_BY_ENV and importlib.util.find_spec("numba") is not None
 
 _numba = None
+_enabled = None  # whether the kernels run compiled: decided on first need (`ENABLED`), numba imported then
 _library = None  # (extension module, {"module.function": exported name}) once `use_library` took one
 _library_name = ""
+
+
+def _compiled() -> bool:
+    """Whether the kernels run compiled: from the library, or by numba (imported here, about 0.2 s, on the
+    first kernel a module defines, so that a process that takes the library never imports it)."""
+    global _enabled
+    if _enabled is None:
+        if DISABLED_BY_ENV:
+            _enabled = False
+        elif _library is not None:
+            _enabled = True
+        else:
+            try:
+                _load_numba()
+                _enabled = True
+            except ImportError:  # numba is an optional extra (pip install .[fast]), or one this numpy breaks
+                _enabled = False
+    return _enabled
 
 
 def _load_numba():
@@ -40,9 +56,10 @@ def _load_numba():
     return _numba
 
 
-def numba_in_use() -> bool:
-    """Whether numba compiles this process's kernels already (then `use_library` is too late)."""
-    return _numba is not None
+def library_allowed() -> bool:
+    """Whether `use_library` may still be called: the JIT not disabled, numba installed and not in use yet."""
+    return not DISABLED_BY_ENV and _numba is None and _enabled is None and \
+        importlib.util.find_spec("numba") is not None
 
 
 def use_library(module, exports: dict[str, str], name: str) -> None:
@@ -50,8 +67,8 @@ def use_library(module, exports: dict[str, str], name: str) -> None:
     compiled ahead of time from this very source) from `module` instead of compiling them; run any other kernel
     as plain Python, and never import numba.  `name` says what the library is, for `backend`."""
     global _library, _library_name
-    if _numba is not None:
-        raise RuntimeError("use_library must come before any kernel is defined (numba is already in use)")
+    if not library_allowed():
+        raise RuntimeError("use_library must come before any kernel is defined, with the JIT enabled")
     _library = (module, dict(exports))
     _library_name = name
 
@@ -68,7 +85,7 @@ def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool 
     """
     if fn is None:
         return lambda f: njit(f, refcount=refcount, parallel=parallel, nogil=nogil)
-    if not ENABLED:
+    if not _compiled():
         return fn
     if _library is not None:
         module, exports = _library
@@ -87,7 +104,9 @@ def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool 
 def __getattr__(name: str):
     # A loop whose iterations a parallel kernel shares out among threads (a plain range without numba).
     if name == "prange":
-        return _load_numba().prange if ENABLED and _library is None else range
+        return _load_numba().prange if _compiled() and _library is None else range
+    if name == "ENABLED":  # whether the kernels run compiled (deciding it may import numba)
+        return _compiled()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
@@ -135,7 +154,7 @@ def _register_sincos() -> None:
 
 def set_threads(n: int) -> int:
     """Use at most `n` of numba's threads for the parallel kernels called from this thread; returns how many."""
-    if not ENABLED or _library is not None:
+    if not _compiled() or _library is not None:
         return 1
     numba = _load_numba()
     n = max(1, min(int(n), numba.config.NUMBA_NUM_THREADS))
@@ -145,7 +164,7 @@ def set_threads(n: int) -> int:
 
 def backend() -> str:
     """Name of the kernel backend in use, for reports and benchmarks."""
-    if not ENABLED:
+    if not _compiled():
         return "python"
     if _library is not None:
         return _library_name
@@ -154,7 +173,12 @@ def backend() -> str:
 
 def slow_path_notice() -> str | None:
     """What a command that runs kernels says once when they run as plain Python (None when compiled)."""
-    if ENABLED:
+    if _compiled():
         return None
-    why = "SLUNGLOAD_JIT=0 is set" if DISABLED_BY_ENV else "numba is not installed (pip install 'slungload[fast]')"
+    if DISABLED_BY_ENV:
+        why = "SLUNGLOAD_JIT=0 is set"
+    elif importlib.util.find_spec("numba") is None:
+        why = "numba is not installed (pip install 'slungload[fast]')"
+    else:
+        why = "numba is installed but does not import (python -c 'import numba' says why)"
     return f"note: {why}: the numeric kernels run as plain Python, about 100x slower, with the same results"

@@ -120,3 +120,20 @@ def test_the_key_follows_the_sources(tmp_path):
     plant = tmp_path / "slungload" / "plant.py"
     plant.write_text(plant.read_text().replace("h = 0.5 * dt", "h = dt * 0.5"))
     assert key() != before
+
+
+def test_a_numba_that_does_not_import_leaves_the_kernels_in_plain_python(tmp_path):
+    """numba is imported only when the first kernel is defined; a numba that fails there (one this numpy is
+    too new for raises ImportError) must still leave a working, slower process that says why."""
+    fake = tmp_path / "numba"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise ImportError('Numba needs NumPy 2.5 or less')\n")
+    code = ("from slungload import jit, plant; import numpy as np; s = np.zeros(8); "
+            "plant.rk4_steps(s, 1.0, 0.0, 0.0, 0.0, 0.0, np.array([1.0, 0.2, 0.3, 9.81, 0.01]), 0.01, 1); "
+            "print(jit.ENABLED, jit.backend(), round(s[3], 6)); print(jit.slow_path_notice())")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(tmp_path)),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    first, notice = r.stdout.splitlines()
+    assert first.startswith("False python")
+    assert "does not import" in notice

@@ -102,7 +102,7 @@ def activate() -> bool:
 
     # Too late once numba compiles kernels here (an embedding process, a test calling the CLI in-process):
     # the two would each hold half of them.
-    if not jit.ENABLED or jit.numba_in_use() or os.environ.get("SLUNGLOAD_KERNEL_LIBRARY", "1") == "0":
+    if not jit.library_allowed() or os.environ.get("SLUNGLOAD_KERNEL_LIBRARY", "1") == "0":
         return False
     directory = library_dir()
     path = _library_file(directory)
@@ -133,8 +133,19 @@ def build() -> Path:
     import shutil
     import tempfile
 
+    import warnings
+
     import numba
-    from numba.pycc import CC
+
+    with warnings.catch_warnings():
+        # numba.pycc is "pending deprecation" (since numba 0.57, with a replacement announced); we know, and a
+        # numba without it is reported below.
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
+        try:
+            from numba.pycc import CC
+        except ImportError as exc:
+            raise KernelLibraryError(f"numba {numba.__version__} has no ahead-of-time compiler (numba.pycc): "
+                                     f"{exc}; companion simulate compiles its kernels with the JIT") from exc
 
     key = source_key()
     directory = library_dir(key)
