@@ -111,9 +111,9 @@ def __getattr__(name: str):
 
 
 def sincos(x: float) -> tuple[float, float]:
-    """(sin x, cos x).  Compiled, it is one call of the C library's ``sincos``, which shares the argument
-    reduction the two functions would each do; glibc's results are bit for bit those of ``sin`` and ``cos``
-    (tests check it), so only the time changes (docs/performance.md, "sin and cos in one call")."""
+    """(sin x, cos x).  Compiled, it is one call of the C library's ``sincos`` instead of two; glibc's results
+    are bit for bit those of ``sin`` and ``cos`` (tests check it), so only the time changes, by about 1 % of
+    the batch kernel's (docs/performance.md, "sin and cos in one call")."""
     return math.sin(x), math.cos(x)
 
 

@@ -137,3 +137,16 @@ def test_a_numba_that_does_not_import_leaves_the_kernels_in_plain_python(tmp_pat
     first, notice = r.stdout.splitlines()
     assert first.startswith("False python")
     assert "does not import" in notice
+
+
+@pytest.mark.parametrize("env, says", [({"CC": "/bin/false"}, "no C compiler"),
+                                       ({"SLUNGLOAD_JIT": "0"}, "SLUNGLOAD_JIT=0")])
+def test_build_kernels_without_what_it_needs_fails_cleanly(tmp_path, env, says):
+    """No compiler (CC pointing at a program that fails), or the JIT disabled: a clear error, exit 1, nothing
+    written, no traceback."""
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "build-kernels"], cwd=ROOT,
+                       env=dict(os.environ, SLUNGLOAD_KERNEL_DIR=str(tmp_path / "kernels"), **env),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1
+    assert says in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "kernels").exists()

@@ -132,7 +132,6 @@ def build() -> Path:
     import importlib
     import shutil
     import tempfile
-
     import warnings
 
     import numba
@@ -149,7 +148,12 @@ def build() -> Path:
 
     key = source_key()
     directory = library_dir(key)
-    cc = CC(MODULE_NAME)
+    try:
+        cc = CC(MODULE_NAME)
+    except Exception as exc:  # numba.pycc checks for a C compiler here (a RuntimeError when there is none)
+        first = str(exc).split(". ")[0].splitlines()[0]
+        raise KernelLibraryError(f"numba.pycc finds no C compiler to build the kernel library with ({first}); "
+                                 "companion simulate compiles its kernels with the JIT") from exc
     cc.verbose = False
     for qualified, signature in EXPORTS.items():
         module_name, function = qualified.rsplit(".", 1)
@@ -176,7 +180,11 @@ def build() -> Path:
         if directory.exists():
             shutil.rmtree(directory)
         # One rename: a concurrent `companion simulate` sees the whole library or none of it.
-        os.replace(staged, directory)
+        try:
+            os.replace(staged, directory)
+        except OSError as exc:
+            if _library_file(directory) is None:  # not another build of the same sources finishing first
+                raise KernelLibraryError(f"could not put the kernel library in {directory}: {exc}") from exc
     return directory
 
 
