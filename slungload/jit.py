@@ -73,7 +73,7 @@ def use_library(module, exports: dict[str, str], name: str) -> None:
     _library_name = name
 
 
-def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool = False):
+def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool = False, inline: bool = False):
     """Compile `fn` with numba when it is available and enabled, else return it.
 
     ``@njit(parallel=True)`` runs the kernel's `prange` loops on numba's threads (`set_threads`);
@@ -82,9 +82,14 @@ def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool 
     ``@njit(refcount=False)`` is for kernels that create no arrays: numba then counts no references to the
     arrays they take (its ``_nrt`` flag), which otherwise costs two atomic operations per array argument
     whenever such a kernel calls a helper that LLVM does not inline.
+
+    ``@njit(inline=True)`` puts the kernel's body into each compiled caller (numba's ``inline="always"``)
+    instead of calling it: a call passes every array as its seven fields, which for the controllers' laws is
+    40-50 arguments a step that LLVM would not inline.  For helpers called from ``refcount=False`` kernels
+    only: inlined, a helper takes its caller's reference counting.  Same operations, same results.
     """
     if fn is None:
-        return lambda f: njit(f, refcount=refcount, parallel=parallel, nogil=nogil)
+        return lambda f: njit(f, refcount=refcount, parallel=parallel, nogil=nogil, inline=inline)
     if not _compiled():
         return fn
     if _library is not None:
@@ -93,12 +98,13 @@ def njit(fn=None, *, refcount: bool = True, parallel: bool = False, nogil: bool 
         return getattr(module, exported) if exported else fn
     numba = _load_numba()
     # fastmath stays off: IEEE semantics keep the JIT and Python paths equal.
+    options = dict(cache=True, fastmath=False, error_model="numpy", inline="always" if inline else "never")
     if not refcount:
         try:
-            return numba.njit(cache=True, fastmath=False, error_model="numpy", _nrt=False)(fn)
+            return numba.njit(**options, _nrt=False)(fn)
         except (KeyError, TypeError):  # a private flag: a numba without it compiles the same code counting
             pass
-    return numba.njit(cache=True, fastmath=False, error_model="numpy", parallel=parallel, nogil=nogil)(fn)
+    return numba.njit(**options, parallel=parallel, nogil=nogil)(fn)
 
 
 def __getattr__(name: str):

@@ -72,7 +72,7 @@ def derivatives(s, u1, tau, fx, fz, tq, p, out):
         s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], u1, tau, fx, fz, tq, p, coefficients(p))
 
 
-@njit(refcount=False)
+@njit(refcount=False, inline=True)
 def rk4_steps(s, u1, tau, fx, fz, tq, p, dt, n):
     """Advance `s` in place by `n` RK4 steps of `dt`.  The stages are local scalars, which the compiler keeps in
     registers (rows of a scratch array it would store and load again)."""

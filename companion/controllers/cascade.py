@@ -104,7 +104,7 @@ def flat_axis(cp, p, mem, int_slot, sat_slot, obs_slot, wo, s, ref, first, u1, d
     return s[6] + v4 / K_U, s[7] + v5 / K_U, e0
 
 
-@njit(refcount=False)
+@njit(refcount=False, inline=True)
 def cascade_kernel(cp, p, mem, t, s, ref, work, out):
     dt = step_dt(mem, t, cp[C_MAX_DT])
     u1_free, _ = free_inputs(mem)

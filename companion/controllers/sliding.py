@@ -88,7 +88,7 @@ def switching_term(mode, x, rho, phi, k1, v, q):
 
 # The laws and the kernel create no arrays: compiled without reference counting, since counting the arrays
 # passed to the parts that LLVM does not inline doubled the kernel's time.
-@njit(refcount=False)
+@njit(refcount=False, inline=True)
 def altitude_law(cp, p, mem, s, ref, dt, u1_free):
     """(u1, s, e_z) of the altitude law (47); steps int e_z and the super-twisting v while the thrust is free."""
     ez = s[2] - ref[REF_Z]
@@ -107,7 +107,7 @@ def altitude_law(cp, p, mem, s, ref, dt, u1_free):
     return u1, sz, ez
 
 
-@njit(refcount=False)
+@njit(refcount=False, inline=True)
 def swing_observer(wo, p, mem, s, dt):
     """(F^(4), F^(5), U): the flag's top two entries from the applied thrust U and an observed disturbance.
 
@@ -131,7 +131,7 @@ def swing_observer(wo, p, mem, s, dt):
     return F4, F5, U
 
 
-@njit(refcount=False)
+@njit(refcount=False, inline=True)
 def flat_law(cp, p, mem, flag, F4, F5, U, ref, dt, tau_free):
     """(tau, sigma, e_F) of the flat-output law (56); steps int e_F and the super-twisting v while the torque is free.
 
@@ -160,7 +160,7 @@ def flat_law(cp, p, mem, flag, F4, F5, U, ref, dt, tau_free):
     return tau, sigma, e0
 
 
-@njit(refcount=False)
+@njit(refcount=False, inline=True)
 def sliding_mode_kernel(cp, p, mem, t, s, ref, work, out):
     dt = step_dt(mem, t, cp[C_MAX_DT])
     u1_free, tau_free = free_inputs(mem)
