@@ -1,7 +1,8 @@
 """The kernels `companion simulate` calls, compiled ahead of time, so that a run starts without numba.
 
 numba's first use in a process costs about 0.4 s before any cached kernel loads (importing numba and building
-its CPU target; docs/performance.md, "The kernel library"), which is most of a 100 s offline flight.
+its CPU target; docs/performance.md, "The kernel library"): half of `companion simulate`'s time for the 100 s
+paper flight.
 `companion build-kernels` compiles the four kernels the command calls from Python (the closed loop, the flat
 output's gains and state map, the log's formatter) into one extension module with numba's ahead-of-time
 compiler, `numba.pycc`: the same source through the same LLVM, so the same results bit for bit (tests compare
@@ -17,6 +18,7 @@ a C and C++ compiler (numba.pycc compiles numba's runtime with them).
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import importlib.machinery
 import importlib.util
@@ -198,5 +200,6 @@ def cmd_build_kernels(args) -> int:
 
 def add_parser(sub) -> None:
     b = sub.add_parser("build-kernels", help="compile companion simulate's kernels ahead of time (a faster start)",
-                       description=__doc__.split("\n\n")[1])
+                       description="\n\n".join(__doc__.split("\n\n")[1:3]),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     b.set_defaults(func=cmd_build_kernels)
