@@ -1,4 +1,5 @@
-"""The floors under issue 13's three missed speed targets, each measured apart from our code.
+"""The floors under issue 13's speed targets that were missed when it was written, each measured apart from our
+code (since met: simulate, by the kernel library, and the batch; docs/performance.md).
 
     .venv/bin/python benchmarks/floors.py [--repeat 7] [--steps 20000]
 
@@ -6,8 +7,9 @@
   cache (the least any process running a compiled kernel does), against `companion simulate --no-plots`'s
   target of 0.5 s for the whole process; the same with scipy hidden (numba's BLAS check at its first use
   imports scipy.linalg when scipy is installed, as the `lqr` extra installs it); numpy alone; Python alone.
-* simulate: where `companion simulate --config paper --no-plots` spends its wall time, phase by phase (the
-  imports, the config, numba's first use, the flight, the log).
+* simulate: where `companion simulate --config paper --no-plots` spends its wall time with numba's JIT (not the
+  kernel library: the script imports the kernels first), phase by phase (the imports, the config, numba's
+  first use, the flight, the log).
 * codec: pymavlink's own cost per lockstep step of the planar demo: packing the SITL's state set
   (LOCAL_POSITION_NED, ATTITUDE, DEBUG_VECT "PAYLOAD", SYSTEM_TIME) and parsing it in one datagram, and
   packing and parsing one SET_ACTUATOR_CONTROL_TARGET.
